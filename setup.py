@@ -1,0 +1,28 @@
+from glob import glob
+
+from setuptools import find_packages, setup
+
+PACKAGE = 'conveyor_ros'
+
+setup(
+    name=PACKAGE,
+    version='0.1.0',
+    packages=find_packages(exclude=['test', 'benchmarks']),
+    data_files=[
+        ('share/ament_index/resource_index/packages', ['resource/' + PACKAGE]),
+        ('share/' + PACKAGE, ['package.xml']),
+        ('share/' + PACKAGE + '/config', glob('config/*')),
+    ],
+    install_requires=['setuptools'],
+    zip_safe=True,
+    maintainer='conveyor_ros maintainers',
+    maintainer_email='maintainers@conveyor-ros.org',
+    description='Servo-driven conveyor plant: real-time simulator and SocketCAN driver on one ROS 2 interface',
+    license='Apache-2.0',
+    entry_points={
+        'console_scripts': [
+            'model = conveyor_ros.plant.cli:main',
+            'conveyor-model = conveyor_ros.plant.cli:main',
+        ],
+    },
+)
