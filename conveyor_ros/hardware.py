@@ -1,0 +1,112 @@
+"""The one small interface between the shared ROS node and a conveyor backend.
+
+In the spirit of ros2_control's hardware interfaces (and python-can's ``BusABC``): the ROS node
+(`conveyor_ros.nodes.conveyor_interface`) owns topics, services, parameters, limits, watchdog and
+diagnostics; a backend owns the plant. Two backends implement this: the simulated plant
+(`conveyor_ros.plant.backend.SimulatedConveyor`) and a CAN motor drive
+(`conveyor_ros.drive.backend.CanDriveBackend`). No ROS imports here, so both stay ROS-free.
+
+The node calls, once per control period, in this order::
+
+    backend.write(voltage)   # already limited and watchdog-checked by the node
+    backend.update(period)   # simulator: advance the plant; drive: send, receive, supervise
+    feedback = backend.read()
+
+Units are SI throughout: volts, seconds, radians, metres, amperes, newton metres.
+"""
+from __future__ import annotations
+
+import abc
+import dataclasses
+import enum
+
+
+class BackendError(RuntimeError):
+    """A backend could not do what was asked (open the bus, find the drive, ...).
+
+    The message is meant for the operator: it names what was tried (interface, channel,
+    node id, parameter) and what to check.
+    """
+
+
+class Health(enum.IntEnum):
+    """Matches diagnostic_msgs/DiagnosticStatus levels, without importing ROS."""
+
+    OK = 0
+    WARN = 1
+    ERROR = 2
+
+
+@dataclasses.dataclass(frozen=True)
+class Feedback:
+    """One measurement of the conveyor, as a controller sees it."""
+
+    time: float  # s; simulation time for the simulator, monotonic receive time for a drive
+    motor_angle: float  # rad
+    motor_velocity: float  # rad/s
+    motor_current: float  # A (armature)
+    motor_torque: float  # N m (K_m * current)
+    load_position: float  # m
+    load_velocity: float  # m/s
+    load_is_estimate: bool = False  # True when load_position is r * motor_angle, not a sensor
+
+
+@dataclasses.dataclass(frozen=True)
+class Status:
+    """What a backend says about itself for diagnostics."""
+
+    health: Health
+    message: str
+    values: dict  # str -> str|int|float, shown as diagnostic key/values
+    fault: str = ''  # non-empty while a fault holds the plant at 0 V
+
+
+class ConveyorBackend(abc.ABC):
+    """A conveyor the shared ROS interface can drive: simulated or real."""
+
+    #: short name shown in diagnostics ("simulator", "cia402", "vesc")
+    name: str = 'backend'
+
+    @abc.abstractmethod
+    def configure(self) -> None:
+        """Open resources and find the plant; raise BackendError with a clear reason."""
+
+    @abc.abstractmethod
+    def activate(self) -> None:
+        """Make the plant accept commands, starting at 0 V."""
+
+    @abc.abstractmethod
+    def deactivate(self) -> None:
+        """Command 0 V, then stop accepting commands (disable a drive). Must not raise."""
+
+    @abc.abstractmethod
+    def cleanup(self) -> None:
+        """Release resources (close the bus). Calls deactivate first if still active."""
+
+    @abc.abstractmethod
+    def write(self, voltage: float) -> None:
+        """Set the voltage held over the next period (V). Already within limits."""
+
+    @abc.abstractmethod
+    def update(self, period: float) -> None:
+        """Advance one control period (s)."""
+
+    @abc.abstractmethod
+    def read(self) -> Feedback:
+        """The latest measurement."""
+
+    @abc.abstractmethod
+    def status(self) -> Status:
+        """Health for diagnostics; ERROR with a fault reason while faulted."""
+
+    def recover(self) -> tuple[bool, str]:
+        """Try to clear a fault; returns (success, message). Default: nothing to recover."""
+        return True, 'nothing to recover'
+
+    def reset(self) -> tuple[bool, str]:
+        """Return to the initial state where that means something (the simulator)."""
+        return False, f'{self.name} cannot be reset'
+
+    def applied_voltage(self) -> float:
+        """The voltage the plant really receives now (0 while faulted or disabled)."""
+        return 0.0
