@@ -1,0 +1,54 @@
+# Fresh clone, two commands: `make run` and `make test`. Both build .venv from
+# requirements.txt first when it is missing or older than that file.
+SHELL := /bin/bash
+VENV := .venv
+# Jazzy's own Python (3.12) where present, else python3. A pyenv shim that cannot run is skipped.
+PYTHON_CANDIDATES := python3.12 $(wildcard $(HOME)/.pyenv/versions/3.12*/bin/python3.12) python3
+BASE_PYTHON := $(firstword $(foreach p,$(PYTHON_CANDIDATES),$(shell $(p) -c 'import sys; print(sys.executable)' 2>/dev/null)))
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.requirements-installed
+
+# Every ROS process started from here keeps to loopback.
+export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
+export PYTHONPATH := $(CURDIR)$(if $(PYTHONPATH),:$(PYTHONPATH))
+ROS_DOMAIN_ID ?= 42
+export ROS_DOMAIN_ID
+
+PARAMS ?= config/conveyor.yaml
+# `make run CONTROLLER=1` also starts the example PID controller beside the simulator.
+CONTROLLER ?= 0
+PYTEST_ARGS ?=
+
+.PHONY: run test venv figures benchmark clean
+
+venv: $(STAMP)
+
+$(STAMP): requirements.txt
+	@test -n "$(BASE_PYTHON)" || { echo "error: no python3.12 or python3 found"; exit 1; }
+	@echo "creating $(VENV) with $(BASE_PYTHON)"
+	@test -x $(PY) || $(BASE_PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --disable-pip-version-check -r requirements.txt
+	@touch $@
+
+run: $(STAMP)
+	@if [ -f conveyor_ros/nodes/simulator.py ]; then \
+	  if [ "$(CONTROLLER)" = 1 ]; then \
+	    $(PY) -m conveyor_ros.nodes.pid_controller --ros-args --params-file $(PARAMS) & \
+	    trap "kill $$! 2>/dev/null" EXIT; \
+	  fi; \
+	  $(PY) -m conveyor_ros.nodes.simulator --ros-args --params-file $(PARAMS); \
+	else \
+	  $(PY) -m conveyor_ros.plant.cli paper --out out/paper; \
+	fi
+
+figures: $(STAMP)
+	$(PY) -m conveyor_ros.plant.cli paper --out out/paper
+
+test: $(STAMP)
+	$(PY) -m pytest test $(PYTEST_ARGS)
+
+benchmark: $(STAMP)
+	$(PY) benchmarks/plant_speed.py
+
+clean:
+	rm -rf $(VENV) build install log out .pytest_cache

@@ -1,0 +1,170 @@
+"""Stepping a model in fixed steps (the real-time path) and a stiff reference solver."""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import scipy.integrate
+
+from .models import MODEL_NAMES, StateLayout, make_model
+from .parameters import PlantParameters, check_value
+
+DEFAULT_STEP = 1e-3  # s; the simulator node's default integration step (one per 1 kHz period)
+
+
+@dataclasses.dataclass(frozen=True)
+class InitialState:
+    """Initial conditions (SI); sections start at rest at ``section_positions`` (0 if empty)."""
+
+    load_position: float = 0.0  # m
+    motor_angle: float = 0.0  # rad
+    load_velocity: float = 0.0  # m/s
+    motor_velocity: float = 0.0  # rad/s
+    armature_current: float = 0.0  # A
+    section_positions: tuple = ()  # m, N values or empty
+
+    def vector(self, sections: int, n_states: int) -> np.ndarray:
+        layout = StateLayout(sections)
+        z = np.zeros(n_states)
+        if self.section_positions:
+            if len(self.section_positions) != sections:
+                raise ValueError(f'parameter \'initial_section_positions\' has '
+                                 f'{len(self.section_positions)} values: allowed 0 or {sections} '
+                                 f'(one per section)')
+            z[1:layout.bodies] = self.section_positions
+        z[layout.load_position] = self.load_position
+        z[layout.motor_angle] = self.motor_angle
+        z[layout.load_velocity] = self.load_velocity
+        z[layout.motor_velocity] = self.motor_velocity
+        z[layout.armature_current] = self.armature_current
+        if not np.all(np.isfinite(z)):
+            raise ValueError('initial state must be finite')
+        return z
+
+
+def steps_in(duration: float, step: float) -> int:
+    """Whole steps in ``duration``; refuses durations that are not a whole number of steps."""
+    count = round(duration / step)
+    if count < 0 or abs(count * step - duration) > 1e-9 * max(1.0, duration):
+        raise ValueError(f'duration {duration!r} s is not a whole number of {step!r} s steps')
+    return int(count)
+
+
+class Plant:
+    """One conveyor model advanced in fixed steps of simulation time, input held per step.
+
+    This is what the simulator node and the drive emulators drive in real time.
+    """
+
+    def __init__(self, params: PlantParameters, model: str = 'nonlinear',
+                 step: float = DEFAULT_STEP, initial: InitialState = InitialState(),
+                 alpha: float = 0.0, q: float = 0.5):
+        if model not in MODEL_NAMES:
+            raise ValueError(f'parameter \'model\' = {model!r} is invalid: allowed one of '
+                             f'{", ".join(MODEL_NAMES)}')
+        check_value('integration_step', step, {'unit': 's', 'min': 0.0, 'max': 0.01})
+        self.params = params
+        self.model_name = model
+        self.model = make_model(model, params, alpha=alpha, q=q)
+        self.layout = StateLayout(params.sections)
+        self.step = step
+        self.initial = initial
+        self._stepper = self.model.stepper(step)
+        self._initial_vector = initial.vector(params.sections, self.model.n_states)
+        self.reset()
+
+    def reset(self) -> None:
+        self.state = self._initial_vector.copy()
+        self.steps_taken = 0
+        self.finite = True
+
+    @property
+    def time(self) -> float:
+        """Simulation time in s (an integer count of steps times the step, so no drift)."""
+        return self.steps_taken * self.step
+
+    def advance(self, voltage: float, duration: float) -> bool:
+        """Advance whole steps covering ``duration`` with voltage (V) held; False if non-finite."""
+        return self.advance_steps(voltage, steps_in(duration, self.step))
+
+    def advance_steps(self, voltage: float, count: int = 1) -> bool:
+        if not self.finite:
+            return False
+        if not math.isfinite(voltage):
+            raise ValueError(f'voltage {voltage!r} is not finite')
+        backup = self.state.copy()
+        self.finite = bool(self._stepper.advance(self.state, voltage, count))
+        if not self.finite:
+            self.state = backup
+        else:
+            self.steps_taken += count
+        return self.finite
+
+    def _get(self, index: int) -> float:
+        return float(self.state[index])
+
+    motor_angle = property(lambda self: self._get(self.layout.motor_angle))
+    motor_velocity = property(lambda self: self._get(self.layout.motor_velocity))
+    armature_current = property(lambda self: self._get(self.layout.armature_current))
+    load_position = property(lambda self: self._get(self.layout.load_position))
+    load_velocity = property(lambda self: self._get(self.layout.load_velocity))
+
+    @property
+    def motor_torque(self) -> float:
+        return self.params.torque_constant * self.armature_current
+
+
+@dataclasses.dataclass
+class Trajectory:
+    model: str
+    time: np.ndarray  # (T,) s
+    states: np.ndarray  # (T, n) in the model's state layout
+    voltage: np.ndarray  # (T,) V applied from each time on
+    state_names: list
+
+    def column(self, name: str) -> np.ndarray:
+        return self.states[:, self.state_names.index(name)]
+
+
+def simulate(model: str, params: PlantParameters, duration: float, voltage,
+             initial: InitialState = InitialState(), step: float = DEFAULT_STEP,
+             alpha: float = 0.0, q: float = 0.5, record_every: int = 1) -> Trajectory:
+    """Fixed-step run: the input is sampled at each step's start and held (as the node does)."""
+    plant = Plant(params, model, step, initial, alpha, q)
+    total = steps_in(duration, step)
+    times, states = [0.0], [plant.state.copy()]
+    for k in range(total):
+        plant.advance_steps(float(voltage(k * step)))
+        if (k + 1) % record_every == 0 or k + 1 == total:
+            times.append(plant.time)
+            states.append(plant.state.copy())
+    applied = np.array([float(voltage(t)) for t in times])
+    return Trajectory(model, np.array(times), np.array(states), applied, plant.model.state_names)
+
+
+def reference(model: str, params: PlantParameters, duration: float, voltage,
+              initial: InitialState = InitialState(), times: np.ndarray | None = None,
+              method: str = 'Radau', rtol: float = 1e-10, atol: float = 1e-12,
+              alpha: float = 0.0, q: float = 0.5) -> Trajectory:
+    """Tight-tolerance stiff solution with scipy's solve_ivp, restarted at every input change."""
+    m = make_model(model, params, alpha=alpha, q=q)
+    z = initial.vector(params.sections, m.n_states)
+    if times is None:
+        times = np.linspace(0.0, duration, int(round(duration * 1000)) + 1)
+    edges = sorted({0.0, duration, *[t for t in voltage.breakpoints() if 0.0 < t < duration]})
+    out = np.empty((len(times), m.n_states))
+    jac = (lambda t, y: m.jacobian(y)) if method in ('Radau', 'BDF', 'LSODA') else None
+    for start, end in zip(edges[:-1], edges[1:]):
+        u = float(voltage(start))
+        mask = (times >= start) & (times <= end)
+        t_eval = np.unique(np.append(times[mask], end))  # end last, to restart from
+        solution = scipy.integrate.solve_ivp(
+            lambda t, y: m.rhs(y, u), (start, end), z, method=method, rtol=rtol, atol=atol,
+            jac=jac, t_eval=t_eval)
+        if not solution.success:
+            raise RuntimeError(f'reference solver failed: {solution.message}')
+        out[mask] = solution.y.T[:int(mask.sum())]
+        z = solution.y[:, -1]
+    applied = np.array([float(voltage(t)) for t in times])
+    return Trajectory(model, times, out, applied, m.state_names)
