@@ -11,7 +11,8 @@ try:
     HAVE_NUMBA = True
 
     def njit(function):
-        return _njit(cache=True, fastmath=False)(function)
+        # numpy error model: a blow-up gives inf/nan (caught as non-finite), not an exception
+        return _njit(cache=True, error_model='numpy')(function)
 except ImportError:  # pragma: no cover - exercised only on machines without numba
     HAVE_NUMBA = False
 

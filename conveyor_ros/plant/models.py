@@ -142,12 +142,13 @@ class NonlinearStepper:
 
     def __init__(self, model: NonlinearModel, step: float):
         self.model = model
-        self.step = step
+        self.step = float(step)
+        self._tail = model._args + (kernels.RODAS4_A, kernels.RODAS4_C, kernels.RODAS4_M)
 
     def advance(self, z: np.ndarray, voltage: float, steps: int = 1) -> bool:
-        """Advance z in place; False if the state became non-finite (z then unchanged past it)."""
-        return kernels.rodas4_advance(z, float(voltage), self.step, int(steps), *self.model._args,
-                                      kernels.RODAS4_A, kernels.RODAS4_C, kernels.RODAS4_M)
+        """Advance z in place; False if the state became non-finite (z then left at the last
+        finite step). Called once per control period, so kept lean."""
+        return kernels.rodas4_advance(z, float(voltage), self.step, int(steps), *self._tail)
 
 
 class _LinearTimeInvariant:
@@ -203,9 +204,13 @@ class ExactStepper:
         self.step = step
 
     def advance(self, z: np.ndarray, voltage: float, steps: int = 1) -> bool:
+        new = z
         for _ in range(int(steps)):
-            z[:] = self.Ad @ z + self.Bd * voltage
-        return bool(np.all(np.isfinite(z)))
+            new = self.Ad @ new + self.Bd * voltage
+        if not np.all(np.isfinite(new)):
+            return False
+        z[:] = new
+        return True
 
 
 class LinearizedModel(_LinearTimeInvariant):

@@ -93,11 +93,9 @@ class Plant:
             return False
         if not math.isfinite(voltage):
             raise ValueError(f'voltage {voltage!r} is not finite')
-        backup = self.state.copy()
-        self.finite = bool(self._stepper.advance(self.state, voltage, count))
-        if not self.finite:
-            self.state = backup
-        else:
+        # the steppers leave the state at its last finite value when a step blows up
+        self.finite = self._stepper.advance(self.state, voltage, count)
+        if self.finite:
             self.steps_taken += count
         return self.finite
 

@@ -145,6 +145,24 @@ ko_depends() {
         | cut -d= -f2 | tr ',' ' '
 }
 
+# Like the kernel's scripts/extract-vmlinux: find the compressed payload in
+# the bzImage by its magic and decompress it; keep it if it is an ELF file
+# with a PVH entry note (XEN_ELFNOTE_PHYS32_ENTRY; Debian has CONFIG_PVH=y).
+extract_vmlinux() {
+    local in="$1" out="$2" magic off
+    for magic in '\xfd7zXZ\x00:xz -dc --single-stream' '\x1f\x8b\x08:gzip -dc' \
+                 '\x28\xb5\x2f\xfd:zstd -qdc'; do
+        for off in $(LC_ALL=C grep -obUaP "${magic%%:*}" "$in" 2>/dev/null | cut -d: -f1 | head -n 5); do
+            tail -c +"$((off + 1))" "$in" | ${magic#*:} >"$out" 2>/dev/null
+            if [ "$(head -c 4 "$out" | od -An -c | tr -d ' ')" = '177ELF' ] \
+               && LC_ALL=C grep -qaF 'Xen' "$out"; then
+                return 0
+            fi
+        done
+    done
+    return 1
+}
+
 ensure_kernel() {
     local kfile="$CACHE/kernel.txt"
     if [ -s "$kfile" ]; then
@@ -201,6 +219,10 @@ ensure_kernel() {
     for m in $MODULES_REQUIRED; do visit "$m" 1 || { rm -rf "$tmp"; die "kernel package lacks a needed module"; }; done
     for m in $MODULES_OPTIONAL; do visit "$m" 0; done
     printf '%s\n' "${order[@]}" >"$tmp/out/modules.order"
+    # Uncompressed vmlinux for qemu's PVH direct boot: decompressing the
+    # bzImage under TCG costs ~5 s per boot.
+    extract_vmlinux "$tmp/out/vmlinuz" "$tmp/out/vmlinux" \
+        || { rm -f "$tmp/out/vmlinux"; log "could not extract vmlinux; booting the bzImage (slower)"; }
     rm -rf "$KDIR"
     mv "$tmp/out" "$KDIR"
     rm -rf "$tmp"
@@ -248,6 +270,9 @@ if [ "$prepare_only" = 1 ]; then
     exit 0
 fi
 
+KERNEL_IMAGE="$KDIR/vmlinuz"
+[ -s "$KDIR/vmlinux" ] && KERNEL_IMAGE="$KDIR/vmlinux"
+
 jobdir="$(mktemp -d /tmp/vcan_guest.XXXXXX)"
 cleanup() { [ -n "${VCAN_GUEST_KEEP:-}" ] && echo "vcan_guest: kept $jobdir" >&2 || rm -rf "$jobdir"; }
 trap cleanup EXIT
@@ -272,12 +297,12 @@ envv+=("${extra_env[@]+"${extra_env[@]}"}")
 
 nonce="$(od -An -N8 -tx1 /dev/urandom | tr -d ' \n')"
 append="console=ttyS0 quiet loglevel=0 panic=-1 oops=panic mitigations=off"
-append+=" tsc=reliable no_timer_check random.trust_cpu=on"
+append+=" tsc=reliable no_timer_check random.trust_cpu=on cryptomgr.notests"
 append+=" vcan_job=$jobdir/job.sh vcan_nonce=$nonce vcan_9p=$ninep_opts vcan_overlay=$overlay"
 
 qemu=(qemu-system-x86_64 -accel tcg,thread=multi -nodefaults -nic none
       -serial stdio -display none -no-reboot -m 1024 -smp 2
-      -kernel "$KDIR/vmlinuz" -initrd "$INITRD" -append "$append"
+      -kernel "$KERNEL_IMAGE" -initrd "$INITRD" -append "$append"
       -virtfs local,path=/,mount_tag=hostroot,security_model=none,readonly=on,multidevs=remap
       -device virtio-rng-pci)
 [ -r /usr/share/qemu/qboot.rom ] && qemu+=(-bios /usr/share/qemu/qboot.rom)

@@ -1,0 +1,322 @@
+"""`CanDriveBackend`: a real conveyor behind a CAN motor drive, as a `ConveyorBackend`.
+
+Wires one `DriveBus` to one `DriveProtocol` and supervises: every ``update(period)`` sends
+exactly one command frame (fixed rate, never a burst: the drive's own command timeout stays a
+watchdog) and checks, in this order, the bus (vanished interface, bus-off, error passive, send
+failures), the drive (heartbeat, EMCY, CiA 402 fault, ...) and feedback freshness (stale after
+`STALE_PERIODS` periods, or feedback periods if the drive reports slower than the node runs).
+
+Any fault latches: the frame of that same period commands 0 V with the drive disabled,
+`status()` is ERROR with the reason, `applied_voltage()` is 0, until `recover()` finds every
+cause gone (and, for CiA 402, the drive accepted a fault reset). No ROS imports.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import pathlib
+import threading
+import time
+import typing
+
+import yaml
+
+from conveyor_ros.hardware import BackendError, ConveyorBackend, Feedback, Health, Status
+from conveyor_ros.drive.bus import BusConfig, BusFactory, DriveBus
+from conveyor_ros.drive.cia402 import Cia402Config, Cia402Protocol
+from conveyor_ros.drive.protocol import DriveConfig, DriveProtocol, config_from_dict
+from conveyor_ros.drive.vesc import VescConfig, VescProtocol
+
+logger = logging.getLogger(__name__)
+
+#: protocol name -> (protocol class, config class)
+PROTOCOLS: dict[str, tuple[type[DriveProtocol], type[DriveConfig]]] = {
+    'cia402': (Cia402Protocol, Cia402Config),
+    'vesc': (VescProtocol, VescConfig),
+}
+
+
+class CanDriveBackend(ConveyorBackend):
+    """Bus + protocol + supervision."""
+
+    #: feedback older than this many periods is a fault
+    STALE_PERIODS = 3
+
+    def __init__(self, protocol: DriveProtocol, bus_config: BusConfig,
+                 bus_factory: BusFactory | None = None):
+        bus_config.validate()
+        self.protocol = protocol
+        self.bus_config = bus_config
+        self.name = protocol.name
+        self._bus_factory = bus_factory
+        self.bus: DriveBus | None = None
+        self._lock = threading.RLock()
+        self._configured = False
+        self._active = False
+        self._voltage = 0.0  # V, what the node asked for
+        self._applied = 0.0  # V, what the last frame commanded the drive to apply
+        self._period = 0.0
+        self._fault = ''
+        self._fault_reasons: list[str] = []
+        self._fault_count = 0
+        self._load_prev: tuple[float, float] | None = None  # (time, position) of the sensor
+        self._load_velocity = 0.0
+
+    # lifecycle -------------------------------------------------------------------------------
+    def configure(self) -> None:
+        with self._lock:
+            if self._configured:
+                return
+            bus = DriveBus(self.bus_config, self.protocol.filters(), self.protocol.handle,
+                           self._bus_factory, name=self.protocol.name)
+            bus.open()
+            try:
+                self.protocol.connect(bus, self.protocol.config.connect_timeout)
+            except BaseException as exc:
+                self.protocol.close()
+                bus.close()
+                if isinstance(exc, BackendError):
+                    raise
+                raise BackendError(f'{self.name} drive on {bus.where}: {exc}') from exc
+            self.bus = bus
+            self._configured = True
+            self._fault, self._fault_reasons = '', []
+
+    def activate(self) -> None:
+        with self._lock:
+            if not self._configured:
+                raise BackendError(f'{self.name}: activate before configure')
+            if self._fault:
+                raise BackendError(f'{self.name}: cannot activate while faulted ({self._fault}); '
+                                   f'call recover first')
+            causes = self._causes()
+            if causes:
+                raise BackendError(f'{self.name}: cannot activate: {causes[0]}')
+            self._voltage = 0.0
+            self.protocol.enable()  # leaves the drive enabled at 0 V
+            self._active = True
+
+    def deactivate(self) -> None:
+        with self._lock:
+            self._voltage = 0.0
+            self._applied = 0.0
+            if not self._configured:
+                self._active = False
+                return
+            try:
+                if self.protocol.enabled:
+                    self.protocol.command_voltage(0.0)
+                if not self.protocol.disable(wait=True):
+                    logger.warning('%s: drive did not confirm disable', self.name)
+            except Exception:  # must not raise: log and carry on
+                logger.exception('%s: deactivate failed', self.name)
+            self._active = False
+
+    def cleanup(self) -> None:
+        with self._lock:
+            if self._active:
+                self.deactivate()
+            if self._configured:
+                try:
+                    self.protocol.disable(wait=False)
+                    self.protocol.command_voltage(0.0)  # last frame: 0 V, disabled
+                    self.protocol.close()
+                except Exception:
+                    logger.exception('%s: cleanup failed', self.name)
+            if self.bus is not None:
+                self.bus.close()
+            self._configured = False
+
+    # control ---------------------------------------------------------------------------------
+    def write(self, voltage: float) -> None:
+        voltage = float(voltage)
+        self._voltage = voltage if math.isfinite(voltage) else 0.0
+
+    def update(self, period: float) -> None:
+        with self._lock:
+            if not self._configured:
+                return
+            self._period = period
+            if not self._fault:
+                causes = self._causes()
+                if causes:
+                    self._enter_fault(causes)
+            drive = self._active and not self._fault
+            applied = self.protocol.command_voltage(self._voltage if drive else 0.0)
+            if applied is None and not self._fault:
+                # the frame did not go out: the bus says why (ENOBUFS, vanished)
+                causes = self._causes() or [f'could not send the command frame on '
+                                            f'{self.bus.where}']
+                self._enter_fault(causes)
+            self._applied = applied if (applied is not None and drive
+                                        and self.protocol.enabled) else 0.0
+
+    def _causes(self) -> list[str]:
+        """Every reason not to drive now, bus first."""
+        causes = list(self.bus.faults()) if self.bus is not None else []
+        causes += self.protocol.faults()
+        stale = self._stale()
+        if stale:
+            causes.append(stale)
+        return causes
+
+    def _stale_limit(self) -> float:
+        return self.STALE_PERIODS * max(self._period, self.protocol.feedback_period)
+
+    def _stale(self) -> str:
+        feedback = self.protocol.feedback()
+        limit = self._stale_limit()
+        if feedback is None:
+            return f'no feedback from the {self.name} drive yet'
+        age = time.monotonic() - feedback.time
+        if age > limit:
+            return f'feedback stale: no status from the drive for {age * 1e3:.0f} ms ' \
+                   f'(limit {limit * 1e3:.0f} ms)'
+        return ''
+
+    def _enter_fault(self, reasons: list[str]) -> None:
+        self._fault, self._fault_reasons = reasons[0], list(reasons)
+        self._fault_count += 1
+        # no frame here: this period's single command frame carries 0 V and "disabled"
+        self.protocol.disable(wait=False)
+        self._applied = 0.0
+        logger.error('%s fault: %s', self.name, '; '.join(reasons))
+
+    def read(self) -> Feedback:
+        with self._lock:
+            feedback = self.protocol.feedback()
+            config = self.protocol.config
+            if feedback is None:
+                return Feedback(time=time.monotonic(), motor_angle=0.0, motor_velocity=0.0,
+                                motor_current=0.0, motor_torque=0.0, load_position=0.0,
+                                load_velocity=0.0, load_is_estimate=True)
+            if feedback.load_position is None:
+                load_position = config.motor_radius * feedback.motor_angle
+                load_velocity = config.motor_radius * feedback.motor_velocity
+                estimate = True
+            else:
+                load_position, estimate = feedback.load_position, False
+                stamp = feedback.load_time
+                if self._load_prev is not None and stamp is not None \
+                        and stamp > self._load_prev[0]:
+                    self._load_velocity = (load_position - self._load_prev[1]) \
+                        / (stamp - self._load_prev[0])
+                if stamp is not None and (self._load_prev is None or stamp > self._load_prev[0]):
+                    self._load_prev = (stamp, load_position)
+                load_velocity = self._load_velocity
+            return Feedback(time=feedback.time, motor_angle=feedback.motor_angle,
+                            motor_velocity=feedback.motor_velocity,
+                            motor_current=feedback.motor_current,
+                            motor_torque=config.torque_constant * feedback.motor_current,
+                            load_position=load_position, load_velocity=load_velocity,
+                            load_is_estimate=estimate)
+
+    def applied_voltage(self) -> float:
+        with self._lock:
+            return self._applied if (self._active and not self._fault) else 0.0
+
+    # supervision -----------------------------------------------------------------------------
+    def status(self) -> Status:
+        with self._lock:
+            values: dict[str, typing.Any] = {
+                'protocol': self.name, 'interface': self.bus_config.interface,
+                'channel': self.bus_config.channel, 'active': self._active,
+                'commanded_voltage': self._voltage, 'applied_voltage': self.applied_voltage(),
+                'faults_total': self._fault_count,
+            }
+            if self.bus is not None:
+                values.update(self.bus.snapshot())
+            try:
+                values.update({f'drive.{k}': v for k, v in self.protocol.diagnostics().items()})
+            except Exception as exc:  # diagnostics must never break the status
+                values['drive.diagnostics_error'] = str(exc)
+            if self._fault:
+                values['fault_reasons'] = '; '.join(self._fault_reasons)
+                return Status(Health.ERROR, f'fault: {self._fault}', values, fault=self._fault)
+            if not self._configured:
+                return Status(Health.WARN, 'not configured', values)
+            causes = self._causes()
+            if causes:
+                return Status(Health.WARN if not self._active else Health.ERROR,
+                              f'not ready: {causes[0]}', values)
+            if not self._active:
+                return Status(Health.OK, 'configured, drive disabled', values)
+            return Status(Health.OK, 'drive enabled', values)
+
+    def recover(self) -> tuple[bool, str]:
+        with self._lock:
+            if not self._configured:
+                return False, f'{self.name}: not configured'
+            if not self._fault and not self._causes():
+                return True, 'nothing to recover'
+            bus_faults = self.bus.faults()
+            if bus_faults:
+                return False, f'cannot recover: {bus_faults[0]}'
+            ok, message = self.protocol.recover()
+            if not ok:
+                return False, f'cannot recover: {message}'
+            # the drive may need a few feedback periods to report again
+            deadline = time.monotonic() + max(0.25, 10 * self._stale_limit())
+            causes = self._causes()
+            while causes and time.monotonic() < deadline:
+                time.sleep(min(0.01, self.protocol.feedback_period))
+                causes = self._causes()
+            if causes:
+                return False, f'cannot recover: {causes[0]}'
+            previous = self._fault or 'not ready'
+            self._fault, self._fault_reasons = '', []
+            self._voltage = 0.0
+            if self._active:
+                try:
+                    self.protocol.enable()
+                except BackendError as exc:
+                    self._enter_fault([str(exc)])
+                    return False, f'cannot recover: {exc}'
+            return True, f'recovered from: {previous}'
+
+
+def make_backend(protocol: str, bus_config: BusConfig | typing.Mapping,
+                 drive_config: DriveConfig | typing.Mapping | None = None,
+                 bus_factory: BusFactory | None = None) -> CanDriveBackend:
+    """The factory: choose the protocol by name ('cia402' | 'vesc').
+
+    Configs may be dataclasses or plain mappings (as read from YAML or ROS parameters).
+    Raises ValueError naming a wrong parameter.
+    """
+    if protocol not in PROTOCOLS:
+        raise ValueError(f'parameter protocol={protocol!r} is not allowed: choose one of '
+                         f'{", ".join(map(repr, PROTOCOLS))}')
+    protocol_cls, config_cls = PROTOCOLS[protocol]
+    if not isinstance(bus_config, BusConfig):
+        bus_config = config_from_dict(BusConfig, bus_config, prefix='bus.')
+    if not isinstance(drive_config, config_cls):
+        if isinstance(drive_config, DriveConfig):
+            raise ValueError(f'drive config for {protocol!r} must be {config_cls.__name__}, not '
+                             f'{type(drive_config).__name__}')
+        drive_config = config_from_dict(config_cls, drive_config, prefix='drive.')
+    bus_config.validate('bus.')
+    drive_config.validate('drive.')
+    return CanDriveBackend(protocol_cls(drive_config), bus_config, bus_factory)
+
+
+def load_drive_config(path: str | pathlib.Path) -> tuple[str, BusConfig, DriveConfig]:
+    """Read config/drive_*.yaml: ``protocol``, ``bus`` and ``drive`` groups.
+
+    Accepts the ROS 2 parameter-file layout (``<node>: ros__parameters: {...}``) as well as the
+    bare mapping, so one file serves the ROS node and the ROS-free tools.
+    """
+    with open(path) as stream:
+        document = yaml.safe_load(stream) or {}
+    if isinstance(document, dict) and len(document) == 1:
+        (only,) = document.values()
+        if isinstance(only, dict) and 'ros__parameters' in only:
+            document = only['ros__parameters']
+    if not isinstance(document, dict) or 'protocol' not in document:
+        raise ValueError(f'{path}: expected a mapping with protocol, bus and drive')
+    protocol = document['protocol']
+    if protocol not in PROTOCOLS:
+        raise ValueError(f'{path}: parameter protocol={protocol!r} is not allowed: choose one of '
+                         f'{", ".join(map(repr, PROTOCOLS))}')
+    bus = config_from_dict(BusConfig, document.get('bus'), prefix='bus.')
+    drive = config_from_dict(PROTOCOLS[protocol][1], document.get('drive'), prefix='drive.')
+    return protocol, bus, drive

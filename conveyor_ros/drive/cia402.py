@@ -1,0 +1,713 @@
+"""A CANopen CiA 402 drive through the ``canopen`` library, on a `DriveBus`.
+
+What the master does at connect (nothing is left to the drive's defaults):
+
+1. find the drive: its heartbeat, or an SDO reply to 0x1000 (device type, must be profile 402);
+2. NMT pre-operational, then via SDO: the drive's heartbeat producer 0x1017, the drive's
+   heartbeat consumer 0x1016:01 watching the master (so the drive faults and stops by itself if
+   the master dies; skipped with a warning if the drive refuses), and all PDOs:
+
+   * RPDO1 (0x200 + id): controlword 0x6040 + the voltage command object (configurable index,
+     subindex, type, counts per volt), event-driven, with the RPDO event timer 0x1400:05 as the
+     drive's command deadline (CiA 301 v4.2 deadline monitoring);
+   * TPDO1 (0x180 + id): statusword 0x6041 + position; TPDO2 (0x280 + id): velocity + current;
+     TPDO3 (0x380 + id): the load position object when the rig has one; all event-timer driven;
+   * every other PDO disabled;
+3. start the master's heartbeat, NMT operational, wait for the first TPDO.
+
+The CiA 402 state machine (controlword / statusword, transition tables from
+``canopen.profiles.p402.State402``) is driven through RPDO1, so every command frame also carries
+the controlword: one frame per period does both "0 V" and "disable". The canopen ``Network`` is
+fed by `DriveBus`'s receive thread (``Network.notify``) and sends through `DriveBus.send`, so
+canopen never starts its own ``can.Notifier``. No ROS imports.
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import pathlib
+import struct
+import sys
+import threading
+import time
+import typing
+
+import can
+import canopen
+from canopen import objectdictionary as od
+from canopen.emcy import EmcyError
+from canopen.nmt import NMT_STATES
+from canopen.profiles.p402 import State402
+from canopen.sdo import SdoAbortedError, SdoCommunicationError
+
+from conveyor_ros.hardware import BackendError
+from conveyor_ros.drive.bus import DriveBus, PeriodicSender
+from conveyor_ros.drive.protocol import DriveConfig, DriveFeedback, DriveProtocol, param
+
+logger = logging.getLogger(__name__)
+
+#: configurable object data types -> canopen data type codes
+DATA_TYPES = {
+    'INTEGER8': od.INTEGER8, 'INTEGER16': od.INTEGER16, 'INTEGER32': od.INTEGER32,
+    'UNSIGNED8': od.UNSIGNED8, 'UNSIGNED16': od.UNSIGNED16, 'UNSIGNED32': od.UNSIGNED32,
+    'REAL32': od.REAL32,
+}
+_TYPE_NAMES = {code: name for name, code in DATA_TYPES.items()}
+
+CW_FAULT_RESET = 0x0080
+FAULT_STATES = ('FAULT', 'FAULT REACTION ACTIVE')
+OFF_STATES = ('SWITCH ON DISABLED', 'NOT READY TO SWITCH ON', 'READY TO SWITCH ON') + FAULT_STATES
+NMT_START, NMT_PRE_OPERATIONAL = 0x01, 0x80
+EMCY_ERROR_RESET_MASK = 0xFF00
+
+
+def statusword_state(statusword: int | None) -> str:
+    """The CiA 402 state a statusword shows ('UNKNOWN' for patterns no state has)."""
+    if statusword is None:
+        return 'UNKNOWN'
+    for state, (mask, bits) in State402.SW_MASK.items():
+        if statusword & mask == bits:
+            return state
+    return 'UNKNOWN'
+
+
+def default_eds_path() -> str:
+    """config/cia402_drive.eds from the source tree, else from the installed share folder."""
+    here = pathlib.Path(__file__).resolve()
+    candidates = [here.parents[2] / 'config' / 'cia402_drive.eds',
+                  pathlib.Path(sys.prefix) / 'share' / 'conveyor_ros' / 'config' / 'cia402_drive.eds']
+    for candidate in candidates:
+        if candidate.is_file():
+            return str(candidate)
+    return str(candidates[0])
+
+
+def _index(description: str, default: int):
+    return param(default, description, min=0, max=0xFFFF)
+
+
+def _subindex(description: str):
+    return param(0, description, min=0, max=0xFF)
+
+
+def _type(description: str, default: str):
+    return param(default, description, choices=list(DATA_TYPES))
+
+
+@dataclasses.dataclass
+class Cia402Config(DriveConfig):
+    """A CiA 402 drive: node ids, heartbeat timing, PDO objects and their scaling."""
+
+    node_id: int = param(1, 'CANopen node id of the drive', min=1, max=127)
+    master_node_id: int = param(127, 'Node id this master produces its heartbeat with '
+                                '(COB-ID 0x700 + id); the drive consumes it', min=1, max=127)
+    eds_file: str = param('', 'EDS of the drive; empty: config/cia402_drive.eds of this package')
+    master_heartbeat_period: float = param(0.05, 'Period of the master heartbeat', unit='s',
+                                           min=0.005, max=10.0)
+    drive_heartbeat_period: float = param(0.05, 'Heartbeat period set in the drive (0x1017)',
+                                          unit='s', min=0.005, max=10.0)
+    drive_heartbeat_timeout: float = param(0.25, 'The drive is lost when its heartbeat is '
+                                           'silent this long', unit='s', min=0.01, max=60.0)
+    master_heartbeat_timeout: float = param(0.25, 'Set in the drive (0x1016:01): it faults and '
+                                            'stops when the master heartbeat is silent this long',
+                                            unit='s', min=0.01, max=60.0)
+    tpdo_period: float = param(0.005, 'Event timer of the feedback TPDOs', unit='s', min=0.001,
+                               max=1.0)
+    command_timeout: float = param(0.1, 'RPDO deadline set in the drive (0x1400:05): it faults '
+                                   'when no command arrives this long while enabled; 0 = off',
+                                   unit='s', min=0.0, max=60.0)
+    voltage_index: int = _index('Object the voltage command is written to (vendor specific '
+                                'for brushed DC drives)', 0x2000)
+    voltage_subindex: int = _subindex('Subindex of the voltage command object')
+    voltage_data_type: str = _type('Data type of the voltage command object', 'INTEGER16')
+    voltage_counts_per_volt: float = param(1000.0, 'Voltage command counts per volt (e.g. '
+                                           '32767 / bus voltage for a fraction-of-bus command)',
+                                           unit='1/V', min=1e-9, max=1e9)
+    position_index: int = _index('Position feedback object', 0x6064)
+    position_subindex: int = _subindex('Subindex of the position object')
+    position_data_type: str = _type('Data type of the position object', 'INTEGER32')
+    position_counts_per_rev: float = param(16384.0, 'Position counts per motor revolution',
+                                           unit='1/rev', min=1e-9, max=1e12)
+    velocity_index: int = _index('Velocity feedback object', 0x606C)
+    velocity_subindex: int = _subindex('Subindex of the velocity object')
+    velocity_data_type: str = _type('Data type of the velocity object', 'INTEGER32')
+    velocity_counts_per_rev: float = param(16384.0, 'Velocity counts per motor revolution per '
+                                           'velocity_time_unit', unit='1/rev', min=1e-9, max=1e12)
+    velocity_time_unit: float = param(1.0, 'Time unit of the velocity object (1 for counts/s, '
+                                      '60 for counts/min)', unit='s', min=1e-6, max=3600.0)
+    current_index: int = _index('Armature current feedback object', 0x6078)
+    current_subindex: int = _subindex('Subindex of the current object')
+    current_data_type: str = _type('Data type of the current object', 'INTEGER16')
+    current_amps_per_count: float = param(0.01, 'Current per count (0x6078 is per mille of the '
+                                          'rated current: rated current / 1000)', unit='A',
+                                          min=1e-12, max=1e6)
+    load_index: int = _index('Load position sensor object mapped in TPDO3; 0 = no sensor, '
+                             'load position is estimated as motor_radius * motor_angle', 0)
+    load_subindex: int = _subindex('Subindex of the load position object')
+    load_data_type: str = _type('Data type of the load position object', 'INTEGER32')
+    load_metres_per_count: float = param(1e-6, 'Load position per count', unit='m', min=1e-15,
+                                         max=1e6)
+
+    def validate(self, prefix: str = '') -> None:
+        super().validate(prefix)
+        if self.master_node_id == self.node_id:
+            raise ValueError(f'parameter {prefix}master_node_id={self.master_node_id} must differ '
+                             f'from {prefix}node_id')
+        if self.drive_heartbeat_timeout <= self.drive_heartbeat_period:
+            raise ValueError(f'parameter {prefix}drive_heartbeat_timeout='
+                             f'{self.drive_heartbeat_timeout} must exceed '
+                             f'{prefix}drive_heartbeat_period={self.drive_heartbeat_period}')
+        if self.master_heartbeat_timeout <= self.master_heartbeat_period:
+            raise ValueError(f'parameter {prefix}master_heartbeat_timeout='
+                             f'{self.master_heartbeat_timeout} must exceed '
+                             f'{prefix}master_heartbeat_period={self.master_heartbeat_period}')
+        for name in ('voltage', 'position', 'velocity', 'current'):
+            if getattr(self, f'{name}_index') == 0:
+                raise ValueError(f'parameter {prefix}{name}_index must name an object (1..0xFFFF)')
+
+    @property
+    def eds(self) -> str:
+        return self.eds_file or default_eds_path()
+
+    def objects(self) -> dict[str, tuple[int, int, str]]:
+        """name -> (index, subindex, data type) of every configurable object in use."""
+        out = {name: (getattr(self, f'{name}_index'), getattr(self, f'{name}_subindex'),
+                      getattr(self, f'{name}_data_type'))
+               for name in ('voltage', 'position', 'velocity', 'current')}
+        if self.load_index:
+            out['load'] = (self.load_index, self.load_subindex, self.load_data_type)
+        return out
+
+
+def ensure_object(dictionary: od.ObjectDictionary, index: int, subindex: int, data_type: str,
+                  name: str, access: str) -> od.ODVariable:
+    """The object at index:subindex; added from the config when the EDS lacks it.
+
+    Raises ValueError when the EDS has it with another data type than configured.
+    """
+    code = DATA_TYPES[data_type]
+    try:
+        obj = dictionary[index]
+    except KeyError:
+        obj = None
+    if isinstance(obj, od.ODVariable) and subindex == 0:
+        var = obj
+    elif obj is not None and not isinstance(obj, od.ODVariable):
+        var = obj[subindex] if subindex in obj else None
+    else:
+        var = None
+    if var is not None:
+        if var.data_type != code:
+            raise ValueError(f'object 0x{index:04X}:{subindex:02X} is '
+                             f'{_TYPE_NAMES.get(var.data_type, hex(var.data_type))} in the EDS, '
+                             f'not the configured {data_type}')
+        return var
+    var = od.ODVariable(name, index, subindex)
+    var.data_type = code
+    var.access_type = access
+    var.pdo_mappable = True
+    if subindex == 0 and obj is None:
+        dictionary.add_object(var)
+    else:
+        if obj is None:
+            obj = od.ODRecord(name, index)
+            count = od.ODVariable('Highest sub-index supported', index, 0)
+            count.data_type = od.UNSIGNED8
+            count.access_type = 'const'
+            count.default = subindex
+            obj.add_member(count)
+            dictionary.add_object(obj)
+        obj.add_member(var)
+    return var
+
+
+def encode_count(var: od.ODVariable, value: float) -> int | float:
+    """A physical value already in counts -> what the object can hold (rounded, clamped)."""
+    if var.data_type in od.FLOAT_TYPES:
+        return float(value)
+    bits = len(var)
+    if var.data_type in od.SIGNED_TYPES:
+        lo, hi = -(1 << (bits - 1)), (1 << (bits - 1)) - 1
+    else:
+        lo, hi = 0, (1 << bits) - 1
+    return int(min(max(round(value), lo), hi))
+
+
+class BusNetwork(canopen.Network):
+    """A canopen Network that sends through a `DriveBus` and is fed by its receive thread."""
+
+    def __init__(self, drive_bus: DriveBus):
+        super().__init__(bus=None)
+        self.drive_bus = drive_bus
+
+    def send_message(self, can_id: int, data, remote: bool = False) -> None:
+        msg = can.Message(arbitration_id=can_id, is_extended_id=can_id > 0x7FF,
+                          data=bytes(data or b''), is_remote_frame=remote)
+        if not self.drive_bus.send(msg):
+            raise can.CanOperationError(f'could not send 0x{can_id:X} on {self.drive_bus.where}')
+
+    def send_periodic(self, can_id: int, data, period: float, remote: bool = False):
+        msg = can.Message(arbitration_id=can_id, is_extended_id=can_id > 0x7FF,
+                          data=bytes(data or b''), is_remote_frame=remote)
+        return PeriodicSender(self.drive_bus, msg, period, name=f'canopen-0x{can_id:X}')
+
+    def check(self) -> None:
+        """No canopen notifier thread to check: DriveBus reports its own failures."""
+
+    def disconnect(self) -> None:
+        for node in self.nodes.values():
+            if hasattr(node, 'tpdo') and isinstance(node, canopen.LocalNode):
+                node.tpdo.stop()
+
+
+@dataclasses.dataclass(frozen=True)
+class _Expected:
+    """What a frame with one COB-ID must look like to be accepted."""
+
+    length: int
+    check: typing.Callable[[bytes], bool] | None = None
+
+
+def _heartbeat_ok(data: bytes) -> bool:
+    return (data[0] & 0x7F) in NMT_STATES
+
+
+class Cia402Protocol(DriveProtocol):
+    """Master side of a CiA 402 drive."""
+
+    name = 'cia402'
+    config: Cia402Config
+
+    def __init__(self, config: Cia402Config):
+        super().__init__(config)
+        self._lock = threading.RLock()
+        self._status_update = threading.Condition(self._lock)
+        try:
+            self._od = canopen.import_od(config.eds, config.node_id)
+            self._vars = {name: ensure_object(self._od, index, sub, dtype, f'{name} (config)',
+                                              'rw' if name == 'voltage' else 'ro')
+                          for name, (index, sub, dtype) in config.objects().items()}
+        except (OSError, ValueError, KeyError) as exc:
+            raise BackendError(f'cannot use EDS {config.eds!r} for node {config.node_id}: '
+                               f'{exc}') from exc
+        self.network: BusNetwork | None = None
+        self.node: canopen.RemoteNode | None = None
+        self._heartbeat: PeriodicSender | None = None
+        self._expected: dict[int, _Expected] = {}
+        self._keys: dict[tuple[int, int], str] = {
+            (index, sub): name for name, (index, sub, _) in config.objects().items()}
+        self._raw: dict[str, float] = {}
+        self._raw_time: dict[str, float] = {}
+        self._statusword: int | None = None
+        self._status_seq = 0
+        self._controlword = State402.CW_DISABLE_VOLTAGE
+        self._enabled = False
+        self._enabled_confirmed = False
+        self._emcy_faults: list[str] = []
+        self._connected = False
+        self.consumer_heartbeat_supported: bool | None = None
+
+    # frames ----------------------------------------------------------------------------------
+    def filters(self) -> list[dict]:
+        nid = self.config.node_id
+        return [{'can_id': base + nid, 'can_mask': 0x7FF, 'extended': False}
+                for base in (0x080, 0x180, 0x280, 0x380, 0x480, 0x580, 0x700)]
+
+    def handle(self, msg: can.Message) -> bool:
+        if msg.is_extended_id or msg.is_remote_frame or self.network is None:
+            return False
+        expected = self._expected.get(msg.arbitration_id)
+        data = bytes(msg.data)
+        if expected is None or len(data) != expected.length:
+            return False
+        if expected.check is not None and not expected.check(data):
+            return False
+        self.network.notify(msg.arbitration_id, bytearray(data), time.monotonic())
+        return True
+
+    def _on_tpdo(self, pdo_map) -> None:
+        now = time.monotonic()
+        with self._lock:
+            for var in pdo_map:
+                name = self._keys.get((var.index, var.subindex))
+                if var.index == 0x6041 and var.subindex == 0:
+                    self._statusword = int(var.raw)
+                    self._status_seq += 1
+                    self._status_update.notify_all()
+                elif name is not None:
+                    self._raw[name] = var.raw
+                    self._raw_time[name] = now
+
+    def _on_emcy(self, error: EmcyError) -> None:
+        with self._lock:
+            if error.code & EMCY_ERROR_RESET_MASK == 0:
+                self._emcy_faults.clear()
+                return
+            reason = (f'EMCY 0x{error.code:04X} {error.get_desc()} from node '
+                      f'{self.config.node_id} (error register 0x{error.register:02X})')
+            if reason not in self._emcy_faults:
+                self._emcy_faults.append(reason)
+        logger.error('%s', reason)
+
+    # connect ---------------------------------------------------------------------------------
+    def connect(self, bus: DriveBus, timeout: float) -> None:
+        self.bus = bus
+        cfg = self.config
+        nid = cfg.node_id
+        network = BusNetwork(bus)
+        node = canopen.RemoteNode(nid, self._od)
+        network.add_node(node)
+        node.emcy.add_callback(self._on_emcy)
+        node.sdo.RESPONSE_TIMEOUT = min(0.3, max(0.05, timeout / 4))
+        self._expected = {0x080 + nid: _Expected(8), 0x580 + nid: _Expected(8),
+                          0x700 + nid: _Expected(1, _heartbeat_ok)}
+        self.network, self.node = network, node
+        self._find(timeout)
+        self._configure_drive(timeout)
+        self._connected = True
+
+    def _find(self, timeout: float) -> None:
+        cfg, node = self.config, self.node
+        deadline = time.monotonic() + timeout
+        found = False
+        while time.monotonic() < deadline and not found:
+            if node.nmt.timestamp is not None:
+                found = True
+                break
+            try:
+                node.sdo.upload(0x1000, 0)
+                found = True
+            except SdoAbortedError:
+                found = True  # it answered, which is all we need to know here
+            except (SdoCommunicationError, can.CanError):
+                pass
+        if not found:
+            raise BackendError(
+                f'no CiA 402 drive found: node id {cfg.node_id} sent no heartbeat '
+                f'(0x{0x700 + cfg.node_id:X}) and no SDO reply to 0x1000 on {self._where()} '
+                f'within {timeout:g} s; check power, wiring, termination, bit rate and the '
+                f"drive's node id")
+        try:
+            device_type = struct.unpack('<I', node.sdo.upload(0x1000, 0)[:4].ljust(4, b'\0'))[0]
+        except (SdoAbortedError, SdoCommunicationError, can.CanError) as exc:
+            raise BackendError(f'node {cfg.node_id} on {self._where()} did not report its device '
+                               f'type (0x1000): {exc}') from exc
+        if device_type & 0xFFFF != 402:
+            raise BackendError(f'node {cfg.node_id} on {self._where()} is not a CiA 402 drive: '
+                               f'device type 0x{device_type:08X} (profile {device_type & 0xFFFF})')
+
+    def _sdo_write(self, index: int, subindex: int, fmt: str, value: int) -> None:
+        self.node.sdo.download(index, subindex, struct.pack(fmt, value))
+
+    def _configure_drive(self, timeout: float) -> None:
+        cfg, node, nid = self.config, self.node, self.config.node_id
+        step = 'NMT pre-operational'
+        try:
+            node.nmt.send_command(NMT_PRE_OPERATIONAL)
+            step = 'drive heartbeat 0x1017'
+            self._sdo_write(0x1017, 0, '<H', max(1, round(cfg.drive_heartbeat_period * 1000)))
+            self._start_master_heartbeat()
+            step = 'drive heartbeat consumer 0x1016:01'
+            try:
+                self._sdo_write(0x1016, 1, '<I', (cfg.master_node_id << 16)
+                                | max(1, round(cfg.master_heartbeat_timeout * 1000)))
+                self.consumer_heartbeat_supported = True
+            except SdoAbortedError as exc:
+                # not every drive lets the master set this; then only the master watches
+                self.consumer_heartbeat_supported = False
+                logger.warning('node %d refused heartbeat consumer 0x1016:01 (%s): the drive '
+                               'will not stop by itself if this master dies', nid, exc)
+            step = 'PDO configuration'
+            self._configure_pdos()
+            step = 'NMT start'
+            node.nmt.send_command(NMT_START)
+        except (SdoAbortedError, SdoCommunicationError, can.CanError) as exc:
+            raise BackendError(f'configuring node {nid} on {self._where()} failed at {step}: '
+                               f'{exc}') from exc
+        deadline = time.monotonic() + timeout
+        with self._lock:
+            seq = self._status_seq
+            while self._status_seq == seq:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise BackendError(
+                        f'node {nid} on {self._where()} was configured but sent no TPDO1 '
+                        f'(statusword, COB-ID 0x{0x180 + nid:X}) within {timeout:g} s')
+                self._status_update.wait(remaining)
+        # the drive starts disabled; command frames now carry the controlword
+        self._controlword = State402.CW_DISABLE_VOLTAGE
+        self.command_voltage(0.0)
+
+    def _configure_pdos(self) -> None:
+        cfg, node, nid = self.config, self.node, self.config.node_id
+        v = self._vars
+        rpdos = {1: [(0x6040, 0), (cfg.voltage_index, cfg.voltage_subindex)]}
+        tpdos = {1: [(0x6041, 0), (cfg.position_index, cfg.position_subindex)],
+                 2: [(cfg.velocity_index, cfg.velocity_subindex),
+                     (cfg.current_index, cfg.current_subindex)]}
+        if 'load' in v:
+            tpdos[3] = [(cfg.load_index, cfg.load_subindex)]
+        for maps, wanted, timer in ((node.rpdo, rpdos, cfg.command_timeout),
+                                    (node.tpdo, tpdos, cfg.tpdo_period)):
+            for number, pdo_map in maps.map.items():
+                pdo_map.clear()
+                pdo_map.cob_id = pdo_map.predefined_cob_id or (pdo_map.com_record.od.index & 0x7FF)
+                pdo_map.trans_type = 255  # event-driven (manufacturer specific): on change/timer
+                pdo_map.enabled = number in wanted
+                pdo_map.event_timer = None
+                if number in wanted:
+                    for index, subindex in wanted[number]:
+                        if pdo_map.add_variable(index, subindex) is None:
+                            raise BackendError(f'object 0x{index:04X}:{subindex:02X} is not in '
+                                               f'the EDS {cfg.eds!r}')
+                    if 5 in pdo_map.com_record.od:
+                        pdo_map.event_timer = round(timer * 1000)
+                pdo_map.save()
+        self._expected.update({tpdo.cob_id: _Expected(len(tpdo.data), self._tpdo_check(tpdo))
+                               for number, tpdo in node.tpdo.map.items() if number in tpdos})
+        for number in tpdos:
+            node.tpdo.map[number].add_callback(self._on_tpdo)
+        self._rpdo = node.rpdo.map[1]
+
+    @staticmethod
+    def _tpdo_check(tpdo):
+        """A garbage check for TPDOs carrying the statusword: it must show a CiA 402 state."""
+        for var in tpdo:
+            if var.index == 0x6041:
+                offset = var.offset // 8
+
+                def check(data: bytes, offset=offset) -> bool:
+                    word = int.from_bytes(data[offset:offset + 2], 'little')
+                    return statusword_state(word) != 'UNKNOWN'
+                return check
+        return None
+
+    def _start_master_heartbeat(self) -> None:
+        if self._heartbeat is None or not self._heartbeat.running:
+            msg = can.Message(arbitration_id=0x700 + self.config.master_node_id,
+                              is_extended_id=False, data=bytes([0x05]))  # OPERATIONAL
+            self._heartbeat = PeriodicSender(self.bus, msg, self.config.master_heartbeat_period,
+                                             name='cia402-master-heartbeat')
+
+    def stop_master_heartbeat(self) -> None:
+        """Stop producing the master heartbeat (what a dead master looks like to the drive)."""
+        if self._heartbeat is not None:
+            self._heartbeat.stop()
+
+    def start_master_heartbeat(self) -> None:
+        self._start_master_heartbeat()
+
+    # state machine ---------------------------------------------------------------------------
+    @property
+    def state(self) -> str:
+        with self._lock:
+            return statusword_state(self._statusword)
+
+    @property
+    def enabled(self) -> bool:
+        return self._enabled
+
+    def _send_command(self, volts: float) -> float | None:
+        with self._lock:
+            cw = self._controlword
+            volts = volts if self._enabled else 0.0
+            var = self._vars['voltage']
+            counts = encode_count(var, volts * self.config.voltage_counts_per_volt)
+            self._rpdo[0].raw = cw
+            self._rpdo[1].raw = counts
+            data = bytes(self._rpdo.data)
+        ok = self.bus.send(can.Message(arbitration_id=self._rpdo.cob_id, is_extended_id=False,
+                                       data=data))
+        return counts / self.config.voltage_counts_per_volt if ok else None
+
+    def command_voltage(self, volts: float) -> float | None:
+        if self.network is None or self.bus is None:
+            return None
+        return self._send_command(volts)
+
+    def _wait_status(self, seq: int, timeout: float) -> None:
+        deadline = time.monotonic() + timeout
+        with self._lock:
+            while self._status_seq == seq and time.monotonic() < deadline:
+                self._status_update.wait(max(0.0, deadline - time.monotonic()))
+
+    def _drive_to(self, done: typing.Callable[[str], bool], controlword_for, timeout: float):
+        """Send controlwords until ``done(state)``; returns the last state seen."""
+        deadline = time.monotonic() + timeout
+        resend = max(3 * self.config.tpdo_period, 0.005)
+        while True:
+            state = self.state
+            if done(state) or time.monotonic() >= deadline:
+                return state
+            cw = controlword_for(state)
+            with self._lock:
+                if cw is not None:
+                    self._controlword = cw
+                seq = self._status_seq
+            self._send_command(0.0)
+            self._wait_status(seq, min(resend, max(0.0, deadline - time.monotonic())))
+
+    def enable(self) -> None:
+        if self.network is None:
+            raise BackendError('cia402 drive is not connected')
+        nid = self.config.node_id
+
+        def controlword_for(state):
+            if state in FAULT_STATES:
+                return None
+            following = State402.next_state_indirect(state)
+            if state == 'QUICK STOP ACTIVE':
+                following = 'OPERATION ENABLED'  # transition 16
+            return State402.TRANSITIONTABLE.get((state, following))
+
+        def done(state):
+            return state == 'OPERATION ENABLED' or state in FAULT_STATES
+
+        with self._lock:
+            self._enabled = False
+        state = self._drive_to(done, controlword_for, self.config.state_timeout)
+        if state in FAULT_STATES:
+            raise BackendError(f'drive node {nid} on {self._where()} is in {state} '
+                               f'(statusword 0x{self._statusword or 0:04X}); call recover')
+        if state != 'OPERATION ENABLED':
+            raise BackendError(f'drive node {nid} on {self._where()} did not reach OPERATION '
+                               f'ENABLED within {self.config.state_timeout:g} s (stuck in '
+                               f'{state}, statusword 0x{self._statusword or 0:04X})')
+        with self._lock:
+            self._enabled = True
+            self._enabled_confirmed = True
+
+    def disable(self, wait: bool = True) -> bool:
+        with self._lock:
+            self._enabled = False
+            self._enabled_confirmed = False
+            self._controlword = State402.CW_DISABLE_VOLTAGE
+        if not wait or self.network is None:
+            return True
+        state = self._drive_to(lambda s: s in OFF_STATES, lambda s: None,
+                               self.config.state_timeout)
+        return state in OFF_STATES
+
+    def quick_stop(self) -> None:
+        with self._lock:
+            self._enabled = False
+            self._enabled_confirmed = False
+            self._controlword = State402.CW_QUICK_STOP
+        if self.network is not None:
+            self._send_command(0.0)
+
+    def recover(self) -> tuple[bool, str]:
+        if self.network is None:
+            return False, 'cia402 drive is not connected'
+        nid = self.config.node_id
+        lost = self._heartbeat_fault()
+        if lost:
+            return False, lost
+        if self.node.nmt.state != 'OPERATIONAL':
+            # a drive that rebooted lost our configuration: configure it again
+            try:
+                self._configure_drive(self.config.connect_timeout)
+            except BackendError as exc:
+                return False, str(exc)
+        if self.state in FAULT_STATES:
+            with self._lock:
+                self._controlword = State402.CW_DISABLE_VOLTAGE
+            self._send_command(0.0)  # bit 7 low first: the reset is its rising edge
+            state = self._drive_to(lambda s: s not in FAULT_STATES,
+                                   lambda s: CW_FAULT_RESET, self.config.state_timeout)
+            with self._lock:
+                self._controlword = State402.CW_DISABLE_VOLTAGE
+            self._send_command(0.0)
+            if state in FAULT_STATES:
+                return False, (f'fault reset refused: drive node {nid} still in {state} '
+                               f'(statusword 0x{self._statusword or 0:04X}); its cause persists')
+        try:
+            register = self.node.sdo.upload(0x1001, 0)[0]
+        except (SdoAbortedError, SdoCommunicationError, can.CanError, IndexError) as exc:
+            return False, f'could not read error register 0x1001 of node {nid}: {exc}'
+        if register:
+            return False, f'drive node {nid} error register 0x1001 = 0x{register:02X} still set'
+        with self._lock:
+            self._emcy_faults.clear()
+        return True, f'drive node {nid} fault cleared'
+
+    # supervision -----------------------------------------------------------------------------
+    def _heartbeat_fault(self) -> str:
+        if self.node is None:
+            return ''
+        stamp = self.node.nmt.timestamp
+        age = math.inf if stamp is None else time.monotonic() - stamp
+        if age > self.config.drive_heartbeat_timeout:
+            return (f'drive heartbeat lost: node {self.config.node_id} silent for '
+                    f'{age:.3g} s (limit {self.config.drive_heartbeat_timeout:g} s)')
+        return ''
+
+    def faults(self) -> list[str]:
+        with self._lock:
+            out = list(self._emcy_faults)
+            statusword = self._statusword
+            enabled = self._enabled_confirmed
+        if not self._connected:
+            return out
+        lost = self._heartbeat_fault()
+        if lost:
+            out.append(lost)
+        elif self.node.nmt.state != 'OPERATIONAL':
+            out.append(f'drive node {self.config.node_id} NMT state {self.node.nmt.state}, '
+                       f'expected OPERATIONAL')
+        state = statusword_state(statusword)
+        if state in FAULT_STATES:
+            out.append(f'drive in CiA 402 {state} (statusword 0x{statusword:04X})')
+        elif enabled and state != 'OPERATION ENABLED':
+            out.append(f'drive left OPERATION ENABLED by itself (now {state})')
+        return out
+
+    def feedback(self) -> DriveFeedback | None:
+        cfg = self.config
+        with self._lock:
+            if 'position' not in self._raw:
+                return None
+            raw, stamp = dict(self._raw), dict(self._raw_time)
+        two_pi = 2.0 * math.pi
+        load = raw.get('load')
+        return DriveFeedback(
+            time=stamp['position'],
+            motor_angle=raw['position'] * two_pi / cfg.position_counts_per_rev,
+            motor_velocity=raw.get('velocity', 0.0) * two_pi / (cfg.velocity_counts_per_rev
+                                                                * cfg.velocity_time_unit),
+            motor_current=raw.get('current', 0.0) * cfg.current_amps_per_count,
+            load_position=None if load is None else load * cfg.load_metres_per_count,
+            load_time=stamp.get('load'))
+
+    @property
+    def feedback_period(self) -> float:
+        return self.config.tpdo_period
+
+    def diagnostics(self) -> dict:
+        stamp = self.node.nmt.timestamp if self.node is not None else None
+        return {
+            'node_id': self.config.node_id,
+            'nmt_state': self.node.nmt.state if self.node is not None else 'not connected',
+            'cia402_state': self.state,
+            'statusword': f'0x{self._statusword or 0:04X}',
+            'controlword': f'0x{self._controlword:04X}',
+            'drive_heartbeat_age': (time.monotonic() - stamp) if stamp else -1.0,
+            'drive_heartbeat_consumer': {None: 'unknown', True: 'set',
+                                         False: 'refused by drive'}[
+                self.consumer_heartbeat_supported],
+            'emcy_received': len(self.node.emcy.log) if self.node is not None else 0,
+        }
+
+    def close(self) -> None:
+        """Leave the drive quiet: consumer off (so it does not fault), pre-operational."""
+        if self.node is not None and self._connected:
+            try:
+                self.node.sdo.RESPONSE_TIMEOUT = 0.1
+                if self.consumer_heartbeat_supported:
+                    self._sdo_write(0x1016, 1, '<I', 0)
+                self.node.nmt.send_command(NMT_PRE_OPERATIONAL)
+            except (SdoAbortedError, SdoCommunicationError, can.CanError) as exc:
+                logger.info('could not release node %d cleanly: %s', self.config.node_id, exc)
+        self.stop_master_heartbeat()
+        self._connected = False

@@ -1,0 +1,234 @@
+"""One small interface for motor-drive protocols on CAN, and generic, self-describing configs.
+
+In the spirit of python-can's ``BusABC``: `CanDriveBackend` (layer 3) talks to any drive through
+`DriveProtocol`; `cia402.Cia402Protocol` and `vesc.VescProtocol` are the back ends. The bus
+(`bus.DriveBus`) owns the socket, the receive thread and error handling; a protocol only encodes
+and decodes frames and keeps the drive's state.
+
+Configs are dataclasses whose fields carry their own description, unit and allowed range in
+``dataclasses.field(metadata=...)``, so the ROS node can declare one ROS parameter per field
+without knowing the protocol (see `parameters`). No ROS imports here.
+
+Units: V, s, rad, rad/s, A, m, N m/A.
+"""
+from __future__ import annotations
+
+import abc
+import dataclasses
+import math
+import typing
+
+import can
+
+from conveyor_ros.hardware import BackendError
+
+__all__ = [
+    'BackendError', 'ConfigBase', 'DriveConfig', 'DriveFeedback', 'DriveProtocol', 'param',
+    'parameters', 'config_from_dict',
+]
+
+
+def param(default, description: str, *, unit: str = '', min: float | None = None,
+          max: float | None = None, choices: typing.Sequence | None = None):
+    """A config field with the metadata the ROS node turns into a ParameterDescriptor."""
+    metadata = {'description': description, 'unit': unit}
+    if min is not None:
+        metadata['min'] = min
+    if max is not None:
+        metadata['max'] = max
+    if choices is not None:
+        metadata['choices'] = list(choices)
+    return dataclasses.field(default=default, metadata=metadata)
+
+
+def parameters(config_cls_or_obj) -> list[dict]:
+    """Describe every field: name, type, default, description, unit, min/max or choices.
+
+    This is all the ROS node needs to declare parameters generically.
+    """
+    out = []
+    for f in dataclasses.fields(config_cls_or_obj):
+        entry = {'name': f.name, 'type': _field_type(f), 'default': f.default}
+        entry.update(f.metadata)
+        out.append(entry)
+    return out
+
+
+def _field_type(f: dataclasses.Field) -> type:
+    t = f.type if isinstance(f.type, type) else {'int': int, 'float': float, 'str': str,
+                                                  'bool': bool}.get(str(f.type), str)
+    return t
+
+
+def config_from_dict(cls, values: typing.Mapping | None, *, prefix: str = ''):
+    """Build ``cls`` from a mapping, rejecting unknown keys by name, coercing ints to floats."""
+    values = dict(values or {})
+    names = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - set(names))
+    if unknown:
+        raise ValueError(f'unknown parameter(s) {", ".join(prefix + u for u in unknown)}; '
+                         f'known: {", ".join(sorted(names))}')
+    kwargs = {}
+    for key, value in values.items():
+        kind = _field_type(names[key])
+        if kind is float and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+        kwargs[key] = value
+    config = cls(**kwargs)
+    config.validate(prefix=prefix)
+    return config
+
+
+@dataclasses.dataclass
+class ConfigBase:
+    """Generic validation from field metadata; subclasses add cross-field checks."""
+
+    def validate(self, prefix: str = '') -> None:
+        """Raise ValueError naming the parameter and what is allowed."""
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            name = prefix + f.name
+            kind = _field_type(f)
+            unit = f.metadata.get('unit', '')
+            if kind is float and isinstance(value, int) and not isinstance(value, bool):
+                value = float(value)
+                setattr(self, f.name, value)
+            if kind in (int, float) and (isinstance(value, bool)
+                                         or not isinstance(value, (int, float))):
+                raise ValueError(f'parameter {name} must be a number, got {value!r}')
+            if kind is int and not isinstance(value, int):
+                raise ValueError(f'parameter {name} must be an integer, got {value!r}')
+            if kind is float and not math.isfinite(value):
+                raise ValueError(f'parameter {name} must be finite, got {value!r}')
+            if kind is str and not isinstance(value, str):
+                raise ValueError(f'parameter {name} must be a string, got {value!r}')
+            if kind is bool and not isinstance(value, bool):
+                raise ValueError(f'parameter {name} must be true or false, got {value!r}')
+            lo, hi = f.metadata.get('min'), f.metadata.get('max')
+            if (lo is not None and value < lo) or (hi is not None and value > hi):
+                raise ValueError(f'parameter {name}={value!r} is out of range: allowed '
+                                 f'[{lo}, {hi}]{" " + unit if unit else ""}')
+            choices = f.metadata.get('choices')
+            if choices is not None and value not in choices:
+                raise ValueError(f'parameter {name}={value!r} is not allowed: choose one of '
+                                 f'{", ".join(map(repr, choices))}')
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+@dataclasses.dataclass
+class DriveConfig(ConfigBase):
+    """Fields every drive protocol has; protocol configs extend it (flat names)."""
+
+    motor_radius: float = param(0.1, 'Radius r of the motor pulley driving the belt; the load '
+                                'position estimate is r * motor_angle when there is no load sensor',
+                                unit='m', min=1e-4, max=10.0)
+    torque_constant: float = param(0.05, 'Motor torque constant K_m used for motor_torque = '
+                                   'K_m * motor_current', unit='N m/A', min=0.0, max=100.0)
+    connect_timeout: float = param(2.0, 'How long configure waits to find the drive (heartbeat '
+                                   'or first status frame)', unit='s', min=0.01, max=60.0)
+    state_timeout: float = param(0.5, 'How long enable, disable and recover wait for the drive '
+                                 'to confirm a state change', unit='s', min=0.01, max=10.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class DriveFeedback:
+    """The latest decoded measurement, before the backend adds estimates and torque."""
+
+    time: float  # s, time.monotonic() when the frame carrying motor_angle arrived
+    motor_angle: float  # rad
+    motor_velocity: float  # rad/s
+    motor_current: float  # A
+    load_position: float | None = None  # m, None when the rig has no load sensor
+    load_time: float | None = None  # s, monotonic receive time of load_position
+
+
+class DriveProtocol(abc.ABC):
+    """A motor drive on a CAN bus, seen through its frames.
+
+    Threads: `handle` runs on the bus's receive thread; everything else on the caller's.
+    Implementations guard their shared state with a lock.
+    """
+
+    #: short name: 'cia402', 'vesc'
+    name: str = 'drive'
+
+    def __init__(self, config: DriveConfig):
+        config.validate()
+        self.config = config
+        self.bus = None  # set by connect()
+
+    @abc.abstractmethod
+    def filters(self) -> list[dict]:
+        """python-can filter dicts for the drive's frames (kernel filters on SocketCAN)."""
+
+    @abc.abstractmethod
+    def connect(self, bus, timeout: float) -> None:
+        """Find and configure the drive over ``bus`` (a `DriveBus`, already open).
+
+        Raises BackendError naming interface, channel and node id when the drive is not found.
+        """
+
+    @abc.abstractmethod
+    def enable(self) -> None:
+        """Make the drive apply the commanded voltage, starting from 0 V. Raises BackendError."""
+
+    @abc.abstractmethod
+    def disable(self, wait: bool = True) -> bool:
+        """Switch the power stage off. With ``wait`` send and wait for confirmation (bounded);
+        without it only change the state carried by the next `command_voltage` frame (so a
+        fault reaction inside `update` still sends one frame per period). Never raises."""
+
+    @abc.abstractmethod
+    def quick_stop(self) -> None:
+        """Stop the motor as fast as the drive can; sends immediately. Never raises."""
+
+    @abc.abstractmethod
+    def recover(self) -> tuple[bool, str]:
+        """Clear the drive's own fault if its cause is gone (fault reset, ...)."""
+
+    @abc.abstractmethod
+    def command_voltage(self, volts: float) -> float | None:
+        """Send exactly one command frame: ``volts`` when enabled, else the disabled command.
+
+        Returns the voltage the frame commands (after drive limits, 0 when disabled),
+        or None when the frame could not be sent.
+        """
+
+    @abc.abstractmethod
+    def handle(self, msg: can.Message) -> bool:
+        """Decode one received frame; False when it is unexpected (unknown ID, wrong length,
+        garbage), so the bus counts it. Must not raise for any frame."""
+
+    @abc.abstractmethod
+    def feedback(self) -> DriveFeedback | None:
+        """The latest measurement, None before the first one."""
+
+    @abc.abstractmethod
+    def faults(self) -> list[str]:
+        """Reasons the drive cannot be driven now (empty when fine)."""
+
+    @property
+    @abc.abstractmethod
+    def feedback_period(self) -> float:
+        """Expected time between feedback frames (s), for staleness supervision."""
+
+    @property
+    def enabled(self) -> bool:
+        return False
+
+    def diagnostics(self) -> dict:
+        """Key/values for the diagnostics status."""
+        return {}
+
+    def close(self) -> None:
+        """Stop background work (heartbeat producer, ...). The bus is closed by its owner."""
+
+    # helpers shared by the protocols --------------------------------------------------------
+    def _where(self) -> str:
+        """'interface X channel Y' for operator messages."""
+        bus = self.bus
+        if bus is None:
+            return 'an unopened bus'
+        return f'interface {bus.config.interface!r} channel {bus.config.channel!r}'

@@ -1,0 +1,307 @@
+"""``conveyor-model`` (also ``ros2 run conveyor_ros model``): the paper's models from a shell.
+
+    conveyor-model eig --model linear --sections 1 [--json]
+    conveyor-model matrices --model linearized --alpha 0.2 --q 0.5 [--json]
+    conveyor-model simulate --model nonlinear --model linear --input pulse --amplitude 12 \
+        --start 0.1 --width 0.5 --duration 10 --out run.csv --plot run.png
+    conveyor-model paper --out out/paper       # the paper's Fig. 3 and Fig. 4, all models
+
+Errors are one line on stderr and exit status 2.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import os
+import sys
+
+import numpy as np
+
+from . import inputs
+from .models import MODEL_NAMES, NonlinearModel, equilibrium, make_model
+from .parameters import ParameterError, PlantParameters
+from .simulation import DEFAULT_STEP, InitialState, simulate
+
+# The paper's Fig. 3 initial state, and our Fig. 4 pulse (the paper gives no amplitude/width).
+PAPER_INITIAL = InitialState(load_position=0.1, motor_angle=math.pi / 4)
+PAPER_PULSE = dict(amplitude=12.0, start=0.5, width=0.5)
+
+
+class CliError(Exception):
+    pass
+
+
+def _parameters(args) -> PlantParameters:
+    values = {}
+    if args.params:
+        from .parameters import load_ros_parameters
+        values.update(load_ros_parameters(args.params))
+    if args.sections is not None:
+        values['sections'] = args.sections
+    return PlantParameters.from_mapping(values)
+
+
+def _complex_list(values) -> list:
+    return [[float(v.real), float(v.imag)] for v in values]
+
+
+def _sorted_eigenvalues(values: np.ndarray) -> np.ndarray:
+    values = np.where(np.abs(values.imag) < 1e-9, values.real + 0j, values)
+    return np.array(sorted(values, key=lambda v: (round(v.real, 9), v.imag)))
+
+
+def _format_complex(v: complex) -> str:
+    if abs(v.imag) < 1e-9:
+        return f'{v.real:.6g}'
+    return f'{v.real:.6g} {"+" if v.imag >= 0 else "-"} {abs(v.imag):.6g}j'
+
+
+def _system(args, params):
+    """(A, B, C, D, state names) of the chosen model; the nonlinear one at its equilibrium."""
+    if args.model == 'nonlinear':
+        m = NonlinearModel(params)
+        z = equilibrium(params, args.alpha)
+        a = m.jacobian(z, side=0.0)
+        b = m.input_matrix()[:, None]
+        c = np.zeros((2, m.n_states))
+        c[0, m.layout.load_position] = 1.0
+        c[1, m.layout.motor_angle] = 1.0
+        return a, b, c, np.zeros((2, 1)), m.state_names
+    m = make_model(args.model, params, alpha=args.alpha, q=args.q)
+    return m.A, m.B, m.C, m.D, m.state_names
+
+
+def cmd_eig(args) -> int:
+    params = _parameters(args)
+    result = {}
+    for name in args.model:
+        args_one = argparse.Namespace(**{**vars(args), 'model': name})
+        a = _system(args_one, params)[0]
+        result[name] = _sorted_eigenvalues(np.linalg.eigvals(a))
+    if args.json:
+        print(json.dumps({'sections': params.sections, 'alpha': args.alpha, 'q': args.q,
+                          'eigenvalues': {k: _complex_list(v) for k, v in result.items()}}))
+    else:
+        for name, values in result.items():
+            print(f'{name} (N = {params.sections}):')
+            for v in values:
+                print(f'  {_format_complex(v)}')
+    return 0
+
+
+def cmd_matrices(args) -> int:
+    params = _parameters(args)
+    a, b, c, d, names = _system(args, params)
+    if args.json:
+        print(json.dumps({'model': args.model, 'sections': params.sections, 'states': names,
+                          'A': a.tolist(), 'B': b.tolist(), 'C': c.tolist(), 'D': d.tolist()}))
+        return 0
+    with np.printoptions(precision=6, suppress=True, linewidth=160):
+        print(f'states: {" ".join(names)}')
+        for label, matrix in (('A', a), ('B', b), ('C', c), ('D', d)):
+            print(f'{label} =\n{matrix}')
+    return 0
+
+
+def _input_signal(args):
+    if args.input == 'zero':
+        return inputs.zero()
+    if args.input == 'step':
+        return inputs.step(args.amplitude, args.start)
+    if args.input == 'pulse':
+        return inputs.pulse(args.amplitude, args.start, args.width)
+    if not args.csv:
+        raise CliError('--input csv needs --csv FILE')
+    return inputs.from_csv(args.csv)
+
+
+def _initial_state(assignments: list[str], params: PlantParameters) -> InitialState:
+    fields = {'x_m': 'load_position', 'theta': 'motor_angle', 'v_m': 'load_velocity',
+              'omega': 'motor_velocity', 'i_a': 'armature_current'}
+    values, sections = {}, [0.0] * params.sections
+    for item in assignments:
+        name, _, text = item.partition('=')
+        try:
+            value = float(text)
+        except ValueError:
+            raise CliError(f'--initial {item!r}: expected NAME=NUMBER') from None
+        if name in fields:
+            values[fields[name]] = value
+        elif name.startswith('x_') and name[2:].isdigit() and 1 <= int(name[2:]) <= params.sections:
+            sections[int(name[2:]) - 1] = value
+        else:
+            raise CliError(f'--initial {name!r}: allowed x_m, theta, v_m, omega, i_a, '
+                           f'x_1..x_{params.sections}')
+    return InitialState(section_positions=tuple(sections) if any(sections) else (), **values)
+
+
+def write_csv(path: str, trajectory) -> None:
+    layout_x, layout_th = trajectory.state_names.index('x_m'), trajectory.state_names.index('theta')
+    with open(path, 'w', newline='', encoding='utf-8') as stream:
+        writer = csv.writer(stream)
+        writer.writerow(['time', 'voltage', 'x_m', 'theta'] + trajectory.state_names)
+        for t, u, z in zip(trajectory.time, trajectory.voltage, trajectory.states):
+            writer.writerow([f'{t:.6f}', f'{u:.9g}', f'{z[layout_x]:.12g}', f'{z[layout_th]:.12g}']
+                            + [f'{v:.12g}' for v in z])
+
+
+def plot(path: str, trajectories, title: str) -> None:
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    figure, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
+    for tr in trajectories:
+        axes[0].plot(tr.time, tr.column('x_m'), label=tr.model)
+        axes[1].plot(tr.time, tr.column('theta'), label=tr.model)
+    axes[2].plot(trajectories[0].time, trajectories[0].voltage, color='k')
+    axes[0].set_ylabel('load position x_m [m]')
+    axes[1].set_ylabel('motor angle theta [rad]')
+    axes[2].set_ylabel('voltage V [V]')
+    axes[2].set_xlabel('time [s]')
+    axes[0].legend()
+    axes[0].set_title(title)
+    for ax in axes:
+        ax.grid(True, alpha=0.3)
+    figure.tight_layout()
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
+
+
+def _output_paths(out: str, models: list[str]) -> list[str]:
+    if len(models) == 1:
+        return [out]
+    stem, ext = os.path.splitext(out)
+    return [f'{stem}_{m}{ext or ".csv"}' for m in models]
+
+
+def cmd_simulate(args) -> int:
+    params = _parameters(args)
+    signal = _input_signal(args)
+    initial = _initial_state(args.initial, params)
+    record_every = max(1, int(round(args.record / args.step))) if args.record else 1
+    trajectories = [simulate(m, params, args.duration, signal, initial, step=args.step,
+                             alpha=args.alpha, q=args.q, record_every=record_every)
+                    for m in args.model]
+    if args.out:
+        for path, tr in zip(_output_paths(args.out, args.model), trajectories):
+            write_csv(path, tr)
+            print(f'wrote {path}', file=sys.stderr)
+    elif len(trajectories) == 1 and not args.plot:
+        write_csv('/dev/stdout', trajectories[0])
+    elif not args.plot:
+        raise CliError('several models need --out FILE or --plot FILE')
+    if args.plot:
+        plot(args.plot, trajectories, f'{", ".join(args.model)}, N = {params.sections}')
+        print(f'wrote {args.plot}', file=sys.stderr)
+    return 0
+
+
+def cmd_paper(args) -> int:
+    params = _parameters(args)
+    os.makedirs(args.out, exist_ok=True)
+    cases = [
+        ('fig3_zero_input', 'Fig. 3: zero input, x_m(0) = 0.1 m, theta(0) = pi/4',
+         inputs.zero(), PAPER_INITIAL),
+        ('fig4_pulse', f'Fig. 4: {PAPER_PULSE["amplitude"]:g} V pulse of '
+         f'{PAPER_PULSE["width"]:g} s at t = {PAPER_PULSE["start"]:g} s',
+         inputs.pulse(**PAPER_PULSE), InitialState()),
+    ]
+    record_every = max(1, int(round(0.01 / args.step)))
+    for stem, title, signal, initial in cases:
+        trajectories = [simulate(m, params, args.duration, signal, initial, step=args.step,
+                                 record_every=record_every) for m in MODEL_NAMES]
+        for tr in trajectories:
+            write_csv(os.path.join(args.out, f'{stem}_{tr.model}.csv'), tr)
+        plot(os.path.join(args.out, f'{stem}.png'), trajectories, f'{title} (N = {params.sections})')
+        print(f'wrote {os.path.join(args.out, stem)}.png and CSVs')
+    return 0
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f'{text!r} is not an integer') from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f'{value} is invalid: allowed integer >= 1')
+    return value
+
+
+class _OneLineErrors(argparse.ArgumentParser):
+    """argparse, but a usage error is one line (and exit 2), like every other error here."""
+
+    def error(self, message):
+        self.exit(2, f'{self.prog}: error: {message}\n')
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _OneLineErrors(prog='conveyor-model', description=__doc__.split('\n')[0])
+    sub = parser.add_subparsers(dest='command', required=True, parser_class=_OneLineErrors)
+
+    def common(p, many_models: bool, default_model: str):
+        if many_models:
+            p.add_argument('--model', action='append', choices=MODEL_NAMES,
+                           help=f'one of {", ".join(MODEL_NAMES)}; repeat for several '
+                                f'(default {default_model})')
+        else:
+            p.add_argument('--model', choices=MODEL_NAMES, default=default_model)
+        p.add_argument('--sections', '-N', type=_positive_int, default=None,
+                       help='number of belt sections N (default from the parameters: 1)')
+        p.add_argument('--params', help='a ROS 2 params YAML (e.g. config/conveyor.yaml)')
+        p.add_argument('--alpha', type=float, default=0.0,
+                       help='equilibrium position alpha, m (eq. 15)')
+        p.add_argument('--q', type=float, default=0.5,
+                       help='generalized-Jacobian weight q in [0, 1]')
+
+    p = sub.add_parser('eig', help='eigenvalues')
+    common(p, True, 'linear and linearized')
+    p.add_argument('--json', action='store_true')
+    p.set_defaults(func=cmd_eig, default_models=['linear', 'linearized'])
+
+    p = sub.add_parser('matrices', help='A, B, C, D')
+    common(p, False, 'linear')
+    p.add_argument('--json', action='store_true')
+    p.set_defaults(func=cmd_matrices)
+
+    p = sub.add_parser('simulate', help='fixed-step simulation to CSV and PNG')
+    common(p, True, 'nonlinear')
+    p.add_argument('--duration', type=float, default=10.0, help='s')
+    p.add_argument('--step', type=float, default=DEFAULT_STEP, help='integration step, s')
+    p.add_argument('--record', type=float, default=0.0, help='CSV row spacing, s (0: every step)')
+    p.add_argument('--initial', action='append', default=[], metavar='NAME=VALUE',
+                   help='initial state, e.g. --initial x_m=0.1 --initial theta=0.785')
+    p.add_argument('--input', choices=('zero', 'step', 'pulse', 'csv'), default='zero')
+    p.add_argument('--amplitude', type=float, default=12.0, help='V')
+    p.add_argument('--start', type=float, default=0.0, help='s')
+    p.add_argument('--width', type=float, default=0.5, help='pulse width, s')
+    p.add_argument('--csv', help='with --input csv: a CSV of time,voltage rows')
+    p.add_argument('--out', help='CSV file (one per model, suffixed, when several)')
+    p.add_argument('--plot', help='PNG file with all models overlaid')
+    p.set_defaults(func=cmd_simulate, default_models=['nonlinear'])
+
+    p = sub.add_parser('paper', help="regenerate the paper's Fig. 3 and Fig. 4")
+    p.add_argument('--out', default='out/paper', help='folder')
+    p.add_argument('--sections', '-N', type=_positive_int, default=None)
+    p.add_argument('--params', help='a ROS 2 params YAML')
+    p.add_argument('--duration', type=float, default=10.0, help='s')
+    p.add_argument('--step', type=float, default=DEFAULT_STEP, help='s')
+    p.set_defaults(func=cmd_paper)
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if hasattr(args, 'default_models') and not args.model:
+        args.model = args.default_models
+    try:
+        return args.func(args)
+    except (CliError, ParameterError, inputs.InputError, ValueError) as error:
+        print(f'conveyor-model: error: {error}', file=sys.stderr)
+        return 2
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,79 @@
+"""`colcon build` into a temporary workspace, then resolve each executable the way
+`ros2 run conveyor_ros <exe>` does: ament index prefix + lib/conveyor_ros/<exe>."""
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+BIN = os.path.dirname(sys.executable)
+
+
+def console_scripts() -> list[str]:
+    text = open(os.path.join(ROOT, 'setup.py'), encoding='utf-8').read()
+    return re.findall(r"'([\w-]+) = conveyor_ros[\w.]*:\w+'", text)
+
+
+@pytest.fixture(scope='module')
+def workspace(tmp_path_factory):
+    colcon = os.path.join(BIN, 'colcon')
+    assert os.path.exists(colcon), f'colcon missing from {BIN}: run `make test` (it installs it)'
+    ws = tmp_path_factory.mktemp('ws')
+    shutil.copytree(ROOT, ws / 'src' / 'conveyor_ros', ignore=shutil.ignore_patterns(
+        '.git', '.venv', 'build', 'install', 'log', '__pycache__', '.cache', 'out', '*.egg-info'))
+    env = dict(os.environ, PATH=f'{BIN}:{os.environ["PATH"]}')
+    env.pop('PYTHONPATH', None)
+    result = subprocess.run([colcon, 'build', '--base-paths', 'src'], cwd=ws, env=env,
+                            capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stdout + result.stderr
+    return ws
+
+
+def in_workspace(ws, command: str) -> subprocess.CompletedProcess:
+    """Run a shell command after sourcing install/setup.sh, outside the source tree."""
+    env = {k: v for k, v in os.environ.items() if k not in ('PYTHONPATH', 'AMENT_PREFIX_PATH')}
+    env['PATH'] = f'{BIN}:{env["PATH"]}'
+    return subprocess.run(['bash', '-c', f'. {ws}/install/setup.sh && {command}'],
+                          cwd='/', env=env, capture_output=True, text=True, timeout=300)
+
+
+def test_executables_resolve_like_ros2_run(workspace):
+    scripts = console_scripts()
+    assert {'model', 'conveyor-model'} <= set(scripts)
+    lookup = in_workspace(workspace, 'python -c "from ament_index_python.packages import '
+                                     'get_package_prefix; print(get_package_prefix(\'conveyor_ros\'))"')
+    assert lookup.returncode == 0, lookup.stderr
+    prefix = lookup.stdout.strip()
+    assert os.path.realpath(prefix) == os.path.realpath(workspace / 'install' / 'conveyor_ros')
+    for exe in scripts:
+        path = os.path.join(prefix, 'lib', 'conveyor_ros', exe)
+        assert os.access(path, os.X_OK), f'{exe} not executable at {path}'
+        module = in_workspace(workspace, f"python -c \"import importlib.metadata as m; "
+                                         f"e = [x for x in m.entry_points(group='console_scripts') "
+                                         f"if x.name == '{exe}' and x.value.startswith('conveyor_ros')]; "
+                                         f"e[0].load(); print(e[0].value)\"")
+        assert module.returncode == 0, f'{exe}: {module.stderr}'
+
+
+def test_installed_model_executable_runs(workspace):
+    result = in_workspace(workspace, 'python -c "from ament_index_python.packages import '
+                                     'get_package_prefix as p; import os, sys; '
+                                     'os.execv(p(\'conveyor_ros\') + \'/lib/conveyor_ros/model\', '
+                                     '[\'model\', \'eig\', \'--model\', \'linear\', \'--json\'])"')
+    assert result.returncode == 0, result.stderr
+    assert len(json.loads(result.stdout)['eigenvalues']['linear']) == 7
+    located = in_workspace(workspace, 'python -c "import conveyor_ros; print(conveyor_ros.__file__)"')
+    assert str(workspace / 'install') in located.stdout  # the installed copy, not the source tree
+
+
+def test_share_holds_package_xml_and_config(workspace):
+    share = workspace / 'install' / 'conveyor_ros' / 'share' / 'conveyor_ros'
+    assert (share / 'package.xml').read_text() == open(os.path.join(ROOT, 'package.xml')).read()
+    for name in os.listdir(os.path.join(ROOT, 'config')):
+        assert (share / 'config' / name).is_file(), name
+    index = workspace / 'install' / 'conveyor_ros' / 'share' / 'ament_index' / 'resource_index'
+    assert (index / 'packages' / 'conveyor_ros').exists()

@@ -1,0 +1,95 @@
+"""``conveyor-model`` as a user runs it: a separate process, its output and exit status."""
+import csv
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def run(*args, check=True):
+    env = dict(os.environ, PYTHONPATH=ROOT)
+    result = subprocess.run([sys.executable, '-m', 'conveyor_ros.plant.cli', *args],
+                            capture_output=True, text=True, env=env, timeout=300, cwd=ROOT)
+    if check:
+        assert result.returncode == 0, result.stderr
+    return result
+
+
+def test_eig_json_linear_and_linearized():
+    data = json.loads(run('eig', '--json').stdout)
+    linear = [complex(*v) for v in data['eigenvalues']['linear']]
+    linearized = [complex(*v) for v in data['eigenvalues']['linearized']]
+    assert len(linear) == 7 and len(linearized) == 9
+    assert any(abs(v - 63.48j) < 0.01 for v in linear)
+    assert any(abs(v + 352.03) < 0.01 for v in linearized)
+
+
+def test_eig_for_any_sections_alpha_q():
+    data = json.loads(run('eig', '--model', 'linearized', '-N', '3', '--alpha', '0.4',
+                          '--q', '0.2', '--json').stdout)
+    assert data['sections'] == 3 and len(data['eigenvalues']['linearized']) == 15
+
+
+def test_matrices_json_is_eq25():
+    data = json.loads(run('matrices', '--model', 'linear', '--json').stdout)
+    assert data['A'][3] == [2000, -4000, 0, 0, 200, 0, 0]
+    assert [row[0] for row in data['B']] == [0, 0, 0, 0, 0, 0, 2]
+    assert data['states'][4] == 'theta'
+
+
+def test_simulate_writes_csv_and_plot(tmp_path):
+    out, png = tmp_path / 'run.csv', tmp_path / 'run.png'
+    run('simulate', '--model', 'nonlinear', '--input', 'pulse', '--amplitude', '6',
+        '--start', '0.1', '--width', '0.2', '--duration', '1', '--initial', 'x_m=0.05',
+        '--out', str(out), '--plot', str(png))
+    rows = list(csv.DictReader(open(out)))
+    assert len(rows) == 1001
+    assert rows[0].keys() >= {'time', 'voltage', 'x_m', 'theta', 'omega', 'i_a', 'p_m', 'p_1'}
+    assert float(rows[0]['x_m']) == 0.05
+    assert float(rows[150]['voltage']) == 6.0 and float(rows[400]['voltage']) == 0.0
+    assert float(rows[-1]['theta']) > 0.5
+    assert png.read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
+
+
+def test_simulate_from_voltage_csv_several_models(tmp_path):
+    volts = tmp_path / 'volts.csv'
+    volts.write_text('time,voltage\n0,0\n0.1,3\n0.3,-3\n0.5,0\n')
+    run('simulate', '--model', 'linear', '--model', 'linearized', '--input', 'csv', '--csv',
+        str(volts), '--duration', '0.6', '--out', str(tmp_path / 'r.csv'))
+    for model in ('linear', 'linearized'):
+        rows = list(csv.DictReader(open(tmp_path / f'r_{model}.csv')))
+        assert float(rows[200]['voltage']) == 3.0 and float(rows[400]['voltage']) == -3.0
+
+
+def test_paper_regenerates_both_figures(tmp_path):
+    run('paper', '--out', str(tmp_path), '--duration', '3')
+    for stem in ('fig3_zero_input', 'fig4_pulse'):
+        assert (tmp_path / f'{stem}.png').stat().st_size > 10000
+        for model in ('nonlinear', 'linearized', 'linear'):
+            assert (tmp_path / f'{stem}_{model}.csv').exists()
+
+
+@pytest.mark.parametrize('args, words', [
+    (('eig', '--model', 'quadratic'), 'invalid choice'),
+    (('eig', '-N', '0'), 'allowed integer >= 1'),
+    (('simulate', '--input', 'csv', '--csv', '/nonexistent/volts.csv'), 'cannot read'),
+    (('simulate', '--initial', 'x_9=1'), 'allowed x_m'),
+    (('eig', '--q', '2'), 'allowed [0, 1]'),
+])
+def test_errors_are_one_line_and_nonzero(args, words):
+    result = run(*args, check=False)
+    assert result.returncode != 0
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1, result.stderr
+    assert words in lines[0]
+
+
+def test_unparseable_voltage_csv(tmp_path):
+    bad = tmp_path / 'bad.csv'
+    bad.write_text('time,voltage\n0,1\nzero,one\n')
+    result = run('simulate', '--input', 'csv', '--csv', str(bad), check=False)
+    assert result.returncode == 2 and 'bad.csv:3' in result.stderr
