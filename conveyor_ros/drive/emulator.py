@@ -497,10 +497,8 @@ class Cia402DriveEmulator(DriveEmulator):
             if pdo_map.enabled:
                 if self._on_rpdo not in pdo_map.callbacks:
                     pdo_map.add_callback(self._on_rpdo)
-                timer = self.node.sdo[pdo_map.com_record.od.index][5].raw \
-                    if 5 in pdo_map.com_record.od else 0
-                if timer:
-                    self._rpdo_deadline = timer / 1000.0
+                if pdo_map.event_timer:  # CiA 301 v4.2: RPDO deadline monitoring
+                    self._rpdo_deadline = pdo_map.event_timer / 1000.0
         self._tpdos = []
         for pdo_map in self.node.tpdo.map.values():
             if pdo_map.enabled:
