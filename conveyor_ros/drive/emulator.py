@@ -89,41 +89,18 @@ class DcMotorStandIn:
     load_velocity = property(lambda self: self.params.r * self._omega)
 
 
-def make_plant(params_file: str | None = None, step: float = 1e-3):
-    """The real plant when ``conveyor_ros.plant.simulation.Plant`` is importable, else the stand-in.
-
-    ``params_file`` (config/conveyor.yaml) is handed to the plant package's own loader.
-    """
+def make_plant(params_file: str | None = None, step: float = 1e-3, model: str = 'nonlinear'):
+    """The conveyor plant (``conveyor_ros.plant.simulation.Plant``) with parameters from
+    ``params_file`` (config/conveyor.yaml; Table 1 defaults without one); the DC motor
+    stand-in only where the plant package cannot be imported."""
     try:
-        from conveyor_ros.plant.simulation import Plant  # being written in parallel
-    except ImportError:
-        Plant = None
-    if Plant is None:
-        logger.warning('conveyor_ros.plant.simulation.Plant not importable: using the DC motor '
-                       'stand-in')
+        from conveyor_ros.plant.parameters import PlantParameters
+        from conveyor_ros.plant.simulation import Plant
+    except ImportError as exc:
+        logger.warning('conveyor_ros.plant not importable (%s): using the DC motor stand-in', exc)
         return DcMotorStandIn(step=step)
-    params = None
-    if params_file:
-        params = _load_plant_params(params_file)
-    return Plant(params, model='nonlinear', step=step)
-
-
-def _load_plant_params(params_file: str):
-    """Plant parameters through whatever loader the plant package offers."""
-    import importlib
-    for module_name, names in (('conveyor_ros.plant.parameters', ('load_parameters', 'load')),
-                               ('conveyor_ros.plant.simulation', ('load_parameters',))):
-        try:
-            module = importlib.import_module(module_name)
-        except ImportError:
-            continue
-        for name in names:
-            loader = getattr(module, name, None)
-            if callable(loader):
-                return loader(params_file)
-    import yaml
-    with open(params_file) as stream:
-        return yaml.safe_load(stream)
+    params = PlantParameters.from_yaml(params_file) if params_file else PlantParameters()
+    return Plant(params, model=model, step=step)
 
 
 # bus fault injection (driver side) -------------------------------------------------------------

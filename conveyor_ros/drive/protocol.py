@@ -124,7 +124,7 @@ class DriveConfig(ConfigBase):
     motor_radius: float = param(0.1, 'Radius r of the motor pulley driving the belt; the load '
                                 'position estimate is r * motor_angle when there is no load sensor',
                                 unit='m', min=1e-4, max=10.0)
-    torque_constant: float = param(0.05, 'Motor torque constant K_m used for motor_torque = '
+    torque_constant: float = param(2.0, 'Motor torque constant K_m used for motor_torque = '
                                    'K_m * motor_current', unit='N m/A', min=0.0, max=100.0)
     connect_timeout: float = param(2.0, 'How long configure waits to find the drive (heartbeat '
                                    'or first status frame)', unit='s', min=0.01, max=60.0)

@@ -1,0 +1,39 @@
+# CAN drive backend, VESC motor controller. Loaded by the driver node
+#   ros2 run conveyor_ros driver --ros-args --params-file config/drive_vesc.yaml
+# and by ROS-free tools (conveyor_ros.drive.backend.load_drive_config). One ROS parameter per
+# field: bus.<name> (BusConfig) and drive.<name> (VescConfig). Units SI; ranges are checked.
+# The VESC must send CAN status 1, 4 and 5 (App settings > General > CAN status message mode)
+# at 1 / status_period; its app timeout stops the motor when commands stop.
+/**:
+  ros__parameters:
+    protocol: 'vesc'
+    bus:
+      interface: 'socketcan'  # python-can interface name (socketcan for real drives; virtual or udp_multicast for emulation)
+      channel: 'can0'  # python-can channel, e.g. the SocketCAN device name
+      bitrate: 0  # Bit rate to request when opening; 0 leaves the interface as configured (SocketCAN: set with ip link) [bit/s] (0..8000000)
+      receive_timeout: 0.05  # Longest block in bus.recv before the receive thread checks for shutdown [s] (0.001..1.0)
+      send_timeout: 0.005  # Timeout passed to bus.send [s] (0.0..1.0)
+      send_retries: 3  # Retries of one frame when the transmit queue is full (ENOBUFS) before a send failure is reported (0..100)
+      send_retry_delay: 0.0005  # Pause between those retries [s] (0.0..0.1)
+      reopen_delay_min: 0.05  # First back-off before reopening a vanished interface [s] (0.001..10.0)
+      reopen_delay_max: 2.0  # Longest back-off between reopen attempts [s] (0.001..60.0)
+    drive:
+      motor_radius: 0.1  # Radius r of the motor pulley driving the belt; the load position estimate is r * motor_angle when there is no load sensor [m] (0.0001..10.0)
+      torque_constant: 2.0  # Motor torque constant K_m used for motor_torque = K_m * motor_current [N m/A] (0.0..100.0)
+      connect_timeout: 2.0  # How long configure waits to find the drive (heartbeat or first status frame) [s] (0.01..60.0)
+      state_timeout: 0.5  # How long enable, disable and recover wait for the drive to confirm a state change [s] (0.01..10.0)
+      controller_id: 1  # VESC controller id (App settings > General) (0..254)
+      pole_pairs: 1  # Motor pole pairs (ERPM = RPM * pole pairs; 1 for a brushed DC motor) (1..100)
+      gear_ratio: 1.0  # VESC rotor revolutions per motor_angle revolution (1e-06..1000000.0)
+      tacho_counts_per_erev: 6  # Tachometer counts per electrical revolution (6 on a stock VESC) (1..1000000)
+      angle_source: 'tachometer'  # motor_angle from the STATUS_5 tachometer, or unwrapped from the STATUS_4 PID position (needs an encoder, finer) (tachometer | pid_pos)
+      max_duty: 0.95  # Largest duty cycle commanded; duty = voltage / bus voltage (0.0..0.95)
+      min_bus_voltage: 6.0  # Fault below this VESC input voltage [V] (0.0..200.0)
+      status_period: 0.01  # Expected period of the VESC status frames (VESC: CAN status rate) [s] (0.001..1.0)
+      quick_stop_brake_current: 5.0  # Brake current of a quick stop [A] (0.0..500.0)
+      load_can_id: 0  # CAN id of a load position sensor frame; 0 = no sensor, load position is estimated as motor_radius * motor_angle (0..536870911)
+      load_extended_id: false  # The load sensor frame uses a 29-bit id
+      load_byte_offset: 0  # Byte offset of the load position in its frame (0..7)
+      load_data_type: 'int32'  # Type of the load position value (int8 | uint8 | int16 | uint16 | int32 | uint32 | float32)
+      load_byte_order: 'big'  # Byte order of the load position value (big | little)
+      load_metres_per_count: 1.0e-06  # Load position per count [m] (1e-15..1000000.0)
