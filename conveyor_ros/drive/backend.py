@@ -249,7 +249,7 @@ class CanDriveBackend(ConveyorBackend):
                 return False, f'{self.name}: not configured'
             if not self._fault and not self._causes():
                 return True, 'nothing to recover'
-            bus_faults = self.bus.faults()
+            bus_faults = self.bus.acknowledge()
             if bus_faults:
                 return False, f'cannot recover: {bus_faults[0]}'
             ok, message = self.protocol.recover()

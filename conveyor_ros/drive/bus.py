@@ -193,6 +193,7 @@ class DriveBus:
         self._vanished = threading.Event()
         self._vanished_reason = ''
         self._bus_off = False
+        self._bus_off_rejoined = False  # data frames seen since the bus-off
         self._error_passive = False
         self._send_fault = ''
         self._last_error_frame = ''
@@ -301,8 +302,9 @@ class DriveBus:
             return
         with self._lock:
             if self._bus_off:
-                # frames arrive again: the controller has rejoined the bus
-                self._bus_off = False
+                # frames arrive again: the controller has rejoined the bus. Still reported
+                # until acknowledged, so a short bus-off cannot slip between two updates.
+                self._bus_off_rejoined = True
         if not matches(self.filters, msg):
             with self._lock:
                 self.counters['frames_filtered'] += 1
@@ -324,6 +326,7 @@ class DriveBus:
             self._last_error_frame = frame.description
             if frame.bus_off:
                 self._bus_off = True
+                self._bus_off_rejoined = False
             if frame.error_passive:
                 self._error_passive = True
             if frame.restarted:
@@ -451,12 +454,21 @@ class DriveBus:
             if self._vanished.is_set():
                 out.append(self._vanished_reason or f'{self.where} vanished')
             if self._bus_off:
-                out.append(f'CAN bus-off on {self.where}')
+                out.append(f'CAN bus-off on {self.where}' + (
+                    ' (frames received again since)' if self._bus_off_rejoined else ''))
             if self._error_passive:
                 out.append(f'CAN error passive on {self.where}')
             if self._send_fault:
                 out.append(self._send_fault)
             return out
+
+    def acknowledge(self) -> list[str]:
+        """Clear conditions whose cause is gone but that stay reported until seen (a bus-off
+        after which frames arrived again); returns what remains, as `faults`."""
+        with self._lock:
+            if self._bus_off and self._bus_off_rejoined:
+                self._bus_off = False
+        return self.faults()
 
     def snapshot(self) -> dict:
         """Counters and per-kind details, for diagnostics."""

@@ -1,0 +1,121 @@
+"""Test rigs for the drive layer: an emulated drive and a `CanDriveBackend` on one private bus.
+
+Used by test/test_drive_*.py and handy in a Python shell. Timing is generous on purpose (heartbeat
+and staleness limits of hundreds of ms): tests check behaviour, never speed, and must pass on a
+loaded machine. No ROS imports.
+"""
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import os
+import time
+import typing
+
+from conveyor_ros.drive.backend import CanDriveBackend, make_backend
+from conveyor_ros.drive.bus import BusConfig
+from conveyor_ros.drive.cia402 import Cia402Config
+from conveyor_ros.drive.emulator import FaultInjector, make_emulator, make_plant
+from conveyor_ros.drive.vesc import VescConfig
+
+#: control period handed to update(); the stale limit is 3 of these
+PERIOD = 0.1
+#: pause between update() calls in the rigs' loops
+TICK = 0.02
+
+_counter = itertools.count()
+
+
+def unique_channel(name: str) -> str:
+    """A virtual channel nobody else in this process uses."""
+    return f'{name}-{os.getpid()}-{next(_counter)}'
+
+
+def wait_until(condition: typing.Callable[[], typing.Any], timeout: float = 10.0,
+               interval: float = 0.01, on_tick: typing.Callable[[], None] | None = None):
+    """Poll ``condition`` until truthy (returned) or raise AssertionError after ``timeout``."""
+    deadline = time.monotonic() + timeout
+    while True:
+        if on_tick is not None:
+            on_tick()
+        value = condition()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            raise AssertionError(f'condition not met within {timeout} s')
+        time.sleep(interval)
+
+
+def cia402_test_config(**changes) -> Cia402Config:
+    """Defaults with timing slack for loaded machines."""
+    values = dict(drive_heartbeat_period=0.05, drive_heartbeat_timeout=0.6,
+                  master_heartbeat_period=0.05, master_heartbeat_timeout=0.6,
+                  tpdo_period=0.01, command_timeout=0.8, state_timeout=3.0, connect_timeout=3.0)
+    values.update(changes)
+    return Cia402Config(**values)
+
+
+def vesc_test_config(**changes) -> VescConfig:
+    values = dict(status_period=0.01, state_timeout=3.0, connect_timeout=3.0)
+    values.update(changes)
+    return VescConfig(**values)
+
+
+@dataclasses.dataclass
+class Rig:
+    """An emulator and a backend on a private virtual channel."""
+
+    protocol: str
+    emulator: typing.Any
+    backend: CanDriveBackend
+    injector: FaultInjector
+    plant: typing.Any
+
+    def run(self, seconds: float, voltage: float | None = None, period: float = PERIOD) -> None:
+        """Call write/update/read like the node does, every TICK, for ``seconds``."""
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            self.tick(voltage, period)
+            time.sleep(TICK)
+
+    def tick(self, voltage: float | None = None, period: float = PERIOD) -> None:
+        if voltage is not None:
+            self.backend.write(voltage)
+        self.backend.update(period)
+        self.backend.read()
+
+    def wait(self, condition, timeout: float = 10.0, voltage: float | None = None):
+        """Keep the node's loop running while waiting for ``condition``."""
+        return wait_until(condition, timeout, interval=TICK,
+                          on_tick=lambda: self.tick(voltage))
+
+    def close(self) -> None:
+        try:
+            self.backend.cleanup()
+        finally:
+            self.emulator.close()
+
+
+def make_rig(protocol: str, drive_config=None, *, real_time: bool = True, rate_hz: float = 200.0,
+             name: str = 'rig', configure: bool = True, plant=None, **emulator_kwargs) -> Rig:
+    """Emulator (started in real time unless ``real_time`` is False) + configured backend whose
+    bus comes from a `FaultInjector`."""
+    if drive_config is None:
+        drive_config = cia402_test_config() if protocol == 'cia402' else vesc_test_config()
+    bus_config = BusConfig(interface='virtual', channel=unique_channel(name),
+                           reopen_delay_min=0.02, reopen_delay_max=0.2)
+    plant = plant if plant is not None else make_plant()
+    emulator = make_emulator(protocol, plant, bus_config, drive_config, **emulator_kwargs)
+    emulator.open()
+    if real_time:
+        emulator.start(rate_hz)
+    injector = FaultInjector()
+    backend = make_backend(protocol, bus_config, drive_config, bus_factory=injector)
+    rig = Rig(protocol, emulator, backend, injector, plant)
+    if configure:
+        try:
+            backend.configure()
+        except BaseException:
+            emulator.close()
+            raise
+    return rig
