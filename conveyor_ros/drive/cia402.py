@@ -533,20 +533,26 @@ class Cia402Protocol(DriveProtocol):
                 self._status_update.wait(max(0.0, deadline - time.monotonic()))
 
     def _drive_to(self, done: typing.Callable[[str], bool], controlword_for, timeout: float):
-        """Send controlwords until ``done(state)``; returns the last state seen."""
+        """Send controlwords until a statusword received after one of them shows ``done``;
+        returns the last state seen. Never trusts a statusword older than the last command."""
         deadline = time.monotonic() + timeout
         resend = max(3 * self.config.tpdo_period, 0.005)
+        state = self.state
         while True:
-            state = self.state
-            if done(state) or time.monotonic() >= deadline:
-                return state
             cw = controlword_for(state)
             with self._lock:
                 if cw is not None:
                     self._controlword = cw
                 seq = self._status_seq
             self._send_command(0.0)
-            self._wait_status(seq, min(resend, max(0.0, deadline - time.monotonic())))
+            # the statusword in flight may predate this command: take the second one
+            for _ in range(2):
+                self._wait_status(seq, min(resend, max(0.0, deadline - time.monotonic())))
+                with self._lock:
+                    seq = self._status_seq
+            state = self.state
+            if done(state) or time.monotonic() >= deadline:
+                return state
 
     def enable(self) -> None:
         if self.network is None:
@@ -556,6 +562,8 @@ class Cia402Protocol(DriveProtocol):
         def controlword_for(state):
             if state in FAULT_STATES:
                 return None
+            if state == 'OPERATION ENABLED':
+                return State402.CW_OPERATION_ENABLED  # stay there
             following = State402.next_state_indirect(state)
             if state == 'QUICK STOP ACTIVE':
                 following = 'OPERATION ENABLED'  # transition 16
