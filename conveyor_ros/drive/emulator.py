@@ -229,15 +229,15 @@ class DriveEmulator(abc.ABC):
         self.close()
 
     def step(self, dt: float) -> None:
-        """Advance the plant by ``dt`` (whole plant steps) at the voltage the drive applies, then
-        supervise and send the status frames that are due."""
+        """Supervise, then advance the plant by ``dt`` (whole plant steps) at the voltage the
+        drive applies, then send the status frames that are due."""
         with self._lock:
+            self._supervise(time.monotonic())  # watchdogs act before the power stage
             volts = self._voltage()
             self.applied_voltage = volts
             plant_step = getattr(self.plant, 'step', dt) or dt
             self.plant.advance(volts, max(1, round(dt / plant_step)) * plant_step)
             self.steps += 1
-            self._supervise(time.monotonic())
             if self._status_enabled:
                 self._send_status(self.plant.time)
 

@@ -1,0 +1,224 @@
+"""CanDriveBackend + emulated VESC on a private virtual bus, with the real plant."""
+import math
+
+import pytest
+
+from conveyor_ros.drive.backend import make_backend
+from conveyor_ros.drive.bus import BusConfig
+from conveyor_ros.drive.testing import (
+    PERIOD, make_rig, unique_channel, vesc_test_config, wait_until)
+from conveyor_ros.drive.vesc import Packet
+from conveyor_ros.hardware import BackendError, Health
+
+pytestmark = pytest.mark.timeout(120)
+
+
+@pytest.fixture
+def rig(request):
+    rig = make_rig('vesc', name=request.node.name)
+    yield rig
+    rig.close()
+
+
+@pytest.fixture
+def active(rig):
+    rig.backend.activate()
+    rig.run(0.2, 0.0)
+    assert rig.backend.status().health == Health.OK, rig.backend.status().message
+    return rig
+
+
+def assert_fault_reaction(rig, text):
+    rig.wait(lambda: text in rig.backend.status().fault, voltage=5.0)
+    assert rig.backend.status().health == Health.ERROR
+    assert rig.backend.applied_voltage() == 0.0
+    sent = rig.emulator.commands_received
+    rig.run(0.3, 5.0)
+    rig.wait(lambda: rig.emulator.commands_received > sent)
+    # every frame since: release the motor (SET_CURRENT 0), never a duty
+    assert rig.emulator.last_command_packet == Packet.SET_CURRENT
+    assert rig.emulator.last_command_volts == 0.0 and rig.emulator.applied_voltage == 0.0
+
+
+def recover(rig):
+    rig.wait(lambda: rig.backend.recover()[0], timeout=10.0)
+
+
+def assert_drives_again(rig):
+    assert rig.backend.status().health == Health.OK, rig.backend.status().message
+    start = rig.backend.read().motor_angle
+    rig.wait(lambda: rig.backend.read().motor_angle > start + 3.0, voltage=8.0)
+    assert rig.emulator.mode == 'duty'
+
+
+def test_no_vesc_gives_a_clear_error():
+    channel = unique_channel('novesc')
+    backend = make_backend('vesc', BusConfig(interface='virtual', channel=channel),
+                           vesc_test_config(controller_id=77, connect_timeout=0.3))
+    with pytest.raises(BackendError) as error:
+        backend.configure()
+    message = str(error.value)
+    assert 'controller id 77' in message and repr(channel) in message
+    assert "interface 'virtual'" in message and 'STATUS / STATUS_5' in message
+
+
+def test_enable_command_and_the_plant_moves_the_right_way(rig):
+    backend, emulator = rig.backend, rig.emulator
+    backend.activate()
+    wait_until(lambda: emulator.mode == 'duty')
+    assert emulator.last_command_volts == 0.0
+    rig.run(0.8, 6.0)
+    assert emulator.duty == pytest.approx(6.0 / 24.0, abs=1e-5)
+    assert backend.applied_voltage() == pytest.approx(6.0, abs=1e-3)
+    feedback = backend.read()
+    assert rig.plant.motor_velocity > 1.0 and feedback.motor_velocity > 1.0
+    assert feedback.motor_angle > 0.0 and feedback.load_is_estimate
+    rig.run(2.5, -6.0)
+    rig.wait(lambda: backend.read().motor_velocity < -1.0, voltage=-6.0)
+    assert emulator.duty == pytest.approx(-0.25, abs=1e-5)
+
+
+def test_duty_is_clamped_to_the_vesc_limit(active):
+    rig = active
+    rig.run(0.2, 100.0)
+    rig.wait(lambda: rig.emulator.duty == pytest.approx(0.95), voltage=100.0)
+    assert rig.backend.applied_voltage() == pytest.approx(0.95 * 24.0)
+    rig.backend.write(-1000.0)
+    rig.backend.update(PERIOD)
+    wait_until(lambda: rig.emulator.duty == pytest.approx(-0.95))
+
+
+def test_feedback_scaling_in_manual_stepping(request):
+    config = vesc_test_config(pole_pairs=7, gear_ratio=2.0, tacho_counts_per_erev=6)
+    rig = make_rig('vesc', config, name=request.node.name, bus_voltage=36.0)
+    try:
+        rig.backend.activate()
+        rig.emulator.stop()
+        rig.backend.write(9.0)
+        rig.backend.update(PERIOD)
+        wait_until(lambda: rig.emulator.duty == pytest.approx(0.25))
+        for _ in range(80):
+            rig.emulator.step(0.01)
+        plant = rig.plant
+        angle, velocity, current = plant.motor_angle, plant.motor_velocity, \
+            plant.armature_current
+        wait_until(lambda: abs(rig.backend.read().motor_angle - angle) < 0.1)
+        feedback = rig.backend.read()
+        # the tachometer resolves 1 / (6 * 7 * 2) motor turns; ERPM 1 ERPM; current 0.1 A
+        assert feedback.motor_angle == pytest.approx(angle, abs=2 * math.pi / 84)
+        assert feedback.motor_velocity == pytest.approx(velocity, abs=2 * math.pi / 60 / 14)
+        assert feedback.motor_current == pytest.approx(current, abs=0.05)
+        assert rig.backend.protocol.bus_voltage == 36.0
+        assert rig.emulator.applied_voltage == pytest.approx(9.0)
+        assert velocity > 0
+    finally:
+        rig.close()
+
+
+def test_load_sensor_frame_replaces_the_estimate(request):
+    config = vesc_test_config(load_can_id=0x321, load_byte_offset=1, load_data_type='int32',
+                              load_metres_per_count=1e-6)
+    rig = make_rig('vesc', config, name=request.node.name)
+    try:
+        rig.backend.activate()
+        rig.run(1.0, 8.0)
+        feedback = rig.backend.read()
+        assert not feedback.load_is_estimate
+        assert feedback.load_position == pytest.approx(rig.plant.load_position, abs=0.02)
+        assert feedback.load_position > 0.0
+    finally:
+        rig.close()
+
+
+def test_vesc_timeout_stops_the_motor_when_commands_stop(active):
+    rig = active
+    rig.run(0.3, 6.0)
+    assert rig.emulator.mode == 'duty'
+    wait_until(lambda: rig.emulator.mode == 'timeout', timeout=5.0)  # no update() meanwhile
+    assert rig.emulator.applied_voltage == 0.0
+    rig.run(0.3, 6.0)  # commands again: the VESC follows again
+    assert rig.emulator.mode == 'duty'
+
+
+def test_deactivate_and_cleanup_leave_0_V_as_the_last_command(active):
+    rig = active
+    rig.run(0.3, 6.0)
+    rig.backend.deactivate()
+    wait_until(lambda: rig.emulator.last_command_packet == Packet.SET_CURRENT)
+    assert rig.emulator.last_command_volts == 0.0 and rig.emulator.mode == 'released'
+    rig.backend.activate()
+    rig.run(0.3, 6.0)
+    rig.wait(lambda: rig.emulator.last_command_volts == pytest.approx(6.0), voltage=6.0)
+    rig.backend.cleanup()
+    wait_until(lambda: rig.emulator.last_command_volts == 0.0)
+    assert rig.emulator.mode == 'released'
+
+
+def test_status_frames_stop(active):
+    rig = active
+    rig.emulator.stop_status()
+    assert_fault_reaction(rig, 'feedback stale')
+    assert not rig.backend.recover()[0]
+    rig.emulator.resume_status()
+    recover(rig)
+    assert_drives_again(rig)
+
+
+def test_low_bus_voltage(active):
+    rig = active
+    rig.emulator.bus_voltage = 3.0
+    assert_fault_reaction(rig, 'input voltage 3.0 V below min_bus_voltage')
+    assert not rig.backend.recover()[0]
+    rig.emulator.bus_voltage = 24.0
+    recover(rig)
+    assert_drives_again(rig)
+
+
+def test_garbage_wrong_length_and_unknown_frames_are_counted_and_ignored(active):
+    rig = active
+    before = rig.backend.status().values['unexpected_frames']
+    for _ in range(3):
+        rig.emulator.send_garbage()
+        rig.emulator.send_wrong_length()
+        rig.emulator.send_unknown_id()
+    rig.wait(lambda: rig.backend.status().values['unexpected_frames'] == before + 9, voltage=6.0)
+    status = rig.backend.status()
+    assert status.health == Health.OK and not status.fault
+    assert abs(rig.backend.read().motor_velocity) < 1e3  # the 3000 % duty frame was not used
+    assert_drives_again(rig)
+
+
+def test_bus_off_and_error_passive(active):
+    rig = active
+    rig.emulator.send_error_frame(bus_off=True)
+    assert_fault_reaction(rig, 'bus-off')
+    recover(rig)
+    assert_drives_again(rig)
+    rig.emulator.send_error_frame(error_passive=True)
+    assert_fault_reaction(rig, 'error passive')
+    assert not rig.backend.recover()[0]
+    rig.emulator.send_error_frame(restarted=True)
+    recover(rig)
+    assert_drives_again(rig)
+
+
+def test_send_buffer_full(active):
+    rig = active
+    rig.injector.fail_sends = 1000
+    rig.wait(lambda: 'ENOBUFS' in rig.backend.status().fault, voltage=5.0)
+    assert rig.backend.applied_voltage() == 0.0
+    assert not rig.backend.recover()[0]
+    rig.injector.fail_sends = 0
+    recover(rig)
+    assert_drives_again(rig)
+
+
+def test_interface_vanishes_and_comes_back(active):
+    rig = active
+    rig.injector.vanish()
+    rig.wait(lambda: 'vanished' in rig.backend.status().fault, voltage=5.0)
+    assert rig.backend.applied_voltage() == 0.0
+    rig.injector.restore()
+    rig.wait(lambda: rig.backend.status().values['reopens'] == 1)
+    recover(rig)
+    assert_drives_again(rig)
