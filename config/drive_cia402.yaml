@@ -28,6 +28,7 @@
       drive_heartbeat_period: 0.05  # Heartbeat period set in the drive (0x1017) [s] (0.005..10.0)
       drive_heartbeat_timeout: 0.25  # The drive is lost when its heartbeat is silent this long [s] (0.01..60.0)
       master_heartbeat_timeout: 0.25  # Set in the drive (0x1016:01): it faults and stops when the master heartbeat is silent this long [s] (0.01..60.0)
+      sdo_timeout: 0.3  # Wait for each SDO reply (up to 3 attempts) while configuring [s] (0.01..10.0)
       tpdo_period: 0.005  # Event timer of the feedback TPDOs [s] (0.001..1.0)
       command_timeout: 0.1  # RPDO deadline set in the drive (0x1400:05): it faults when no command arrives this long while enabled; 0 = off [s] (0.0..60.0)
       voltage_index: 8192  # 0x2000: Object the voltage command is written to (vendor specific for brushed DC drives) (0..65535)

@@ -112,6 +112,8 @@ class Cia402Config(DriveConfig):
     master_heartbeat_timeout: float = param(0.25, 'Set in the drive (0x1016:01): it faults and '
                                             'stops when the master heartbeat is silent this long',
                                             unit='s', min=0.01, max=60.0)
+    sdo_timeout: float = param(0.3, 'Wait for each SDO reply (up to 3 attempts) while configuring',
+                               unit='s', min=0.01, max=10.0)
     tpdo_period: float = param(0.005, 'Event timer of the feedback TPDOs', unit='s', min=0.001,
                                max=1.0)
     command_timeout: float = param(0.1, 'RPDO deadline set in the drive (0x1400:05): it faults '
@@ -359,7 +361,8 @@ class Cia402Protocol(DriveProtocol):
         node = canopen.RemoteNode(nid, self._od)
         network.add_node(node)
         node.emcy.add_callback(self._on_emcy)
-        node.sdo.RESPONSE_TIMEOUT = min(0.3, max(0.05, timeout / 4))
+        node.sdo.RESPONSE_TIMEOUT = cfg.sdo_timeout
+        node.sdo.MAX_RETRIES = 3  # canopen counts the first attempt: two retries
         self._expected = {0x080 + nid: _Expected(8), 0x580 + nid: _Expected(8),
                           0x700 + nid: _Expected(1, _heartbeat_ok)}
         self.network, self.node = network, node
@@ -711,7 +714,7 @@ class Cia402Protocol(DriveProtocol):
         """Leave the drive quiet: consumer off (so it does not fault), pre-operational."""
         if self.node is not None and self._connected:
             try:
-                self.node.sdo.RESPONSE_TIMEOUT = 0.1
+                self.node.sdo.RESPONSE_TIMEOUT, self.node.sdo.MAX_RETRIES = 0.1, 1
                 if self.consumer_heartbeat_supported:
                     self._sdo_write(0x1016, 1, '<I', 0)
                 self.node.nmt.send_command(NMT_PRE_OPERATIONAL)

@@ -100,7 +100,12 @@ def make_plant(params_file: str | None = None, step: float = 1e-3, model: str = 
         logger.warning('conveyor_ros.plant not importable (%s): using the DC motor stand-in', exc)
         return DcMotorStandIn(step=step)
     params = PlantParameters.from_yaml(params_file) if params_file else PlantParameters()
-    return Plant(params, model=model, step=step)
+    plant = Plant(params, model=model, step=step)
+    # the first step loads or compiles the numba kernels (up to seconds): do it now, not while
+    # the emulator must answer SDO requests in time
+    plant.advance(0.0, step)
+    plant.reset()
+    return plant
 
 
 # bus fault injection (driver side) -------------------------------------------------------------
