@@ -321,3 +321,27 @@ def test_recover_without_fault_and_activate_refused_while_faulted(rig):
     recover(rig)
     rig.backend.activate()
     assert rig.emulator.state == 'OPERATION ENABLED'
+
+
+def test_one_command_frame_per_update_never_a_burst(active):
+    rig = active
+    rig.wait(lambda: rig.emulator.last_command_time is not None)
+    time.sleep(0.2)
+    before = rig.emulator.commands_received
+    for _ in range(7):
+        rig.tick(3.0)
+    wait_until(lambda: rig.emulator.commands_received >= before + 7)
+    time.sleep(0.3)  # heartbeats go on meanwhile; they are not command frames
+    assert rig.emulator.commands_received == before + 7
+
+
+def test_quick_stop(active):
+    rig = active
+    rig.run(0.3, 6.0)
+    rig.backend.protocol.quick_stop()
+    # quick stop option code 2 (EDS default): stop, then switch on disabled
+    wait_until(lambda: rig.emulator.state == 'SWITCH ON DISABLED')
+    assert rig.emulator.applied_voltage == 0.0 and rig.emulator.last_controlword == 0x0002
+    assert not rig.backend.protocol.enabled
+    rig.tick(6.0)
+    assert rig.backend.applied_voltage() == 0.0  # the backend sees the drive is not enabled

@@ -222,3 +222,36 @@ def test_interface_vanishes_and_comes_back(active):
     rig.wait(lambda: rig.backend.status().values['reopens'] == 1)
     recover(rig)
     assert_drives_again(rig)
+
+
+def test_one_command_frame_per_update_never_a_burst(active):
+    rig = active
+    import time
+    time.sleep(0.2)
+    before = rig.emulator.commands_received
+    for _ in range(7):
+        rig.tick(3.0)
+    wait_until(lambda: rig.emulator.commands_received >= before + 7)
+    time.sleep(0.3)
+    assert rig.emulator.commands_received == before + 7
+
+
+def test_quick_stop_brakes(active):
+    rig = active
+    rig.run(0.3, 6.0)
+    rig.backend.protocol.quick_stop()
+    wait_until(lambda: rig.emulator.last_command_packet == Packet.SET_CURRENT_BRAKE)
+    assert rig.emulator.mode == 'brake' and rig.emulator.last_command_volts == 0.0
+    rig.tick(6.0)  # stays braking until enabled again
+    wait_until(lambda: rig.emulator.commands_received and rig.emulator.mode == 'brake')
+    assert rig.backend.applied_voltage() == 0.0
+
+
+def test_emulator_cli_rejects_bad_arguments(capsys):
+    from conveyor_ros.drive.emulator_cli import main
+    assert main(['--protocol', 'vesc', '--interface', 'virtual', '--channel',
+                 unique_channel('cli'), '--rate-hz', '0']) == 2
+    assert '--rate-hz must be positive' in capsys.readouterr().err
+    assert main(['--protocol', 'vesc', '--interface', 'virtual', '--channel', 'x',
+                 '--node-id', '999']) == 2
+    assert 'drive.controller_id=999 is out of range' in capsys.readouterr().err

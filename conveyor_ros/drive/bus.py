@@ -372,7 +372,10 @@ class DriveBus:
                     return False
                 if self.config.interface in _ECHOING_INTERFACES:
                     with self._lock:
-                        self._echo[self._key(msg)] += 1
+                        key = self._key(msg)
+                        if len(self._echo) > 256 or self._echo[key] > 64:
+                            self._echo.clear()  # echoes were lost: forget, never grow
+                        self._echo[key] += 1
                 try:
                     bus.send(msg, timeout=self.config.send_timeout)
                 except Exception as exc:
