@@ -23,6 +23,8 @@ setup(
         'console_scripts': [
             'model = conveyor_ros.plant.cli:main',
             'conveyor-model = conveyor_ros.plant.cli:main',
+            'simulator = conveyor_ros.nodes.simulator:main',
+            'pid_controller = conveyor_ros.nodes.pid_controller:main',
         ],
     },
 )

@@ -22,3 +22,40 @@ conveyor_simulator:
     coulomb_per_kg: 1.0       # F_c = 1 N/kg * mass of each body
     stiction_ratio: 2.0       # F_s = 2 F_c
     stribeck_velocity: 0.001  # v_s, m/s
+    # --- simulation ---
+    integration_step: 0.001   # s, a whole fraction of 1/rate_hz
+    linearization_alpha: 0.0  # m, equilibrium of the linearized model (eq. 15)
+    linearization_q: 0.5      # generalized Jacobian weight
+    initial_load_position: 0.0   # m
+    initial_motor_angle: 0.0     # rad
+    initial_load_velocity: 0.0   # m/s
+    initial_motor_velocity: 0.0  # rad/s
+    initial_armature_current: 0.0  # A
+    # initial_section_positions: [0.0]  # m, N values (omit: all 0)
+    # --- sensor realism (0 = ideal) ---
+    encoder_resolution: 0     # counts/rev
+    motor_angle_noise: 0.0    # rad, std. dev.
+    load_position_noise: 0.0  # m, std. dev.
+    measurement_delay: 0.0    # s
+    noise_seed: 0
+    # --- the shared conveyor interface (simulator and driver alike) ---
+    rate_hz: 1000.0           # Hz
+    voltage_limit: 24.0       # V
+    command_timeout: 0.2      # s, 0 disables the watchdog
+    diagnostics_period: 1.0   # s
+    motor_joint_name: motor
+    load_joint_name: load
+    publish_clock: false      # publish /clock with the simulation time
+    real_time_factor: 1.0     # 0 = as fast as possible (with publish_clock, for use_sim_time)
+
+# The example controller (make run CONTROLLER=1).
+pid_controller:
+  ros__parameters:
+    setpoint: 0.5             # m
+    kp: 2.0                   # V/m
+    ki: 1.0                   # V/(m s)
+    kd: 0.0                   # V s/m
+    derivative_filter: 0.02   # s
+    output_limit: 24.0        # V
+    rate_hz: 100.0            # Hz
+    best_effort: false

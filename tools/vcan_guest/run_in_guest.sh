@@ -87,7 +87,8 @@ for e in "${extra_env[@]+"${extra_env[@]}"}"; do
     [[ "$e" =~ ^[A-Za-z_][A-Za-z0-9_]*= ]] || die "bad --env (want NAME=VALUE): $e"
 done
 if [ "$prepare_only" = 0 ]; then
-    workdir="$(cd "$workdir" 2>/dev/null && pwd)" || die "no such workdir: $workdir"
+    wd="$(cd "$workdir" 2>/dev/null && pwd)" || die "no such workdir: $workdir"
+    workdir="$wd"
 fi
 
 # ---------------------------------------------------------------- tools ----
@@ -276,8 +277,6 @@ KERNEL_IMAGE="$KDIR/vmlinuz"
 jobdir="$(mktemp -d /tmp/vcan_guest.XXXXXX)"
 cleanup() { [ -n "${VCAN_GUEST_KEEP:-}" ] && echo "vcan_guest: kept $jobdir" >&2 || rm -rf "$jobdir"; }
 trap cleanup EXIT
-trap 'exit 130' INT
-trap 'exit 143' TERM
 
 # The job: cd, then exec the command with exactly the chosen environment.
 declare -a envv=()
@@ -298,33 +297,44 @@ envv+=("${extra_env[@]+"${extra_env[@]}"}")
 nonce="$(od -An -N8 -tx1 /dev/urandom | tr -d ' \n')"
 append="console=ttyS0 quiet loglevel=0 panic=-1 oops=panic mitigations=off"
 append+=" tsc=reliable no_timer_check random.trust_cpu=on cryptomgr.notests"
+append+="${VCAN_GUEST_APPEND:+ $VCAN_GUEST_APPEND}"
 append+=" vcan_job=$jobdir/job.sh vcan_nonce=$nonce vcan_9p=$ninep_opts vcan_overlay=$overlay"
 
-qemu=(qemu-system-x86_64 -accel tcg,thread=multi -nodefaults -nic none
-      -serial stdio -display none -no-reboot -m 1024 -smp 2
+qemu=(qemu-system-x86_64 -accel "tcg,thread=multi${VCAN_GUEST_TCG_OPTS:+,$VCAN_GUEST_TCG_OPTS}" -nodefaults -nic none
+      -serial stdio -display none -no-reboot -m 1024 -smp "${VCAN_GUEST_SMP:-2}"
+      -cpu "${VCAN_GUEST_CPU:-max}"
       -kernel "$KERNEL_IMAGE" -initrd "$INITRD" -append "$append"
       -virtfs local,path=/,mount_tag=hostroot,security_model=none,readonly=on,multidevs=remap
       -device virtio-rng-pci)
 [ -r /usr/share/qemu/qboot.rom ] && qemu+=(-bios /usr/share/qemu/qboot.rom)
 
 # Stream the console to stdout; take the exit marker (and the empty line init
-# prints before it) out of the stream and into $jobdir/rc.
-set +e
-timeout -k 10 "$timeout_s" "${qemu[@]}" </dev/null 2>"$jobdir/qemu.err" \
-    | awk -v marker="VCAN_GUEST_EXIT_${nonce}=" -v rcfile="$jobdir/rc" '
-        {
-            if ($0 == "") { if (held) print ""; held = 1; fflush(); next }
-            if (index($0, marker) == 1) {
-                print substr($0, length(marker) + 1) > rcfile; close(rcfile)
-                held = 0; next
-            }
-            if (held) { print ""; held = 0 }
-            print; fflush()
+# prints before it) out of the stream and into $jobdir/rc.  qemu runs in the
+# background so that INT/TERM reach the trap at once and stop the guest.
+mkfifo "$jobdir/console"
+awk -v marker="VCAN_GUEST_EXIT_${nonce}=" -v rcfile="$jobdir/rc" '
+    {
+        if ($0 == "") { if (held) print ""; held = 1; fflush(); next }
+        if (index($0, marker) == 1) {
+            print substr($0, length(marker) + 1) > rcfile; close(rcfile)
+            held = 0; next
         }
-        END { if (held) print "" }'
-st=("${PIPESTATUS[@]}")
+        if (held) { print ""; held = 0 }
+        print; fflush()
+    }
+    END { if (held) print "" }' <"$jobdir/console" &
+awk_pid=$!
+timeout -k 10 "$timeout_s" "${qemu[@]}" </dev/null >"$jobdir/console" 2>"$jobdir/qemu.err" &
+qemu_pid=$!
+stop_guest() { kill -TERM "$qemu_pid" 2>/dev/null; wait "$qemu_pid" 2>/dev/null; wait "$awk_pid" 2>/dev/null; }
+trap 'stop_guest; echo "vcan_guest: interrupted" >&2; exit 130' INT
+trap 'stop_guest; echo "vcan_guest: terminated" >&2; exit 143' TERM
+set +e
+wait "$qemu_pid"
+qemu_rc=$?
+wait "$awk_pid"
 set -e
-qemu_rc="${st[0]}"
+trap - INT TERM
 
 if [ -s "$jobdir/rc" ]; then
     rc="$(head -n1 "$jobdir/rc")"

@@ -1,0 +1,309 @@
+"""The one ROS interface of the conveyor, shared by the simulator and the CAN driver.
+
+It owns everything a controller sees: the ``voltage_cmd`` subscription, the published
+``joint_states``, ``motor_angle``, ``load_position``, ``voltage_applied``, ``/diagnostics``
+(and ``/clock`` in simulation), the ``~/reset`` and ``~/pause`` services, voltage limits, the
+command watchdog and real-time pacing. The plant behind it is a ``ConveyorBackend``
+(``conveyor_ros.hardware``): swap the backend, keep the controller.
+
+Timing: a dedicated thread runs the control loop against ``time.monotonic``. Deadlines advance
+by exactly one period (divided by ``real_time_factor``), so a late wake-up is caught up by
+running the missed cycles back to back: no simulated time is lost and results do not depend on
+scheduling jitter. Lateness (wake-up minus deadline) is measured every cycle and reported.
+"""
+from __future__ import annotations
+
+import collections
+import dataclasses
+import math
+import threading
+import time
+
+import numpy as np
+from builtin_interfaces.msg import Time
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64
+from std_srvs.srv import SetBool, Trigger
+
+from ..hardware import ConveyorBackend, Feedback, Health
+from ..plant.parameters import INF
+from .params import declare, runtime_guard
+
+
+def _number(default, unit, description, low, high=INF, low_inclusive=True, integer=False):
+    return (default, {'unit': unit, 'description': description, 'min': low, 'max': high,
+                      'min_inclusive': low_inclusive, 'integer': integer})
+
+
+#: Parameters every conveyor node has (simulator and driver alike).
+INTERFACE_PARAMETERS = {
+    'rate_hz': _number(1000.0, 'Hz', 'control rate: one command and one state per period',
+                       1.0, 10000.0),
+    'voltage_limit': _number(24.0, 'V', 'commands beyond +-limit are clamped', 0.0, 1000.0,
+                             low_inclusive=False),
+    'command_timeout': _number(0.2, 's', 'no command for this long: 0 V (0 disables)', 0.0, 3600.0),
+    'diagnostics_period': _number(1.0, 's', 'period of /diagnostics', 0.05, 60.0),
+    'motor_joint_name': ('motor', {'description': 'JointState name of the motor joint',
+                                   'type_of': str}),
+    'load_joint_name': ('load', {'description': 'JointState name of the load joint',
+                                 'type_of': str}),
+}
+
+#: Only meaningful when the backend's clock is simulated.
+SIMULATED_TIME_PARAMETERS = {
+    'publish_clock': (False, {'description': 'publish /clock with the simulation time',
+                              'type_of': bool}),
+    'real_time_factor': _number(1.0, '', 'simulated seconds per wall second (0 = as fast as '
+                                'possible)', 0.0, 1000.0),
+}
+
+READ_ONLY = ('rate_hz', 'publish_clock')
+LATENESS_WINDOW = 2000  # cycles kept for the lateness percentiles in diagnostics
+SENSOR_QOS = 10
+
+
+@dataclasses.dataclass
+class CommandState:
+    """The latest command as received, and what the limits did to it."""
+
+    requested: float = 0.0  # V, after clamping
+    received_at: float = -math.inf  # monotonic s
+    count: int = 0
+    clamped: int = 0
+    rejected: int = 0
+
+
+class ConveyorInterface:
+    """Wires one backend to the shared topics, services and parameters of ``node``."""
+
+    def __init__(self, node, make_backend, simulated_clock: bool = False):
+        """Declare the shared parameters, then build the backend with
+        ``make_backend(period)`` (it may declare its own parameters and raise ParameterError)."""
+        self.node = node
+        self.simulated_clock = simulated_clock
+        specs = dict(INTERFACE_PARAMETERS)
+        if simulated_clock:
+            specs.update(SIMULATED_TIME_PARAMETERS)
+        self._lock = threading.RLock()  # cycle() holds it while reading the command
+        self.settings = declare(node, specs, read_only=READ_ONLY)
+        node.add_on_set_parameters_callback(runtime_guard(specs, self._apply_settings))
+        self.period = 1.0 / self.settings['rate_hz']
+        self.backend: ConveyorBackend = make_backend(self.period)
+        self._lock = threading.RLock()  # cycle() holds it while reading the command
+        self.command = CommandState()
+        self._applied = 0.0
+        self._paused = False
+        self._watchdog_tripped = False
+        self._lateness = collections.deque(maxlen=LATENESS_WINDOW)
+        self._overruns = 0
+        self._cycles = 0
+        self._max_lateness = 0.0
+        self._thread = None
+        self._running = threading.Event()
+        self._time_origin = 0.0 if self.settings.get('publish_clock') else time.time()
+        self._log_every = {}
+
+        # Best effort matches both reliable and best-effort publishers.
+        command_qos = QoSProfile(depth=10, history=HistoryPolicy.KEEP_LAST,
+                                 reliability=ReliabilityPolicy.BEST_EFFORT)
+        node.create_subscription(Float64, 'voltage_cmd', self._on_command, command_qos)
+        self._joint_pub = node.create_publisher(JointState, 'joint_states', SENSOR_QOS)
+        self._angle_pub = node.create_publisher(Float64, 'motor_angle', SENSOR_QOS)
+        self._load_pub = node.create_publisher(Float64, 'load_position', SENSOR_QOS)
+        self._applied_pub = node.create_publisher(Float64, 'voltage_applied', SENSOR_QOS)
+        self._diag_pub = node.create_publisher(DiagnosticArray, '/diagnostics', 10)
+        self._clock_pub = (node.create_publisher(Clock, '/clock', 10)
+                           if self.settings.get('publish_clock') else None)
+        node.create_service(Trigger, '~/reset', self._on_reset)
+        node.create_service(SetBool, '~/pause', self._on_pause)
+        self._diag_timer = None
+
+    # ------------------------------------------------------------------ parameters
+    def _apply_settings(self, changes: dict) -> None:
+        with self._lock:
+            self.settings.update(changes)
+
+    # ------------------------------------------------------------------ commands
+    def _throttled(self, key: str, message: str, every: float = 1.0) -> None:
+        now = time.monotonic()
+        if now - self._log_every.get(key, -math.inf) >= every:
+            self._log_every[key] = now
+            self.node.get_logger().warning(message)
+
+    def _on_command(self, message: Float64) -> None:
+        value = message.data
+        with self._lock:
+            command = self.command
+            if not math.isfinite(value):
+                command.rejected += 1
+                rejected = command.rejected
+            else:
+                limit = self.settings['voltage_limit']
+                if abs(value) > limit:
+                    command.clamped += 1
+                    value = math.copysign(limit, value)
+                command.requested = value
+                command.received_at = time.monotonic()
+                command.count += 1
+                rejected = None
+        if rejected is not None:
+            self._throttled('rejected', f'rejected non-finite voltage command {message.data!r} '
+                                        f'({rejected} so far); holding the previous command')
+        elif value != message.data:
+            self._throttled('clamped', f'voltage command {message.data:g} V clamped to {value:g} V '
+                                       f'(voltage_limit)')
+
+    def _voltage_to_apply(self, now: float) -> float:
+        with self._lock:
+            timeout = self.settings['command_timeout']
+            age = now - self.command.received_at
+            tripped = timeout > 0.0 and age > timeout
+            if tripped and not self._watchdog_tripped and self.command.count:
+                self._throttled('watchdog', f'no voltage command for {timeout:g} s: applying 0 V')
+            self._watchdog_tripped = tripped
+            if timeout == 0.0 and self.command.count == 0:
+                return 0.0
+            return 0.0 if tripped else self.command.requested
+
+    # ------------------------------------------------------------------ services
+    def _on_reset(self, request, response):
+        with self._lock:
+            ok, message = self.backend.reset()
+        response.success, response.message = ok, message
+        return response
+
+    def _on_pause(self, request, response):
+        with self._lock:
+            self._paused = bool(request.data)
+        response.success = True
+        response.message = 'paused' if request.data else 'running'
+        return response
+
+    # ------------------------------------------------------------------ loop
+    def start(self) -> None:
+        """Start the control loop and diagnostics (backend already active)."""
+        self._running.set()
+        self._thread = threading.Thread(target=self._loop, name='conveyor-loop', daemon=True)
+        self._thread.start()
+        self._diag_timer = self.node.create_timer(self.settings['diagnostics_period'],
+                                                  self.publish_diagnostics)
+
+    def stop(self) -> None:
+        """Stop the loop; the backend is left at 0 V."""
+        self._running.clear()
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout=2.0)
+        self._thread = None
+        if self._diag_timer is not None:
+            self.node.destroy_timer(self._diag_timer)
+            self._diag_timer = None
+        with self._lock:
+            self.backend.write(0.0)
+        self._applied = 0.0
+
+    def _loop(self) -> None:
+        deadline = time.monotonic()
+        while self._running.is_set():
+            rtf = self.settings.get('real_time_factor', 1.0)
+            now = time.monotonic()
+            if rtf > 0.0 and now < deadline:
+                time.sleep(min(deadline - now, 0.05))
+                continue
+            lateness = max(0.0, now - deadline) if rtf > 0.0 else 0.0
+            self._lateness.append(lateness)
+            self._max_lateness = max(self._max_lateness, lateness)
+            if lateness > self.period:
+                self._overruns += 1
+            try:
+                self.cycle(now)
+            except Exception as error:  # noqa: BLE001 - never leave the plant powered
+                self.node.get_logger().error(f'control cycle failed: {error!r}; applying 0 V')
+                with self._lock:
+                    self.backend.write(0.0)
+                self._applied = 0.0
+            if rtf > 0.0:
+                deadline += self.period / rtf
+            else:
+                deadline = now
+
+    def cycle(self, now: float) -> None:
+        """One control period: command in, plant advanced, state out."""
+        with self._lock:
+            if self._paused and getattr(self.backend, 'can_freeze_time', False):
+                return
+            voltage = 0.0 if self._paused else self._voltage_to_apply(now)
+            self.backend.write(voltage)
+            self.backend.update(self.period)
+            feedback = self.backend.read()
+            applied = self.backend.applied_voltage()
+            self._cycles += 1
+        self._applied = applied
+        self.publish_state(feedback, applied)
+
+    # ------------------------------------------------------------------ output
+    def stamp_of(self, feedback: Feedback) -> Time:
+        """Simulation: origin + simulated time (origin 0 with /clock, else the start's wall
+        time, so stamps stay comparable with other nodes' clocks). Drive: its receive time."""
+        seconds = self._time_origin + feedback.time if self.simulated_clock else feedback.time
+        whole = math.floor(seconds)
+        return Time(sec=int(whole), nanosec=min(int(round((seconds - whole) * 1e9)), 999999999))
+
+    def publish_state(self, feedback: Feedback, applied: float) -> None:
+        stamp = self.stamp_of(feedback)
+        if self._clock_pub is not None:
+            self._clock_pub.publish(Clock(clock=stamp))
+        self._applied_pub.publish(Float64(data=applied))
+        joints = JointState()
+        joints.header.stamp = stamp
+        joints.name = [self.settings['motor_joint_name'], self.settings['load_joint_name']]
+        joints.position = [feedback.motor_angle, feedback.load_position]
+        joints.velocity = [feedback.motor_velocity, feedback.load_velocity]
+        joints.effort = [feedback.motor_torque, math.nan]  # no force sensor on the load
+        self._joint_pub.publish(joints)
+        self._angle_pub.publish(Float64(data=feedback.motor_angle))
+        self._load_pub.publish(Float64(data=feedback.load_position))
+
+    def publish_diagnostics(self) -> None:
+        now = time.monotonic()
+        with self._lock:
+            status = self.backend.status()
+            command = dataclasses.replace(self.command)
+            timeout = self.settings['command_timeout']
+            tripped = self._watchdog_tripped
+            paused = self._paused
+        lateness = np.array(self._lateness) if self._lateness else np.zeros(1)
+        level = int(status.health)
+        messages = [status.message]
+        if tripped or (timeout > 0 and command.count == 0):
+            level = max(level, int(Health.WARN))
+            messages.append(f'watchdog: no command for > {timeout:g} s, holding 0 V')
+        if paused:
+            messages.append('paused')
+        age = now - command.received_at
+        values = {
+            'backend': self.backend.name,
+            'period': self.period,
+            'cycles': self._cycles,
+            'applied_voltage': self._applied,
+            'requested_voltage': command.requested,
+            'command_age': round(age, 4) if math.isfinite(age) else 'never',
+            'commands_received': command.count,
+            'commands_rejected': command.rejected,
+            'commands_clamped': command.clamped,
+            'watchdog': 'tripped' if tripped else 'disabled' if timeout == 0 else 'ok',
+            'lateness_p50': float(np.percentile(lateness, 50)),
+            'lateness_p99': float(np.percentile(lateness, 99)),
+            'lateness_max': self._max_lateness,
+            'overruns': self._overruns,
+            'paused': paused,
+            **status.values,
+        }
+        diag = DiagnosticStatus(level=bytes([level]), name=f'{self.node.get_name()}: conveyor',
+                                message='; '.join(messages), hardware_id=self.backend.name,
+                                values=[KeyValue(key=k, value=str(v)) for k, v in values.items()])
+        array = DiagnosticArray(status=[diag])
+        array.header.stamp = self.node.get_clock().now().to_msg()
+        self._diag_pub.publish(array)

@@ -1,0 +1,134 @@
+"""The simulated conveyor as a backend of the shared ROS interface (no ROS here).
+
+Sensor realism lives here, not in the node: a real drive's sensors are what they are.
+"""
+from __future__ import annotations
+
+import collections
+import dataclasses
+import math
+
+import numpy as np
+
+from ..hardware import ConveyorBackend, Feedback, Health, Status
+from .parameters import INF, PlantParameters, check_value
+from .simulation import InitialState, Plant, steps_in
+
+
+def _field(default, unit, description, low, high=INF, low_inclusive=True, integer=False):
+    return dataclasses.field(default=default, metadata={
+        'unit': unit, 'description': description, 'min': low, 'max': high,
+        'min_inclusive': low_inclusive, 'integer': integer})
+
+
+@dataclasses.dataclass(frozen=True)
+class SensorModel:
+    """How the simulated sensors differ from the true state."""
+
+    encoder_resolution: int = _field(0, 'counts/rev', 'motor encoder counts per revolution '
+                                     '(0 = ideal)', 0, 1 << 30, integer=True)
+    motor_angle_noise: float = _field(0.0, 'rad', 'std. dev. of white noise on the motor angle', 0.0)
+    load_position_noise: float = _field(0.0, 'm', 'std. dev. of white noise on the load position',
+                                        0.0)
+    measurement_delay: float = _field(0.0, 's', 'sensor delay, rounded to whole periods', 0.0, 1.0)
+    noise_seed: int = _field(0, '', 'seed of the noise generator (runs are repeatable)', 0,
+                             2**31 - 1, integer=True)
+
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            object.__setattr__(self, f.name, check_value(f.name, getattr(self, f.name), f.metadata))
+
+
+class SimulatedConveyor(ConveyorBackend):
+    """The paper's plant stepped in fixed steps; one ``update`` = one control period."""
+
+    name = 'simulator'
+    clock_is_simulated = True
+    can_freeze_time = True
+
+    def __init__(self, params: PlantParameters, model: str = 'nonlinear', step: float = 1e-3,
+                 period: float = 1e-3, initial: InitialState = InitialState(),
+                 sensors: SensorModel = SensorModel(), alpha: float = 0.0, q: float = 0.5):
+        self.plant = Plant(params, model, step, initial, alpha, q)
+        try:
+            self.steps_per_period = steps_in(period, step)
+        except ValueError:
+            raise ValueError(f"parameter 'integration_step' = {step!r} is invalid: allowed a "
+                             f"whole fraction of the period 1/rate_hz = {period!r} s") from None
+        if self.steps_per_period < 1:
+            raise ValueError(f"parameter 'integration_step' = {step!r} is invalid: allowed "
+                             f"(0, {period!r}] s (at most one period)")
+        self.period = period
+        self.sensors = sensors
+        self._delay_periods = int(round(sensors.measurement_delay / period))
+        self._voltage = 0.0
+        self._active = False
+        self.cycles = 0  # never reset, so the simulation clock only moves forward
+        self._fault = ''
+        self.reset()
+
+    # --- lifecycle: nothing to open for a simulation ---
+    def configure(self) -> None:
+        pass
+
+    def activate(self) -> None:
+        self._voltage = 0.0
+        self._active = True
+
+    def deactivate(self) -> None:
+        self._voltage = 0.0
+        self._active = False
+
+    def cleanup(self) -> None:
+        self.deactivate()
+
+    # --- cycle ---
+    def write(self, voltage: float) -> None:
+        self._voltage = voltage if self._active else 0.0
+
+    def update(self, period: float) -> None:
+        self.cycles += 1
+        voltage = self.applied_voltage()
+        if not self._fault:
+            if not self.plant.advance_steps(voltage, self.steps_per_period):
+                self._fault = (f'plant state became non-finite at t = {self.plant.time:.6f} s: '
+                               f'stepping stopped at 0 V; call ~/reset')
+        self._history.append(self._measure())
+
+    def read(self) -> Feedback:
+        return self._history[0]
+
+    def applied_voltage(self) -> float:
+        return 0.0 if (self._fault or not self._active) else self._voltage
+
+    def status(self) -> Status:
+        values = {'model': self.plant.model_name, 'sections': self.plant.params.sections,
+                  'integration_step': self.plant.step, 'plant_time': round(self.plant.time, 6)}
+        if self._fault:
+            return Status(Health.ERROR, self._fault, values, fault=self._fault)
+        return Status(Health.OK, f'{self.plant.model_name} plant running', values)
+
+    def reset(self) -> tuple[bool, str]:
+        self.plant.reset()
+        self._fault = ''
+        self._rng = np.random.default_rng(self.sensors.noise_seed)
+        first = self._measure()
+        self._history = collections.deque([first] * (self._delay_periods + 1),
+                                          maxlen=self._delay_periods + 1)
+        return True, 'plant back to its initial state'
+
+    def _measure(self) -> Feedback:
+        plant, sensors = self.plant, self.sensors
+        angle = plant.motor_angle
+        if sensors.encoder_resolution:
+            count = 2.0 * math.pi / sensors.encoder_resolution
+            angle = math.floor(angle / count) * count
+        load = plant.load_position
+        if sensors.motor_angle_noise:
+            angle += self._rng.normal(0.0, sensors.motor_angle_noise)
+        if sensors.load_position_noise:
+            load += self._rng.normal(0.0, sensors.load_position_noise)
+        return Feedback(time=self.cycles * self.period, motor_angle=angle,
+                        motor_velocity=plant.motor_velocity, motor_current=plant.armature_current,
+                        motor_torque=plant.motor_torque, load_position=load,
+                        load_velocity=plant.load_velocity)
