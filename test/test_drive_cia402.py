@@ -345,3 +345,15 @@ def test_quick_stop(active):
     assert not rig.backend.protocol.enabled
     rig.tick(6.0)
     assert rig.backend.applied_voltage() == 0.0  # the backend sees the drive is not enabled
+
+
+def test_configure_again_after_cleanup(rig):
+    rig.backend.activate()
+    rig.run(0.3, 5.0)
+    rig.backend.cleanup()
+    assert rig.backend.status().message == 'not configured'
+    rig.backend.configure()
+    rig.backend.activate()
+    rig.run(0.3, 5.0)
+    rig.wait(lambda: rig.emulator.last_command_volts == pytest.approx(5.0), voltage=5.0)
+    assert rig.backend.status().health == Health.OK

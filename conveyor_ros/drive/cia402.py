@@ -357,6 +357,13 @@ class Cia402Protocol(DriveProtocol):
         self.bus = bus
         cfg = self.config
         nid = cfg.node_id
+        with self._lock:  # nothing from an earlier connection counts
+            self._raw.clear()
+            self._raw_time.clear()
+            self._statusword = None
+            self._emcy_faults.clear()
+            self._enabled = self._enabled_confirmed = False
+            self._controlword = State402.CW_DISABLE_VOLTAGE
         network = BusNetwork(bus)
         node = canopen.RemoteNode(nid, self._od)
         network.add_node(node)

@@ -292,6 +292,10 @@ class VescProtocol(DriveProtocol):
         cfg = self.config
         deadline = time.monotonic() + timeout
         with self._got:
+            # nothing from an earlier connection counts
+            self._status_time = self._status5_time = self._status4_time = None
+            self._pid_angle = self._load = self._load_time = None
+            self._mode = 'released'
             while self._status_time is None or self._status5_time is None \
                     or (cfg.angle_source == 'pid_pos' and self._status4_time is None):
                 remaining = deadline - time.monotonic()
