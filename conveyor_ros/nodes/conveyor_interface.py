@@ -103,7 +103,7 @@ class ConveyorInterface:
         self._max_lateness = 0.0
         self._thread = None
         self._running = threading.Event()
-        self._time_origin = 0.0 if self.settings.get('publish_clock') else time.time()
+        self._origin_ns = 0 if self.settings.get('publish_clock') else time.time_ns()
         self._log_every = {}
 
         # Best effort matches both reliable and best-effort publishers.
@@ -246,10 +246,13 @@ class ConveyorInterface:
     # ------------------------------------------------------------------ output
     def stamp_of(self, feedback: Feedback) -> Time:
         """Simulation: origin + simulated time (origin 0 with /clock, else the start's wall
-        time, so stamps stay comparable with other nodes' clocks). Drive: its receive time."""
-        seconds = self._time_origin + feedback.time if self.simulated_clock else feedback.time
-        whole = math.floor(seconds)
-        return Time(sec=int(whole), nanosec=min(int(round((seconds - whole) * 1e9)), 999999999))
+        time, so stamps stay comparable with other nodes' clocks). Drive: its receive time.
+        Integer nanoseconds: a float of epoch seconds would blur the 1 ms steps."""
+        if self.simulated_clock:
+            nanoseconds = self._origin_ns + int(round(feedback.time * 1e9))
+        else:
+            nanoseconds = int(round(feedback.time * 1e9))
+        return Time(sec=nanoseconds // 10**9, nanosec=nanoseconds % 10**9)
 
     def publish_state(self, feedback: Feedback, applied: float) -> None:
         stamp = self.stamp_of(feedback)

@@ -296,7 +296,7 @@ envv+=("${extra_env[@]+"${extra_env[@]}"}")
 
 nonce="$(od -An -N8 -tx1 /dev/urandom | tr -d ' \n')"
 append="console=ttyS0 quiet loglevel=0 panic=-1 oops=panic mitigations=off"
-append+=" tsc=reliable no_timer_check random.trust_cpu=on cryptomgr.notests"
+append+=" tsc=reliable no_timer_check random.trust_cpu=on cryptomgr.notests init_on_alloc=0"
 append+="${VCAN_GUEST_APPEND:+ $VCAN_GUEST_APPEND}"
 append+=" vcan_job=$jobdir/job.sh vcan_nonce=$nonce vcan_9p=$ninep_opts vcan_overlay=$overlay"
 

@@ -1,0 +1,270 @@
+"""The simulator node from outside, as a controller sees it: separate processes, own domain."""
+import math
+import os
+import signal
+import time
+
+import numpy as np
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray
+from rcl_interfaces.msg import Parameter as ParameterMsg
+from rcl_interfaces.msg import ParameterType, ParameterValue
+from rcl_interfaces.srv import SetParameters
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64
+from std_srvs.srv import SetBool, Trigger
+
+from conveyor_ros.plant.parameters import PlantParameters
+from conveyor_ros.plant.simulation import Plant
+from ros_helpers import ROOT, diagnostic_values
+
+SIM = 'conveyor_ros.nodes.simulator'
+PID = 'conveyor_ros.nodes.pid_controller'
+CONFIG = os.path.join(ROOT, 'config', 'conveyor.yaml')
+STARTUP = 30.0
+
+
+def start_sim(launch, probe, joint_states=False, **params):
+    """Start the simulator; record voltage_applied and diagnostics (and joint_states if
+    asked: the probe is one Python executor, so it records only what a test needs)."""
+    joints = probe.record(JointState, '/joint_states') if joint_states else None
+    applied = probe.record(Float64, '/voltage_applied')
+    probe.record(DiagnosticArray, '/diagnostics')
+    sim = launch(SIM, params=params)
+    probe.wait_for(lambda: len(applied) > 10, STARTUP, 'voltage_applied', sim)
+    return sim, joints, applied
+
+
+def eventually(probe, get, expected, timeout=3.0):
+    """Wait until get() == expected (the probe may run behind the 1 kHz stream)."""
+    probe.wait_for(lambda: get() == expected, timeout, f'{expected!r} (last: {get()!r})')
+
+
+def settle(probe, topic, quiet=0.5, timeout=20.0):
+    """Wait until no new message has arrived on topic for ``quiet`` seconds."""
+    deadline = time.monotonic() + timeout
+    count = -1
+    while time.monotonic() < deadline:
+        if probe.count(topic) == count:
+            return count
+        count = probe.count(topic)
+        time.sleep(quiet)
+    raise AssertionError(f'{topic} never went quiet')
+
+
+def stamp(message) -> float:
+    return message.header.stamp.sec + message.header.stamp.nanosec * 1e-9
+
+
+def drive(probe, levels, reliable=True):
+    """Publish each (volts, seconds) at 200 Hz."""
+    publisher = probe.publisher(Float64, '/voltage_cmd', reliable=reliable)
+    for volts, seconds in levels:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            publisher.publish(Float64(data=float(volts)))
+            time.sleep(0.005)
+    return publisher
+
+
+def applied_now(probe):
+    message = probe.latest('/voltage_applied')
+    return None if message is None else message.data
+
+
+def diagnostics_now(probe):
+    message = probe.latest('/diagnostics')
+    return None if message is None else diagnostic_values(message)
+
+
+@pytest.mark.parametrize('model', ['nonlinear', 'linearized', 'linear'])
+def test_replaying_applied_voltage_reproduces_published_states(launch, probe, model):
+    sim, joints, applied = start_sim(launch, probe, joint_states=True, model=model,
+                                     command_timeout=0.0)
+    assert probe.call(SetBool, '/conveyor_simulator/pause', SetBool.Request(data=True)).success
+    time.sleep(0.3)  # let in-flight messages land before the recording starts
+    assert probe.call(Trigger, '/conveyor_simulator/reset', Trigger.Request()).success
+    probe.clear('/joint_states')
+    probe.clear('/voltage_applied')
+    publisher = probe.publisher(Float64, '/voltage_cmd')
+    publisher.publish(Float64(data=0.0))
+    assert probe.call(SetBool, '/conveyor_simulator/pause', SetBool.Request(data=False)).success
+    drive(probe, [(8.0, 0.4), (-5.0, 0.4), (2.0, 0.3)])
+    probe.call(SetBool, '/conveyor_simulator/pause', SetBool.Request(data=True))
+    settle(probe, '/voltage_applied')
+    with probe.lock:
+        states = [m for _, m in joints]
+        volts = [m.data for _, m in applied]
+    assert len(states) == len(volts) > 800
+    stamps_ns = np.array([m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in states])
+    assert np.abs(np.diff(stamps_ns) - 10**6).max() <= 1  # one state per period, none lost
+    assert {8.0, -5.0, 2.0} <= set(volts)
+    plant = Plant(PlantParameters(), model, 1e-3)
+    worst = 0.0
+    for volts_k, state in zip(volts, states):
+        plant.advance_steps(volts_k)
+        published = np.array([*state.position, *state.velocity])
+        offline = np.array([plant.motor_angle, plant.load_position, plant.motor_velocity,
+                            plant.load_velocity])
+        worst = max(worst, np.abs(published - offline).max())
+    assert worst <= 1e-6
+    assert abs(plant.motor_angle) > 1.0  # it moved
+
+
+def test_pid_controller_brings_load_to_setpoint(launch, probe):
+    start_sim(launch, probe)
+    loads = probe.record(Float64, '/load_position')
+    controller = launch(PID, params={'setpoint': 0.5})
+    held_near(probe, loads, 0.5, 0.005, controller)  # reaches and holds 0.5 m within 5 mm
+    assert diagnostics_now(probe)['watchdog'] == 'ok'
+
+
+def held_near(probe, loads, target, tolerance, process=None, hold=2.0, timeout=60.0):
+    def held():
+        with probe.lock:
+            if not loads or loads[-1][0] - loads[0][0] < hold:
+                return False
+            tail = [m.data for t, m in loads if t > loads[-1][0] - hold]
+        return max(abs(x - target) for x in tail) < tolerance
+    probe.wait_for(held, timeout, f'the load held within {tolerance} m of {target} m '
+                                  f'for {hold} s', process)
+
+
+def test_pid_default_gains_keep_linearized_model_stable(launch, probe):
+    start_sim(launch, probe, model='linearized')
+    loads = probe.record(Float64, '/load_position')
+    controller = launch(PID, params={'setpoint': 0.2})
+    held_near(probe, loads, 0.2, 0.005, controller)
+
+
+def test_watchdog_zeroes_voltage_and_next_command_resumes(launch, probe):
+    start_sim(launch, probe, command_timeout=0.3)
+    drive(probe, [(6.0, 0.5)])
+    eventually(probe, lambda: applied_now(probe), 6.0)
+    eventually(probe, lambda: applied_now(probe), 0.0)
+    probe.wait_for(lambda: (diagnostics_now(probe) or {}).get('watchdog') == 'tripped', 5.0,
+                   'diagnostics to report the watchdog')
+    assert diagnostics_now(probe)['_level'] == 1
+    drive(probe, [(3.0, 0.3)])
+    eventually(probe, lambda: applied_now(probe), 3.0)
+
+
+def test_commands_beyond_limit_clamped_nan_rejected(launch, probe):
+    sim, _, _ = start_sim(launch, probe, voltage_limit=12.0, command_timeout=2.0)
+    drive(probe, [(100.0, 0.3)])
+    eventually(probe, lambda: applied_now(probe), 12.0)
+    drive(probe, [(-100.0, 0.3)])
+    eventually(probe, lambda: applied_now(probe), -12.0)
+    drive(probe, [(5.0, 0.2), (math.nan, 0.1), (math.inf, 0.1)])
+    settle_time = time.monotonic()
+    eventually(probe, lambda: applied_now(probe), 5.0)  # held the last valid command
+    assert time.monotonic() - settle_time < 1.5
+    probe.wait_for(lambda: int((diagnostics_now(probe) or {}).get('commands_rejected', 0)) >= 20,
+                   5.0, 'rejected commands in diagnostics')
+    values = diagnostics_now(probe)
+    assert int(values['commands_clamped']) >= 50
+    assert sim.process.poll() is None
+    assert 'rejected non-finite voltage command' in sim.text
+    assert 'clamped' in sim.text
+
+
+@pytest.mark.parametrize('reliable', [True, False], ids=['reliable', 'best_effort'])
+def test_reliable_and_best_effort_publishers_both_drive_it(launch, probe, reliable):
+    start_sim(launch, probe)
+    drive(probe, [(7.0, 0.5)], reliable=reliable)
+    eventually(probe, lambda: applied_now(probe), 7.0)
+
+
+@pytest.mark.parametrize('override, words', [
+    ('sections:=0', "'sections'"), ('load_mass:=-0.5', "'load_mass'"),
+    ('model:=quadratic', "'model'"), ('inductance:=0.0', "'inductance'"),
+    ('integration_step:=0.0003', "'integration_step'"),
+])
+def test_bad_parameter_stops_node_with_one_clear_line(launch, override, words, tmp_path):
+    name, value = override.split(':=')
+    params_file = tmp_path / 'bad.yaml'
+    params_file.write_text(open(CONFIG).read().replace(f'    {name}: ', f'    {name}: {value} #'))
+    sim = launch(SIM, params_file=str(params_file))
+    code = sim.wait(STARTUP)
+    assert code != 0
+    errors = [line for line in sim.output if line.startswith('error:')]
+    assert len(errors) == 1 and words in errors[0] and 'allowed' in errors[0], sim.text
+    assert 'Traceback' not in sim.text
+
+
+def set_parameter(probe, name, value):
+    if isinstance(value, float):
+        pv = ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=value)
+    else:
+        pv = ParameterValue(type=ParameterType.PARAMETER_INTEGER, integer_value=value)
+    request = SetParameters.Request(parameters=[ParameterMsg(name=name, value=pv)])
+    return probe.call(SetParameters, '/conveyor_simulator/set_parameters', request).results[0]
+
+
+def test_bad_runtime_parameter_is_refused_and_changes_nothing(launch, probe):
+    start_sim(launch, probe)
+    refused = set_parameter(probe, 'voltage_limit', -3.0)
+    assert not refused.successful and 'voltage_limit' in refused.reason
+    refused = set_parameter(probe, 'sections', 5)
+    assert not refused.successful and 'read-only' in refused.reason
+    drive(probe, [(30.0, 0.3)])
+    eventually(probe, lambda: applied_now(probe), 24.0)  # limit unchanged
+    assert set_parameter(probe, 'voltage_limit', 10.0).successful
+    drive(probe, [(30.0, 0.3)])
+    eventually(probe, lambda: applied_now(probe), 10.0)
+
+
+def test_reset_and_pause(launch, probe):
+    sim, joints, _ = start_sim(launch, probe, joint_states=True, initial_load_position=0.05)
+    drive(probe, [(12.0, 0.6)])
+    probe.wait_for(lambda: probe.latest('/joint_states').position[1] > 0.2, 3.0, 'motion')
+    assert probe.call(SetBool, '/conveyor_simulator/pause', SetBool.Request(data=True)).success
+    frozen = settle(probe, '/joint_states')
+    last_stamp = stamp(probe.latest('/joint_states'))
+    time.sleep(0.5)
+    assert probe.count('/joint_states') == frozen  # no simulated time passes while paused
+    assert probe.call(Trigger, '/conveyor_simulator/reset', Trigger.Request()).success
+    assert probe.call(SetBool, '/conveyor_simulator/pause', SetBool.Request(data=False)).success
+    probe.wait_for(lambda: probe.count('/joint_states') > frozen + 5, 5.0, 'states after pause')
+    after = probe.latest('/joint_states')
+    assert abs(after.position[1] - 0.05) < 0.01 and abs(after.position[0]) < 0.05
+    assert stamp(after) > last_stamp  # the clock goes on, it does not jump back
+
+
+def test_clock_mode_runs_faster_than_real_time(launch, probe):
+    clock = probe.record(Clock, '/clock')
+    start_sim(launch, probe, publish_clock=True, real_time_factor=0.0)
+    time.sleep(1.0)
+    with probe.lock:
+        (t0, first), (t1, last) = clock[0], clock[-1]
+    simulated = (last.clock.sec + last.clock.nanosec * 1e-9) - (first.clock.sec + first.clock.nanosec * 1e-9)
+    assert simulated > 1.2 * (t1 - t0)  # faster than real time (as fast as this machine goes)
+    assert first.clock.sec < 1000  # /clock starts at the simulation's zero
+
+
+def test_sigterm_shuts_down_cleanly(launch, probe):
+    sim, _, _ = start_sim(launch, probe)
+    drive(probe, [(5.0, 0.3)])
+    assert sim.stop(signal.SIGTERM) == 0
+    assert 'Traceback' not in sim.text
+
+
+def test_non_finite_state_stops_plant_reports_error_and_reset_recovers(launch, probe):
+    # a softening spring (b < 0) runs away once a push stretches it past sqrt(k / |b|)
+    start_sim(launch, probe, spring_b=-2000.0, command_timeout=0.0)
+    eventually(probe, lambda: (diagnostics_now(probe) or {}).get('_level'), 0)  # fine at rest
+    drive(probe, [(24.0, 0.5), (0.0, 0.1)])
+    time.sleep(0.5)
+    probe.wait_for(lambda: (diagnostics_now(probe) or {}).get('_level') == 2, 10.0,
+                   'ERROR in diagnostics')
+    assert 'non-finite' in diagnostics_now(probe)['_message']
+    drive(probe, [(0.0, 0.1), (5.0, 0.2)])
+    time.sleep(0.5)
+    assert applied_now(probe) == 0.0
+    drive(probe, [(0.0, 0.1)])
+    assert probe.call(Trigger, '/conveyor_simulator/reset', Trigger.Request()).success
+    probe.wait_for(lambda: (diagnostics_now(probe) or {}).get('_level') == 0, 5.0,
+                   'diagnostics to leave ERROR after reset')
+    drive(probe, [(1.0, 0.3)])
+    eventually(probe, lambda: applied_now(probe), 1.0)  # stepping again
