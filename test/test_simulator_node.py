@@ -233,9 +233,11 @@ def test_reset_and_pause(launch, probe):
 
 
 def test_clock_mode_runs_faster_than_real_time(launch, probe):
-    clock = probe.record(Clock, '/clock')
-    start_sim(launch, probe, publish_clock=True, real_time_factor=0.0)
-    time.sleep(1.0)
+    # best effort and nothing else recorded: the probe must not be what slows the node down
+    clock = probe.record(Clock, '/clock', depth=10, reliable=False)
+    sim = launch(SIM, params={'publish_clock': True, 'real_time_factor': 0.0})
+    probe.wait_for(lambda: len(clock) > 10, STARTUP, '/clock', sim)
+    time.sleep(2.0)
     with probe.lock:
         (t0, first), (t1, last) = clock[0], clock[-1]
     simulated = (last.clock.sec + last.clock.nanosec * 1e-9) - (first.clock.sec + first.clock.nanosec * 1e-9)

@@ -19,6 +19,7 @@ import collections
 import dataclasses
 import errno
 import logging
+import pathlib
 import threading
 import time
 import typing
@@ -217,11 +218,32 @@ class DriveBus:
             kwargs['can_filters'] = self.filters
         return self._factory(**kwargs)
 
+    def _link_problem(self) -> str:
+        """SocketCAN: why the interface cannot carry frames ('' when it is there and up).
+
+        A CAN socket binds to a downed interface without complaint, so opening alone does not
+        prove the interface is back."""
+        if self.config.interface != 'socketcan':
+            return ''
+        net = pathlib.Path('/sys/class/net')
+        if not net.is_dir():
+            return ''  # no sysfs here: let the socket tell
+        try:
+            flags = int((net / str(self.config.channel) / 'flags').read_text(), 16)
+        except (OSError, ValueError):
+            return 'does not exist'
+        return '' if flags & 0x1 else 'is down'  # IFF_UP
+
     def open(self) -> None:
         """Open the bus and start the receive thread. Raises BackendError with a clear reason."""
         with self._lock:
             if self._thread is not None:
                 return
+            problem = self._link_problem()
+            if problem:
+                raise BackendError(
+                    f'cannot open CAN {self.where}: the interface {problem}. Check the adapter '
+                    f'and bring it up (ip link set {self.config.channel} up type can bitrate ...)')
             try:
                 self._bus = self._open_raw()
             except Exception as exc:  # python-can raises many kinds here
@@ -382,6 +404,10 @@ class DriveBus:
                     if self.config.interface in _ECHOING_INTERFACES:
                         self._forget_echo(msg)
                     code = error_errno(exc)
+                    if self._vanished.is_set() or bus is not self._bus:
+                        # the receive thread closed this bus for a reopen meanwhile (EBADF)
+                        self._count_send_failure('not open', '')
+                        return False
                     if code == errno.ENOBUFS and attempt + 1 < attempts:
                         time.sleep(self.config.send_retry_delay)
                         continue
@@ -431,6 +457,10 @@ class DriveBus:
                 return
             with self._lock:
                 self.counters['reopen_attempts'] += 1
+            problem = self._link_problem()
+            if problem:
+                delay = min(delay * 2, self.config.reopen_delay_max)
+                continue
             try:
                 bus = self._open_raw()
             except Exception as exc:
