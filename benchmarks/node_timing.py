@@ -1,0 +1,126 @@
+#!/usr/bin/env python3
+"""Timing of the simulator node at 1 kHz, beside the machine's own noise measured in the same run.
+
+For N = 1 and N = 20, the node runs for DURATION s (default 30) while this process, a second
+process, commands it and listens. Printed:
+- period jitter of the received joint_states (p50 / p99 / max of |interval - 1 ms|);
+- the node's own lateness p99 (from /diagnostics) beside that of a bare Python sleep loop run at
+  the same time in another process (the machine's noise);
+- simulation-minus-wall drift (stamp minus arrival time, start offset removed);
+- command-to-state latency from this process: a new voltage published -> first voltage_applied
+  carrying it (median, p99);
+- CPU use of the node process.
+Floors (issue 3): drift within two periods, lateness p99 within 1.5x the bare loop's,
+command-to-state latency median under 2 ms.
+
+    .venv/bin/python benchmarks/node_timing.py [DURATION]
+"""
+import os
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.join(ROOT, 'test'))
+os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+
+from ros_helpers import NodeProcess, Probe, diagnostic_values, new_domain_id  # noqa: E402
+from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
+from sensor_msgs.msg import JointState  # noqa: E402
+from std_msgs.msg import Float64  # noqa: E402
+
+BARE_LOOP = '''
+import time, sys, numpy as np
+period, end = 1e-3, time.monotonic() + float(sys.argv[1])
+deadline, late = time.monotonic(), []
+while time.monotonic() < end:
+    now = time.monotonic()
+    if now < deadline:
+        time.sleep(min(deadline - now, 0.05)); continue
+    late.append(now - deadline); deadline += period
+print(np.percentile(late, 99))
+'''
+
+
+def cpu_seconds(pid: int) -> float:
+    fields = open(f'/proc/{pid}/stat').read().rsplit(')', 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
+
+
+def run(sections: int, duration: float) -> dict:
+    domain = new_domain_id()
+    probe = Probe(domain)
+    joints = probe.record(JointState, '/joint_states', depth=200000, reliable=False)
+    applied = probe.record(Float64, '/voltage_applied', depth=200000, reliable=False)
+    probe.record(DiagnosticArray, '/diagnostics')
+    sim = NodeProcess('conveyor_ros.nodes.simulator', domain,
+                      params={'sections': sections, 'command_timeout': 0.0,
+                              'diagnostics_period': 0.5})
+    probe.wait_for(lambda: len(joints) > 100, 60.0, 'joint_states', sim)
+    publisher = probe.publisher(Float64, '/voltage_cmd')
+    bare = subprocess.Popen([sys.executable, '-c', BARE_LOOP, str(duration)],
+                            stdout=subprocess.PIPE, text=True)
+    probe.clear('/joint_states')
+    cpu0, wall0 = cpu_seconds(sim.process.pid), time.monotonic()
+    latencies = []
+    value = 0.0
+    while time.monotonic() - wall0 < duration:
+        value = 1.0 if value != 1.0 else -1.0
+        mark = len(applied)
+        sent = time.monotonic()
+        publisher.publish(Float64(data=value))
+        while time.monotonic() - sent < 0.05:
+            with probe.lock:
+                hit = next((t for t, m in applied[mark:] if m.data == value), None)
+            if hit is not None:
+                latencies.append(hit - sent)
+                break
+            time.sleep(0.0002)
+        time.sleep(0.05)
+    cpu = (cpu_seconds(sim.process.pid) - cpu0) / (time.monotonic() - wall0)
+    bare_p99 = float(bare.communicate()[0])
+    diag = diagnostic_values(probe.latest('/diagnostics'))
+    sim.stop()
+    with probe.lock:
+        arrivals = np.array([t for t, _ in joints])
+        stamps = np.array([m.header.stamp.sec + m.header.stamp.nanosec * 1e-9 for _, m in joints])
+    probe.close()
+    jitter = np.abs(np.diff(arrivals) - 1e-3)
+    wall_at_arrival = arrivals - arrivals[0]
+    drift = (stamps - stamps[0]) - wall_at_arrival
+    return dict(sections=sections, jitter=np.percentile(jitter, [50, 99]).tolist() + [jitter.max()],
+                lateness_p99=float(diag['lateness_p99']), bare_p99=bare_p99,
+                drift=(drift.min(), drift.max()), latency=(np.median(latencies),
+                                                           np.percentile(latencies, 99)),
+                cpu=cpu, overruns=int(diag['overruns']), samples=len(stamps))
+
+
+def main() -> int:
+    duration = float(sys.argv[1]) if len(sys.argv) > 1 else 30.0
+    ok = True
+    for sections in (1, 20):
+        r = run(sections, duration)
+        period = 1e-3
+        drift_ok = max(abs(r['drift'][0]), abs(r['drift'][1])) <= 2 * period
+        late_ok = r['lateness_p99'] <= 1.5 * r['bare_p99']
+        latency_ok = r['latency'][0] < 2e-3
+        ok &= drift_ok and late_ok and latency_ok
+        ms = 1e3
+        print(f'N = {sections}: {r["samples"]} states in {duration:g} s')
+        print(f'  period jitter p50 / p99 / max: {r["jitter"][0] * ms:.3f} / {r["jitter"][1] * ms:.3f} '
+              f'/ {r["jitter"][2] * ms:.3f} ms (at the receiver)')
+        print(f'  lateness p99: node {r["lateness_p99"] * ms:.3f} ms, bare sleep loop '
+              f'{r["bare_p99"] * ms:.3f} ms -> {"ok" if late_ok else "MISSED"} (<= 1.5x); '
+              f'overruns {r["overruns"]}')
+        print(f'  sim - wall drift: {r["drift"][0] * ms:+.3f} .. {r["drift"][1] * ms:+.3f} ms -> '
+              f'{"ok" if drift_ok else "MISSED"} (within 2 periods; includes delivery jitter)')
+        print(f'  command -> state latency: median {r["latency"][0] * ms:.3f} ms, p99 '
+              f'{r["latency"][1] * ms:.3f} ms -> {"ok" if latency_ok else "MISSED"} (median < 2 ms)')
+        print(f'  node CPU: {r["cpu"] * 100:.0f} % of one core')
+    return 0 if ok else 1
+
+
+if __name__ == '__main__':
+    sys.exit(main())
