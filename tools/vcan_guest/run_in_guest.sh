@@ -82,6 +82,7 @@ if [ "$prepare_only" = 0 ] && [ $# -eq 0 ]; then
     echo "vcan_guest: no command given" >&2
     usage
 fi
+[[ "$ninep_opts" =~ ^[A-Za-z0-9_=,.]*$ ]] || die "bad --9p-opts: $ninep_opts"
 [[ "$timeout_s" =~ ^[0-9]+([.][0-9]+)?$ ]] || die "bad --timeout: $timeout_s"
 for e in "${extra_env[@]+"${extra_env[@]}"}"; do
     [[ "$e" =~ ^[A-Za-z_][A-Za-z0-9_]*= ]] || die "bad --env (want NAME=VALUE): $e"
@@ -140,8 +141,14 @@ find_kernel_package() {
     return 1
 }
 
-# Prints the module file's dependencies (like `modinfo -F depends`).
+# Prints the module file's dependencies: kmod's `modinfo -F depends` when
+# installed, else the same field read straight from the .modinfo section
+# (busybox modinfo needs a modules.dep, which we do not have).
 ko_depends() {
+    if [ -x /usr/sbin/modinfo ] || [ -x /sbin/modinfo ]; then
+        PATH="/usr/sbin:/sbin:$PATH" modinfo -F depends "$1" | tr ',' ' '
+        return
+    fi
     LC_ALL=C tr '\0' '\n' <"$1" | LC_ALL=C grep -a '^depends=' | head -n1 \
         | cut -d= -f2 | tr ',' ' '
 }
