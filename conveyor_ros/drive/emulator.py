@@ -23,7 +23,6 @@ import math
 import struct
 import threading
 import time
-import typing
 
 import can
 import canopen
