@@ -25,6 +25,7 @@ setup(
             'conveyor-model = conveyor_ros.plant.cli:main',
             'simulator = conveyor_ros.nodes.simulator:main',
             'pid_controller = conveyor_ros.nodes.pid_controller:main',
+            'drive_emulator = conveyor_ros.drive.emulator_cli:main',
         ],
     },
 )
