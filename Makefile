@@ -31,15 +31,11 @@ $(STAMP): requirements.txt
 	@touch $@
 
 run: $(STAMP)
-	@if [ -f conveyor_ros/nodes/simulator.py ]; then \
-	  if [ "$(CONTROLLER)" = 1 ]; then \
-	    $(PY) -m conveyor_ros.nodes.pid_controller --ros-args --params-file $(PARAMS) & \
-	    trap "kill $$! 2>/dev/null" EXIT; \
-	  fi; \
-	  $(PY) -m conveyor_ros.nodes.simulator --ros-args --params-file $(PARAMS); \
-	else \
-	  $(PY) -m conveyor_ros.plant.cli paper --out out/paper; \
-	fi
+	@if [ "$(CONTROLLER)" = 1 ]; then \
+	  $(PY) -m conveyor_ros.nodes.pid_controller --ros-args --params-file $(PARAMS) & \
+	  trap "kill -INT $$! 2>/dev/null" EXIT; \
+	fi; \
+	$(PY) -m conveyor_ros.nodes.simulator --ros-args --params-file $(PARAMS)
 
 figures: $(STAMP)
 	$(PY) -m conveyor_ros.plant.cli paper --out out/paper
