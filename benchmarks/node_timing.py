@@ -6,7 +6,7 @@ process, commands it and listens. Printed:
 - period jitter of the received joint_states (p50 / p99 / max of |interval - 1 ms|);
 - the node's own lateness p99 (from /diagnostics) beside that of a bare Python sleep loop run at
   the same time in another process (the machine's noise);
-- simulation-minus-wall drift (stamp minus arrival time, start offset removed);
+- simulation-minus-wall drift, as the node measures it (from /diagnostics);
 - command-to-state latency from this process: a new voltage published -> first voltage_applied
   carrying it (median, p99);
 - CPU use of the node process.
@@ -88,11 +88,9 @@ def run(sections: int, duration: float) -> dict:
         stamps = np.array([m.header.stamp.sec + m.header.stamp.nanosec * 1e-9 for _, m in joints])
     probe.close()
     jitter = np.abs(np.diff(arrivals) - 1e-3)
-    wall_at_arrival = arrivals - arrivals[0]
-    drift = (stamps - stamps[0]) - wall_at_arrival
     return dict(sections=sections, jitter=np.percentile(jitter, [50, 99]).tolist() + [jitter.max()],
                 lateness_p99=float(diag['lateness_p99']), bare_p99=bare_p99,
-                drift=(drift.min(), drift.max()), latency=(np.median(latencies),
+                drift=(float(diag['drift_min']), float(diag['drift_max'])), latency=(np.median(latencies),
                                                            np.percentile(latencies, 99)),
                 cpu=cpu, overruns=int(diag['overruns']), samples=len(stamps))
 
@@ -115,7 +113,7 @@ def main() -> int:
               f'{r["bare_p99"] * ms:.3f} ms -> {"ok" if late_ok else "MISSED"} (<= 1.5x); '
               f'overruns {r["overruns"]}')
         print(f'  sim - wall drift: {r["drift"][0] * ms:+.3f} .. {r["drift"][1] * ms:+.3f} ms -> '
-              f'{"ok" if drift_ok else "MISSED"} (within 2 periods; includes delivery jitter)')
+              f'{"ok" if drift_ok else "MISSED"} (within 2 periods, measured in the node)')
         print(f'  command -> state latency: median {r["latency"][0] * ms:.3f} ms, p99 '
               f'{r["latency"][1] * ms:.3f} ms -> {"ok" if latency_ok else "MISSED"} (median < 2 ms)')
         print(f'  node CPU: {r["cpu"] * 100:.0f} % of one core')

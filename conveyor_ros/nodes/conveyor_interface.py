@@ -101,6 +101,7 @@ class ConveyorInterface:
         self._overruns = 0
         self._cycles = 0
         self._max_lateness = 0.0
+        self._drift = (0.0, 0.0)
         self._thread = None
         self._running = threading.Event()
         self._origin_ns = 0 if self.settings.get('publish_clock') else time.time_ns()
@@ -205,7 +206,8 @@ class ConveyorInterface:
         self._applied = 0.0
 
     def _loop(self) -> None:
-        deadline = time.monotonic()
+        deadline = start = time.monotonic()
+        first_cycle = self._cycles
         while self._running.is_set():
             rtf = self.settings.get('real_time_factor', 1.0)
             now = time.monotonic()
@@ -228,6 +230,10 @@ class ConveyorInterface:
                 deadline += self.period / rtf
             else:
                 deadline = now
+            if rtf == 1.0 and not self._paused:
+                # simulated minus wall time since the loop started (s)
+                drift = (self._cycles - first_cycle) * self.period - (time.monotonic() - start)
+                self._drift = (min(self._drift[0], drift), max(self._drift[1], drift))
 
     def cycle(self, now: float) -> None:
         """One control period: command in, plant advanced, state out."""
@@ -301,6 +307,8 @@ class ConveyorInterface:
             'lateness_p99': float(np.percentile(lateness, 99)),
             'lateness_max': self._max_lateness,
             'overruns': self._overruns,
+            'drift_min': self._drift[0],
+            'drift_max': self._drift[1],
             'paused': paused,
             **status.values,
         }
