@@ -3,7 +3,7 @@
 
 For N = 1 and N = 20, the node runs for DURATION s (default 30) while this process, a second
 process, commands it and listens. Printed:
-- period jitter of the received joint_states (p50 / p99 / max of |interval - 1 ms|);
+- period jitter of the received voltage_applied (one per period, like joint_states) (p50 / p99 / max of |interval - 1 ms|);
 - the node's own lateness p99 (from /diagnostics) beside that of a bare Python sleep loop run at
   the same time in another process (the machine's noise);
 - simulation-minus-wall drift, as the node measures it (from /diagnostics);
@@ -28,9 +28,9 @@ os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 
 from ros_helpers import NodeProcess, Probe, diagnostic_values, new_domain_id  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
-from sensor_msgs.msg import JointState  # noqa: E402
 from std_msgs.msg import Float64  # noqa: E402
 
+PRIORITY = int(os.environ.get('REALTIME_PRIORITY', '0'))  # the node's realtime_priority
 BARE_LOOP = '''
 import time, sys, numpy as np
 period, end = 1e-3, time.monotonic() + float(sys.argv[1])
@@ -40,7 +40,7 @@ while time.monotonic() < end:
     if now < deadline:
         time.sleep(min(deadline - now, 0.05)); continue
     late.append(now - deadline); deadline += period
-print(np.percentile(late, 99))
+print(np.percentile(late, 99), max(late))
 '''
 
 
@@ -52,17 +52,16 @@ def cpu_seconds(pid: int) -> float:
 def run(sections: int, duration: float) -> dict:
     domain = new_domain_id()
     probe = Probe(domain)
-    joints = probe.record(JointState, '/joint_states', depth=200000, reliable=False)
+    # one 1 kHz topic only: this process shares the 2 cores with the node and the bare loop
     applied = probe.record(Float64, '/voltage_applied', depth=200000, reliable=False)
     probe.record(DiagnosticArray, '/diagnostics')
     sim = NodeProcess('conveyor_ros.nodes.simulator', domain,
                       params={'sections': sections, 'command_timeout': 0.0,
-                              'diagnostics_period': 0.5})
-    probe.wait_for(lambda: len(joints) > 100, 60.0, 'joint_states', sim)
+                              'diagnostics_period': 0.5, 'realtime_priority': PRIORITY})
+    probe.wait_for(lambda: len(applied) > 100, 60.0, 'voltage_applied', sim)
     publisher = probe.publisher(Float64, '/voltage_cmd')
     bare = subprocess.Popen([sys.executable, '-c', BARE_LOOP, str(duration)],
                             stdout=subprocess.PIPE, text=True)
-    probe.clear('/joint_states')
     cpu0, wall0 = cpu_seconds(sim.process.pid), time.monotonic()
     latencies = []
     value = 0.0
@@ -80,19 +79,19 @@ def run(sections: int, duration: float) -> dict:
             time.sleep(0.0002)
         time.sleep(0.05)
     cpu = (cpu_seconds(sim.process.pid) - cpu0) / (time.monotonic() - wall0)
-    bare_p99 = float(bare.communicate()[0])
+    bare_p99, bare_max = map(float, bare.communicate()[0].split())
     diag = diagnostic_values(probe.latest('/diagnostics'))
     sim.stop()
     with probe.lock:
-        arrivals = np.array([t for t, _ in joints])
-        stamps = np.array([m.header.stamp.sec + m.header.stamp.nanosec * 1e-9 for _, m in joints])
+        arrivals = np.array([t for t, _ in applied if t >= wall0])
     probe.close()
     jitter = np.abs(np.diff(arrivals) - 1e-3)
     return dict(sections=sections, jitter=np.percentile(jitter, [50, 99]).tolist() + [jitter.max()],
-                lateness_p99=float(diag['lateness_p99']), bare_p99=bare_p99,
+                lateness_p99=float(diag['lateness_p99']), bare_p99=bare_p99, bare_max=bare_max,
+                lateness_max=float(diag['lateness_max']),
                 drift=(float(diag['drift_min']), float(diag['drift_max'])), latency=(np.median(latencies),
                                                            np.percentile(latencies, 99)),
-                cpu=cpu, overruns=int(diag['overruns']), samples=len(stamps))
+                cpu=cpu, overruns=int(diag['overruns']), samples=len(arrivals))
 
 
 def main() -> int:
@@ -111,7 +110,8 @@ def main() -> int:
               f'/ {r["jitter"][2] * ms:.3f} ms (at the receiver)')
         print(f'  lateness p99: node {r["lateness_p99"] * ms:.3f} ms, bare sleep loop '
               f'{r["bare_p99"] * ms:.3f} ms -> {"ok" if late_ok else "MISSED"} (<= 1.5x); '
-              f'overruns {r["overruns"]}')
+              f'overruns {r["overruns"]}; max: node {r["lateness_max"] * ms:.3f} ms, bare loop '
+              f'{r["bare_max"] * ms:.3f} ms')
         print(f'  sim - wall drift: {r["drift"][0] * ms:+.3f} .. {r["drift"][1] * ms:+.3f} ms -> '
               f'{"ok" if drift_ok else "MISSED"} (within 2 periods, measured in the node)')
         print(f'  command -> state latency: median {r["latency"][0] * ms:.3f} ms, p99 '

@@ -16,6 +16,8 @@ from __future__ import annotations
 import collections
 import dataclasses
 import math
+import os
+import sys
 import threading
 import time
 
@@ -46,6 +48,9 @@ INTERFACE_PARAMETERS = {
                              low_inclusive=False),
     'command_timeout': _number(0.2, 's', 'no command for this long: 0 V (0 disables)', 0.0, 3600.0),
     'diagnostics_period': _number(1.0, 's', 'period of /diagnostics', 0.05, 60.0),
+    'realtime_priority': _number(0, '', 'SCHED_FIFO priority of the control loop thread '
+                                 '(0 = normal scheduling; needs CAP_SYS_NICE or rtprio)', 0, 98,
+                                 integer=True),
     'motor_joint_name': ('motor', {'description': 'JointState name of the motor joint',
                                    'type_of': str}),
     'load_joint_name': ('load', {'description': 'JointState name of the load joint',
@@ -60,7 +65,8 @@ SIMULATED_TIME_PARAMETERS = {
                                 'possible)', 0.0, 1000.0),
 }
 
-READ_ONLY = ('rate_hz', 'publish_clock')
+READ_ONLY = ('rate_hz', 'publish_clock', 'realtime_priority')
+SPIN_MARGIN = 0.0002  # s
 LATENESS_WINDOW = 2000  # cycles kept for the lateness percentiles in diagnostics
 SENSOR_QOS = 10
 
@@ -186,6 +192,9 @@ class ConveyorInterface:
     # ------------------------------------------------------------------ loop
     def start(self) -> None:
         """Start the control loop and diagnostics (backend already active)."""
+        # The loop thread shares the GIL with the executor; Python's default 5 ms switch interval
+        # would let a callback hold the loop off for five periods.
+        sys.setswitchinterval(min(sys.getswitchinterval(), self.period / 4))
         self._running.set()
         self._thread = threading.Thread(target=self._loop, name='conveyor-loop', daemon=True)
         self._thread.start()
@@ -205,14 +214,29 @@ class ConveyorInterface:
             self.backend.write(0.0)
         self._applied = 0.0
 
+    def _raise_priority(self) -> None:
+        priority = self.settings['realtime_priority']
+        if not priority:
+            return
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))  # this thread
+            self.node.get_logger().info(f'control loop at SCHED_FIFO priority {priority}')
+        except (PermissionError, OSError) as error:
+            self.node.get_logger().warning(f'realtime_priority {priority} not granted ({error}); '
+                                           f'running with normal scheduling')
+
     def _loop(self) -> None:
+        self._raise_priority()
         deadline = start = time.monotonic()
         first_cycle = self._cycles
         while self._running.is_set():
             rtf = self.settings.get('real_time_factor', 1.0)
             now = time.monotonic()
             if rtf > 0.0 and now < deadline:
-                time.sleep(min(deadline - now, 0.05))
+                # sleep to just short of the deadline (the kernel wakes us ~0.1 ms late), then
+                # spin the rest: lateness stays at the machine's noise, not the sleep's
+                if deadline - now > SPIN_MARGIN:
+                    time.sleep(min(deadline - now - SPIN_MARGIN, 0.05))
                 continue
             lateness = max(0.0, now - deadline) if rtf > 0.0 else 0.0
             self._lateness.append(lateness)

@@ -144,6 +144,9 @@ class NonlinearStepper:
         self.model = model
         self.step = float(step)
         self._tail = model._args + (kernels.RODAS4_A, kernels.RODAS4_C, kernels.RODAS4_M)
+        # Load the compiled kernel now (about 0.3 s from numba's cache), not in the first
+        # real-time period: a scratch step on a copy of the rest state.
+        self.advance(np.zeros(model.n_states), 0.0, 1)
 
     def advance(self, z: np.ndarray, voltage: float, steps: int = 1) -> bool:
         """Advance z in place; False if the state became non-finite (z then left at the last
