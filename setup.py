@@ -26,6 +26,7 @@ setup(
             'simulator = conveyor_ros.nodes.simulator:main',
             'pid_controller = conveyor_ros.nodes.pid_controller:main',
             'drive_emulator = conveyor_ros.drive.emulator_cli:main',
+            'driver = conveyor_ros.nodes.driver:main',
         ],
     },
 )

@@ -110,6 +110,7 @@ class ConveyorInterface:
         self._drift = (0.0, 0.0)
         self._thread = None
         self._running = threading.Event()
+        self._monotonic_to_wall = time.time() - time.monotonic()
         self._origin_ns = 0 if self.settings.get('publish_clock') else time.time_ns()
         self._log_every = {}
 
@@ -280,8 +281,8 @@ class ConveyorInterface:
         Integer nanoseconds: a float of epoch seconds would blur the 1 ms steps."""
         if self.simulated_clock:
             nanoseconds = self._origin_ns + int(round(feedback.time * 1e9))
-        else:
-            nanoseconds = int(round(feedback.time * 1e9))
+        else:  # a drive's feedback time is time.monotonic() at reception
+            nanoseconds = int(round((feedback.time + self._monotonic_to_wall) * 1e9))
         return Time(sec=nanoseconds // 10**9, nanosec=nanoseconds % 10**9)
 
     def publish_state(self, feedback: Feedback, applied: float) -> None:

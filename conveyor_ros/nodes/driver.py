@@ -1,0 +1,150 @@
+"""``ros2 run conveyor_ros driver``: a real DC motor drive over CAN behind the same conveyor
+interface as the simulator (topics, services, parameters, diagnostics, watchdog, limits).
+
+A lifecycle node: configure opens the bus and finds the drive; activate enables it at 0 V and
+starts the control loop; deactivate, cleanup, shutdown and errors command 0 V and disable.
+With ``autostart: true`` (default) it walks itself to active, so ``ros2 run`` just works.
+Extra services: ``~/enable``, ``~/disable``, ``~/recover`` (std_srvs/Trigger).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+
+from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
+from std_srvs.srv import Trigger
+
+from ..drive.backend import PROTOCOLS, make_backend
+from ..drive.bus import BusConfig
+from ..hardware import BackendError
+from .conveyor_interface import ConveyorInterface
+from .params import declare
+from .run import run
+
+DRIVER_PARAMETERS = {
+    'protocol': ('cia402', {'description': 'drive protocol', 'choices': sorted(PROTOCOLS)}),
+    'autostart': (True, {'description': 'configure and activate at start', 'type_of': bool}),
+}
+
+
+def config_specs(config_cls, prefix: str) -> dict:
+    """ROS parameter specs from a drive/bus config dataclass (its ``param`` metadata)."""
+    specs = {}
+    for field in dataclasses.fields(config_cls):
+        meta = dict(field.metadata)
+        kind = field.type if isinstance(field.type, type) else {
+            'int': int, 'float': float, 'str': str, 'bool': bool}.get(str(field.type), str)
+        if kind in (int, float) and not isinstance(field.default, bool):
+            meta.update(min=meta.get('min', -math.inf), max=meta.get('max', math.inf),
+                        min_inclusive=True, integer=kind is int)
+        elif 'choices' not in meta:
+            meta['type_of'] = kind
+        specs[prefix + field.name] = (field.default, meta)
+    return specs
+
+
+class DriverNode(LifecycleNode):
+    def __init__(self):
+        super().__init__('conveyor_driver')
+        self.driver_settings = declare(self, DRIVER_PARAMETERS, read_only=DRIVER_PARAMETERS)
+        self.interface = ConveyorInterface(self, self._make_backend, simulated_clock=False)
+        self.backend = self.interface.backend
+        self._active = False
+        for name, handler in (('enable', self._on_enable), ('disable', self._on_disable),
+                              ('recover', self._on_recover)):
+            self.create_service(Trigger, f'~/{name}', handler)
+        if self.driver_settings['autostart']:
+            if self.trigger_configure() == TransitionCallbackReturn.SUCCESS:
+                self.trigger_activate()
+
+    def _make_backend(self, period: float):
+        protocol = self.driver_settings['protocol']
+        bus_specs = config_specs(BusConfig, 'bus.')
+        drive_specs = config_specs(PROTOCOLS[protocol][1], 'drive.')
+        values = declare(self, {**bus_specs, **drive_specs}, read_only={**bus_specs, **drive_specs})
+        bus = {k[len('bus.'):]: v for k, v in values.items() if k.startswith('bus.')}
+        drive = {k[len('drive.'):]: v for k, v in values.items() if k.startswith('drive.')}
+        return make_backend(protocol, bus, drive)
+
+    # --- lifecycle ---
+    def on_configure(self, state) -> TransitionCallbackReturn:
+        try:
+            self.backend.configure()
+        except BackendError as error:
+            self.get_logger().error(f'configure failed: {error}')
+            return TransitionCallbackReturn.FAILURE
+        self.get_logger().info(f'{self.backend.name} drive found on {self.backend.bus_config.interface}'
+                               f' {self.backend.bus_config.channel}')
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state) -> TransitionCallbackReturn:
+        try:
+            self.backend.activate()
+        except BackendError as error:
+            self.get_logger().error(f'activate failed: {error}')
+            return TransitionCallbackReturn.FAILURE
+        self.interface.start()
+        self._active = True
+        self.get_logger().info('drive enabled at 0 V; control loop running')
+        return super().on_activate(state)
+
+    def _zero_and_disable(self) -> None:
+        """Zero volts first, then disable: on every way out."""
+        if self._active:
+            self.interface.stop()
+            self._active = False
+        self.backend.deactivate()
+
+    def on_deactivate(self, state) -> TransitionCallbackReturn:
+        self._zero_and_disable()
+        return super().on_deactivate(state)
+
+    def on_cleanup(self, state) -> TransitionCallbackReturn:
+        self._zero_and_disable()
+        self.backend.cleanup()
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state) -> TransitionCallbackReturn:
+        self.shutdown_drive()
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_error(self, state) -> TransitionCallbackReturn:
+        self._zero_and_disable()
+        return TransitionCallbackReturn.SUCCESS
+
+    def shutdown_drive(self) -> None:
+        self._zero_and_disable()
+        self.backend.cleanup()
+
+    # --- services ---
+    def _on_enable(self, request, response):
+        if self._active:
+            response.success, response.message = True, 'already enabled'
+            return response
+        try:
+            self.backend.activate()
+        except BackendError as error:
+            response.success, response.message = False, str(error)
+            return response
+        self.interface.start()
+        self._active = True
+        response.success, response.message = True, 'drive enabled at 0 V'
+        return response
+
+    def _on_disable(self, request, response):
+        self._zero_and_disable()
+        response.success, response.message = True, 'drive disabled at 0 V'
+        return response
+
+    def _on_recover(self, request, response):
+        response.success, response.message = self.backend.recover()
+        return response
+
+
+def main(args=None) -> int:
+    return run(DriverNode, args, on_exit=lambda node: node.shutdown_drive())
+
+
+if __name__ == '__main__':
+    sys.exit(main())

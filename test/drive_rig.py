@@ -1,0 +1,63 @@
+"""The driver node and a drive emulator in ONE process on python-can's virtual bus.
+
+    python test/drive_rig.py PROTOCOL CHANNEL [ros args...]
+
+The emulator runs the simulated plant in real time. Lines on stdin inject faults
+(`stop_status`, `resume_status`, `stop_heartbeat`, `resume_heartbeat`, `emcy`, `clear_emcy`,
+`garbage`, `last`); `last` and the exit print `LAST_COMMAND_VOLTS=<volts>` and
+`EMULATOR_ENABLED=<bool>` so tests can see what the drive was told last.
+"""
+import os
+import sys
+import threading
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from conveyor_ros.drive.bus import BusConfig  # noqa: E402
+from conveyor_ros.drive.emulator import make_emulator, make_plant  # noqa: E402
+from conveyor_ros.nodes import driver  # noqa: E402
+
+
+def report(emulator):
+    print(f'LAST_COMMAND_VOLTS={emulator.last_command_volts}', flush=True)
+    print(f'EMULATOR_APPLIED={emulator.applied_voltage}', flush=True)
+
+
+def commands(emulator):
+    actions = {
+        'stop_status': emulator.stop_status, 'resume_status': emulator.resume_status,
+        'garbage': lambda: [emulator.send_garbage(), emulator.send_wrong_length(),
+                            emulator.send_unknown_id()],
+        'last': lambda: report(emulator),
+    }
+    for name in ('stop_heartbeat', 'resume_heartbeat', 'clear_emcy'):
+        if hasattr(emulator, name):
+            actions[name] = getattr(emulator, name)
+    if hasattr(emulator, 'send_emcy'):
+        actions['emcy'] = lambda: emulator.send_emcy(0x2310)
+    for line in sys.stdin:
+        action = actions.get(line.strip())
+        if action is not None:
+            action()
+            print(f'INJECTED {line.strip()}', flush=True)
+
+
+def main():
+    protocol, channel, ros_args = sys.argv[1], sys.argv[2], sys.argv[3:]
+    bus = BusConfig(interface='virtual', channel=channel)
+    emulator = make_emulator(protocol, make_plant(), bus)
+    emulator.open()
+    emulator.start(1000.0)
+    threading.Thread(target=commands, args=(emulator,), daemon=True).start()
+    args = ['driver', '--ros-args', '-p', f'protocol:={protocol}', '-p', 'bus.interface:=virtual',
+            '-p', f'bus.channel:={channel}', *ros_args]
+    try:
+        code = driver.main(args)
+    finally:
+        report(emulator)  # what the drive was told last, after the node is gone
+        emulator.close()
+    sys.exit(code)
+
+
+if __name__ == '__main__':
+    main()
