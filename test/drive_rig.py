@@ -50,7 +50,13 @@ def main():
     emulator.start(1000.0)
     threading.Thread(target=commands, args=(emulator,), daemon=True).start()
     args = ['driver', '--ros-args', '-p', f'protocol:={protocol}', '-p', 'bus.interface:=virtual',
-            '-p', f'bus.channel:={channel}', *ros_args]
+            '-p', f'bus.channel:={channel}']
+    if protocol == 'vesc':
+        # feedback is stale after 3 status periods: 30 ms at the stock 10 ms, less than this
+        # shared machine's stalls when emulator and driver share a process; tests check
+        # behaviour, not timing, so allow 150 ms
+        args += ['-p', 'drive.status_period:=0.05']
+    args += ros_args
     try:
         code = driver.main(args)
     finally:

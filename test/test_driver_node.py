@@ -1,0 +1,191 @@
+"""The driver node with a drive emulator on python-can's virtual bus (one process, see
+drive_rig.py), and the example PID controller unchanged in its own process."""
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray
+from lifecycle_msgs.msg import Transition
+from lifecycle_msgs.srv import ChangeState
+from std_msgs.msg import Float64
+from std_srvs.srv import Trigger
+
+from ros_helpers import ROOT, diagnostic_values, ros_env
+
+PID = 'conveyor_ros.nodes.pid_controller'
+PROTOCOLS = ['cia402', 'vesc']
+
+
+class Rig:
+    """test/drive_rig.py as a process: driver node + emulated drive on a private virtual bus."""
+
+    def __init__(self, protocol, domain_id, *ros_args):
+        channel = f'rig-{protocol}-{domain_id}-{time.monotonic_ns()}'
+        self.process = subprocess.Popen(
+            [sys.executable, 'test/drive_rig.py', protocol, channel, *ros_args], cwd=ROOT,
+            env=ros_env(domain_id), stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT, text=True)
+        self.output = []
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self):
+        for line in self.process.stdout:
+            self.output.append(line)
+
+    @property
+    def text(self):
+        return ''.join(self.output)
+
+    def inject(self, command):
+        self.process.stdin.write(command + '\n')
+        self.process.stdin.flush()
+
+    def last_command_volts(self):
+        """The volts of the last command frame the emulated drive received."""
+        lines = [line for line in self.output if line.startswith('LAST_COMMAND_VOLTS=')]
+        return float(lines[-1].split('=')[1]) if lines else None
+
+    def stop(self, sig=signal.SIGINT, timeout=20.0):
+        if self.process.poll() is None:
+            self.process.send_signal(sig)
+            try:
+                self.process.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+                raise AssertionError(f'rig did not exit on {sig!r}:\n{self.text}')
+        time.sleep(0.2)
+        return self.process.returncode
+
+
+@pytest.fixture
+def rig_factory(domain_id):
+    rigs = []
+
+    def make(protocol, *ros_args):
+        rig = Rig(protocol, domain_id, *ros_args)
+        rigs.append(rig)
+        return rig
+    yield make
+    for rig in rigs:
+        try:
+            rig.stop()
+        except AssertionError:
+            pass
+
+
+def start(rig_factory, probe, protocol, *ros_args):
+    applied = probe.record(Float64, '/voltage_applied')
+    probe.record(DiagnosticArray, '/diagnostics')
+    rig = rig_factory(protocol, *ros_args)
+    probe.wait_for(lambda: len(applied) > 10 or rig.process.poll() is not None, 60.0,
+                   'the driver to publish')
+    assert rig.process.poll() is None, rig.text
+    return rig
+
+
+def applied_now(probe):
+    message = probe.latest('/voltage_applied')
+    return None if message is None else message.data
+
+
+def near(value, volts):
+    """Applied voltage as the drive quantizes it (VESC: duty in steps of 1e-5 of V_bus)."""
+    return value is not None and abs(value - volts) < 0.01
+
+
+def diagnostics_now(probe):
+    message = probe.latest('/diagnostics')
+    return {} if message is None else diagnostic_values(message)
+
+
+def drive(probe, volts, seconds):
+    publisher = probe.publisher(Float64, '/voltage_cmd')
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        publisher.publish(Float64(data=float(volts)))
+        time.sleep(0.01)
+
+
+@pytest.mark.parametrize('protocol', PROTOCOLS)
+def test_pid_controller_unchanged_brings_load_to_setpoint(rig_factory, launch, probe, protocol):
+    loads = probe.record(Float64, '/load_position')
+    # a stock VESC tachometer counts 6 steps per electrical turn (1 rad on a brushed motor):
+    # position control needs its encoder position (STATUS_4 PID position) instead
+    finer = ('-p', 'drive.angle_source:=pid_pos') if protocol == 'vesc' else ()
+    rig = start(rig_factory, probe, protocol, *finer)
+    launch(PID, params={'setpoint': 0.3})
+
+    def held():
+        with probe.lock:
+            if not loads or loads[-1][0] - loads[0][0] < 2.0:
+                return False
+            tail = [m.data for t, m in loads if t > loads[-1][0] - 2.0]
+        return max(abs(x - 0.3) for x in tail) < 0.01
+    probe.wait_for(held, 60.0, 'the load held within 1 cm of 0.3 m for 2 s')
+    values = diagnostics_now(probe)
+    assert values['_level'] == 0, values
+    assert values['backend'] == protocol
+    assert rig.process.poll() is None
+
+
+@pytest.mark.parametrize('protocol', PROTOCOLS)
+def test_stale_feedback_faults_to_zero_volts_and_recover_brings_it_back(rig_factory, probe,
+                                                                       protocol):
+    rig = start(rig_factory, probe, protocol, '-p', 'command_timeout:=5.0')
+    drive(probe, 4.0, 0.5)
+    probe.wait_for(lambda: near(applied_now(probe), 4.0), 5.0, '4 V applied')
+    rig.inject('stop_status')
+    probe.wait_for(lambda: diagnostics_now(probe).get('_level') == 2, 10.0, 'ERROR diagnostics')
+    assert 'fault' in diagnostics_now(probe)['_message']
+    drive(probe, 4.0, 0.3)
+    probe.wait_for(lambda: near(applied_now(probe), 0.0), 5.0, '0 V while faulted')
+    refused = probe.call(Trigger, '/conveyor_driver/recover', Trigger.Request())
+    assert not refused.success  # the cause is still there
+    rig.inject('resume_status')
+    time.sleep(0.5)
+    recovered = probe.call(Trigger, '/conveyor_driver/recover', Trigger.Request())
+    assert recovered.success, recovered.message
+    drive(probe, 3.0, 0.5)
+    probe.wait_for(lambda: near(applied_now(probe), 3.0), 5.0, 'commands applied again')
+    probe.wait_for(lambda: diagnostics_now(probe).get('_level') == 0, 10.0, 'OK diagnostics')
+
+
+@pytest.mark.parametrize('protocol', PROTOCOLS)
+def test_garbage_frames_are_counted_and_ignored(rig_factory, probe, protocol):
+    rig = start(rig_factory, probe, protocol)
+    for _ in range(5):
+        rig.inject('garbage')
+    time.sleep(1.5)
+    drive(probe, 2.0, 0.5)
+    probe.wait_for(lambda: near(applied_now(probe), 2.0), 5.0, 'still driving after garbage')
+    probe.wait_for(lambda: int(diagnostics_now(probe).get('unexpected_frames', 0) or 0) >= 10,
+                   10.0, 'unexpected frames counted in diagnostics')
+    assert rig.process.poll() is None
+
+
+@pytest.mark.parametrize('way_out', ['SIGTERM', 'SIGINT'])
+@pytest.mark.parametrize('protocol', PROTOCOLS)
+def test_signals_leave_last_frame_at_zero_volts(rig_factory, probe, protocol, way_out):
+    rig = start(rig_factory, probe, protocol, '-p', 'command_timeout:=5.0')
+    drive(probe, 5.0, 0.5)
+    probe.wait_for(lambda: near(applied_now(probe), 5.0), 5.0, '5 V applied')
+    assert rig.stop(getattr(signal, way_out)) == 0, rig.text
+    assert rig.last_command_volts() == 0.0, rig.text
+
+
+@pytest.mark.parametrize('protocol', PROTOCOLS)
+def test_deactivate_commands_zero_volts(rig_factory, probe, protocol):
+    rig = start(rig_factory, probe, protocol, '-p', 'command_timeout:=5.0')
+    drive(probe, 5.0, 0.5)
+    probe.wait_for(lambda: near(applied_now(probe), 5.0), 5.0, '5 V applied')
+    result = probe.call(ChangeState, '/conveyor_driver/change_state',
+                        ChangeState.Request(transition=Transition(id=Transition.TRANSITION_DEACTIVATE)))
+    assert result.success
+    drive(probe, 5.0, 0.3)  # a controller that keeps commanding changes nothing
+    rig.inject('last')
+    probe.wait_for(lambda: rig.last_command_volts() is not None, 5.0, 'the emulator report',)
+    assert rig.last_command_volts() == 0.0, rig.text
+    assert rig.process.poll() is None
