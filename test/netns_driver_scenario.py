@@ -1,0 +1,249 @@
+"""Driver node + drive emulator + PID controller, three processes over udp_multicast.
+
+Run INSIDE a private network namespace only (``test/test_driver_netns.py`` does)::
+
+    unshare -n sh -c 'ip link set lo up && ip route add 224.0.0.0/4 dev lo && \\
+        exec python test/netns_driver_scenario.py cia402'
+
+The environment must carry ROS_DOMAIN_ID. Prints one ``RESULT ok ...`` or ``RESULT fail: ...``
+line and exits 0 only on success. Every child is killed on any failure.
+"""
+from __future__ import annotations
+
+import ctypes
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+GROUP = '239.74.163.3'  # multicast group on the namespace's loopback only
+SETPOINT = 0.3
+TOLERANCE = 0.01
+SETTLED_FOR = 2.0
+SETTLE_TIMEOUT = 60.0
+CONNECT_TIMEOUT = 20.0
+
+# Timing margins for a shared, loaded CI machine (three Python processes plus DDS on few CPUs).
+# With the defaults (1 kHz loop, 5 ms TPDOs / 10 ms VESC status, so feedback is "stale" after
+# 15 / 30 ms and latches a fault, 0.25 s heartbeat timeouts, 0.2 s command watchdog) one scheduling hiccup faults
+# the drive for good, and this test is about the processes talking, not about real-time.
+# NETNS_DEFAULT_TIMING=1 runs with the driver's defaults instead.
+EMULATOR_RATE_HZ = '500'  # plant steps of 2 ms in real time: half the CPU of 1 kHz
+RELAXED_DRIVER = {'rate_hz': 200.0, 'command_timeout': 0.5}
+RELAXED_DRIVE = {
+    # stale after 3 feedback periods: 300 ms (TPDOs really come every 100 ms then)
+    'cia402': {'drive.tpdo_period': 0.1, 'drive.master_heartbeat_timeout': 2.0,
+               'drive.drive_heartbeat_timeout': 2.0, 'drive.command_timeout': 1.0},
+    # only what the driver expects (the emulator still sends every 10 ms): stale after 600 ms
+    'vesc': {'drive.status_period': 0.2},
+}
+
+
+def _die_with_parent() -> None:
+    """In the child before exec: SIGKILL it if this scenario process dies (Linux)."""
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
+class Child:
+    """A subprocess with its merged output collected by a reader thread."""
+
+    def __init__(self, name: str, args: list[str], env: dict):
+        self.name = name
+        self.args = args
+        self.lines: list[str] = []
+        self.process = subprocess.Popen(args, env=env, cwd=ROOT, stdout=subprocess.PIPE,
+                                        stderr=subprocess.STDOUT, text=True,
+                                        preexec_fn=_die_with_parent)
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self):
+        for line in self.process.stdout:
+            self.lines.append(line)
+
+    def alive(self) -> bool:
+        return self.process.poll() is None
+
+    def stop(self, sig=signal.SIGTERM, timeout: float = 15.0) -> int | None:
+        """Signal, wait; kill if it hangs. Returns the exit status, None if it had to be killed."""
+        if self.process.poll() is None:
+            self.process.send_signal(sig)
+            try:
+                self.process.wait(timeout=timeout)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+                self.process.wait(timeout=5)
+                self._reader.join(timeout=2)
+                return None
+        self._reader.join(timeout=2)
+        return self.process.returncode
+
+    def kill(self):
+        if self.process.poll() is None:
+            self.process.kill()
+            try:
+                self.process.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                pass
+
+    def tail(self, lines: int = 80) -> str:
+        return ''.join(self.lines[-lines:])
+
+
+def ros_env(domain_id: str) -> dict:
+    env = dict(os.environ)
+    env.update(ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', ROS_DOMAIN_ID=domain_id,
+               PYTHONUNBUFFERED='1', PYTHONFAULTHANDLER='1',
+               PYTHONPATH=ROOT + (os.pathsep + env['PYTHONPATH'] if env.get('PYTHONPATH') else ''))
+    env.pop('ROS_LOCALHOST_ONLY', None)
+    return env
+
+
+def ros_node(module: str, params: dict) -> list[str]:
+    args = [sys.executable, '-m', module, '--ros-args']
+    for name, value in params.items():
+        args += ['-p', f'{name}:={value}']
+    return args
+
+
+def main() -> int:
+    protocol = sys.argv[1] if len(sys.argv) > 1 else 'cia402'
+    domain_id = os.environ.get('ROS_DOMAIN_ID')
+    if not domain_id:
+        print('RESULT fail: ROS_DOMAIN_ID not set', flush=True)
+        return 2
+    # Before rclpy is imported: this process keeps to loopback too.
+    env = ros_env(domain_id)
+    os.environ.update(ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+    os.environ.pop('ROS_LOCALHOST_ONLY', None)
+
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from std_msgs.msg import Float64
+
+    children: dict[str, Child] = {}
+    samples: list[tuple[float, float]] = []
+    lock = threading.Lock()
+    context = rclpy.context.Context()
+    rclpy.init(context=context, domain_id=int(domain_id))
+    node = rclpy.create_node('netns_probe', context=context)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    spinning = True
+
+    def on_load(message):
+        with lock:
+            samples.append((time.monotonic(), message.data))
+
+    node.create_subscription(Float64, 'load_position', on_load, 10)
+
+    def spin():
+        while spinning and context.ok():
+            try:
+                executor.spin_once(timeout_sec=0.05)
+            except Exception:  # noqa: BLE001 - shutting down
+                return
+    spinner = threading.Thread(target=spin, daemon=True)
+    spinner.start()
+
+    def report(ok: bool, why: str) -> None:
+        with lock:
+            last = [round(v, 4) for _, v in samples[-10:]]
+            count = len(samples)
+        if ok:
+            print(f'RESULT ok final={last[-1]:.4f} samples={count}', flush=True)
+            return
+        print(f'RESULT fail: {why} (samples={count}, last={last})', flush=True)
+        for child in children.values():  # PYTHONFAULTHANDLER: every thread's stack in the tail
+            if child.alive():
+                child.process.send_signal(signal.SIGABRT)
+        for child in children.values():
+            try:
+                child.process.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                pass
+            child._reader.join(timeout=2)
+        for name, child in children.items():
+            print(f'--- {name} (rc={child.process.poll()}) output tail ---\n{child.tail()}',
+                  flush=True)
+
+    ok = False
+    start = time.monotonic()
+    try:
+        children['emulator'] = Child('emulator', [
+            sys.executable, '-m', 'conveyor_ros.drive.emulator_cli', '--protocol', protocol,
+            '--interface', 'udp_multicast', '--channel', GROUP, '--rate-hz', EMULATOR_RATE_HZ],
+            env)
+        driver_params = {'protocol': protocol, 'bus.interface': 'udp_multicast',
+                         'bus.channel': GROUP, 'drive.connect_timeout': CONNECT_TIMEOUT}
+        if os.environ.get('NETNS_DEFAULT_TIMING') != '1':
+            driver_params.update(RELAXED_DRIVER, **RELAXED_DRIVE[protocol])
+        children['driver'] = Child('driver', ros_node('conveyor_ros.nodes.driver',
+                                                      driver_params), env)
+        children['pid'] = Child('pid', ros_node('conveyor_ros.nodes.pid_controller', {
+            'setpoint': SETPOINT}), env)
+
+        deadline = time.monotonic() + SETTLE_TIMEOUT + CONNECT_TIMEOUT
+        settled_since = None
+        why = None
+        while True:
+            dead = [n for n, c in children.items() if not c.alive()]
+            if dead:
+                why = f'{", ".join(dead)} exited early'
+                break
+            with lock:
+                t, value = samples[-1] if samples else (None, None)
+            now = time.monotonic()
+            if value is not None and abs(value - SETPOINT) <= TOLERANCE and now - t < 0.5:
+                settled_since = settled_since or now
+                if now - settled_since >= SETTLED_FOR:
+                    break
+            else:
+                settled_since = None
+            if now > deadline:
+                why = (f'load_position did not stay within {TOLERANCE} m of {SETPOINT} for '
+                       f'{SETTLED_FOR} s within {deadline - start:.0f} s')
+                break
+            time.sleep(0.02)
+        # every sample of the settled window must be in the band, not just the ones we polled
+        if why is None:
+            with lock:
+                window = [v for t, v in samples if t >= settled_since]
+            outside = [v for v in window if abs(v - SETPOINT) > TOLERANCE]
+            if outside:
+                why = f'{len(outside)} samples left the band while settled: {outside[:5]}'
+        if why is None:
+            pid_rc = children['pid'].stop(signal.SIGINT)
+            driver_rc = children['driver'].stop(signal.SIGTERM)
+            emulator_rc = children['emulator'].stop(signal.SIGTERM)
+            if driver_rc != 0:
+                why = f'driver exit status {driver_rc} on SIGTERM (0 expected)'
+            elif emulator_rc != 0:
+                why = f'emulator exit status {emulator_rc} on SIGTERM (0 expected)'
+            elif pid_rc not in (0, -signal.SIGINT):
+                why = f'pid_controller exit status {pid_rc} on SIGINT'
+        ok = why is None
+        report(ok, why)
+    except Exception as error:  # noqa: BLE001 - any failure is a RESULT fail line
+        report(False, f'{type(error).__name__}: {error}')
+        ok = False
+    finally:
+        for child in children.values():
+            child.kill()
+        spinning = False
+        spinner.join(timeout=2)
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
+        print(f'scenario took {time.monotonic() - start:.1f} s', flush=True)
+    return 0 if ok else 1
+
+
+if __name__ == '__main__':
+    sys.exit(main())
