@@ -51,11 +51,15 @@ def main():
     threading.Thread(target=commands, args=(emulator,), daemon=True).start()
     args = ['driver', '--ros-args', '-p', f'protocol:={protocol}', '-p', 'bus.interface:=virtual',
             '-p', f'bus.channel:={channel}']
+    # Feedback is stale after 3 feedback periods (15 ms for CiA 402's 5 ms TPDOs, 30 ms for the
+    # VESC's 10 ms status), shorter than this shared machine's stalls when emulator and driver
+    # share a process. Tests check behaviour, not timing: give every supervision limit room.
     if protocol == 'vesc':
-        # feedback is stale after 3 status periods: 30 ms at the stock 10 ms, less than this
-        # shared machine's stalls when emulator and driver share a process; tests check
-        # behaviour, not timing, so allow 150 ms
         args += ['-p', 'drive.status_period:=0.05']
+    else:
+        args += ['-p', 'drive.tpdo_period:=0.05', '-p', 'drive.command_timeout:=0.5',
+                 '-p', 'drive.drive_heartbeat_timeout:=0.5',
+                 '-p', 'drive.master_heartbeat_timeout:=0.5']
     args += ros_args
     try:
         code = driver.main(args)

@@ -182,6 +182,10 @@ def main() -> int:
             env)
         driver_params = {'protocol': protocol, 'bus.interface': 'udp_multicast',
                          'bus.channel': GROUP, 'drive.connect_timeout': CONNECT_TIMEOUT}
+        if protocol == 'vesc':
+            # a stock VESC tachometer counts 6 steps per electrical turn (0.1 m of load per
+            # step here): position control needs the encoder position of STATUS_4
+            driver_params['drive.angle_source'] = 'pid_pos'
         if os.environ.get('NETNS_DEFAULT_TIMING') != '1':
             driver_params.update(RELAXED_DRIVER, **RELAXED_DRIVE[protocol])
         children['driver'] = Child('driver', ros_node('conveyor_ros.nodes.driver',

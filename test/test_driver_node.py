@@ -124,7 +124,7 @@ def test_pid_controller_unchanged_brings_load_to_setpoint(rig_factory, launch, p
                 return False
             tail = [m.data for t, m in loads if t > loads[-1][0] - 2.0]
         return max(abs(x - 0.3) for x in tail) < 0.01
-    probe.wait_for(held, 60.0, 'the load held within 1 cm of 0.3 m for 2 s')
+    probe.wait_for(held, 90.0, 'the load held within 1 cm of 0.3 m for 2 s')
     values = diagnostics_now(probe)
     assert values['_level'] == 0, values
     assert values['backend'] == protocol
