@@ -2,10 +2,12 @@
 
     python test/drive_rig.py PROTOCOL CHANNEL [ros args...]
 
-The emulator runs the simulated plant in real time. Lines on stdin inject faults
-(`stop_status`, `resume_status`, `stop_heartbeat`, `resume_heartbeat`, `emcy`, `clear_emcy`,
-`garbage`, `last`); `last` and the exit print `LAST_COMMAND_VOLTS=<volts>` and
-`EMULATOR_ENABLED=<bool>` so tests can see what the drive was told last.
+The emulator runs the simulated plant in real time. Lines on stdin inject faults:
+`stop_status`, `resume_status`, `garbage`, `bus_off`, `bus_restarted`, `tx_full`, `tx_ok`
+(the driver's transmit queue full: ENOBUFS), `explode` (the next voltage_cmd callback raises),
+and for CiA 402 `stop_heartbeat`, `resume_heartbeat`, `emcy`, `clear_emcy`, `drive_fault`,
+`clear_drive_fault`. `last` and the exit print `LAST_COMMAND_VOLTS=<volts>` so tests can see
+what the drive was told last.
 """
 import os
 import sys
@@ -14,8 +16,26 @@ import threading
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from conveyor_ros.drive.bus import BusConfig  # noqa: E402
-from conveyor_ros.drive.emulator import make_emulator, make_plant  # noqa: E402
-from conveyor_ros.nodes import driver  # noqa: E402
+from conveyor_ros.drive import backend as drive_backend  # noqa: E402
+from conveyor_ros.drive.emulator import FaultInjector, make_emulator, make_plant  # noqa: E402
+from conveyor_ros.nodes import conveyor_interface, driver  # noqa: E402
+
+INJECTOR = FaultInjector()
+ARMED = {'explode': False}
+
+
+def _with_injector(protocol, bus_config, drive_config=None, bus_factory=None):
+    return drive_backend.make_backend(protocol, bus_config, drive_config, INJECTOR)
+
+
+def _arm_callbacks():
+    original = conveyor_interface.ConveyorInterface._on_command
+
+    def on_command(self, message):
+        if ARMED['explode']:
+            raise RuntimeError('injected failure in the voltage_cmd callback')
+        return original(self, message)
+    conveyor_interface.ConveyorInterface._on_command = on_command
 
 
 def report(emulator):
@@ -29,7 +49,15 @@ def commands(emulator):
         'garbage': lambda: [emulator.send_garbage(), emulator.send_wrong_length(),
                             emulator.send_unknown_id()],
         'last': lambda: report(emulator),
+        'bus_off': lambda: emulator.send_error_frame(bus_off=True),
+        'bus_restarted': lambda: emulator.send_error_frame(restarted=True),
+        'tx_full': lambda: setattr(INJECTOR, 'tx_full', True),
+        'tx_ok': lambda: setattr(INJECTOR, 'tx_full', False),
+        'explode': lambda: ARMED.__setitem__('explode', True),
     }
+    if hasattr(emulator, 'inject_fault'):
+        actions['drive_fault'] = lambda: emulator.inject_fault(persistent=True)
+        actions['clear_drive_fault'] = emulator.clear_fault_cause
     for name in ('stop_heartbeat', 'resume_heartbeat', 'clear_emcy'):
         if hasattr(emulator, name):
             actions[name] = getattr(emulator, name)
@@ -45,6 +73,8 @@ def commands(emulator):
 def main():
     protocol, channel, ros_args = sys.argv[1], sys.argv[2], sys.argv[3:]
     bus = BusConfig(interface='virtual', channel=channel)
+    driver.make_backend = _with_injector  # the driver's bus can be made to fail on demand
+    _arm_callbacks()
     emulator = make_emulator(protocol, make_plant(), bus)
     emulator.open()
     emulator.start(1000.0)

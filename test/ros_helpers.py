@@ -116,10 +116,21 @@ class Probe:
         self.node.create_subscription(msg_type, topic, callback, qos)
         return store
 
-    def publisher(self, msg_type, topic: str, reliable: bool = True):
-        qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE if reliable
-                         else ReliabilityPolicy.BEST_EFFORT)
-        return self.node.create_publisher(msg_type, topic, qos)
+    def publisher(self, msg_type, topic: str, reliable: bool = True, timeout: float = 20.0):
+        """One publisher per (topic, QoS), returned once a subscriber has matched it: what is
+        published before discovery completes would be lost."""
+        key = (topic, reliable)
+        cache = self.__dict__.setdefault('_publishers', {})
+        if key not in cache:
+            qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE if reliable
+                             else ReliabilityPolicy.BEST_EFFORT)
+            cache[key] = self.node.create_publisher(msg_type, topic, qos)
+        publisher = cache[key]
+        deadline = time.monotonic() + timeout
+        while publisher.get_subscription_count() == 0 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert publisher.get_subscription_count() > 0, f'nobody subscribes {topic}'
+        return publisher
 
     def call(self, srv_type, name: str, request, timeout: float = 10.0):
         client = self.node.create_client(srv_type, name)

@@ -189,3 +189,55 @@ def test_deactivate_commands_zero_volts(rig_factory, probe, protocol):
     probe.wait_for(lambda: rig.last_command_volts() is not None, 5.0, 'the emulator report',)
     assert rig.last_command_volts() == 0.0, rig.text
     assert rig.process.poll() is None
+
+
+FAULTS = [  # (protocol, inject, clear)
+    ('cia402', 'emcy', 'clear_emcy'),
+    ('cia402', 'stop_heartbeat', 'resume_heartbeat'),
+    ('cia402', 'drive_fault', 'clear_drive_fault'),
+    ('cia402', 'bus_off', 'bus_restarted'),
+    ('cia402', 'tx_full', 'tx_ok'),
+    ('vesc', 'bus_off', 'bus_restarted'),
+    ('vesc', 'tx_full', 'tx_ok'),
+]
+
+
+@pytest.mark.parametrize('protocol, inject, clear', FAULTS,
+                         ids=[f'{p}-{i}' for p, i, _ in FAULTS])
+def test_injected_fault_gives_zero_volts_error_and_recover_brings_it_back(
+        rig_factory, probe, protocol, inject, clear):
+    rig = start(rig_factory, probe, protocol, '-p', 'command_timeout:=5.0')
+    drive(probe, 4.0, 0.5)
+    probe.wait_for(lambda: near(applied_now(probe), 4.0), 5.0, '4 V applied')
+    rig.inject(inject)
+    probe.wait_for(lambda: diagnostics_now(probe).get('_level') == 2, 10.0,
+                   f'ERROR diagnostics after {inject}')
+    drive(probe, 4.0, 0.3)
+    probe.wait_for(lambda: near(applied_now(probe), 0.0), 5.0, '0 V while faulted')
+    if inject == 'drive_fault':  # a persistent drive fault refuses the reset
+        assert not probe.call(Trigger, '/conveyor_driver/recover', Trigger.Request()).success
+    rig.inject(clear)
+    deadline = time.monotonic() + 15.0
+    while True:  # the cause may take a few feedback periods to clear
+        result = probe.call(Trigger, '/conveyor_driver/recover', Trigger.Request())
+        if result.success or time.monotonic() > deadline:
+            break
+        time.sleep(0.3)
+    assert result.success, result.message
+    drive(probe, 3.0, 0.5)
+    probe.wait_for(lambda: near(applied_now(probe), 3.0), 5.0, 'commands applied again')
+    assert rig.process.poll() is None
+
+
+@pytest.mark.parametrize('protocol', PROTOCOLS)
+def test_exception_in_a_callback_leaves_last_frame_at_zero_volts(rig_factory, probe, protocol):
+    rig = start(rig_factory, probe, protocol, '-p', 'command_timeout:=5.0')
+    drive(probe, 5.0, 0.5)
+    probe.wait_for(lambda: near(applied_now(probe), 5.0), 5.0, '5 V applied')
+    rig.inject('explode')
+    time.sleep(0.3)
+    drive(probe, 5.0, 0.3)  # this callback raises: the node goes down
+    rig.process.wait(20.0)
+    time.sleep(0.3)
+    assert 'injected failure' in rig.text
+    assert rig.last_command_volts() == 0.0, rig.text
