@@ -97,7 +97,7 @@ def run(sections: int, duration: float) -> dict:
 def main() -> int:
     duration = float(sys.argv[1]) if len(sys.argv) > 1 else 30.0
     ok = True
-    for sections in (1, 20):
+    for sections in [int(n) for n in os.environ.get("SECTIONS", "1,20").split(",")]:
         r = run(sections, duration)
         period = 1e-3
         drift_ok = max(abs(r['drift'][0]), abs(r['drift'][1])) <= 2 * period

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import gc
 import math
 import os
 import sys
@@ -196,6 +197,10 @@ class ConveyorInterface:
         # The loop thread shares the GIL with the executor; Python's default 5 ms switch interval
         # would let a callback hold the loop off for five periods.
         sys.setswitchinterval(min(sys.getswitchinterval(), self.period / 4))
+        # What exists now (modules, the node, the plant) lives as long as the process: move it
+        # out of the collector's reach, so a full collection stays short inside a period.
+        gc.collect()
+        gc.freeze()
         self._running.set()
         self._thread = threading.Thread(target=self._loop, name='conveyor-loop', daemon=True)
         self._thread.start()
