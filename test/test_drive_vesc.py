@@ -124,7 +124,9 @@ def test_load_sensor_frame_replaces_the_estimate(request):
         rig.run(1.0, 8.0)
         feedback = rig.backend.read()
         assert not feedback.load_is_estimate
-        assert feedback.load_position == pytest.approx(rig.plant.load_position, abs=0.02)
+        # the plant keeps moving in real time: allow 100 ms of sensor-frame age at its speed
+        allowed = 0.02 + 0.1 * abs(rig.plant.load_velocity)
+        assert feedback.load_position == pytest.approx(rig.plant.load_position, abs=allowed)
         assert feedback.load_position > 0.0
     finally:
         rig.close()
