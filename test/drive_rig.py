@@ -83,13 +83,13 @@ def main():
             '-p', f'bus.channel:={channel}']
     # Feedback is stale after 3 feedback periods (15 ms for CiA 402's 5 ms TPDOs, 30 ms for the
     # VESC's 10 ms status), shorter than this shared machine's stalls when emulator and driver
-    # share a process. Tests check behaviour, not timing: give every supervision limit room.
+    # share a process. Tests check behaviour, not timing: give every supervision limit room (0.3-0.6 s).
     if protocol == 'vesc':
-        args += ['-p', 'drive.status_period:=0.05']
+        args += ['-p', 'drive.status_period:=0.2']
     else:
-        args += ['-p', 'drive.tpdo_period:=0.05', '-p', 'drive.command_timeout:=0.5',
-                 '-p', 'drive.drive_heartbeat_timeout:=0.5',
-                 '-p', 'drive.master_heartbeat_timeout:=0.5']
+        args += ['-p', 'drive.tpdo_period:=0.1', '-p', 'drive.command_timeout:=1.0',
+                 '-p', 'drive.drive_heartbeat_timeout:=2.0',
+                 '-p', 'drive.master_heartbeat_timeout:=2.0']
     args += ros_args
     try:
         code = driver.main(args)

@@ -101,6 +101,20 @@ def diagnostics_now(probe):
     return {} if message is None else diagnostic_values(message)
 
 
+def drive_until_applied(probe, volts, timeout=10.0):
+    """Command ``volts`` at 100 Hz until the driver reports applying it (a controller keeps
+    commanding too); fails after ``timeout``."""
+    publisher = probe.publisher(Float64, '/voltage_cmd')
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        publisher.publish(Float64(data=float(volts)))
+        if near(applied_now(probe), volts):
+            return
+        time.sleep(0.01)
+    raise AssertionError(f'{volts} V never applied (last {applied_now(probe)!r}); '
+                         f'diagnostics: {diagnostics_now(probe)}')
+
+
 def drive(probe, volts, seconds):
     publisher = probe.publisher(Float64, '/voltage_cmd')
     end = time.monotonic() + seconds
@@ -135,8 +149,7 @@ def test_pid_controller_unchanged_brings_load_to_setpoint(rig_factory, launch, p
 def test_stale_feedback_faults_to_zero_volts_and_recover_brings_it_back(rig_factory, probe,
                                                                        protocol):
     rig = start(rig_factory, probe, protocol, '-p', 'command_timeout:=5.0')
-    drive(probe, 4.0, 0.5)
-    probe.wait_for(lambda: near(applied_now(probe), 4.0), 5.0, '4 V applied')
+    drive_until_applied(probe, 4.0)
     rig.inject('stop_status')
     probe.wait_for(lambda: diagnostics_now(probe).get('_level') == 2, 10.0, 'ERROR diagnostics')
     assert 'fault' in diagnostics_now(probe)['_message']
@@ -148,8 +161,7 @@ def test_stale_feedback_faults_to_zero_volts_and_recover_brings_it_back(rig_fact
     time.sleep(0.5)
     recovered = probe.call(Trigger, '/conveyor_driver/recover', Trigger.Request())
     assert recovered.success, recovered.message
-    drive(probe, 3.0, 0.5)
-    probe.wait_for(lambda: near(applied_now(probe), 3.0), 5.0, 'commands applied again')
+    drive_until_applied(probe, 3.0)
     probe.wait_for(lambda: diagnostics_now(probe).get('_level') == 0, 10.0, 'OK diagnostics')
 
 
@@ -159,8 +171,7 @@ def test_garbage_frames_are_counted_and_ignored(rig_factory, probe, protocol):
     for _ in range(5):
         rig.inject('garbage')
     time.sleep(1.5)
-    drive(probe, 2.0, 0.5)
-    probe.wait_for(lambda: near(applied_now(probe), 2.0), 5.0, 'still driving after garbage')
+    drive_until_applied(probe, 2.0)
     probe.wait_for(lambda: int(diagnostics_now(probe).get('unexpected_frames', 0) or 0) >= 10,
                    10.0, 'unexpected frames counted in diagnostics')
     assert rig.process.poll() is None
@@ -170,8 +181,7 @@ def test_garbage_frames_are_counted_and_ignored(rig_factory, probe, protocol):
 @pytest.mark.parametrize('protocol', PROTOCOLS)
 def test_signals_leave_last_frame_at_zero_volts(rig_factory, probe, protocol, way_out):
     rig = start(rig_factory, probe, protocol, '-p', 'command_timeout:=5.0')
-    drive(probe, 5.0, 0.5)
-    probe.wait_for(lambda: near(applied_now(probe), 5.0), 5.0, '5 V applied')
+    drive_until_applied(probe, 5.0)
     assert rig.stop(getattr(signal, way_out)) == 0, rig.text
     assert rig.last_command_volts() == 0.0, rig.text
 
@@ -179,8 +189,7 @@ def test_signals_leave_last_frame_at_zero_volts(rig_factory, probe, protocol, wa
 @pytest.mark.parametrize('protocol', PROTOCOLS)
 def test_deactivate_commands_zero_volts(rig_factory, probe, protocol):
     rig = start(rig_factory, probe, protocol, '-p', 'command_timeout:=5.0')
-    drive(probe, 5.0, 0.5)
-    probe.wait_for(lambda: near(applied_now(probe), 5.0), 5.0, '5 V applied')
+    drive_until_applied(probe, 5.0)
     result = probe.call(ChangeState, '/conveyor_driver/change_state',
                         ChangeState.Request(transition=Transition(id=Transition.TRANSITION_DEACTIVATE)))
     assert result.success
@@ -207,8 +216,7 @@ FAULTS = [  # (protocol, inject, clear)
 def test_injected_fault_gives_zero_volts_error_and_recover_brings_it_back(
         rig_factory, probe, protocol, inject, clear):
     rig = start(rig_factory, probe, protocol, '-p', 'command_timeout:=5.0')
-    drive(probe, 4.0, 0.5)
-    probe.wait_for(lambda: near(applied_now(probe), 4.0), 5.0, '4 V applied')
+    drive_until_applied(probe, 4.0)
     rig.inject(inject)
     probe.wait_for(lambda: diagnostics_now(probe).get('_level') == 2, 10.0,
                    f'ERROR diagnostics after {inject}')
@@ -224,19 +232,20 @@ def test_injected_fault_gives_zero_volts_error_and_recover_brings_it_back(
             break
         time.sleep(0.3)
     assert result.success, result.message
-    drive(probe, 3.0, 0.5)
-    probe.wait_for(lambda: near(applied_now(probe), 3.0), 5.0, 'commands applied again')
+    drive_until_applied(probe, 3.0)
     assert rig.process.poll() is None
 
 
 @pytest.mark.parametrize('protocol', PROTOCOLS)
 def test_exception_in_a_callback_leaves_last_frame_at_zero_volts(rig_factory, probe, protocol):
     rig = start(rig_factory, probe, protocol, '-p', 'command_timeout:=5.0')
-    drive(probe, 5.0, 0.5)
-    probe.wait_for(lambda: near(applied_now(probe), 5.0), 5.0, '5 V applied')
+    drive_until_applied(probe, 5.0)
+    publisher = probe.publisher(Float64, '/voltage_cmd')
     rig.inject('explode')
     time.sleep(0.3)
-    drive(probe, 5.0, 0.3)  # this callback raises: the node goes down
+    for _ in range(30):  # the next command's callback raises: the node goes down
+        publisher.publish(Float64(data=5.0))
+        time.sleep(0.01)
     rig.process.wait(20.0)
     time.sleep(0.3)
     assert 'injected failure' in rig.text
