@@ -10,7 +10,6 @@ line and exits 0 only on success. Every child is killed on any failure.
 """
 from __future__ import annotations
 
-import ctypes
 import os
 import signal
 import subprocess
@@ -19,6 +18,9 @@ import threading
 import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.join(ROOT, 'test'))
+
+from scenario_children import Child, ros_env, ros_node  # noqa: E402
 GROUP = '239.74.163.3'  # multicast group on the namespace's loopback only
 SETPOINT = 0.3
 TOLERANCE = 0.01
@@ -40,76 +42,6 @@ RELAXED_DRIVE = {
     # only what the driver expects (the emulator still sends every 10 ms): stale after 600 ms
     'vesc': {'drive.status_period': 0.2},
 }
-
-
-def _die_with_parent() -> None:
-    """In the child before exec: SIGKILL it if this scenario process dies (Linux)."""
-    try:
-        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        pass
-
-
-class Child:
-    """A subprocess with its merged output collected by a reader thread."""
-
-    def __init__(self, name: str, args: list[str], env: dict):
-        self.name = name
-        self.args = args
-        self.lines: list[str] = []
-        self.process = subprocess.Popen(args, env=env, cwd=ROOT, stdout=subprocess.PIPE,
-                                        stderr=subprocess.STDOUT, text=True,
-                                        preexec_fn=_die_with_parent)
-        self._reader = threading.Thread(target=self._read, daemon=True)
-        self._reader.start()
-
-    def _read(self):
-        for line in self.process.stdout:
-            self.lines.append(line)
-
-    def alive(self) -> bool:
-        return self.process.poll() is None
-
-    def stop(self, sig=signal.SIGTERM, timeout: float = 15.0) -> int | None:
-        """Signal, wait; kill if it hangs. Returns the exit status, None if it had to be killed."""
-        if self.process.poll() is None:
-            self.process.send_signal(sig)
-            try:
-                self.process.wait(timeout=timeout)
-            except subprocess.TimeoutExpired:
-                self.process.kill()
-                self.process.wait(timeout=5)
-                self._reader.join(timeout=2)
-                return None
-        self._reader.join(timeout=2)
-        return self.process.returncode
-
-    def kill(self):
-        if self.process.poll() is None:
-            self.process.kill()
-            try:
-                self.process.wait(timeout=5)
-            except subprocess.TimeoutExpired:
-                pass
-
-    def tail(self, lines: int = 80) -> str:
-        return ''.join(self.lines[-lines:])
-
-
-def ros_env(domain_id: str) -> dict:
-    env = dict(os.environ)
-    env.update(ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', ROS_DOMAIN_ID=domain_id,
-               PYTHONUNBUFFERED='1', PYTHONFAULTHANDLER='1',
-               PYTHONPATH=ROOT + (os.pathsep + env['PYTHONPATH'] if env.get('PYTHONPATH') else ''))
-    env.pop('ROS_LOCALHOST_ONLY', None)
-    return env
-
-
-def ros_node(module: str, params: dict) -> list[str]:
-    args = [sys.executable, '-m', module, '--ros-args']
-    for name, value in params.items():
-        args += ['-p', f'{name}:={value}']
-    return args
 
 
 def main() -> int:
