@@ -30,7 +30,7 @@ from ros_helpers import NodeProcess, Probe, diagnostic_values, new_domain_id  # 
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from std_msgs.msg import Float64  # noqa: E402
 
-PRIORITY = int(os.environ.get('REALTIME_PRIORITY', '0'))  # the node's realtime_priority
+PRIORITY = int(os.environ.get('REALTIME_PRIORITY', '50'))  # the node's realtime_priority
 BARE_LOOP = '''
 import time, sys, numpy as np
 period, end = 1e-3, time.monotonic() + float(sys.argv[1])

@@ -43,7 +43,7 @@ conveyor_simulator:
     voltage_limit: 24.0       # V
     command_timeout: 0.2      # s, 0 disables the watchdog
     diagnostics_period: 1.0   # s
-    realtime_priority: 0      # SCHED_FIFO priority of the loop thread, 0 = normal (needs rtprio)
+    realtime_priority: 50     # SCHED_FIFO priority of the loop thread, 0 = normal (needs rtprio)
     motor_joint_name: motor
     load_joint_name: load
     publish_clock: false      # publish /clock with the simulation time

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import os
 import signal
-import subprocess
 import sys
 import threading
 import time
@@ -94,15 +93,12 @@ def main() -> int:
         print(f'RESULT fail: {why} (samples={count}, last={last})', flush=True)
         for child in children.values():  # PYTHONFAULTHANDLER: every thread's stack in the tail
             if child.alive():
-                child.process.send_signal(signal.SIGABRT)
+                child.send_signal(signal.SIGABRT)
         for child in children.values():
-            try:
-                child.process.wait(timeout=5)
-            except subprocess.TimeoutExpired:
-                pass
-            child._reader.join(timeout=2)
+            child.wait(5)
+            child.close()
         for name, child in children.items():
-            print(f'--- {name} (rc={child.process.poll()}) output tail ---\n{child.tail()}',
+            print(f'--- {name} (rc={child.poll()}) output tail ---\n{child.tail()}',
                   flush=True)
 
     ok = False

@@ -1,26 +1,30 @@
-"""Driver node + drive emulator + PID controller over real SocketCAN ``vcan0``, with SocketCAN faults.
+"""Driver nodes + drive emulators + PID controllers over real SocketCAN ``vcan0``, with faults.
 
 Run INSIDE the vcan_guest QEMU guest only (``test/test_socketcan_guest.py`` does)::
 
     tools/vcan_guest/run_in_guest.sh -- python test/socketcan_guest_scenario.py [cia402 vesc]
+        [--cases busoff,enobufs,linkdown,recreate]
 
-For each protocol in turn (one guest boot for all: every boot and every Python start is slow):
-emulator, driver and PID controller as three processes on ``socketcan``/``vcan0``; wait until the
-load holds within TOLERANCE of SETPOINT; stop the PID and, against the running driver, inject:
+All protocols at once, on one bus, as a rig with two drives would run (every Python start in the
+guest is slow, so doing them side by side halves the run): per protocol an emulator, a driver
+and a PID controller, three processes, the driver and PID in the namespace ``/<protocol>``.
+The CiA 402 drive uses 11-bit and the VESC 29-bit identifiers, so they share vcan0 without
+clashing. Wait until each load holds within TOLERANCE of SETPOINT; stop the PIDs and, against
+the running drivers, inject (each fault hits the whole bus, so every driver must see it):
 
 * ``busoff``: a CAN error frame with CAN_ERR_BUSOFF sent on vcan0 -> diagnostics ERROR;
   ``~/recover`` -> OK (frames arriving again after the bus-off let the bus fault be acknowledged);
 * ``enobufs``: a tbf qdisc (10 kbit/s) on vcan0 plus a flood of frames from this process, so the
-  transmit queue is full -> the driver's sends fail with ENOBUFS -> ERROR; qdisc removed ->
+  transmit queue is full -> the drivers' sends fail with ENOBUFS -> ERROR; qdisc removed ->
   ``~/recover`` -> OK;
 * ``linkdown``: ``ip link set vcan0 down`` -> ERROR; ``up`` -> the buses reopen -> recover -> OK;
 * ``recreate``: ``ip link del vcan0``, then ``ip link add dev vcan0 type vcan`` + up -> the old
-  sockets are dead, driver and emulator must reopen their buses -> recover -> OK.
+  sockets are dead, drivers and emulators must reopen their buses -> recover -> OK.
 
 After each recovery a voltage command must be applied again (``voltage_applied`` follows it) and
 the load must move in its direction (the emulator is in the loop again). Prints one
-``RESULT <protocol>.<case> ok|fail: why`` line per step and exits 0 only when all are ok. Every
-child is killed in ``finally``. The environment must carry ROS_DOMAIN_ID.
+``RESULT <protocol>.<case> ok|fail: why`` line per protocol and step and exits 0 only when all
+are ok. Every child is killed in ``finally``. The environment must carry ROS_DOMAIN_ID.
 """
 from __future__ import annotations
 
@@ -37,32 +41,36 @@ import time
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(ROOT, 'test'))
 
-from scenario_children import Child, ros_env, ros_node  # noqa: E402
+from scenario_children import ForkServer, ros_env, ros_node  # noqa: E402
 CHANNEL = 'vcan0'
 SETPOINT = 0.3
 TOLERANCE = 0.01
 SETTLED_FOR = 2.0
-SETTLE_TIMEOUT = 60.0  # after the driver's first load_position
-EMULATOR_TIMEOUT = 70.0  # until the emulator runs (~35 s in the guest: scipy, numba, EDS)
-START_TIMEOUT = 60.0  # then until the driver's first load_position (Python starts ~20 s here)
+SETTLE_TIMEOUT = 60.0  # after a driver's first load_position
+EMULATOR_TIMEOUT = 90.0  # until the emulators run (~50 s in the guest: scipy, numba, EDS)
+START_TIMEOUT = 60.0  # then until a driver's first load_position
 FAULT_TIMEOUT = 15.0
 RECOVER_TIMEOUT = 30.0
 COMMAND_VOLTS = 1.0
 DRIVER_NAME = 'conveyor_driver'
 
-# The guest runs Python 15-20x slower than the host, on 2 vCPUs shared by 4 Python processes:
-# slow loops and generous timeouts, so that only the injected faults fault the drive.
+# The guest runs Python 15-20x slower than the host, on 2 vCPUs shared by 7 Python processes:
+# slow loops and generous timeouts, so that only the injected faults fault the drives.
 EMULATOR_RATE_HZ = '100'
-RELAXED_DRIVER = {'rate_hz': 50.0, 'command_timeout': 2.0, 'diagnostics_period': 0.5,
+RELAXED_DRIVER = {'rate_hz': 20.0, 'command_timeout': 2.0, 'diagnostics_period': 0.5,
                   'drive.connect_timeout': 60.0, 'drive.state_timeout': 5.0,
                   'bus.reopen_delay_max': 0.5}
 RELAXED_DRIVE = {
-    # stale after 3 TPDO periods: 300 ms
-    'cia402': {'drive.tpdo_period': 0.1, 'drive.master_heartbeat_timeout': 3.0,
-               'drive.drive_heartbeat_timeout': 3.0, 'drive.command_timeout': 2.0},
-    # the emulator sends every 50 ms (drive file below); the driver expects 150 ms: stale 450 ms
-    'vesc': {'drive.status_period': 0.15, 'drive.angle_source': 'pid_pos'},
+    # stale after 3 TPDO periods: 300 ms (slower TPDOs delay the PID's loop too much)
+    'cia402': {'drive.tpdo_period': 0.1, 'drive.master_heartbeat_timeout': 5.0,
+               'drive.drive_heartbeat_timeout': 5.0, 'drive.command_timeout': 2.0},
+    # the emulator sends every 50 ms (drive file below); the driver expects 200 ms: stale 600 ms
+    'vesc': {'drive.status_period': 0.2, 'drive.angle_source': 'pid_pos'},
 }
+# The PID detuned from its defaults (kp 2, ki 1) for the guest's feedback delay (feedback every
+# 0.2 s, plus up to ~0.3 s of CPU stalls): on the nonlinear plant the defaults diverge with that
+# delay, these settle in about 9 s (a simulation of the loop with that sampling and delay).
+PID_PARAMS = {'setpoint': SETPOINT, 'kp': 1.0, 'ki': 0.5, 'rate_hz': 20.0}
 VESC_EMULATOR_FILE = """\
 protocol: vesc
 bus: {interface: socketcan, channel: vcan0}
@@ -111,38 +119,27 @@ def restore_link() -> None:
 
 
 class Probe:
-    """The test's ROS node: load_position, voltage_applied, /diagnostics in; voltage_cmd out."""
+    """The test's ROS node; one DriveView per protocol (namespace)."""
 
-    def __init__(self, domain_id: int):
+    def __init__(self, domain_id: int, protocols: list[str]):
         import rclpy
         from rclpy.executors import SingleThreadedExecutor
-        from rclpy.qos import qos_profile_sensor_data
-        from diagnostic_msgs.msg import DiagnosticArray
-        from std_msgs.msg import Float64
-        from std_srvs.srv import Trigger
         self.rclpy = rclpy
-        self.Float64, self.Trigger = Float64, Trigger
-        self.lock = threading.Lock()
-        self.load: list[tuple[float, float]] = []
-        self.applied: list[tuple[float, float]] = []
-        self.diag: list[tuple[float, int, str, dict]] = []
         self.context = rclpy.context.Context()
         rclpy.init(context=self.context, domain_id=domain_id)
         self.node = rclpy.create_node('socketcan_guest_probe', context=self.context)
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
-        self.node.create_subscription(Float64, 'load_position', self._on_load,
-                                      qos_profile_sensor_data)
-        self.node.create_subscription(Float64, 'voltage_applied', self._on_applied,
-                                      qos_profile_sensor_data)
+        self.drives = {p: DriveView(self.node, p) for p in protocols}
+        from diagnostic_msgs.msg import DiagnosticArray
         self.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diag, 10)
-        self.cmd_pub = self.node.create_publisher(Float64, 'voltage_cmd', 10)
-        self.recover_client = self.node.create_client(Trigger, f'/{DRIVER_NAME}/recover')
-        self.command: float | None = None  # None: this probe does not command (the PID does)
         self.spinning = True
-        self.node.create_timer(0.1, self._send_command)
         self.spinner = threading.Thread(target=self._spin, daemon=True)
         self.spinner.start()
+
+    def _on_diag(self, msg):
+        for view in self.drives.values():
+            view.on_diag(msg)
 
     def _spin(self):
         while self.spinning and self.context.ok():
@@ -150,6 +147,40 @@ class Probe:
                 self.executor.spin_once(timeout_sec=0.05)
             except Exception:  # noqa: BLE001 - shutting down
                 return
+
+    def close(self):
+        self.spinning = False
+        self.spinner.join(timeout=2)
+        self.executor.shutdown()
+        self.node.destroy_node()
+        self.rclpy.try_shutdown(context=self.context)
+
+
+class DriveView:
+    """One driver as a controller sees it: /<protocol>/load_position, voltage_applied, its
+    /diagnostics status (hardware_id is the protocol), voltage_cmd out, ~/recover."""
+
+    def __init__(self, node, protocol: str):
+        from rclpy.qos import qos_profile_sensor_data
+        from std_msgs.msg import Float64
+        from std_srvs.srv import Trigger
+        self.protocol = protocol
+        self.Float64, self.Trigger = Float64, Trigger
+        self.lock = threading.Lock()
+        self.load: list[tuple[float, float]] = []
+        self.applied: list[tuple[float, float]] = []
+        self.diag: list[tuple[float, int, str, dict]] = []
+        ns = f'/{protocol}'
+        node.create_subscription(Float64, f'{ns}/load_position', self._on_load,
+                                 qos_profile_sensor_data)
+        node.create_subscription(Float64, f'{ns}/voltage_applied', self._on_applied,
+                                 qos_profile_sensor_data)
+        self.cmd_pub = node.create_publisher(Float64, f'{ns}/voltage_cmd', 10)
+        self.recover_client = node.create_client(Trigger, f'{ns}/{DRIVER_NAME}/recover')
+        self.command: float | None = None  # None: the probe does not command (the PID does)
+        node.create_timer(0.1, self._send_command)
+        # the running command check: (volts, t0, start_x) or None
+        self._check: tuple[float, float, float | None] | None = None
 
     def _on_load(self, msg):
         with self.lock:
@@ -159,10 +190,10 @@ class Probe:
         with self.lock:
             self.applied.append((time.monotonic(), msg.data))
 
-    def _on_diag(self, msg):
+    def on_diag(self, msg):
         now = time.monotonic()
         for status in msg.status:
-            if not status.name.startswith(DRIVER_NAME):
+            if not status.name.startswith(DRIVER_NAME) or status.hardware_id != self.protocol:
                 continue
             level = status.level[0] if isinstance(status.level, (bytes, bytearray)) \
                 else int(status.level)
@@ -174,25 +205,32 @@ class Probe:
         if self.command is not None:
             self.cmd_pub.publish(self.Float64(data=float(self.command)))
 
-    def clear(self):
-        with self.lock:
-            self.load.clear()
-            self.applied.clear()
-            self.diag.clear()
-
     def last_load(self):
         with self.lock:
             return self.load[-1] if self.load else (None, None)
 
-    def wait_diag(self, want_error: bool, since: float, timeout: float):
-        """The first driver status after ``since`` that is ERROR (want_error) or OK; None."""
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            with self.lock:
-                for entry in self.diag:
-                    if entry[0] >= since and (entry[1] == 2 if want_error else entry[1] == 0):
-                        return entry
-            time.sleep(0.05)
+    def trace(self, every: float = 1.0) -> str:
+        """load_position and voltage_applied about once per ``every`` s, for a failure."""
+        with self.lock:
+            load, applied = list(self.load), list(self.applied)
+        parts, next_t = [], None
+        for t, x in load:
+            if next_t is None or t >= next_t:
+                volts = next((v for ta, v in reversed(applied) if ta <= t), None)
+                parts.append(f'{x:+.3f} m/{volts if volts is None else round(volts, 2)} V')
+                next_t = t + every
+        with self.lock:
+            values = self.diag[-1][3] if self.diag else {}
+        rate = (len(load) - 1) / (load[-1][0] - load[0][0]) if len(load) > 1 else 0.0
+        return (f'trace (every {every:g} s, load/voltage_applied): {" ".join(parts)}; '
+                f'load_position at {rate:.1f} msg/s; last diagnostics {values}')
+
+    def diag_since(self, want_error: bool, since: float):
+        """The first status after ``since`` that is ERROR (want_error) or OK; None."""
+        with self.lock:
+            for entry in self.diag:
+                if entry[0] >= since and (entry[1] == 2 if want_error else entry[1] == 0):
+                    return entry
         return None
 
     def last_diag(self) -> str:
@@ -225,39 +263,43 @@ class Probe:
             time.sleep(0.5)
         return False, message
 
-    def check_command(self, volts: float, timeout: float = 15.0) -> str:
-        """Command ``volts``; '' once voltage_applied follows it and the load moves that way."""
-        start_t, start_x = self.last_load()
-        t0 = time.monotonic()
+    def start_command(self, volts: float) -> None:
+        _, start_x = self.last_load()
+        self._check = (volts, time.monotonic(), start_x)
         self.command = volts
-        try:
-            deadline = t0 + timeout
-            applied_ok = moved_ok = False
-            while time.monotonic() < deadline and not (applied_ok and moved_ok):
-                time.sleep(0.05)
-                with self.lock:
-                    applied = [v for t, v in self.applied if t > t0 + 0.1]
-                    load = [v for t, v in self.load if t > t0]
-                applied_ok = applied_ok or (len(applied) >= 3 and all(
-                    abs(v - volts) < 0.05 for v in applied[-3:]))
-                if applied_ok and load and start_x is not None:
-                    moved_ok = (load[-1] - start_x) * volts > 0.002
-            if not applied_ok:
-                return (f'voltage_applied did not follow a {volts:+g} V command within '
-                        f'{timeout:g} s (last {applied[-3:]})')
-            if not moved_ok:
-                return (f'{volts:+g} V applied but the load did not move that way (from {start_x}'
-                        f' to {load[-1] if load else None})')
-            return ''
-        finally:
-            self.command = 0.0
 
-    def close(self):
-        self.spinning = False
-        self.spinner.join(timeout=2)
-        self.executor.shutdown()
-        self.node.destroy_node()
-        self.rclpy.try_shutdown(context=self.context)
+    def command_problem(self, final: bool) -> str | None:
+        """None while the check is undecided; '' once voltage_applied follows the command and
+        the load moves that way; the reason when ``final`` and it has not."""
+        volts, t0, start_x = self._check
+        with self.lock:
+            applied = [v for t, v in self.applied if t > t0 + 0.1]
+            load = [v for t, v in self.load if t > t0]
+        applied_ok = len(applied) >= 3 and any(
+            all(abs(v - volts) < 0.05 for v in applied[i:i + 3]) for i in range(len(applied) - 2))
+        moved_ok = bool(load) and start_x is not None and (load[-1] - start_x) * volts > 0.002
+        if applied_ok and moved_ok:
+            return ''
+        if not final:
+            return None
+        if not applied_ok:
+            return f'voltage_applied did not follow a {volts:+g} V command (last {applied[-3:]})'
+        return (f'{volts:+g} V applied but the load did not move that way (from {start_x} to '
+                f'{load[-1] if load else None})')
+
+
+def wait_all(predicate, views, timeout: float) -> dict:
+    """Poll ``predicate(view)`` for every view until each gives a non-None answer or the time
+    is up; the answers by protocol (None where none came)."""
+    answers: dict = {v.protocol: None for v in views}
+    deadline = time.monotonic() + timeout
+    while True:
+        for view in views:
+            if answers[view.protocol] is None:
+                answers[view.protocol] = predicate(view)
+        if all(a is not None for a in answers.values()) or time.monotonic() > deadline:
+            return answers
+        time.sleep(0.05)
 
 
 # fault injections: (inject, remove) -----------------------------------------------------------
@@ -340,180 +382,266 @@ CASES = {
 }
 
 
-def run_case(probe: Probe, children: dict, protocol: str, case: str, sign: float) -> bool:
+def run_case(views: list[DriveView], children: dict, case: str, sign: float) -> bool:
+    """One fault on the bus, every driver's answer checked; one RESULT line per protocol."""
     inject, remove, expect = CASES[case]
-    name = f'{protocol}.{case}'
     state: dict = {}
     t_case = time.monotonic()
+    pending = {v.protocol: v for v in views}  # protocols still without a verdict
+    details: dict[str, str] = {}
+
+    def verdict(protocol: str, ok: bool, why: str) -> None:
+        pending.pop(protocol, None)
+        result(f'{protocol}.{case}', ok, why)
+
     try:
-        ok_now = probe.wait_diag(False, time.monotonic() - 0.1, 10.0)
-        if ok_now is None:
-            return result(name, False, f'driver not OK before the fault ({probe.last_diag()})')
+        before = wait_all(lambda v: v.diag_since(False, time.monotonic() - 0.1), views, 10.0)
+        for view in views:
+            if before[view.protocol] is None:
+                verdict(view.protocol, False, f'driver not OK before the fault '
+                                              f'({view.last_diag()})')
+        if not pending:
+            return False
         since = time.monotonic()
         inject(state)
-        error = probe.wait_diag(True, since, FAULT_TIMEOUT)
+        errors = wait_all(lambda v: v.diag_since(True, since), list(pending.values()),
+                          FAULT_TIMEOUT)
         remove(state)
-        if error is None:
-            return result(name, False, f'no ERROR diagnostics within {FAULT_TIMEOUT:g} s of the '
-                                       f'fault ({probe.last_diag()})')
-        _, _, message, values = error
-        detail = f'ERROR "{message}"'
-        if expect == 'ENOBUFS':
-            detail += (f' send_failures.ENOBUFS={values.get("send_failures.ENOBUFS", 0)}'
-                       f' flood={state.get("counts")}')
-            if 'ENOBUFS' not in message + values.get('fault_reasons', '') \
-                    and int(values.get('send_failures.ENOBUFS', 0) or 0) == 0:
-                return result(name, False, f'ERROR but no ENOBUFS send failure: {detail}')
-        elif expect and expect not in message + values.get('fault_reasons', ''):
-            return result(name, False, f'ERROR without {expect!r}: {detail}')
-        ok, why = probe.recover(RECOVER_TIMEOUT)
-        if not ok:
-            return result(name, False, f'{detail}; ~/recover failed for {RECOVER_TIMEOUT:g} s: '
-                                       f'{why} ({probe.last_diag()})')
+        for protocol, error in errors.items():
+            view = pending[protocol]
+            if error is None:
+                verdict(protocol, False, f'no ERROR diagnostics within {FAULT_TIMEOUT:g} s of '
+                                         f'the fault ({view.last_diag()})')
+                continue
+            _, _, message, values = error
+            detail = f'ERROR "{message}"'
+            reasons = message + values.get('fault_reasons', '')
+            if expect == 'ENOBUFS':
+                failures = int(values.get('send_failures.ENOBUFS', 0) or 0)
+                detail += f' send_failures.ENOBUFS={failures} flood={state.get("counts")}'
+                if 'ENOBUFS' not in reasons and failures == 0:
+                    verdict(protocol, False, f'ERROR but no ENOBUFS send failure: {detail}')
+                    continue
+            elif expect and expect not in reasons:
+                verdict(protocol, False, f'ERROR without {expect!r}: {detail}')
+                continue
+            details[protocol] = detail
+        for protocol, view in list(pending.items()):
+            ok, why = view.recover(RECOVER_TIMEOUT)
+            if not ok:
+                verdict(protocol, False, f'{details[protocol]}; ~/recover failed for '
+                                         f'{RECOVER_TIMEOUT:g} s: {why} ({view.last_diag()})')
+            else:
+                details[protocol] += f' -> recover "{why}"'
         since = time.monotonic()
-        back = probe.wait_diag(False, since, 10.0)
-        if back is None:
-            return result(name, False, f'{detail}; recovered ("{why}") but diagnostics not OK '
-                                       f'({probe.last_diag()})')
-        problem = probe.check_command(sign * COMMAND_VOLTS)
-        if problem:
-            return result(name, False, f'{detail}; recovered, but {problem}')
-        dead = [n for n, c in children.items() if n != 'pid' and not c.alive()]
-        if dead:
-            return result(name, False, f'{", ".join(dead)} died')
-        reopens = back[3].get('reopens', '?')
-        return result(name, True, f'{detail} -> recover "{why}" -> OK, {sign * COMMAND_VOLTS:+g} '
-                                  f'V applied (bus reopens={reopens}, '
-                                  f'{time.monotonic() - t_case:.1f} s)')
+        back = wait_all(lambda v: v.diag_since(False, since), list(pending.values()), 10.0)
+        for protocol, entry in back.items():
+            if entry is None:
+                verdict(protocol, False, f'{details[protocol]}, but diagnostics not OK '
+                                         f'({pending[protocol].last_diag()})')
+            else:
+                details[protocol] += f' -> OK (bus reopens={entry[3].get("reopens", "?")})'
+        for view in pending.values():
+            view.start_command(sign * COMMAND_VOLTS)
+        checks = wait_all(lambda v: v.command_problem(False), list(pending.values()), 15.0)
+        for protocol, problem in checks.items():
+            view = pending[protocol]
+            view.command = 0.0
+            if problem is None:
+                problem = view.command_problem(True)
+            if problem:
+                verdict(protocol, False, f'{details[protocol]}; recovered, but {problem}')
+                continue
+            dead = [n for n, c in children.items()
+                    if n.startswith(protocol + ' ') and 'pid' not in n and not c.alive()]
+            if dead:
+                verdict(protocol, False, f'{", ".join(dead)} died')
+                continue
+            verdict(protocol, True, f'{details[protocol]}, {sign * COMMAND_VOLTS:+g} V applied '
+                                    f'({time.monotonic() - t_case:.1f} s)')
+        return all(ok for name, ok, _ in results if name.endswith('.' + case))
     except Exception as exc:  # noqa: BLE001 - a failed case is a RESULT fail line
-        return result(name, False, f'{type(exc).__name__}: {exc}')
+        for protocol in list(pending):
+            verdict(protocol, False, f'{type(exc).__name__}: {exc}')
+        return False
     finally:
         try:
             if 'stop' in state and not state['stop'].is_set():
                 remove_enobufs(state)
             restore_link()
         except Exception as exc:  # noqa: BLE001
-            print(f'cleanup after {name}: {exc}', flush=True)
+            print(f'cleanup after {case}: {exc}', flush=True)
 
 
-def run_protocol(probe: Probe, env: dict, protocol: str, cases: list[str], tmpdir: str) -> None:
-    children: dict[str, Child] = {}
-    probe.clear()
-    probe.command = None
-    t0 = time.monotonic()
-    try:
-        emulator = [sys.executable, '-m', 'conveyor_ros.drive.emulator_cli', '--protocol',
-                    protocol, '--interface', 'socketcan', '--channel', CHANNEL, '--rate-hz',
-                    EMULATOR_RATE_HZ]
-        if protocol == 'vesc':
-            path = os.path.join(tmpdir, 'vesc_emulator.yaml')
-            with open(path, 'w') as stream:
-                stream.write(VESC_EMULATOR_FILE)
-            emulator += ['--drive-file', path]
-        params = {'protocol': protocol, 'bus.interface': 'socketcan', 'bus.channel': CHANNEL,
-                  **RELAXED_DRIVER, **RELAXED_DRIVE[protocol]}
-        # emulator and driver at once (the guest has two CPUs; the driver's connect waits up to
-        # drive.connect_timeout for the emulator); the PID once the emulator runs, so that three
-        # slow Python starts do not share two CPUs
-        children['emulator'] = Child('emulator', emulator, env)
-        children['driver'] = Child('driver', ros_node('conveyor_ros.nodes.driver', params), env)
-        deadline = time.monotonic() + EMULATOR_TIMEOUT
-        while not any(line.startswith('drive_emulator:') for line in children['emulator'].lines):
-            if not children['emulator'].alive() or time.monotonic() > deadline:
-                result(f'{protocol}.settle', False, 'the emulator did not start within '
-                       f'{EMULATOR_TIMEOUT:g} s')
-                return
-            time.sleep(0.1)
-        print(f'{protocol}: emulator up after {time.monotonic() - t0:.1f} s', flush=True)
-        children['pid'] = Child('pid', ros_node('conveyor_ros.nodes.pid_controller', {
-            'setpoint': SETPOINT, 'rate_hz': 50.0}), env)
-
-        # settle -------------------------------------------------------------------------------
-        why = None
-        first = None
-        settled_since = None
-        deadline = time.monotonic() + START_TIMEOUT
-        while True:
-            dead = [n for n, c in children.items() if not c.alive()]
+def settle(views: list[DriveView], children: dict, t0: float) -> list[DriveView]:
+    """Wait until each load holds within TOLERANCE of SETPOINT for SETTLED_FOR; the views that
+    did (one RESULT <protocol>.settle line each)."""
+    first: dict[str, float] = {}
+    since: dict[str, float | None] = {v.protocol: None for v in views}
+    deadline: dict[str, float] = {v.protocol: time.monotonic() + START_TIMEOUT for v in views}
+    undecided = {v.protocol: v for v in views}
+    settled = []
+    while undecided:
+        now = time.monotonic()
+        for protocol, view in list(undecided.items()):
+            why = None
+            dead = [n for n, c in children.items() if n.startswith(protocol + ' ')
+                    and not c.alive()]
+            t, value = view.last_load()
             if dead:
                 why = f'{", ".join(dead)} exited early'
-                break
-            t, value = probe.last_load()
-            now = time.monotonic()
-            if t is not None and first is None:
-                first = now
-                deadline = now + SETTLE_TIMEOUT
-            if value is not None and abs(value - SETPOINT) <= TOLERANCE and now - t < 0.5:
-                settled_since = settled_since or now
-                if now - settled_since >= SETTLED_FOR:
-                    break
-            else:
-                settled_since = None
-            if now > deadline:
+            elif t is not None and protocol not in first:
+                first[protocol] = now
+                deadline[protocol] = now + SETTLE_TIMEOUT
+            if why is None and value is not None and abs(value - SETPOINT) <= TOLERANCE \
+                    and now - t < 0.5:
+                since[protocol] = since[protocol] or now
+                if now - since[protocol] < SETTLED_FOR:
+                    continue
+                with view.lock:
+                    window = [v for t, v in view.load if t >= since[protocol]]
+                outside = [v for v in window if abs(v - SETPOINT) > TOLERANCE]
+                del undecided[protocol]
+                if outside:
+                    result(f'{protocol}.settle', False,
+                           f'{len(outside)} samples left the band while settled: {outside[:5]}')
+                else:
+                    settled.append(view)
+                    result(f'{protocol}.settle', True,
+                           f'load {value:.4f} m, first sample after {first[protocol] - t0:.1f} s,'
+                           f' settled after {now - t0:.1f} s')
+                continue
+            since[protocol] = None
+            if why is None and now > deadline[protocol]:
                 why = (f'load_position did not stay within {TOLERANCE} m of {SETPOINT} for '
                        f'{SETTLED_FOR} s (last {value}, first sample after '
-                       f'{(first or now) - t0:.0f} s)')
-                break
-            time.sleep(0.05)
-        if why is None:
-            with probe.lock:
-                window = [v for t, v in probe.load if t >= settled_since]
-            outside = [v for v in window if abs(v - SETPOINT) > TOLERANCE]
-            if outside:
-                why = f'{len(outside)} samples left the band while settled: {outside[:5]}'
-        if not result(f'{protocol}.settle', why is None, why or (
-                f'load {probe.last_load()[1]:.4f} m, first sample after {first - t0:.1f} s, '
-                f'settled after {time.monotonic() - t0:.1f} s')):
-            return
+                       f'{first.get(protocol, now) - t0:.0f} s)')
+            if why is not None:
+                del undecided[protocol]
+                result(f'{protocol}.settle', False, f'{why}; {view.trace()}')
+        time.sleep(0.05)
+    return settled
 
-        # faults against the running driver; this probe commands from here on -----------------
-        children['pid'].stop(signal.SIGINT)
-        probe.command = 0.0
+
+def cpu_report(children: dict) -> str:
+    """CPU seconds used so far by each running child (where the guest's time goes)."""
+    ticks = os.sysconf('SC_CLK_TCK')
+    parts = []
+    for name, child in children.items():
+        try:
+            with open(f'/proc/{child.pid}/stat') as stream:
+                fields = stream.read().rsplit(')', 1)[1].split()
+            parts.append(f'{name} {(int(fields[11]) + int(fields[12])) / ticks:.1f} s')
+        except (OSError, IndexError, ValueError, AttributeError):
+            pass
+    return ', '.join(parts)
+
+
+def run_all(probe: Probe, servers: dict[str, ForkServer], env: dict, protocols: list[str],
+            cases: list[str], tmpdir: str) -> None:
+    children: dict = {}
+    t0 = time.monotonic()
+
+    def start(name: str, command: list[str], server: str):
+        # command: [python, -m, module, args...] as it would run on the rig
+        log = os.path.join(tmpdir, name.replace(' ', '_') + '.log')
+        children[name] = servers[server].start(name, command[2], command[3:], env, log)
+
+    try:
+        # emulators and drivers at once (each driver's configure waits up to
+        # drive.connect_timeout for its drive); the PIDs once the emulators run, so that fewer
+        # slow Python starts share the two CPUs
+        for protocol in protocols:
+            emulator = [sys.executable, '-m', 'conveyor_ros.drive.emulator_cli', '--protocol',
+                        protocol, '--interface', 'socketcan', '--channel', CHANNEL, '--rate-hz',
+                        EMULATOR_RATE_HZ]
+            if protocol == 'vesc':
+                path = os.path.join(tmpdir, 'vesc_emulator.yaml')
+                with open(path, 'w') as stream:
+                    stream.write(VESC_EMULATOR_FILE)
+                emulator += ['--drive-file', path]
+            start(f'{protocol} emulator', emulator, 'emulators')
+            params = {'protocol': protocol, 'bus.interface': 'socketcan', 'bus.channel': CHANNEL,
+                      **RELAXED_DRIVER, **RELAXED_DRIVE[protocol]}
+            start(f'{protocol} driver', ros_node('conveyor_ros.nodes.driver', params,
+                                                 namespace=f'/{protocol}'), 'nodes')
+        deadline = time.monotonic() + EMULATOR_TIMEOUT
+        waiting = list(protocols)
+        while waiting:
+            for protocol in list(waiting):
+                child = children[f'{protocol} emulator']
+                if any(line.startswith('drive_emulator:') for line in child.lines):
+                    waiting.remove(protocol)
+                    print(f'{protocol}: emulator up after {time.monotonic() - t0:.1f} s',
+                          flush=True)
+                elif not child.alive() or time.monotonic() > deadline:
+                    for p in protocols:
+                        result(f'{p}.settle', False, f'the {protocol} emulator did not start '
+                                                     f'within {EMULATOR_TIMEOUT:g} s')
+                    return
+            time.sleep(0.1)
+        # one PID at a time: two closed loops at once overload the guest's two CPUs, and the
+        # delays make the loops oscillate
+        views = []
+        for protocol in protocols:
+            view = probe.drives[protocol]
+            start(f'{protocol} pid', ros_node('conveyor_ros.nodes.pid_controller', PID_PARAMS,
+                                              namespace=f'/{protocol}'), 'nodes')
+            views += settle([view], children, t0)
+            print(f'CPU after {protocol}.settle: {cpu_report(children)}', flush=True)
+            children[f'{protocol} pid'].stop(signal.SIGINT)
+            view.command = 0.0
+        # faults against the running drivers; the probe commands from here on
         for i, case in enumerate(cases):
-            if not run_case(probe, children, protocol, case, 1.0 if i % 2 == 0 else -1.0):
-                if any(not children[n].alive() for n in ('driver', 'emulator')):
+            run_case(views, children, case, 1.0 if i % 2 == 0 else -1.0)
+            alive = [v for v in views if children[f'{v.protocol} driver'].alive()
+                     and children[f'{v.protocol} emulator'].alive()]
+            for view in views:
+                if view not in alive:
                     for rest in cases[i + 1:]:
-                        result(f'{protocol}.{rest}', False, 'not run: a child died')
-                    break
+                        result(f'{view.protocol}.{rest}', False, 'not run: a child died')
+            views = alive
 
-        probe.command = None
-        driver_rc = children['driver'].stop(signal.SIGTERM)
-        emulator_rc = children['emulator'].stop(signal.SIGTERM)
-        result(f'{protocol}.shutdown', driver_rc == 0 and emulator_rc == 0,
-               f'driver rc={driver_rc} emulator rc={emulator_rc} (0 expected), protocol took '
-               f'{time.monotonic() - t0:.1f} s')
+        print(f'CPU after the faults: {cpu_report(children)}', flush=True)
+        for protocol in protocols:
+            probe.drives[protocol].command = None
+        for protocol in protocols:
+            if any(name == f'{protocol}.settle' and ok for name, ok, _ in results):
+                driver_rc = children[f'{protocol} driver'].stop(signal.SIGTERM)
+                emulator_rc = children[f'{protocol} emulator'].stop(signal.SIGTERM)
+                result(f'{protocol}.shutdown', driver_rc == 0 and emulator_rc == 0,
+                       f'driver rc={driver_rc} emulator rc={emulator_rc} (0 expected), after '
+                       f'{time.monotonic() - t0:.1f} s')
     finally:
-        failed = any(not ok for name, ok, _ in results if name.startswith(protocol + '.'))
+        failed = any(not ok for _, ok, _ in results)
         if failed:
-            for child in children.values():  # PYTHONFAULTHANDLER: stacks in the tail
-                if child.alive():
-                    child.process.send_signal(signal.SIGABRT)
+            for child in children.values():  # faulthandler: stacks in the tail
+                child.send_signal(signal.SIGABRT)
         for child in children.values():
             if failed:
-                try:
-                    child.process.wait(timeout=5)
-                except subprocess.TimeoutExpired:
-                    pass
+                child.wait(5)
             child.kill()
-            child._reader.join(timeout=2)
+            child.close()
         if failed:
             for name, child in children.items():
-                print(f'--- {protocol} {name} (rc={child.process.poll()}) output tail ---\n'
-                      f'{child.tail()}', flush=True)
+                print(f'--- {name} (rc={child.poll()}) output tail ---\n{child.tail()}',
+                      flush=True)
 
 
 def main() -> int:
-    # arguments: PROTOCOL[:CASE,CASE...] ...; no cases given: all of them
-    plan = []
-    for arg in sys.argv[1:] or ['cia402', 'vesc']:
-        protocol, _, cases = arg.partition(':')
-        cases = [c for c in cases.split(',') if c] if cases else list(CASES)
-        unknown = [c for c in cases if c not in CASES]
-        if protocol not in RELAXED_DRIVE or unknown:
-            print(f'RESULT setup fail: bad argument {arg!r} (protocols {list(RELAXED_DRIVE)}, '
-                  f'cases {list(CASES)})', flush=True)
-            return 2
-        plan.append((protocol, cases))
+    # arguments: [PROTOCOL ...] [--cases CASE,CASE...]; none given: all of them
+    args = sys.argv[1:]
+    cases = list(CASES)
+    if '--cases' in args:
+        i = args.index('--cases')
+        cases = [c for c in (args[i + 1] if i + 1 < len(args) else '').split(',') if c]
+        del args[i:i + 2]
+    protocols = args or list(RELAXED_DRIVE)
+    bad = [p for p in protocols if p not in RELAXED_DRIVE] + [c for c in cases if c not in CASES]
+    if bad or len(set(protocols)) != len(protocols):
+        print(f'RESULT setup fail: bad arguments {sys.argv[1:]} (protocols '
+              f'{list(RELAXED_DRIVE)}, --cases from {list(CASES)})', flush=True)
+        return 2
     domain_id = os.environ.get('ROS_DOMAIN_ID')
     if not domain_id:
         print('RESULT setup fail: ROS_DOMAIN_ID not set', flush=True)
@@ -527,16 +655,26 @@ def main() -> int:
     os.environ.pop('ROS_LOCALHOST_ONLY', None)
     start = time.monotonic()
     probe = None
+    # before any thread exists: the servers are forks of this process. Two, so that both vCPUs
+    # import at once (and this process imports rclpy for its probe beside them).
+    servers = {
+        'nodes': ForkServer(['conveyor_ros.nodes.driver', 'conveyor_ros.nodes.pid_controller'],
+                            name='nodes'),
+        'emulators': ForkServer(['conveyor_ros.drive.emulator_cli'],
+                                warm='conveyor_ros.drive.emulator:make_plant', name='emulators'),
+    }
     try:
         with tempfile.TemporaryDirectory() as tmpdir:
-            probe = Probe(int(domain_id))
-            for protocol, cases in plan:
-                run_protocol(probe, env, protocol, cases, tmpdir)
+            probe = Probe(int(domain_id), protocols)
+            run_all(probe, servers, env, protocols, cases, tmpdir)
     except Exception as exc:  # noqa: BLE001
         result('setup', False, f'{type(exc).__name__}: {exc}')
     finally:
         if probe is not None:
             probe.close()
+        for name, server in servers.items():
+            server.close()
+            print(f'fork server {name}: imports done after {server.ready_after} s', flush=True)
         try:
             restore_link()
         except Exception:  # noqa: BLE001

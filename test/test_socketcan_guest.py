@@ -25,8 +25,7 @@ from guest import guest_available, run_in_guest  # noqa: E402
 
 pytestmark = pytest.mark.timeout(300)
 SCENARIO = 'test/socketcan_guest_scenario.py'
-# PROTOCOL[:CASE,...] (no cases: all four). Measured: ~150 s in the guest for both protocols
-# with all cases (each protocol ~30 s of Python starts, ~20 s to settle, ~20 s of faults).
+# Both protocols side by side on vcan0, all four fault cases (see the scenario's docstring).
 PLAN = ['cia402', 'vesc']
 STEPS = ['settle', 'busoff', 'enobufs', 'linkdown', 'recreate', 'shutdown']
 GUEST_TIMEOUT = 172  # s, the whole guest run, boot included: the test stays within 3 minutes

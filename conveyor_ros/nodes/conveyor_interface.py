@@ -49,7 +49,9 @@ INTERFACE_PARAMETERS = {
                              low_inclusive=False),
     'command_timeout': _number(0.2, 's', 'no command for this long: 0 V (0 disables)', 0.0, 3600.0),
     'diagnostics_period': _number(1.0, 's', 'period of /diagnostics', 0.05, 60.0),
-    'realtime_priority': _number(0, '', 'SCHED_FIFO priority of the control loop thread '
+    # 50 as ros2_control's controller_manager asks for its loop; without the right to it the
+    # loop runs on with normal scheduling and a warning
+    'realtime_priority': _number(50, '', 'SCHED_FIFO priority of the control loop thread '
                                  '(0 = normal scheduling; needs CAP_SYS_NICE or rtprio)', 0, 98,
                                  integer=True),
     'motor_joint_name': ('motor', {'description': 'JointState name of the motor joint',
@@ -109,6 +111,8 @@ class ConveyorInterface:
         self._cycles = 0
         self._max_lateness = 0.0
         self._drift = (0.0, 0.0)
+        self._scheduling = 'not started'
+        self._skipped = 0  # periods a drive's loop skipped after a stall
         self._thread = None
         self._running = threading.Event()
         self._monotonic_to_wall = time.time() - time.monotonic()
@@ -223,13 +227,17 @@ class ConveyorInterface:
     def _raise_priority(self) -> None:
         priority = self.settings['realtime_priority']
         if not priority:
+            self._scheduling = 'normal (realtime_priority 0)'
             return
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))  # this thread
+            self._scheduling = f'SCHED_FIFO {priority}'
             self.node.get_logger().info(f'control loop at SCHED_FIFO priority {priority}')
         except (PermissionError, OSError) as error:
+            self._scheduling = f'normal (SCHED_FIFO {priority} not granted: {error.strerror})'
             self.node.get_logger().warning(f'realtime_priority {priority} not granted ({error}); '
-                                           f'running with normal scheduling')
+                                           f'running with normal scheduling, so wake-ups may be '
+                                           f'late by milliseconds (see lateness in diagnostics)')
 
     def _loop(self) -> None:
         self._raise_priority()
@@ -260,7 +268,14 @@ class ConveyorInterface:
                 deadline += self.period / rtf
             else:
                 deadline = now
-            if rtf == 1.0 and not self._paused:
+            behind = time.monotonic() - deadline
+            if not self.simulated_clock and behind > 0.0:
+                # a drive lives in wall time: periods missed in a stall are skipped, never sent
+                # to the bus as a burst of commands (simulated time catches up instead)
+                missed = math.ceil(behind / self.period)
+                deadline += missed * self.period
+                self._skipped += missed
+            if self.simulated_clock and rtf == 1.0 and not self._paused:
                 # simulated minus wall time since the loop started (s)
                 drift = (self._cycles - first_cycle) * self.period - (time.monotonic() - start)
                 self._drift = (min(self._drift[0], drift), max(self._drift[1], drift))
@@ -337,6 +352,8 @@ class ConveyorInterface:
             'lateness_p99': float(np.percentile(lateness, 99)),
             'lateness_max': self._max_lateness,
             'overruns': self._overruns,
+            'scheduling': self._scheduling,
+            'skipped_periods': self._skipped,
             'drift_min': self._drift[0],
             'drift_max': self._drift[1],
             'paused': paused,

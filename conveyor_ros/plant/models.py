@@ -17,7 +17,6 @@ import dataclasses
 import math
 
 import numpy as np
-import scipy.linalg
 
 from . import kernels
 from .parameters import PlantParameters
@@ -201,6 +200,7 @@ class ExactStepper:
         augmented = np.zeros((n + 1, n + 1))
         augmented[:n, :n] = model.A
         augmented[:n, n] = model.B[:, 0]
+        import scipy.linalg  # here, not at the top: the nonlinear plant alone needs no scipy.linalg
         phi = scipy.linalg.expm(augmented * step)
         self.Ad = phi[:n, :n]
         self.Bd = phi[:n, n]

@@ -5,7 +5,6 @@ import dataclasses
 import math
 
 import numpy as np
-import scipy.integrate
 
 from .models import MODEL_NAMES, StateLayout, make_model
 from .parameters import PlantParameters, check_value
@@ -146,6 +145,9 @@ def reference(model: str, params: PlantParameters, duration: float, voltage,
               method: str = 'Radau', rtol: float = 1e-10, atol: float = 1e-12,
               alpha: float = 0.0, q: float = 0.5) -> Trajectory:
     """Tight-tolerance stiff solution with scipy's solve_ivp, restarted at every input change."""
+    # imported here: scipy.integrate (and scipy.special under it) takes longer to import than
+    # the whole real-time plant, which never needs it
+    import scipy.integrate
     m = make_model(model, params, alpha=alpha, q=q)
     z = initial.vector(params.sections, m.n_states)
     if times is None:
