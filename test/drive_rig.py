@@ -5,6 +5,8 @@
 The emulator runs the simulated plant in real time. Lines on stdin inject faults:
 `stop_status`, `resume_status`, `garbage`, `bus_off`, `bus_restarted`, `tx_full`, `tx_ok`
 (the driver's transmit queue full: ENOBUFS), `explode` (the next voltage_cmd callback raises),
+`stall` (the next control cycle takes 0.5 s; `STALL_END=<monotonic>` after it), `count`
+(`COMMANDS_RECEIVED=<n> AT=<monotonic>`: command frames the drive has received),
 and for CiA 402 `stop_heartbeat`, `resume_heartbeat`, `emcy`, `clear_emcy`, `drive_fault`,
 `clear_drive_fault`. `last` and the exit print `LAST_COMMAND_VOLTS=<volts>` so tests can see
 what the drive was told last.
@@ -12,6 +14,7 @@ what the drive was told last.
 import os
 import sys
 import threading
+import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -21,7 +24,7 @@ from conveyor_ros.drive.emulator import FaultInjector, make_emulator, make_plant
 from conveyor_ros.nodes import conveyor_interface, driver  # noqa: E402
 
 INJECTOR = FaultInjector()
-ARMED = {'explode': False}
+ARMED = {'explode': False, 'stall': 0.0}
 
 
 def _with_injector(protocol, bus_config, drive_config=None, bus_factory=None):
@@ -36,6 +39,16 @@ def _arm_callbacks():
             raise RuntimeError('injected failure in the voltage_cmd callback')
         return original(self, message)
     conveyor_interface.ConveyorInterface._on_command = on_command
+
+    cycle = conveyor_interface.ConveyorInterface.cycle
+
+    def stalling_cycle(self, now):
+        if ARMED['stall']:  # this one control cycle takes that long, as in a machine stall
+            time.sleep(ARMED['stall'])
+            ARMED['stall'] = 0.0
+            print(f'STALL_END={time.monotonic()}', flush=True)
+        return cycle(self, now)
+    conveyor_interface.ConveyorInterface.cycle = stalling_cycle
 
 
 def report(emulator):
@@ -54,6 +67,9 @@ def commands(emulator):
         'tx_full': lambda: setattr(INJECTOR, 'tx_full', True),
         'tx_ok': lambda: setattr(INJECTOR, 'tx_full', False),
         'explode': lambda: ARMED.__setitem__('explode', True),
+        'stall': lambda: ARMED.__setitem__('stall', 0.5),
+        'count': lambda: print(f'COMMANDS_RECEIVED={emulator.commands_received} '
+                               f'AT={time.monotonic()}', flush=True),
     }
     if hasattr(emulator, 'inject_fault'):
         actions['drive_fault'] = lambda: emulator.inject_fault(persistent=True)

@@ -177,6 +177,39 @@ def test_garbage_frames_are_counted_and_ignored(rig_factory, probe, protocol):
     assert rig.process.poll() is None
 
 
+@pytest.mark.parametrize('protocol', PROTOCOLS)
+def test_a_stalled_loop_skips_its_missed_periods_instead_of_a_burst_of_commands(
+        rig_factory, probe, protocol):
+    rate = 1000.0  # the driver's default rate_hz: one command frame per period
+    rig = start(rig_factory, probe, protocol)
+
+    def line(prefix, after):
+        probe.wait_for(lambda: any(x.startswith(prefix) for x in rig.output[after:]), 10.0,
+                       f'a {prefix} line from the rig')
+        return next(x for x in rig.output[after:] if x.startswith(prefix))
+
+    def count():
+        mark = len(rig.output)
+        rig.inject('count')
+        n, at = line('COMMANDS_RECEIVED=', mark).split()
+        return int(n.split('=')[1]), float(at.split('=')[1])
+
+    n0, t0 = count()
+    mark = len(rig.output)
+    rig.inject('stall')  # the next control cycle takes 0.5 s
+    line('STALL_END=', mark)
+    time.sleep(0.3)
+    n1, t1 = count()
+    sent = n1 - n0
+    # skipping: about rate * (t1 - t0 - 0.5) frames; catching up would add the 500 missed ones
+    assert sent < rate * (t1 - t0 - 0.5) + 0.25 * rate * 0.5, \
+        f'{sent} command frames in {t1 - t0:.3f} s around a 0.5 s stall: a burst'
+    assert sent > 0.2 * rate * 0.3, f'only {sent} command frames: the loop did not go on'
+    probe.wait_for(lambda: int(diagnostics_now(probe).get('skipped_periods', 0) or 0) >= 400,
+                   10.0, 'the skipped periods in diagnostics')
+    assert rig.process.poll() is None
+
+
 @pytest.mark.parametrize('way_out', ['SIGTERM', 'SIGINT'])
 @pytest.mark.parametrize('protocol', PROTOCOLS)
 def test_signals_leave_last_frame_at_zero_volts(rig_factory, probe, protocol, way_out):
