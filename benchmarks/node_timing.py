@@ -7,8 +7,11 @@ process, commands it and listens. Printed:
 - the node's own lateness p99 (from /diagnostics) beside that of a bare Python sleep loop run at
   the same time in another process (the machine's noise);
 - simulation-minus-wall drift, as the node measures it (from /diagnostics);
+- command-to-state path in the node (from /diagnostics): command received -> state published
+  with it (p99, max);
 - command-to-state latency from this process: a new voltage published -> first voltage_applied
-  carrying it (median, p99);
+  carrying it (median, p99): the node's path plus DDS both ways plus this process's own
+  scheduling;
 - CPU use of the node process.
 Floors (issue 3): drift within two periods, lateness p99 within 1.5x the bare loop's,
 command-to-state latency median under 2 ms.
@@ -91,6 +94,8 @@ def run(sections: int, duration: float) -> dict:
                 lateness_max=float(diag['lateness_max']),
                 drift=(float(diag['drift_min']), float(diag['drift_max'])), latency=(np.median(latencies),
                                                            np.percentile(latencies, 99)),
+                path=(float(diag['command_to_state_p99']), float(diag['command_to_state_max'])),
+                scheduling=diag['scheduling'],
                 cpu=cpu, overruns=int(diag['overruns']), samples=len(arrivals))
 
 
@@ -105,7 +110,7 @@ def main() -> int:
         latency_ok = r['latency'][0] < 2e-3
         ok &= drift_ok and late_ok and latency_ok
         ms = 1e3
-        print(f'N = {sections}: {r["samples"]} states in {duration:g} s')
+        print(f'N = {sections}: {r["samples"]} states in {duration:g} s, loop {r["scheduling"]}')
         print(f'  period jitter p50 / p99 / max: {r["jitter"][0] * ms:.3f} / {r["jitter"][1] * ms:.3f} '
               f'/ {r["jitter"][2] * ms:.3f} ms (at the receiver)')
         print(f'  lateness p99: node {r["lateness_p99"] * ms:.3f} ms, bare sleep loop '
@@ -114,8 +119,10 @@ def main() -> int:
               f'{r["bare_max"] * ms:.3f} ms')
         print(f'  sim - wall drift: {r["drift"][0] * ms:+.3f} .. {r["drift"][1] * ms:+.3f} ms -> '
               f'{"ok" if drift_ok else "MISSED"} (within 2 periods, measured in the node)')
-        print(f'  command -> state latency: median {r["latency"][0] * ms:.3f} ms, p99 '
-              f'{r["latency"][1] * ms:.3f} ms -> {"ok" if latency_ok else "MISSED"} (median < 2 ms)')
+        print(f'  command -> state latency from this process: median {r["latency"][0] * ms:.3f} '
+              f'ms, p99 {r["latency"][1] * ms:.3f} ms -> {"ok" if latency_ok else "MISSED"} '
+              f'(median < 2 ms); in the node: p99 {r["path"][0] * ms:.3f} ms, max '
+              f'{r["path"][1] * ms:.3f} ms')
         print(f'  node CPU: {r["cpu"] * 100:.0f} % of one core')
     return 0 if ok else 1
 

@@ -112,6 +112,10 @@ class ConveyorInterface:
         self._max_lateness = 0.0
         self._drift = (0.0, 0.0)
         self._scheduling = 'not started'
+        self._executor_thread = threading.get_native_id()  # the thread that spins the node
+        # command received -> state published with it (s): at most one period by design
+        self._command_path = collections.deque(maxlen=LATENESS_WINDOW)
+        self._last_count = 0
         self._skipped = 0  # periods a drive's loop skipped after a stall
         self._thread = None
         self._running = threading.Event()
@@ -199,8 +203,8 @@ class ConveyorInterface:
     def start(self) -> None:
         """Start the control loop and diagnostics (backend already active)."""
         # The loop thread shares the GIL with the executor; Python's default 5 ms switch interval
-        # would let a callback hold the loop off for five periods.
-        sys.setswitchinterval(min(sys.getswitchinterval(), self.period / 4))
+        # would let a callback hold the loop off for five periods: 1/20 of a period instead.
+        sys.setswitchinterval(min(sys.getswitchinterval(), self.period / 20))
         # What exists now (modules, the node, the plant) lives as long as the process: move it
         # out of the collector's reach, so a full collection stays short inside a period.
         gc.collect()
@@ -231,6 +235,11 @@ class ConveyorInterface:
             return
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))  # this thread
+            # the executor's thread too, one below: it holds the GIL the loop needs, and at
+            # normal priority another process can preempt it while it does (priority inversion)
+            if self._executor_thread != threading.get_native_id():
+                os.sched_setscheduler(self._executor_thread, os.SCHED_FIFO,
+                                      os.sched_param(max(1, priority - 1)))
             self._scheduling = f'SCHED_FIFO {priority}'
             self.node.get_logger().info(f'control loop at SCHED_FIFO priority {priority}')
         except (PermissionError, OSError) as error:
@@ -291,8 +300,13 @@ class ConveyorInterface:
             feedback = self.backend.read()
             applied = self.backend.applied_voltage()
             self._cycles += 1
+            received = self.command.received_at
+            fresh = self.command.count != self._last_count
+            self._last_count = self.command.count
         self._applied = applied
         self.publish_state(feedback, applied)
+        if fresh:  # a command that arrived since the last cycle: its way to the published state
+            self._command_path.append(time.monotonic() - received)
 
     # ------------------------------------------------------------------ output
     def stamp_of(self, feedback: Feedback) -> Time:
@@ -329,6 +343,7 @@ class ConveyorInterface:
             tripped = self._watchdog_tripped
             paused = self._paused
         lateness = np.array(self._lateness) if self._lateness else np.zeros(1)
+        path = np.array(self._command_path) if self._command_path else np.zeros(1)
         level = int(status.health)
         messages = [status.message]
         if tripped or (timeout > 0 and command.count == 0):
@@ -352,6 +367,8 @@ class ConveyorInterface:
             'lateness_p99': float(np.percentile(lateness, 99)),
             'lateness_max': self._max_lateness,
             'overruns': self._overruns,
+            'command_to_state_p99': float(np.percentile(path, 99)),
+            'command_to_state_max': float(path.max()),
             'scheduling': self._scheduling,
             'skipped_periods': self._skipped,
             'drift_min': self._drift[0],
