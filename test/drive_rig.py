@@ -96,7 +96,10 @@ def main():
     emulator.start(1000.0)
     threading.Thread(target=commands, args=(emulator,), daemon=True).start()
     args = ['driver', '--ros-args', '-p', f'protocol:={protocol}', '-p', 'bus.interface:=virtual',
-            '-p', f'bus.channel:={channel}']
+            '-p', f'bus.channel:={channel}',
+            # the emulated drive shares this process and its GIL: a SCHED_FIFO driver loop and
+            # executor would starve it (a real drive is other hardware)
+            '-p', 'realtime_priority:=0']
     # Feedback is stale after 3 feedback periods (15 ms for CiA 402's 5 ms TPDOs, 30 ms for the
     # VESC's 10 ms status), shorter than this shared machine's stalls when emulator and driver
     # share a process. Tests check behaviour, not timing: give every supervision limit room (0.3-0.6 s).

@@ -59,7 +59,9 @@ DRIVER_NAME = 'conveyor_driver'
 EMULATOR_RATE_HZ = '100'
 RELAXED_DRIVER = {'rate_hz': 20.0, 'command_timeout': 2.0, 'diagnostics_period': 0.5,
                   'drive.connect_timeout': 60.0, 'drive.state_timeout': 5.0,
-                  'bus.reopen_delay_max': 0.5}
+                  'bus.reopen_delay_max': 0.5,
+                  # SCHED_FIFO drivers would starve the emulators on the two vCPUs they share
+                  'realtime_priority': 0}
 RELAXED_DRIVE = {
     # stale after 3 TPDO periods: 300 ms (slower TPDOs delay the PID's loop too much)
     'cia402': {'drive.tpdo_period': 0.1, 'drive.master_heartbeat_timeout': 5.0,
