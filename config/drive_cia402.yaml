@@ -21,6 +21,7 @@
       torque_constant: 2.0  # Motor torque constant K_m used for motor_torque = K_m * motor_current [N m/A] (0.0..100.0)
       connect_timeout: 2.0  # How long configure waits to find the drive (heartbeat or first status frame) [s] (0.01..60.0)
       state_timeout: 0.5  # How long enable, disable and recover wait for the drive to confirm a state change [s] (0.01..10.0)
+      stale_periods: 3.0  # Feedback is stale (a fault) after this many feedback periods (or control periods, if longer) without a status frame (1.0..1000.0)
       node_id: 1  # CANopen node id of the drive (1..127)
       master_node_id: 127  # Node id this master produces its heartbeat with (COB-ID 0x700 + id); the drive consumes it (1..127)
       eds_file: ''  # EDS of the drive; empty: config/cia402_drive.eds of this package

@@ -22,6 +22,7 @@
       torque_constant: 2.0  # Motor torque constant K_m used for motor_torque = K_m * motor_current [N m/A] (0.0..100.0)
       connect_timeout: 2.0  # How long configure waits to find the drive (heartbeat or first status frame) [s] (0.01..60.0)
       state_timeout: 0.5  # How long enable, disable and recover wait for the drive to confirm a state change [s] (0.01..10.0)
+      stale_periods: 3.0  # Feedback is stale (a fault) after this many feedback periods (or control periods, if longer) without a status frame (1.0..1000.0)
       controller_id: 1  # VESC controller id (App settings > General) (0..254)
       pole_pairs: 1  # Motor pole pairs (ERPM = RPM * pole pairs; 1 for a brushed DC motor) (1..100)
       gear_ratio: 1.0  # VESC rotor revolutions per motor_angle revolution (1e-06..1000000.0)

@@ -63,8 +63,10 @@ RELAXED_DRIVER = {'rate_hz': 20.0, 'command_timeout': 2.0, 'diagnostics_period':
                   # SCHED_FIFO drivers would starve the emulators on the two vCPUs they share
                   'realtime_priority': 0}
 RELAXED_DRIVE = {
-    # stale after 3 TPDO periods: 300 ms (slower TPDOs delay the PID's loop too much)
-    'cia402': {'drive.tpdo_period': 0.1, 'drive.master_heartbeat_timeout': 5.0,
+    # TPDOs every 0.1 s (slower ones delay the PID's loop too much), stale after 10 of them: 1 s
+    # (TCG stalls reach several hundred ms when seven processes start)
+    'cia402': {'drive.tpdo_period': 0.1, 'drive.stale_periods': 10.0,
+               'drive.master_heartbeat_timeout': 5.0,
                'drive.drive_heartbeat_timeout': 5.0, 'drive.command_timeout': 2.0},
     # the emulator sends every 50 ms (drive file below); the driver expects 200 ms: stale 600 ms
     'vesc': {'drive.status_period': 0.2, 'drive.angle_source': 'pid_pos'},

@@ -4,7 +4,7 @@ Wires one `DriveBus` to one `DriveProtocol` and supervises: every ``update(perio
 exactly one command frame (fixed rate, never a burst: the drive's own command timeout stays a
 watchdog) and checks, in this order, the bus (vanished interface, bus-off, error passive, send
 failures), the drive (heartbeat, EMCY, CiA 402 fault, ...) and feedback freshness (stale after
-`STALE_PERIODS` periods, or feedback periods if the drive reports slower than the node runs).
+`stale_periods` (default 3) feedback periods, or control periods if those are longer).
 
 Any fault latches: the frame of that same period commands 0 V with the drive disabled,
 `status()` is ERROR with the reason, `applied_voltage()` is 0, until `recover()` finds every
@@ -40,7 +40,7 @@ class CanDriveBackend(ConveyorBackend):
     """Bus + protocol + supervision."""
 
     #: feedback older than this many periods is a fault
-    STALE_PERIODS = 3
+    STALE_PERIODS = 0  # 0: the drive config's stale_periods (a benchmark may override)
 
     def __init__(self, protocol: DriveProtocol, bus_config: BusConfig,
                  bus_factory: BusFactory | None = None):
@@ -161,7 +161,8 @@ class CanDriveBackend(ConveyorBackend):
         return causes
 
     def _stale_limit(self) -> float:
-        return self.STALE_PERIODS * max(self._period, self.protocol.feedback_period)
+        periods = self.STALE_PERIODS or self.protocol.config.stale_periods
+        return periods * max(self._period, self.protocol.feedback_period)
 
     def _stale(self) -> str:
         feedback = self.protocol.feedback()

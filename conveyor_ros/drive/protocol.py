@@ -130,6 +130,9 @@ class DriveConfig(ConfigBase):
                                    'or first status frame)', unit='s', min=0.01, max=60.0)
     state_timeout: float = param(0.5, 'How long enable, disable and recover wait for the drive '
                                  'to confirm a state change', unit='s', min=0.01, max=10.0)
+    stale_periods: float = param(3.0, 'Feedback is stale (a fault) after this many feedback '
+                                 'periods (or control periods, if longer) without a status '
+                                 'frame', unit='', min=1.0, max=1000.0)
 
 
 @dataclasses.dataclass(frozen=True)
