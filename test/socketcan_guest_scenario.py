@@ -38,6 +38,10 @@ import tempfile
 import threading
 import time
 
+# here, before the fork servers: they inherit it, and the first fault case does not spend ~10 s
+# of guest CPU importing it in the middle of the timing
+import can
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(ROOT, 'test'))
 
@@ -308,12 +312,10 @@ def wait_all(predicate, views, timeout: float) -> dict:
 
 # fault injections: (inject, remove) -----------------------------------------------------------
 def open_bus():
-    import can
     return can.Bus(interface='socketcan', channel=CHANNEL, receive_own_messages=False)
 
 
 def inject_busoff(state):
-    import can
     bus = open_bus()
     try:
         bus.send(can.Message(is_error_frame=True, arbitration_id=0x40, dlc=8, data=bytes(8),
@@ -327,7 +329,6 @@ def remove_busoff(state):
 
 
 def inject_enobufs(state):
-    import can
     sh('tc', 'qdisc', 'add', 'dev', CHANNEL, 'root', 'tbf', 'rate', '10kbit', 'burst', '1600',
        'limit', '1600')
     bus = open_bus()
@@ -394,9 +395,17 @@ def run_case(views: list[DriveView], children: dict, case: str, sign: float) -> 
     pending = {v.protocol: v for v in views}  # protocols still without a verdict
     details: dict[str, str] = {}
 
+    stages: list[str] = []
+    mark = [t_case]
+
+    def stage(name: str) -> None:  # where a case's time goes, for the RESULT line
+        now = time.monotonic()
+        stages.append(f'{name} {now - mark[0]:.1f}')
+        mark[0] = now
+
     def verdict(protocol: str, ok: bool, why: str) -> None:
         pending.pop(protocol, None)
-        result(f'{protocol}.{case}', ok, why)
+        result(f'{protocol}.{case}', ok, f'{why} [s: {", ".join(stages)}]')
 
     try:
         before = wait_all(lambda v: v.diag_since(False, time.monotonic() - 0.1), views, 10.0)
@@ -404,13 +413,16 @@ def run_case(views: list[DriveView], children: dict, case: str, sign: float) -> 
             if before[view.protocol] is None:
                 verdict(view.protocol, False, f'driver not OK before the fault '
                                               f'({view.last_diag()})')
+        stage('ok before')
         if not pending:
             return False
         since = time.monotonic()
         inject(state)
         errors = wait_all(lambda v: v.diag_since(True, since), list(pending.values()),
                           FAULT_TIMEOUT)
+        stage('error')
         remove(state)
+        stage('removed')
         for protocol, error in errors.items():
             view = pending[protocol]
             if error is None:
@@ -437,8 +449,10 @@ def run_case(views: list[DriveView], children: dict, case: str, sign: float) -> 
                                          f'{RECOVER_TIMEOUT:g} s: {why} ({view.last_diag()})')
             else:
                 details[protocol] += f' -> recover "{why}"'
+        stage('recover')
         since = time.monotonic()
         back = wait_all(lambda v: v.diag_since(False, since), list(pending.values()), 10.0)
+        stage('ok after')
         for protocol, entry in back.items():
             if entry is None:
                 verdict(protocol, False, f'{details[protocol]}, but diagnostics not OK '
@@ -448,6 +462,7 @@ def run_case(views: list[DriveView], children: dict, case: str, sign: float) -> 
         for view in pending.values():
             view.start_command(sign * COMMAND_VOLTS)
         checks = wait_all(lambda v: v.command_problem(False), list(pending.values()), 15.0)
+        stage('command')
         for protocol, problem in checks.items():
             view = pending[protocol]
             view.command = 0.0
@@ -593,8 +608,11 @@ def run_all(probe: Probe, servers: dict[str, ForkServer], env: dict, protocols: 
                                               namespace=f'/{protocol}'), 'nodes')
             views += settle([view], children, t0)
             print(f'CPU after {protocol}.settle: {cpu_report(children)}', flush=True)
-            children[f'{protocol} pid'].stop(signal.SIGINT)
+            stopping = time.monotonic()
+            rc = children[f'{protocol} pid'].stop(signal.SIGINT)
             view.command = 0.0
+            print(f'{protocol} pid: SIGINT -> exit status {rc} in {time.monotonic() - stopping:.1f}'
+                  f' s', flush=True)
         # faults against the running drivers; the probe commands from here on
         for i, case in enumerate(cases):
             run_case(views, children, case, 1.0 if i % 2 == 0 else -1.0)
