@@ -130,11 +130,13 @@ def load_percent(fps: float, n: int, extended: bool) -> float:
 # in-process rig ------------------------------------------------------------------------------
 def drive_config(protocol: str):
     """Default feedback rates; only the supervision timeouts get room for this shared
-    machine's stalls (as conveyor_ros/drive/testing.py does), so a stall does not fault."""
+    machine's stalls (as conveyor_ros/drive/testing.py does), so a stall does not fault: a
+    stall longer than 3 feedback periods (15 ms / 30 ms) would latch a stale-feedback fault
+    (0 V, release) and end the measurement, so 50 periods here."""
     if protocol == 'cia402':
         return Cia402Config(drive_heartbeat_timeout=0.6, master_heartbeat_timeout=0.6,
-                            command_timeout=0.8, connect_timeout=3.0)
-    return VescConfig(connect_timeout=3.0)
+                            command_timeout=0.8, connect_timeout=3.0, stale_periods=50.0)
+    return VescConfig(connect_timeout=3.0, stale_periods=50.0)
 
 
 class Loop:
@@ -147,10 +149,6 @@ class Loop:
         config = drive_config(protocol)
         self.emulator = make_emulator(protocol, make_plant(), bus_config, config)
         self.backend = make_backend(protocol, bus_config, config)
-        # a stall of this shared machine longer than 3 feedback periods (15 ms / 30 ms) would
-        # latch a stale-feedback fault (0 V, release) and end the measurement: widen that limit
-        # on this instance only; the feedback rates stay the defaults
-        self.backend.STALE_PERIODS = 50
         self.recoveries = 0
         self.feedback_ids = ({0x181, 0x281} if protocol == 'cia402' else
                              {vesc.can_id(p, config.controller_id)

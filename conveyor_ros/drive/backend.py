@@ -39,9 +39,6 @@ PROTOCOLS: dict[str, tuple[type[DriveProtocol], type[DriveConfig]]] = {
 class CanDriveBackend(ConveyorBackend):
     """Bus + protocol + supervision."""
 
-    #: feedback older than this many periods is a fault
-    STALE_PERIODS = 0  # 0: the drive config's stale_periods (a benchmark may override)
-
     def __init__(self, protocol: DriveProtocol, bus_config: BusConfig,
                  bus_factory: BusFactory | None = None):
         bus_config.validate()
@@ -161,8 +158,8 @@ class CanDriveBackend(ConveyorBackend):
         return causes
 
     def _stale_limit(self) -> float:
-        periods = self.STALE_PERIODS or self.protocol.config.stale_periods
-        return periods * max(self._period, self.protocol.feedback_period)
+        return self.protocol.config.stale_periods * max(self._period,
+                                                         self.protocol.feedback_period)
 
     def _stale(self) -> str:
         feedback = self.protocol.feedback()
