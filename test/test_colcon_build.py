@@ -1,5 +1,5 @@
-"""`colcon build` into a temporary workspace, then resolve each executable the way
-`ros2 run conveyor_ros <exe>` does: ament index prefix + lib/conveyor_ros/<exe>."""
+"""The README's `colcon build` line, as written, in a temporary workspace; then each executable
+resolved the way `ros2 run conveyor_ros <exe>` does: ament index prefix + lib/conveyor_ros/<exe>."""
 import json
 import os
 import re
@@ -11,6 +11,16 @@ import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 BIN = os.path.dirname(sys.executable)
+
+
+def readme_colcon_commands() -> tuple[str, str]:
+    """The README's build line, split into (build, source): what a ROS user copies."""
+    text = open(os.path.join(ROOT, 'README.md'), encoding='utf-8').read()
+    lines = [line.strip() for line in text.splitlines() if line.startswith('colcon build')]
+    assert len(lines) == 1, f'README.md should show one `colcon build` line, found {lines}'
+    build, _, source = lines[0].partition(' && ')
+    assert source.startswith('source install/'), lines[0]
+    return build, source
 
 
 def console_scripts() -> list[str]:
@@ -27,18 +37,21 @@ def workspace(tmp_path_factory):
         '.git', '.venv', 'build', 'install', 'log', '__pycache__', '.cache', 'out', '*.egg-info'))
     env = dict(os.environ, PATH=f'{BIN}:{os.environ["PATH"]}')
     env.pop('PYTHONPATH', None)
-    result = subprocess.run([colcon, 'build', '--base-paths', 'src'], cwd=ws, env=env,
+    build, source = readme_colcon_commands()
+    result = subprocess.run(['bash', '-c', f'{build} && {source}'], cwd=ws, env=env,
                             capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stdout + result.stderr
     return ws
 
 
 def in_workspace(ws, command: str) -> subprocess.CompletedProcess:
-    """Run a shell command after sourcing install/setup.sh, outside the source tree."""
+    """Run a shell command after the README's `source install/setup.bash`, outside the source
+    tree."""
     env = {k: v for k, v in os.environ.items() if k not in ('PYTHONPATH', 'AMENT_PREFIX_PATH')}
     env['PATH'] = f'{BIN}:{env["PATH"]}'
-    return subprocess.run(['bash', '-c', f'. {ws}/install/setup.sh && {command}'],
-                          cwd='/', env=env, capture_output=True, text=True, timeout=300)
+    source = readme_colcon_commands()[1]
+    return subprocess.run(['bash', '-c', f'cd {ws} && {source} && cd / && {command}'],
+                          env=env, capture_output=True, text=True, timeout=300)
 
 
 def test_executables_resolve_like_ros2_run(workspace):

@@ -48,10 +48,11 @@ def test_simulate_writes_csv_and_plot(tmp_path):
         '--out', str(out), '--plot', str(png))
     rows = list(csv.DictReader(open(out)))
     assert len(rows) == 1001
-    assert rows[0].keys() >= {'time', 'voltage', 'x_m', 'theta', 'omega', 'i_a', 'p_m', 'p_1'}
-    assert float(rows[0]['x_m']) == 0.05
-    assert float(rows[150]['voltage']) == 6.0 and float(rows[400]['voltage']) == 0.0
-    assert float(rows[-1]['theta']) > 0.5
+    assert rows[0].keys() >= {'time [s]', 'voltage [V]', 'x_m [m]', 'theta [rad]',
+                              'omega [rad/s]', 'i_a [A]', 'v_m [m/s]', 'p_m [m]', 'p_1 [m]'}
+    assert float(rows[0]['x_m [m]']) == 0.05
+    assert float(rows[150]['voltage [V]']) == 6.0 and float(rows[400]['voltage [V]']) == 0.0
+    assert float(rows[-1]['theta [rad]']) > 0.5
     assert png.read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
 
 
@@ -62,7 +63,63 @@ def test_simulate_from_voltage_csv_several_models(tmp_path):
         str(volts), '--duration', '0.6', '--out', str(tmp_path / 'r.csv'))
     for model in ('linear', 'linearized'):
         rows = list(csv.DictReader(open(tmp_path / f'r_{model}.csv')))
-        assert float(rows[200]['voltage']) == 3.0 and float(rows[400]['voltage']) == -3.0
+        assert float(rows[200]['voltage [V]']) == 3.0 and float(rows[400]['voltage [V]']) == -3.0
+
+
+def test_simulate_without_out_prints_a_summary_not_the_csv():
+    result = run('simulate', '--input', 'step', '--amplitude', '3', '--duration', '1')
+    lines = result.stdout.strip().splitlines()
+    assert len(lines) == 1, result.stdout[:500]
+    assert lines[0].startswith('nonlinear: 1 s, 1001 samples; x_m 0 -> ')
+
+
+def test_simulate_out_dash_writes_csv_to_stdout_with_units_and_no_duplicates():
+    result = run('simulate', '--input', 'step', '--duration', '0.1', '--out', '-')
+    header, *rows = list(csv.reader(result.stdout.splitlines()))
+    assert len(rows) == 101
+    assert header[:2] == ['time [s]', 'voltage [V]']
+    assert len(set(header)) == len(header), header
+    assert all(name.endswith(']') and ' [' in name for name in header), header
+    several = run('simulate', '--model', 'linear', '--model', 'nonlinear', '--out', '-',
+                  check=False)
+    assert several.returncode == 2 and 'one --model' in several.stderr
+
+
+def test_a_voltage_csv_shorter_than_the_run_holds_its_last_value(tmp_path):
+    volts = tmp_path / 'volts.csv'
+    volts.write_text('time [s],voltage [V]\n0,0\n0.1,2\n')
+    result = run('simulate', '--input', 'csv', '--csv', str(volts), '--duration', '0.5',
+                 '--out', str(tmp_path / 'r.csv'))
+    assert 'ends at 0.1 s' in result.stderr and 'holds to --duration 0.5 s' in result.stderr
+    rows = list(csv.DictReader(open(tmp_path / 'r.csv')))
+    assert float(rows[-1]['voltage [V]']) == 2.0
+
+
+def test_figures_keep_legends_off_the_data_one_colour_per_model_no_empty_voltage_panel():
+    from conveyor_ros.plant import inputs
+    from conveyor_ros.plant.parameters import PlantParameters
+    from conveyor_ros.plant.plotting import trajectory_figure
+    from conveyor_ros.plant.simulation import InitialState, simulate
+    params = PlantParameters()
+    colours = {}
+    for signal, panels in ((inputs.zero(), 2), (inputs.pulse(6.0, 0.1, 0.1), 3)):
+        runs = [simulate(m, params, 0.5, signal, InitialState(load_position=0.1))
+                for m in ('nonlinear', 'linearized', 'linear')]
+        order = runs if panels == 2 else runs[::-1]  # colours follow the model, not the order
+        figure = trajectory_figure(order, 'test')
+        figure.canvas.draw()
+        assert len(figure.axes) == panels
+        renderer = figure.canvas.get_renderer()
+        legend = figure.axes[0].get_legend()
+        assert legend is not None
+        box = legend.get_window_extent(renderer)
+        for ax in figure.axes:
+            assert not box.overlaps(ax.get_window_extent(renderer)), 'legend covers a panel'
+            for line in ax.get_lines():
+                if line.get_label() in ('nonlinear', 'linearized', 'linear'):
+                    colours.setdefault(line.get_label(), set()).add(line.get_color())
+    assert all(len(c) == 1 for c in colours.values()), colours
+    assert len({next(iter(c)) for c in colours.values()}) == 3
 
 
 def test_paper_regenerates_both_figures(tmp_path):

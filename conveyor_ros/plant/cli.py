@@ -4,6 +4,7 @@
     conveyor-model matrices --model linearized --alpha 0.2 --q 0.5 [--json]
     conveyor-model simulate --model nonlinear --model linear --input pulse --amplitude 12 \
         --start 0.1 --width 0.5 --duration 10 --out run.csv --plot run.png
+    conveyor-model simulate --input step --duration 2            # a summary; --out - for CSV
     conveyor-model paper --out out/paper       # the paper's Fig. 3 and Fig. 4, all models
 
 Errors are one line on stderr and exit status 2.
@@ -137,36 +138,46 @@ def _initial_state(assignments: list[str], params: PlantParameters) -> InitialSt
     return InitialState(section_positions=tuple(sections) if any(sections) else (), **values)
 
 
-def write_csv(path: str, trajectory) -> None:
-    layout_x, layout_th = trajectory.state_names.index('x_m'), trajectory.state_names.index('theta')
+#: unit of each state, by the first letter(s) of its name (x_*, v_*, p_* are metres / m/s)
+_STATE_UNITS = {'theta': 'rad', 'omega': 'rad/s', 'i_a': 'A'}
+
+
+def state_unit(name: str) -> str:
+    if name in _STATE_UNITS:
+        return _STATE_UNITS[name]
+    return 'm/s' if name.startswith('v_') else 'm'  # x_* positions, p_* bristle states
+
+
+def csv_header(trajectory) -> list[str]:
+    """``time [s]``, ``voltage [V]``, then every state once, with its unit."""
+    return ['time [s]', 'voltage [V]'] + [f'{n} [{state_unit(n)}]' for n in trajectory.state_names]
+
+
+def write_csv(stream, trajectory) -> None:
+    writer = csv.writer(stream)
+    writer.writerow(csv_header(trajectory))
+    for t, u, z in zip(trajectory.time, trajectory.voltage, trajectory.states):
+        writer.writerow([f'{t:.6f}', f'{u:.9g}'] + [f'{v:.12g}' for v in z])
+
+
+def write_csv_file(path: str, trajectory) -> None:
     with open(path, 'w', newline='', encoding='utf-8') as stream:
-        writer = csv.writer(stream)
-        writer.writerow(['time', 'voltage', 'x_m', 'theta'] + trajectory.state_names)
-        for t, u, z in zip(trajectory.time, trajectory.voltage, trajectory.states):
-            writer.writerow([f'{t:.6f}', f'{u:.9g}', f'{z[layout_x]:.12g}', f'{z[layout_th]:.12g}']
-                            + [f'{v:.12g}' for v in z])
+        write_csv(stream, trajectory)
+
+
+def summary(trajectory) -> str:
+    """A few lines a person reads instead of thousands of CSV rows."""
+    x, theta = trajectory.column('x_m'), trajectory.column('theta')
+    v = trajectory.column('v_m')
+    return (f'{trajectory.model}: {trajectory.time[-1]:g} s, {len(trajectory.time)} samples; '
+            f'x_m {x[0]:.6g} -> {x[-1]:.6g} m (min {x.min():.6g}, max {x.max():.6g}), '
+            f'theta {theta[0]:.6g} -> {theta[-1]:.6g} rad, peak |v_m| {np.abs(v).max():.6g} m/s, '
+            f'voltage {trajectory.voltage.min():g}..{trajectory.voltage.max():g} V')
 
 
 def plot(path: str, trajectories, title: str) -> None:
-    import matplotlib
-    matplotlib.use('Agg')
-    import matplotlib.pyplot as plt
-    figure, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
-    for tr in trajectories:
-        axes[0].plot(tr.time, tr.column('x_m'), label=tr.model)
-        axes[1].plot(tr.time, tr.column('theta'), label=tr.model)
-    axes[2].plot(trajectories[0].time, trajectories[0].voltage, color='k')
-    axes[0].set_ylabel('load position x_m [m]')
-    axes[1].set_ylabel('motor angle theta [rad]')
-    axes[2].set_ylabel('voltage V [V]')
-    axes[2].set_xlabel('time [s]')
-    axes[0].legend()
-    axes[0].set_title(title)
-    for ax in axes:
-        ax.grid(True, alpha=0.3)
-    figure.tight_layout()
-    figure.savefig(path, dpi=110)
-    plt.close(figure)
+    from .plotting import plot_trajectories
+    plot_trajectories(path, trajectories, title)
 
 
 def _output_paths(out: str, models: list[str]) -> list[str]:
@@ -179,22 +190,29 @@ def _output_paths(out: str, models: list[str]) -> list[str]:
 def cmd_simulate(args) -> int:
     params = _parameters(args)
     signal = _input_signal(args)
+    if args.out == '-' and len(args.model) > 1:
+        raise CliError('--out - writes one model\'s CSV to stdout: give one --model, or --out FILE')
     initial = _initial_state(args.initial, params)
     record_every = max(1, int(round(args.record / args.step))) if args.record else 1
+    if args.input == 'csv' and signal.times[-1] < args.duration:
+        # documented: a profile shorter than --duration holds its last voltage to the end
+        print(f'note: {args.csv} ends at {signal.times[-1]:g} s; its last voltage '
+              f'({signal.values[-1]:g} V) holds to --duration {args.duration:g} s', file=sys.stderr)
     trajectories = [simulate(m, params, args.duration, signal, initial, step=args.step,
                              alpha=args.alpha, q=args.q, record_every=record_every)
                     for m in args.model]
-    if args.out:
+    if args.out == '-':
+        write_csv(sys.stdout, trajectories[0])
+    elif args.out:
         for path, tr in zip(_output_paths(args.out, args.model), trajectories):
-            write_csv(path, tr)
+            write_csv_file(path, tr)
             print(f'wrote {path}', file=sys.stderr)
-    elif len(trajectories) == 1 and not args.plot:
-        write_csv('/dev/stdout', trajectories[0])
-    elif not args.plot:
-        raise CliError('several models need --out FILE or --plot FILE')
     if args.plot:
         plot(args.plot, trajectories, f'{", ".join(args.model)}, N = {params.sections}')
         print(f'wrote {args.plot}', file=sys.stderr)
+    if args.out != '-':
+        for tr in trajectories:
+            print(summary(tr))
     return 0
 
 
@@ -213,7 +231,7 @@ def cmd_paper(args) -> int:
         trajectories = [simulate(m, params, args.duration, signal, initial, step=args.step,
                                  record_every=record_every) for m in MODEL_NAMES]
         for tr in trajectories:
-            write_csv(os.path.join(args.out, f'{stem}_{tr.model}.csv'), tr)
+            write_csv_file(os.path.join(args.out, f'{stem}_{tr.model}.csv'), tr)
         plot(os.path.join(args.out, f'{stem}.png'), trajectories, f'{title} (N = {params.sections})')
         print(f'wrote {os.path.join(args.out, stem)}.png and CSVs')
     return 0
@@ -276,8 +294,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--amplitude', type=float, default=12.0, help='V')
     p.add_argument('--start', type=float, default=0.0, help='s')
     p.add_argument('--width', type=float, default=0.5, help='pulse width, s')
-    p.add_argument('--csv', help='with --input csv: a CSV of time,voltage rows')
-    p.add_argument('--out', help='CSV file (one per model, suffixed, when several)')
+    p.add_argument('--csv', help='with --input csv: a CSV of time,voltage rows (s, V), each '
+                   'voltage held until the next row; the last one holds to --duration')
+    p.add_argument('--out', help='CSV file (one per model, suffixed, when several); "-" writes '
+                   'the CSV to stdout. Without --out a short summary is printed')
     p.add_argument('--plot', help='PNG file with all models overlaid')
     p.set_defaults(func=cmd_simulate, default_models=['nonlinear'])
 
