@@ -58,5 +58,6 @@ pid_controller:
     kd: 0.0                   # V s/m
     derivative_filter: 0.02   # s
     output_limit: 24.0        # V
+    applied_tolerance: 0.05   # V: integrate only while voltage_applied matches the output
     rate_hz: 100.0            # Hz
     best_effort: false

@@ -21,10 +21,11 @@
       torque_constant: 2.0  # Motor torque constant K_m used for motor_torque = K_m * motor_current [N m/A] (0.0..100.0)
       connect_timeout: 2.0  # How long configure waits to find the drive (heartbeat or first status frame) [s] (0.01..60.0)
       state_timeout: 0.5  # How long enable, disable and recover wait for the drive to confirm a state change [s] (0.01..10.0)
-      stale_periods: 3.0  # Feedback is stale (a fault) after this many feedback periods (or control periods, if longer) without a status frame (1.0..1000.0)
+      stale_periods: 3.0  # Feedback is stale (a fault) after this many feedback periods (or control periods, if longer) without a status frame, but never sooner than stale_min_time (1.0..1000.0)
+      stale_min_time: 0.1  # Floor of the stale-feedback limit: stale after max(stale_periods periods, this); also the longest a frame may wait between reception and decoding while enabled. Shorter stops the motor sooner when feedback dies, but ordinary desktop stalls (tens of ms) would then fault the drive; the drive's own command timeout and heartbeat still stop the motor if the master dies [s] (0.0..10.0)
       node_id: 1  # CANopen node id of the drive (1..127)
       master_node_id: 127  # Node id this master produces its heartbeat with (COB-ID 0x700 + id); the drive consumes it (1..127)
-      eds_file: ''  # EDS of the drive; empty: config/cia402_drive.eds of this package
+      eds_file: ''  # EDS of the drive; empty: config/cia402_drive.eds of this package (the source tree, else the share folder of the colcon install)
       master_heartbeat_period: 0.05  # Period of the master heartbeat [s] (0.005..10.0)
       drive_heartbeat_period: 0.05  # Heartbeat period set in the drive (0x1017) [s] (0.005..10.0)
       drive_heartbeat_timeout: 0.25  # The drive is lost when its heartbeat is silent this long [s] (0.01..60.0)

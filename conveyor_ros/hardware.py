@@ -110,3 +110,8 @@ class ConveyorBackend(abc.ABC):
     def applied_voltage(self) -> float:
         """The voltage the plant really receives now (0 while faulted or disabled)."""
         return 0.0
+
+    def fault(self) -> str:
+        """The latched fault's reason, '' if none. Called every period, so it must be cheap;
+        the node logs each new one once. Default '': a backend that logs its faults itself."""
+        return ''

@@ -100,9 +100,13 @@ def main():
             # the emulated drive shares this process and its GIL: a SCHED_FIFO driver loop and
             # executor would starve it (a real drive is other hardware)
             '-p', 'realtime_priority:=0']
-    # Feedback is stale after 3 feedback periods (15 ms for CiA 402's 5 ms TPDOs, 30 ms for the
-    # VESC's 10 ms status), shorter than this shared machine's stalls when emulator and driver
-    # share a process. Tests check behaviour, not timing: give every supervision limit room (0.3-0.6 s).
+    # Feedback is stale after 3 feedback periods but at least drive.stale_min_time (0.1 s),
+    # shorter than this shared machine's stalls when emulator and driver share a process (and
+    # a stall of this whole process longer than that limit faults the driver). Tests check
+    # behaviour, not timing: give every supervision limit room (0.6 s and more). Enable and
+    # recover step the CiA 402 state machine one statusword (0.1 s TPDO) at a time: the default
+    # 0.5 s state_timeout has no room left on a loaded machine.
+    args += ['-p', 'drive.state_timeout:=3.0', '-p', 'drive.stale_min_time:=0.6']
     if protocol == 'vesc':
         args += ['-p', 'drive.status_period:=0.2']
     else:

@@ -29,14 +29,16 @@ CONNECT_TIMEOUT = 20.0
 
 # Timing margins for a shared, loaded CI machine (three Python processes plus DDS on few CPUs).
 # With the defaults (1 kHz loop, 5 ms TPDOs / 10 ms VESC status, so feedback is "stale" after
-# 15 / 30 ms and latches a fault, 0.25 s heartbeat timeouts, 0.2 s command watchdog) one scheduling hiccup faults
-# the drive for good, and this test is about the processes talking, not about real-time.
+# max(15 / 30 ms, stale_min_time 0.1 s) and latches a fault, 0.25 s heartbeat timeouts, 0.2 s
+# command watchdog) one long scheduling stall faults the drive for good, and this test is about
+# the processes talking, not about real-time.
 # NETNS_DEFAULT_TIMING=1 runs with the driver's defaults instead.
 EMULATOR_RATE_HZ = '500'  # plant steps of 2 ms in real time: half the CPU of 1 kHz
 RELAXED_DRIVER = {'rate_hz': 200.0, 'command_timeout': 0.5}
 RELAXED_DRIVE = {
-    # stale after 3 feedback periods: 300 ms (TPDOs really come every 100 ms then)
-    'cia402': {'drive.tpdo_period': 0.1, 'drive.master_heartbeat_timeout': 2.0,
+    # stale after 3 feedback periods, here at least 600 ms (TPDOs really come every 100 ms)
+    'cia402': {'drive.tpdo_period': 0.1, 'drive.stale_min_time': 0.6,
+               'drive.master_heartbeat_timeout': 2.0,
                'drive.drive_heartbeat_timeout': 2.0, 'drive.command_timeout': 1.0},
     # only what the driver expects (the emulator still sends every 10 ms): stale after 600 ms
     'vesc': {'drive.status_period': 0.2},

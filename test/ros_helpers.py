@@ -39,8 +39,10 @@ class NodeProcess:
     """One node in its own process, output captured for assertions and failure messages."""
 
     def __init__(self, module: str, domain_id: int, params: dict | None = None,
-                 params_file: str | None = None, extra_args: list | None = None):
-        args = [sys.executable, '-m', module, '--ros-args']
+                 params_file: str | None = None, extra_args: list | None = None,
+                 argv: list | None = None):
+        # argv: the program's own arguments, before --ros-args
+        args = [sys.executable, '-m', module, *(argv or []), '--ros-args']
         if params_file:
             args += ['--params-file', params_file]
         for name, value in (params or {}).items():

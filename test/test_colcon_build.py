@@ -90,3 +90,20 @@ def test_share_holds_package_xml_and_config(workspace):
         assert (share / 'config' / name).is_file(), name
     index = workspace / 'install' / 'conveyor_ros' / 'share' / 'ament_index' / 'resource_index'
     assert (index / 'packages' / 'conveyor_ros').exists()
+
+
+def test_installed_cia402_driver_and_emulator_find_the_eds(workspace):
+    """Issue 8 item 6: the installed copy finds config/cia402_drive.eds in its share folder
+    (through the ament index), for the driver's protocol and for the emulator alike."""
+    script = ('from conveyor_ros.drive.bus import BusConfig; '
+              'from conveyor_ros.drive.cia402 import Cia402Config, Cia402Protocol, '
+              'default_eds_path; '
+              'from conveyor_ros.drive.emulator import Cia402DriveEmulator, DcMotorStandIn; '
+              'Cia402Protocol(Cia402Config()); '
+              "Cia402DriveEmulator(DcMotorStandIn(), BusConfig(interface='virtual')); "
+              'print(default_eds_path())')
+    result = in_workspace(workspace, f'python -c "{script}"')
+    assert result.returncode == 0, result.stderr
+    share = workspace / 'install' / 'conveyor_ros' / 'share' / 'conveyor_ros' / 'config'
+    assert os.path.realpath(result.stdout.strip()) == \
+        os.path.realpath(share / 'cia402_drive.eds'), result.stdout

@@ -180,6 +180,7 @@ def test_reliable_and_best_effort_publishers_both_drive_it(launch, probe, reliab
     ('sections:=0', "'sections'"), ('load_mass:=-0.5', "'load_mass'"),
     ('model:=quadratic', "'model'"), ('inductance:=0.0', "'inductance'"),
     ('integration_step:=0.0003', "'integration_step'"),
+    ("motor_joint_name:=''", "'motor_joint_name'"), ('load_joint_name:=motor', "'load_joint_name'"),
 ])
 def test_bad_parameter_stops_node_with_one_clear_line(launch, override, words, tmp_path):
     name, value = override.split(':=')
@@ -196,6 +197,8 @@ def test_bad_parameter_stops_node_with_one_clear_line(launch, override, words, t
 def set_parameter(probe, name, value):
     if isinstance(value, float):
         pv = ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=value)
+    elif isinstance(value, str):
+        pv = ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=value)
     else:
         pv = ParameterValue(type=ParameterType.PARAMETER_INTEGER, integer_value=value)
     request = SetParameters.Request(parameters=[ParameterMsg(name=name, value=pv)])
@@ -254,13 +257,17 @@ def test_sigterm_shuts_down_cleanly(launch, probe):
 
 def test_non_finite_state_stops_plant_reports_error_and_reset_recovers(launch, probe):
     # a softening spring (b < 0) runs away once a push stretches it past sqrt(k / |b|)
-    start_sim(launch, probe, spring_b=-2000.0, command_timeout=0.0)
+    sim, _, _ = start_sim(launch, probe, spring_b=-2000.0, command_timeout=0.0)
     eventually(probe, lambda: (diagnostics_now(probe) or {}).get('_level'), 0)  # fine at rest
     drive(probe, [(24.0, 0.5), (0.0, 0.1)])
     time.sleep(0.5)
     probe.wait_for(lambda: (diagnostics_now(probe) or {}).get('_level') == 2, 10.0,
                    'ERROR in diagnostics')
     assert 'non-finite' in diagnostics_now(probe)['_message']
+    # logged too, once, with the time and the largest component of the state
+    logged = [line for line in sim.output if 'plant state became non-finite' in line]
+    assert len(logged) == 1 and '[ERROR]' in logged[0], sim.text
+    assert ' t = ' in logged[0] and 'largest component' in logged[0], logged[0]
     drive(probe, [(0.0, 0.1), (5.0, 0.2)])
     time.sleep(0.5)
     assert applied_now(probe) == 0.0
@@ -270,3 +277,81 @@ def test_non_finite_state_stops_plant_reports_error_and_reset_recovers(launch, p
                    'diagnostics to leave ERROR after reset')
     drive(probe, [(1.0, 0.3)])
     eventually(probe, lambda: applied_now(probe), 1.0)  # stepping again
+
+
+def test_lowering_voltage_limit_limits_the_command_already_held(launch, probe):
+    start_sim(launch, probe, command_timeout=0.0)  # the last command holds for ever
+    drive(probe, [(20.0, 0.3)])
+    eventually(probe, lambda: applied_now(probe), 20.0)
+    assert set_parameter(probe, 'voltage_limit', 5.0).successful
+    eventually(probe, lambda: applied_now(probe), 5.0, timeout=2.0)  # no new command needed
+    assert set_parameter(probe, 'voltage_limit', -5.0).successful is False
+    eventually(probe, lambda: applied_now(probe), 5.0)
+    # the command is the controller's: with the limit raised again, it applies as asked
+    assert set_parameter(probe, 'voltage_limit', 24.0).successful
+    eventually(probe, lambda: applied_now(probe), 20.0)
+
+
+def test_diagnostics_period_changes_at_runtime(launch, probe):
+    start_sim(launch, probe)
+    assert set_parameter(probe, 'diagnostics_period', 0.1).successful
+    time.sleep(0.5)  # the new timer is running
+    before = probe.count('/diagnostics')
+    time.sleep(2.0)
+    assert probe.count('/diagnostics') - before >= 10  # 1 s period: 2 or 3
+    assert set_parameter(probe, 'diagnostics_period', 0.01).successful is False  # range checked
+
+
+def test_empty_or_duplicate_joint_names_are_refused_at_runtime(launch, probe):
+    start_sim(launch, probe, joint_states=True)
+    for name, value in (('motor_joint_name', ''), ('load_joint_name', '  '),
+                        ('load_joint_name', 'motor'), ('motor_joint_name', 'load')):
+        refused = set_parameter(probe, name, value)
+        assert not refused.successful and name in refused.reason, (name, value, refused.reason)
+    probe.wait_for(lambda: list(probe.latest('/joint_states').name) == ['motor', 'load'], 3.0,
+                   'joint names unchanged')
+    assert set_parameter(probe, 'motor_joint_name', 'drive_shaft').successful
+    probe.wait_for(lambda: list(probe.latest('/joint_states').name) == ['drive_shaft', 'load'],
+                   3.0, 'the new joint name')
+
+
+def test_drift_does_not_count_paused_time(launch, probe):
+    start_sim(launch, probe)
+    for _ in range(2):
+        assert probe.call(SetBool, '/conveyor_simulator/pause', SetBool.Request(data=True)).success
+        time.sleep(1.5)
+        assert probe.call(SetBool, '/conveyor_simulator/pause',
+                          SetBool.Request(data=False)).success
+    resumed = time.monotonic()
+    probe.wait_for(lambda: probe.messages['/diagnostics'][-1][0] > resumed + 1.2, 5.0,
+                   'diagnostics after the pauses')
+    values = diagnostics_now(probe)
+    assert values['paused'] == 'False'
+    # 3 s paused; without pauses drift stays within milliseconds on this machine
+    assert float(values['drift_min']) > -0.5, values
+
+
+def test_pid_law_holds_the_integrator_when_told():
+    from conveyor_ros.nodes.pid_controller import PidLaw
+    law = PidLaw(kp=2.0, ki=1.0, kd=0.0, limit=24.0, tau=0.02)
+    for _ in range(100):
+        law.update(0.5, 0.0, 0.01, integrate=False)
+    assert law.integral == 0.0
+    for _ in range(100):
+        law.update(0.5, 0.0, 0.01)
+    assert law.integral == pytest.approx(0.5)
+
+
+def test_pid_does_not_wind_up_while_the_plant_applies_something_else(launch, probe):
+    """A plant that applies (next to) nothing of what is asked, as a faulted drive: the
+    controller's command stays at its proportional part instead of drifting."""
+    start_sim(launch, probe, voltage_limit=0.001)
+    commands = probe.record(Float64, '/voltage_cmd')
+    controller = launch(PID, params={'setpoint': 0.5})
+    probe.wait_for(lambda: len(commands) > 10, STARTUP, 'PID output', controller)
+    time.sleep(4.0)
+    # kp * error = 2 V/m * 0.5 m = 1 V; winding up adds ki * 0.5 m = 0.5 V every second
+    last = probe.latest('/voltage_cmd').data
+    assert abs(last - 1.0) < 0.1, last
+    held = [line for line in controller.output if 'integrator held' in line]
+    assert len(held) == 1 and 'applies 0.001 V' in held[0], controller.text

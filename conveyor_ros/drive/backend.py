@@ -3,8 +3,12 @@
 Wires one `DriveBus` to one `DriveProtocol` and supervises: every ``update(period)`` sends
 exactly one command frame (fixed rate, never a burst: the drive's own command timeout stays a
 watchdog) and checks, in this order, the bus (vanished interface, bus-off, error passive, send
-failures), the drive (heartbeat, EMCY, CiA 402 fault, ...) and feedback freshness (stale after
-`stale_periods` (default 3) feedback periods, or control periods if those are longer).
+failures), the drive (heartbeat, EMCY, CiA 402 fault, ...) and feedback freshness: stale after
+`stale_periods` (default 3) feedback periods, or control periods if those are longer, but never
+sooner than `stale_min_time` (default 0.1 s). Feedback times are the frames' receive times (the
+kernel's), and while the drive is enabled a frame decoded later than that same limit after its
+reception is a fault too: the driver itself stalled (e.g. SIGSTOP), and the backlog it decodes
+afterwards must not pass for fresh feedback.
 
 Any fault latches: the frame of that same period commands 0 V with the drive disabled,
 `status()` is ERROR with the reason, `applied_voltage()` is 0, until `recover()` finds every
@@ -72,9 +76,12 @@ class CanDriveBackend(ConveyorBackend):
             except BaseException as exc:
                 self.protocol.close()
                 bus.close()
-                if isinstance(exc, BackendError):
+                # a signal (KeyboardInterrupt) or exit ends the node: never a configure failure
+                if isinstance(exc, BackendError) or not isinstance(exc, Exception):
                     raise
-                raise BackendError(f'{self.name} drive on {bus.where}: {exc}') from exc
+                # the reason, never empty: repr (the type) where the exception has no message
+                why = str(exc).strip() or repr(exc)
+                raise BackendError(f'{self.name} drive on {bus.where}: {why}') from exc
             self.bus = bus
             self._configured = True
             self._fault, self._fault_reasons = '', []
@@ -90,6 +97,8 @@ class CanDriveBackend(ConveyorBackend):
             if causes:
                 raise BackendError(f'{self.name}: cannot activate: {causes[0]}')
             self._voltage = 0.0
+            # a stall while the drive was disabled endangered nothing; from now on it counts
+            self.bus.reset_lateness()
             self.protocol.enable()  # leaves the drive enabled at 0 V
             self._active = True
 
@@ -155,11 +164,27 @@ class CanDriveBackend(ConveyorBackend):
         stale = self._stale()
         if stale:
             causes.append(stale)
+        late = self._late()
+        if late:
+            causes.append(late)
         return causes
 
     def _stale_limit(self) -> float:
-        return self.protocol.config.stale_periods * max(self._period,
-                                                         self.protocol.feedback_period)
+        config = self.protocol.config
+        return max(config.stale_periods * max(self._period, self.protocol.feedback_period),
+                   config.stale_min_time)
+
+    def _late(self) -> str:
+        """A frame decoded longer after its reception than the stale limit, while enabled:
+        this process stalled, so nothing supervised the drive meanwhile."""
+        if self.bus is None or not self._active:
+            return ''
+        lateness, _ = self.bus.lateness()
+        limit = self._stale_limit()
+        if lateness > limit:
+            return f'feedback stale: a frame was decoded {lateness * 1e3:.0f} ms after it ' \
+                   f'arrived (limit {limit * 1e3:.0f} ms): the driver stalled'
+        return ''
 
     def _stale(self) -> str:
         feedback = self.protocol.feedback()
@@ -250,6 +275,7 @@ class CanDriveBackend(ConveyorBackend):
             bus_faults = self.bus.acknowledge()
             if bus_faults:
                 return False, f'cannot recover: {bus_faults[0]}'
+            self.bus.reset_lateness()  # the stall is over; a new one will count again
             ok, message = self.protocol.recover()
             if not ok:
                 return False, f'cannot recover: {message}'

@@ -8,7 +8,14 @@ and turns every failure into a counted, reported condition instead of an excepti
   controller reports it is back (restarted / error active, or frames arrive again after bus-off);
 * ``send`` retries a bounded number of times on ENOBUFS (transmit queue full), then reports;
 * ENODEV / ENXIO / ENETDOWN (the interface vanished, e.g. a USB adapter unplugged) on receive or
-  send: the receive thread closes the bus and reopens it with exponential back-off.
+  send: the receive thread closes the bus and reopens it with exponential back-off;
+* an input the interface could not decode (udp_multicast: a datagram that is no packed CAN
+  frame) is counted and skipped at once: it was consumed, so waiting would only delay the
+  frames queued behind it.
+
+Every frame is handed on with its receive time (`receive_time`: the kernel's timestamp, on the
+``time.monotonic`` clock), and `lateness` reports how long after reception frames were decoded,
+so a stalled process cannot pass an old backlog off as fresh feedback.
 
 Faults are reported by `faults()` and cleared here as soon as their cause is gone; latching them
 for the fault reaction is the backend's job. No ROS imports.
@@ -18,8 +25,11 @@ from __future__ import annotations
 import collections
 import dataclasses
 import errno
+import inspect
 import logging
+import math
 import pathlib
+import socket
 import threading
 import time
 import typing
@@ -57,6 +67,99 @@ VANISHED_ERRNOS = {errno.ENODEV: 'ENODEV', errno.ENXIO: 'ENXIO', errno.ENETDOWN:
 _ECHOING_INTERFACES = {'udp_multicast'}
 #: interfaces whose filters run in the kernel and still let error frames through
 _KERNEL_FILTER_INTERFACES = {'socketcan'}
+#: interfaces whose recv reads one input and then decodes it: an error without an OS error
+#: behind it means that input was not a frame (and is gone), not that the bus is broken
+_DECODING_INTERFACES = {'udp_multicast'}
+#: interfaces whose ``msg.timestamp`` is the receive time in ``time.time()`` seconds: SocketCAN
+#: and udp_multicast the kernel's (SO_TIMESTAMPNS / SIOCGSTAMP), virtual the sender's clock
+EPOCH_TIMESTAMP_INTERFACES = frozenset({'socketcan', 'udp_multicast', 'virtual'})
+
+
+def receive_time(msg: can.Message, interface: str) -> float:
+    """When ``msg`` was received, on the ``time.monotonic()`` clock the supervision uses.
+
+    The kernel stamps a frame as it arrives, so a frame that waited in the socket while this
+    process was stopped keeps its age. Converted through its age on the wall clock (both
+    clocks read now); an age below 0 (the wall clock stepped back) counts as just received, a
+    wall clock stepped forward makes frames in flight look old (a stale fault: the safe side).
+    Interfaces with other time bases, and frames without a timestamp: the decode time.
+    """
+    now = time.monotonic()
+    stamp = msg.timestamp
+    if interface not in EPOCH_TIMESTAMP_INTERFACES or not isinstance(stamp, (int, float)) \
+            or not math.isfinite(stamp) or stamp <= 0.0:
+        return now
+    return now - max(0.0, time.time() - stamp)
+
+
+def can_support_problem() -> str:
+    """'' when this kernel offers SocketCAN (an AF_CAN raw socket opens), else why not."""
+    family = getattr(socket, 'AF_CAN', None)
+    if family is None:
+        return 'this Python has no AF_CAN (SocketCAN exists on Linux only)'
+    try:
+        probe = socket.socket(family, socket.SOCK_RAW, socket.CAN_RAW)
+    except OSError as exc:
+        if exc.errno in (errno.EAFNOSUPPORT, errno.EPROTONOSUPPORT):
+            return f'this kernel has no CAN support (AF_CAN: {exc.strerror})'
+        return f'no AF_CAN socket can be opened ({exc.strerror or exc})'
+    probe.close()
+    return ''
+
+
+def _accepts_receive_time(handler: typing.Callable) -> bool:
+    """Whether ``handler`` takes ``(msg, stamp)`` rather than ``(msg)`` only."""
+    try:
+        parameters = list(inspect.signature(handler).parameters.values())
+    except (TypeError, ValueError):
+        return False
+    if any(p.kind == p.VAR_POSITIONAL for p in parameters):
+        return True
+    return len([p for p in parameters if p.kind in (p.POSITIONAL_ONLY,
+                                                     p.POSITIONAL_OR_KEYWORD)]) >= 2
+
+
+def _behind_os_error(exc: BaseException) -> bool:
+    """An OS error (with an errno) anywhere in the exception's chain."""
+    seen = 0
+    while exc is not None and seen < 8:
+        if isinstance(exc, OSError) or error_errno(exc) is not None:
+            return True
+        exc = exc.__cause__ or exc.__context__
+        seen += 1
+    return False
+
+
+class LogThrottle:
+    """One log line per kind of event, then at most one per ``interval`` with the count since:
+    malformed input must be visible without flooding the log (or costing its CPU)."""
+
+    def __init__(self, log: logging.Logger, interval: float = 10.0):
+        self._log = log
+        self.interval = interval
+        self._lock = threading.Lock()
+        self._last: dict[str, float] = {}
+        self._pending: collections.Counter = collections.Counter()
+
+    def __call__(self, kind: str, level: int, message: str, *args,
+                 first_exc_info: BaseException | None = None) -> bool:
+        """Count one event of ``kind``; log ``message % args`` when due (the first one of a
+        kind with ``first_exc_info``'s traceback, if given). True if logged."""
+        now = time.monotonic()
+        with self._lock:
+            self._pending[kind] += 1
+            last = self._last.get(kind)
+            if last is not None and now - last < self.interval:
+                return False
+            count, self._pending[kind] = self._pending[kind], 0
+            self._last[kind] = now
+        text = message % args if args else message
+        if last is None:
+            text += f' (further ones counted, reported at most every {self.interval:g} s)'
+        else:
+            text += f' ({count} of this kind in the last {now - last:.0f} s)'
+        self._log.log(level, '%s', text, exc_info=first_exc_info if last is None else None)
+        return True
 
 
 def error_errno(exc: BaseException) -> int | None:
@@ -173,8 +276,9 @@ BusFactory = typing.Callable[..., can.BusABC]
 class DriveBus:
     """One CAN bus for one drive: a receive thread, robust send, counters, fault reasons.
 
-    ``handler(msg) -> bool`` runs on the receive thread for each data frame that passes the
-    filters; False (or an exception) counts the frame as unexpected.
+    ``handler(msg, stamp) -> bool`` (or ``handler(msg)``) runs on the receive thread for each
+    data frame that passes the filters, ``stamp`` its `receive_time`; False (or an exception)
+    counts the frame as unexpected.
     """
 
     def __init__(self, config: BusConfig, filters: typing.Sequence[dict] = (),
@@ -184,6 +288,7 @@ class DriveBus:
         self.config = config
         self.filters = [dict(f) for f in filters]
         self.handler = handler or (lambda msg: True)
+        self._handler_takes_stamp = _accepts_receive_time(self.handler)
         self._factory = bus_factory or can.Bus
         self._name = name
         self._lock = threading.RLock()  # state and counters
@@ -199,10 +304,14 @@ class DriveBus:
         self._send_fault = ''
         self._last_error_frame = ''
         self._echo = collections.Counter()  # frames sent, awaiting their echo (udp_multicast)
+        self._lateness = 0.0  # s, the longest a frame waited between reception and decoding
+        self._lateness_stamp: float | None = None  # receive time of that frame
+        self._throttle = LogThrottle(logger)
         self.counters = {
             'frames_received': 0, 'frames_sent': 0, 'unexpected_frames': 0,
             'send_failures': 0, 'receive_errors': 0, 'error_frames': 0,
             'reopen_attempts': 0, 'reopens': 0, 'frames_filtered': 0, 'own_echoes': 0,
+            'undecodable_inputs': 0,
         }
         self.receive_errors_by_kind: collections.Counter = collections.Counter()
         self.send_failures_by_kind: collections.Counter = collections.Counter()
@@ -239,22 +348,38 @@ class DriveBus:
         with self._lock:
             if self._thread is not None:
                 return
+            if self.config.interface == 'socketcan':
+                # without AF_CAN no interface name can help: say so first
+                missing = can_support_problem()
+                if missing:
+                    raise BackendError(
+                        f'cannot open CAN {self.where}: {missing}: load the CAN modules '
+                        f'(modprobe can can-raw vcan) or use the virtual or udp_multicast '
+                        f'interface instead (driver: bus.interface, drive_emulator: '
+                        f'--interface)')
             problem = self._link_problem()
             if problem:
-                raise BackendError(
-                    f'cannot open CAN {self.where}: the interface {problem}. Check the adapter '
-                    f'and bring it up (ip link set {self.config.channel} up type can bitrate ...)')
+                raise BackendError(f'cannot open CAN {self.where}: the interface {problem} '
+                                   f'(AF_CAN is available): {self._setup_hint(problem)}')
             try:
                 self._bus = self._open_raw()
             except Exception as exc:  # python-can raises many kinds here
                 raise BackendError(
                     f'cannot open CAN {self.where}: {exc}. Check that the interface exists and '
-                    f'is up (SocketCAN: ip link set {self.config.channel} up type can bitrate '
-                    f'...)') from exc
+                    f'is up ({self._setup_hint()})') from exc
             self._stop.clear()
             self._thread = threading.Thread(target=self._receive_loop, daemon=True,
                                             name=f'{self._name}-can-rx')
             self._thread.start()
+
+    def _setup_hint(self, problem: str = '') -> str:
+        channel = self.config.channel
+        if str(channel).startswith('vcan'):  # a virtual SocketCAN device has no bit rate
+            if problem == 'is down':
+                return f'bring it up: ip link set {channel} up'
+            return f'create it: ip link add dev {channel} type vcan; ip link set {channel} up'
+        return (f'check the adapter and bring it up: ip link set {channel} up type can bitrate '
+                f'1000000')
 
     def close(self) -> None:
         """Stop the receive thread and shut the bus down. Idempotent, never raises."""
@@ -302,6 +427,17 @@ class DriveBus:
 
     def _on_receive_error(self, exc: Exception) -> None:
         code = error_errno(exc)
+        if self.config.interface in _DECODING_INTERFACES and not _behind_os_error(exc):
+            # the interface read an input it could not decode: that input is consumed, the
+            # next recv waits for new data, so go on at once (a pause here would hold back
+            # every frame queued behind garbage: 10 ms per bad datagram)
+            with self._lock:
+                self.counters['receive_errors'] += 1
+                self.counters['undecodable_inputs'] += 1
+                self.receive_errors_by_kind['undecodable'] += 1
+            self._throttle('undecodable', logging.WARNING, 'undecodable input on %s skipped: %s',
+                           self.where, exc)
+            return
         kind = VANISHED_ERRNOS.get(code) or (errno.errorcode.get(code) if code else None) \
             or type(exc).__name__
         with self._lock:
@@ -310,8 +446,8 @@ class DriveBus:
         if code in VANISHED_ERRNOS:
             self._mark_vanished(f'{self.where} vanished ({kind}: {exc})')
         else:
-            logger.warning('receive error on %s: %s', self.where, exc)
-            # a persistent error must not become a busy loop
+            self._throttle(kind, logging.WARNING, 'receive error on %s: %s', self.where, exc)
+            # a persistent error (nothing consumed) must not become a busy loop
             self._stop.wait(min(0.01, self.config.receive_timeout))
 
     def _dispatch(self, msg: can.Message) -> None:
@@ -331,11 +467,20 @@ class DriveBus:
             with self._lock:
                 self.counters['frames_filtered'] += 1
             return
+        stamp = receive_time(msg, self.config.interface)
+        late = time.monotonic() - stamp
+        if late > self._lateness:
+            with self._lock:
+                self._lateness, self._lateness_stamp = late, stamp
         try:
-            expected = self.handler(msg)
-        except Exception:  # a decoding bug must cost one frame, not the thread
-            logger.exception('handler failed on frame 0x%X on %s', msg.arbitration_id,
-                             self.where)
+            expected = self.handler(msg, stamp) if self._handler_takes_stamp \
+                else self.handler(msg)
+        except Exception as exc:  # a decoding bug must cost one frame, not the thread
+            # the first of a kind with its traceback, then counted and throttled: a stream of
+            # bad frames must not flood the log
+            self._throttle(f'handler:{type(exc).__name__}', logging.ERROR,
+                           'handler failed on frame 0x%X on %s: %s: %s', msg.arbitration_id,
+                           self.where, type(exc).__name__, exc, first_exc_info=exc)
             expected = False
         if not expected:
             with self._lock:
@@ -495,6 +640,16 @@ class DriveBus:
                 out.append(self._send_fault)
             return out
 
+    def lateness(self) -> tuple[float, float | None]:
+        """(s, receive time) of the frame decoded longest after its reception since
+        `reset_lateness`: a process stall shows here even once its backlog is drained."""
+        with self._lock:
+            return self._lateness, self._lateness_stamp
+
+    def reset_lateness(self) -> None:
+        with self._lock:
+            self._lateness, self._lateness_stamp = 0.0, None
+
     def acknowledge(self) -> list[str]:
         """Clear conditions whose cause is gone but that stay reported until seen (a bus-off
         after which frames arrived again); returns what remains, as `faults`."""
@@ -513,6 +668,7 @@ class DriveBus:
                 out[f'send_failures.{kind}'] = n
             if self._last_error_frame:
                 out['last_error_frame'] = self._last_error_frame
+            out['max_receive_lateness'] = self._lateness
             return out
 
 

@@ -72,15 +72,39 @@ def statusword_state(statusword: int | None) -> str:
     return 'UNKNOWN'
 
 
-def default_eds_path() -> str:
-    """config/cia402_drive.eds from the source tree, else from the installed share folder."""
+EDS_NAME = 'cia402_drive.eds'
+PACKAGE = 'conveyor_ros'
+
+
+class EdsError(BackendError, ValueError):
+    """The EDS cannot be found or used: a configuration error (one line, names drive.eds_file)."""
+
+
+def eds_candidates() -> list[pathlib.Path]:
+    """Where this package's EDS may be, in order: the source tree this module runs from, the
+    package's share folder in the ament index (a colcon install), and ``sys.prefix/share``
+    (a pip install with data files)."""
     here = pathlib.Path(__file__).resolve()
-    candidates = [here.parents[2] / 'config' / 'cia402_drive.eds',
-                  pathlib.Path(sys.prefix) / 'share' / 'conveyor_ros' / 'config' / 'cia402_drive.eds']
+    out = [here.parents[2] / 'config' / EDS_NAME]
+    try:  # imported here: the drive layer must work without ROS
+        from ament_index_python.packages import get_package_share_directory
+        out.append(pathlib.Path(get_package_share_directory(PACKAGE)) / 'config' / EDS_NAME)
+    except Exception:  # noqa: BLE001 - no ament, no AMENT_PREFIX_PATH, package not indexed
+        pass
+    out.append(pathlib.Path(sys.prefix) / 'share' / PACKAGE / 'config' / EDS_NAME)
+    return list(dict.fromkeys(out))
+
+
+def default_eds_path() -> str:
+    """This package's config/cia402_drive.eds (see `eds_candidates`). Raises EdsError naming
+    every path tried when none has it."""
+    candidates = eds_candidates()
     for candidate in candidates:
         if candidate.is_file():
             return str(candidate)
-    return str(candidates[0])
+    raise EdsError(f"parameter drive.eds_file is empty and this package's {EDS_NAME} is not "
+                   f"where it should be (tried {', '.join(map(str, candidates))}): set "
+                   f"drive.eds_file to the drive's EDS")
 
 
 def _index(description: str, default: int):
@@ -102,7 +126,8 @@ class Cia402Config(DriveConfig):
     node_id: int = param(1, 'CANopen node id of the drive', min=1, max=127)
     master_node_id: int = param(127, 'Node id this master produces its heartbeat with '
                                 '(COB-ID 0x700 + id); the drive consumes it', min=1, max=127)
-    eds_file: str = param('', 'EDS of the drive; empty: config/cia402_drive.eds of this package')
+    eds_file: str = param('', 'EDS of the drive; empty: config/cia402_drive.eds of this package '
+                          '(the source tree, else the share folder of the colcon install)')
     master_heartbeat_period: float = param(0.05, 'Period of the master heartbeat', unit='s',
                                            min=0.005, max=10.0)
     drive_heartbeat_period: float = param(0.05, 'Heartbeat period set in the drive (0x1017)',
@@ -180,6 +205,23 @@ class Cia402Config(DriveConfig):
         if self.load_index:
             out['load'] = (self.load_index, self.load_subindex, self.load_data_type)
         return out
+
+
+def load_dictionary(config: Cia402Config) -> tuple[od.ObjectDictionary,
+                                                   dict[str, od.ODVariable]]:
+    """The drive's object dictionary from its EDS, with every configured object (added where the
+    EDS lacks it). Raises EdsError, one line naming drive.eds_file, never a traceback."""
+    path = config.eds  # EdsError when the default is missing
+    try:
+        dictionary = canopen.import_od(path, config.node_id)
+        objects = {name: ensure_object(dictionary, index, sub, dtype, f'{name} (config)',
+                                       'rw' if name == 'voltage' else 'ro')
+                   for name, (index, sub, dtype) in config.objects().items()}
+    except Exception as exc:  # noqa: BLE001 - canopen's parsers raise anything on a bad file
+        detail = exc.strerror if isinstance(exc, OSError) and exc.strerror else exc
+        raise EdsError(f'cannot use EDS {path!r} (drive.eds_file) for node {config.node_id}: '
+                       f'{detail}') from exc
+    return dictionary, objects
 
 
 def ensure_object(dictionary: od.ObjectDictionary, index: int, subindex: int, data_type: str,
@@ -285,14 +327,7 @@ class Cia402Protocol(DriveProtocol):
         super().__init__(config)
         self._lock = threading.RLock()
         self._status_update = threading.Condition(self._lock)
-        try:
-            self._od = canopen.import_od(config.eds, config.node_id)
-            self._vars = {name: ensure_object(self._od, index, sub, dtype, f'{name} (config)',
-                                              'rw' if name == 'voltage' else 'ro')
-                          for name, (index, sub, dtype) in config.objects().items()}
-        except (OSError, ValueError, KeyError) as exc:
-            raise BackendError(f'cannot use EDS {config.eds!r} for node {config.node_id}: '
-                               f'{exc}') from exc
+        self._od, self._vars = load_dictionary(config)
         self.network: BusNetwork | None = None
         self.node: canopen.RemoteNode | None = None
         self._heartbeat: PeriodicSender | None = None
@@ -316,7 +351,7 @@ class Cia402Protocol(DriveProtocol):
         return [{'can_id': base + nid, 'can_mask': 0x7FF, 'extended': False}
                 for base in (0x080, 0x180, 0x280, 0x380, 0x480, 0x580, 0x700)]
 
-    def handle(self, msg: can.Message) -> bool:
+    def handle(self, msg: can.Message, stamp: float | None = None) -> bool:
         if msg.is_extended_id or msg.is_remote_frame or self.network is None:
             return False
         expected = self._expected.get(msg.arbitration_id)
@@ -325,11 +360,14 @@ class Cia402Protocol(DriveProtocol):
             return False
         if expected.check is not None and not expected.check(data):
             return False
-        self.network.notify(msg.arbitration_id, bytearray(data), time.monotonic())
+        # the receive time, on the monotonic clock: canopen keeps it as the heartbeat's and the
+        # TPDO's timestamp, which the supervision compares with time.monotonic()
+        self.network.notify(msg.arbitration_id, bytearray(data),
+                            time.monotonic() if stamp is None else stamp)
         return True
 
     def _on_tpdo(self, pdo_map) -> None:
-        now = time.monotonic()
+        now = pdo_map.timestamp if pdo_map.timestamp is not None else time.monotonic()
         with self._lock:
             for var in pdo_map:
                 name = self._keys.get((var.index, var.subindex))

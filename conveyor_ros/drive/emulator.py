@@ -16,6 +16,7 @@ No ROS imports.
 from __future__ import annotations
 
 import abc
+import collections
 import dataclasses
 import errno
 import logging
@@ -28,9 +29,9 @@ import can
 import canopen
 
 from conveyor_ros.drive import vesc
-from conveyor_ros.drive.bus import BusConfig, DriveBus, make_error_frame
+from conveyor_ros.drive.bus import BusConfig, DriveBus, LogThrottle, make_error_frame
 from conveyor_ros.drive.cia402 import (
-    BusNetwork, Cia402Config, ensure_object, encode_count, FAULT_STATES)
+    BusNetwork, Cia402Config, encode_count, FAULT_STATES, load_dictionary)
 from conveyor_ros.drive.vesc import Packet, VescConfig
 
 logger = logging.getLogger(__name__)
@@ -188,6 +189,14 @@ class DriveEmulator(abc.ABC):
         self.commands_received = 0
         self.applied_voltage = 0.0  # V, what the plant got in the last step
         self.steps = 0
+        #: malformed frames received, by kind: counted, logged once per kind (throttled)
+        self.malformed: collections.Counter = collections.Counter()
+        self._malformed_log = LogThrottle(logger)
+
+    def _note_malformed(self, kind: str, detail: str) -> None:
+        self.malformed[kind] += 1
+        self._malformed_log(kind, logging.WARNING, 'emulated drive: malformed frame ignored '
+                            '(%s): %s', kind, detail)
 
     # lifecycle
     def open(self) -> None:
@@ -313,6 +322,53 @@ class DriveEmulator(abc.ABC):
 
 
 # CiA 402 ---------------------------------------------------------------------------------------
+class _SdoServerErrors(logging.Filter):
+    """canopen's SDO server catches every exception a malformed request raises (a segment
+    outside a transfer, ...), answers with an abort, as a drive should, and logs a traceback or an
+    error line, which a drive would not. While an emulator hands a frame to canopen, such a
+    record becomes one count in that emulator's `malformed` (logged throttled, one line per
+    kind) instead."""
+
+    _local = threading.local()
+    _installed = False
+    _install_lock = threading.Lock()
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        emulator = getattr(self._local, 'emulator', None)
+        if emulator is None or record.levelno < logging.WARNING:
+            return True
+        if record.exc_info:
+            exc = record.exc_info[1]
+            kind, detail = type(exc).__name__, f'{type(exc).__name__}: {exc}'
+        else:  # e.g. 'Block download is not supported'
+            kind = detail = record.getMessage()
+        emulator._note_malformed(f'SDO request ({kind})', f'{detail}; answered with an abort')
+        return False
+
+    @classmethod
+    def catching(cls, emulator):
+        with cls._install_lock:
+            if not cls._installed:
+                logging.getLogger('canopen.sdo.server').addFilter(cls())
+                cls._installed = True
+        return _Catching(cls._local, emulator)
+
+
+class _Catching:
+    """Context manager: records of canopen's SDO server on this thread go to ``emulator``."""
+
+    def __init__(self, local, emulator):
+        self._local, self._emulator = local, emulator
+
+    def __enter__(self):
+        self._previous = getattr(self._local, 'emulator', None)
+        self._local.emulator = self._emulator
+
+    def __exit__(self, *exc):
+        self._local.emulator = self._previous
+        return False
+
+
 _STATUSWORDS = {
     'NOT READY TO SWITCH ON': 0x0000, 'SWITCH ON DISABLED': 0x0040,
     'READY TO SWITCH ON': 0x0031, 'SWITCHED ON': 0x0033, 'OPERATION ENABLED': 0x0037,
@@ -375,10 +431,7 @@ class Cia402DriveEmulator(DriveEmulator):
                    for cob in (0x000, 0x600 + nid, 0x200 + nid, 0x300 + nid, 0x400 + nid,
                                0x500 + nid, 0x700 + config.master_node_id)]
         super().__init__(plant, bus_config, filters, 'cia402')
-        dictionary = canopen.import_od(config.eds, nid)
-        self._vars = {name: ensure_object(dictionary, index, sub, dtype, f'{name} (config)',
-                                          'rw' if name == 'voltage' else 'ro')
-                      for name, (index, sub, dtype) in config.objects().items()}
+        dictionary, self._vars = load_dictionary(config)  # EdsError: one line
         self._keys = {(index, sub): name for name, (index, sub, _) in config.objects().items()}
         self.network = BusNetwork(self.bus)
         self.node = canopen.LocalNode(nid, dictionary)
@@ -462,7 +515,7 @@ class Cia402DriveEmulator(DriveEmulator):
 
     def _on_master_heartbeat(self, can_id, data, timestamp) -> None:
         with self._lock:
-            self._master_seen = time.monotonic()
+            self._master_seen = timestamp  # receive time, monotonic clock (`_handle`)
 
     def _apply_pdo_config(self) -> None:
         """Read the PDO configuration the master wrote (via SDO) into the object dictionary."""
@@ -489,20 +542,40 @@ class Cia402DriveEmulator(DriveEmulator):
         self._pdo_dirty = False
 
     # RPDO: controlword and voltage
-    def _handle(self, msg: can.Message) -> bool:
+    def _handle(self, msg: can.Message, stamp: float | None = None) -> bool:
         if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
             return False
-        if msg.arbitration_id not in self.network.subscribers:
+        cob_id = msg.arbitration_id
+        if cob_id not in self.network.subscribers:
             return False
+        # frames canopen's handlers would choke on (struct errors, SDO server tracebacks):
+        # a real drive ignores them, so the emulator counts them instead
         expected = None
         for pdo_map in self.node.rpdo.map.values():
-            if pdo_map.enabled and pdo_map.cob_id == msg.arbitration_id:
+            if pdo_map.enabled and pdo_map.cob_id == cob_id:
                 expected = len(pdo_map.data)
         if expected is not None and len(msg.data) != expected:
+            self._note_malformed('RPDO length', f'0x{cob_id:03X} with {len(msg.data)} bytes, '
+                                 f'{expected} mapped')
             return False
-        if msg.arbitration_id == 0x600 + self.config.node_id and len(msg.data) != 8:
+        if cob_id == 0x000 and len(msg.data) != 2:
+            self._note_malformed('NMT length', f'NMT command with {len(msg.data)} bytes, not 2')
             return False
-        self.network.notify(msg.arbitration_id, bytearray(msg.data), time.monotonic())
+        if cob_id == 0x600 + self.config.node_id and len(msg.data) != 8:
+            self._note_malformed('SDO length', f'SDO request with {len(msg.data)} bytes, not 8')
+            return False
+        if cob_id == 0x700 + self.config.master_node_id and len(msg.data) != 1:
+            self._note_malformed('heartbeat length', f'master heartbeat with {len(msg.data)} '
+                                 f'bytes, not 1')
+            return False
+        with _SdoServerErrors.catching(self):
+            try:
+                self.network.notify(cob_id, bytearray(msg.data),
+                                    time.monotonic() if stamp is None else stamp)
+            except Exception as exc:  # noqa: BLE001 - one bad frame must not cost the drive
+                self._note_malformed(f'{type(exc).__name__} in canopen',
+                                     f'0x{cob_id:03X} {bytes(msg.data).hex()}: {exc}')
+                return False
         return True
 
     def _on_rpdo(self, pdo_map) -> None:
@@ -697,7 +770,7 @@ class VescEmulator(DriveEmulator):
         self._last_status = None
         self.last_command_packet: Packet | None = None
 
-    def _handle(self, msg: can.Message) -> bool:
+    def _handle(self, msg: can.Message, stamp: float | None = None) -> bool:
         cid = self.config.controller_id
         if not msg.is_extended_id or msg.is_error_frame or (msg.arbitration_id & 0xFF) != cid:
             return False
@@ -706,9 +779,10 @@ class VescEmulator(DriveEmulator):
         if packet not in (Packet.SET_DUTY, Packet.SET_CURRENT, Packet.SET_CURRENT_BRAKE):
             return False
         if len(data) < 4:
+            self._note_malformed('command length', f'packet {packet} with {len(data)} bytes')
             return False
         with self._lock:
-            self._last_command = time.monotonic()
+            self._last_command = time.monotonic() if stamp is None else stamp
             self.last_command_packet = Packet(packet)
             if packet == Packet.SET_DUTY:
                 duty = vesc.decode_int32_command(data, 1e5)

@@ -67,11 +67,12 @@ def main(argv: list[str] | None = None) -> int:
                                bitrate=args.bitrate)
         bus_config.validate()
         plant = make_plant(args.params_file, step=args.step)
+        extra = {'bus_voltage': args.bus_voltage} if args.protocol == 'vesc' else {}
+        # a missing or unusable EDS is a ValueError (EdsError) naming drive.eds_file
+        emulator = make_emulator(args.protocol, plant, bus_config, drive_config, **extra)
     except (ValueError, OSError) as exc:
         print(f'drive_emulator: {exc}', file=sys.stderr)
         return 2
-    extra = {'bus_voltage': args.bus_voltage} if args.protocol == 'vesc' else {}
-    emulator = make_emulator(args.protocol, plant, bus_config, drive_config, **extra)
 
     stop = threading.Event()
 
@@ -94,7 +95,9 @@ def main(argv: list[str] | None = None) -> int:
             pass
     finally:
         emulator.close()
-    print(f'drive_emulator: stopped after {plant.time:.3f} s of plant time', flush=True)
+    malformed = ', '.join(f'{kind}: {n}' for kind, n in sorted(emulator.malformed.items()))
+    print(f'drive_emulator: stopped after {plant.time:.3f} s of plant time'
+          + (f'; malformed frames ignored: {malformed}' if malformed else ''), flush=True)
     return 0
 
 

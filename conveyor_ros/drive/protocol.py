@@ -132,19 +132,28 @@ class DriveConfig(ConfigBase):
                                  'to confirm a state change', unit='s', min=0.01, max=10.0)
     stale_periods: float = param(3.0, 'Feedback is stale (a fault) after this many feedback '
                                  'periods (or control periods, if longer) without a status '
-                                 'frame', unit='', min=1.0, max=1000.0)
+                                 'frame, but never sooner than stale_min_time', unit='',
+                                 min=1.0, max=1000.0)
+    stale_min_time: float = param(0.1, 'Floor of the stale-feedback limit: stale after '
+                                  'max(stale_periods periods, this); also the longest a frame '
+                                  'may wait between reception and decoding while enabled. '
+                                  'Shorter stops the motor sooner when feedback dies, but '
+                                  'ordinary desktop stalls (tens of ms) would then fault the '
+                                  'drive; the drive\'s own command timeout and heartbeat still '
+                                  'stop the motor if the master dies', unit='s', min=0.0,
+                                  max=10.0)
 
 
 @dataclasses.dataclass(frozen=True)
 class DriveFeedback:
     """The latest decoded measurement, before the backend adds estimates and torque."""
 
-    time: float  # s, time.monotonic() when the frame carrying motor_angle arrived
+    time: float  # s, when the frame carrying motor_angle was received (time.monotonic clock)
     motor_angle: float  # rad
     motor_velocity: float  # rad/s
     motor_current: float  # A
     load_position: float | None = None  # m, None when the rig has no load sensor
-    load_time: float | None = None  # s, monotonic receive time of load_position
+    load_time: float | None = None  # s, receive time of load_position (monotonic clock)
 
 
 class DriveProtocol(abc.ABC):
@@ -200,9 +209,10 @@ class DriveProtocol(abc.ABC):
         """
 
     @abc.abstractmethod
-    def handle(self, msg: can.Message) -> bool:
+    def handle(self, msg: can.Message, stamp: float | None = None) -> bool:
         """Decode one received frame; False when it is unexpected (unknown ID, wrong length,
-        garbage), so the bus counts it. Must not raise for any frame."""
+        garbage), so the bus counts it. Must not raise for any frame. ``stamp``: its receive
+        time on the ``time.monotonic`` clock (`bus.receive_time`); None: now."""
 
     @abc.abstractmethod
     def feedback(self) -> DriveFeedback | None:

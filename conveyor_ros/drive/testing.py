@@ -18,7 +18,7 @@ from conveyor_ros.drive.cia402 import Cia402Config
 from conveyor_ros.drive.emulator import FaultInjector, make_emulator, make_plant
 from conveyor_ros.drive.vesc import VescConfig
 
-#: control period handed to update(); the stale limit is 3 of these
+#: control period handed to update(); the stale limit is 3 of these, at least 0.5 s
 PERIOD = 0.1
 #: pause between update() calls in the rigs' loops
 TICK = 0.02
@@ -47,16 +47,20 @@ def wait_until(condition: typing.Callable[[], typing.Any], timeout: float = 10.0
 
 
 def cia402_test_config(**changes) -> Cia402Config:
-    """Defaults with timing slack for loaded machines."""
+    """Defaults with timing slack for loaded machines (a stall of the test process longer
+    than the stale limit, 0.5 s here, faults the drive: it is a stalled driver)."""
     values = dict(drive_heartbeat_period=0.05, drive_heartbeat_timeout=0.6,
                   master_heartbeat_period=0.05, master_heartbeat_timeout=0.6,
-                  tpdo_period=0.01, command_timeout=0.8, state_timeout=3.0, connect_timeout=3.0)
+                  tpdo_period=0.01, command_timeout=0.8, state_timeout=3.0, connect_timeout=3.0,
+                  stale_min_time=0.5)
     values.update(changes)
     return Cia402Config(**values)
 
 
 def vesc_test_config(**changes) -> VescConfig:
-    values = dict(status_period=0.01, state_timeout=3.0, connect_timeout=3.0)
+    # a bus voltage window wide enough for the 24 V and 36 V emulated supplies of the tests
+    values = dict(status_period=0.01, state_timeout=3.0, connect_timeout=3.0,
+                  max_bus_voltage=48.0, stale_min_time=0.5)
     values.update(changes)
     return VescConfig(**values)
 

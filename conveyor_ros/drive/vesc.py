@@ -13,7 +13,17 @@ Frames use 29-bit ids ``command << 8 | controller_id``; payloads are big-endian:
 
 The VESC stops the motor by itself when no command arrives within its app timeout, so the node
 must call `command_voltage` every period (the backend's `update` does): the resent command is
-the watchdog. Scaling to the paper's motor_angle / motor_velocity: ERPM = rotor RPM * pole pairs;
+the watchdog.
+
+The bus voltage decides the duty, so a wrong STATUS_5 (a faulty reading, or another node sending
+with this controller id) would change the voltage the motor gets: 6.5 V reported on a 24 V bus
+would turn a 6 V command into 22 V. A reading is used only while it is plausible: inside
+[min_bus_voltage, max_bus_voltage] and within max_bus_voltage_rate of the previous one. Anything
+else is a fault (0 V, motor released, before the reading can reach a duty frame) that stays
+until `recover` sees plausible readings again. The voltage reported as applied is duty times the
+plausible bus voltage.
+
+Scaling to the paper's motor_angle / motor_velocity: ERPM = rotor RPM * pole pairs;
 rotor turns = motor turns * gear_ratio; the tachometer counts ``tacho_counts_per_erev`` steps per
 electrical revolution (6 on a stock VESC). No ROS imports.
 """
@@ -152,8 +162,19 @@ class VescConfig(DriveConfig):
                               'finer)', choices=['tachometer', 'pid_pos'])
     max_duty: float = param(0.95, 'Largest duty cycle commanded; duty = voltage / bus voltage',
                             min=0.0, max=0.95)
-    min_bus_voltage: float = param(6.0, 'Fault below this VESC input voltage', unit='V',
+    min_bus_voltage: float = param(18.0, 'Fault below this VESC input voltage: the lower end '
+                                   'of the plausible supply (24 V supply: 18 V); a reading '
+                                   'outside [min_bus_voltage, max_bus_voltage] is a fault and is '
+                                   'never used for the duty', unit='V', min=0.0, max=200.0)
+    max_bus_voltage: float = param(30.0, 'Fault above this VESC input voltage: the upper end of '
+                                   'the plausible supply (24 V supply: 30 V)', unit='V',
                                    min=0.0, max=200.0)
+    max_bus_voltage_rate: float = param(200.0, 'Largest plausible change of the input voltage '
+                                        'between two STATUS_5 frames, per second of their '
+                                        'spacing (at least status_period; plus 0.1 V, one count): '
+                                        'a faster jump is a fault. 200 V/s allows 2 V per 10 ms '
+                                        'frame; raise it for a supply that sags harder under '
+                                        'load', unit='V/s', min=0.0, max=1e6)
     status_period: float = param(0.01, 'Expected period of the VESC status frames (VESC: CAN '
                                  'status rate)', unit='s', min=0.001, max=1.0)
     quick_stop_brake_current: float = param(5.0, 'Brake current of a quick stop', unit='A',
@@ -173,6 +194,9 @@ class VescConfig(DriveConfig):
 
     def validate(self, prefix: str = '') -> None:
         super().validate(prefix)
+        if self.max_bus_voltage <= self.min_bus_voltage:
+            raise ValueError(f'parameter {prefix}max_bus_voltage={self.max_bus_voltage} must '
+                             f'exceed {prefix}min_bus_voltage={self.min_bus_voltage}')
         if self.load_can_id:
             if not self.load_extended_id and self.load_can_id > 0x7FF:
                 raise ValueError(f'parameter {prefix}load_can_id=0x{self.load_can_id:X} needs '
@@ -216,7 +240,11 @@ class VescProtocol(DriveProtocol):
         self._duty = 0.0
         self._status_time = None
         self._tacho = None
-        self._v_in = None
+        self._v_in = None  # V, the last plausible input voltage: what the duty is computed with
+        self._v_in_reported = None  # V, the last one reported, plausible or not
+        self._v_in_reported_time = None
+        self._v_in_latest_ok = False  # the last reading was plausible
+        self._v_in_problem = ''  # the first implausible reading since connect/recover: a fault
         self._status5_time = None
         self._status4 = None
         self._status4_time = None
@@ -233,12 +261,12 @@ class VescProtocol(DriveProtocol):
                         'can_mask': 0x1FFFFFFF if cfg.load_extended_id else 0x7FF})
         return out
 
-    def handle(self, msg: can.Message) -> bool:
+    def handle(self, msg: can.Message, stamp: float | None = None) -> bool:
         cfg = self.config
         if msg.is_remote_frame:
             return False
         data = bytes(msg.data)
-        now = time.monotonic()
+        now = time.monotonic() if stamp is None else stamp  # when the frame was received
         if cfg.load_frame_matches(msg):
             if len(data) < cfg.load_byte_offset + scalar_size(cfg.load_data_type):
                 return False
@@ -268,7 +296,14 @@ class VescProtocol(DriveProtocol):
             if v_in < 0.0:
                 return False
             with self._got:
-                self._tacho, self._v_in, self._status5_time = tacho, v_in, now
+                problem = self._implausible(v_in, now)
+                if problem:
+                    self._v_in_problem = self._v_in_problem or problem
+                else:
+                    self._v_in = v_in
+                self._v_in_latest_ok = not problem
+                self._v_in_reported, self._v_in_reported_time = v_in, now
+                self._tacho, self._status5_time = tacho, now
                 self._got.notify_all()
             return True
         if packet == Packet.STATUS_4:
@@ -287,6 +322,49 @@ class VescProtocol(DriveProtocol):
             return True
         return False
 
+    def _outside_window(self, v_in: float) -> str:
+        cfg = self.config
+        if v_in < cfg.min_bus_voltage:
+            return (f'VESC {cfg.controller_id} input voltage {v_in:.1f} V below min_bus_voltage '
+                    f'{cfg.min_bus_voltage:g} V')
+        if v_in > cfg.max_bus_voltage:
+            return (f'VESC {cfg.controller_id} input voltage {v_in:.1f} V above max_bus_voltage '
+                    f'{cfg.max_bus_voltage:g} V')
+        return ''
+
+    def _implausible(self, v_in: float, stamp: float) -> str:
+        """Why the reading ``v_in`` received at ``stamp`` must not be used ('' if it may)."""
+        cfg = self.config
+        outside = self._outside_window(v_in)
+        if outside:
+            return outside
+        previous, previous_time = self._v_in_reported, self._v_in_reported_time
+        if previous is None:
+            return ''
+        # frames bunched up in a queue do not make a normal change look fast
+        spacing = max(stamp - previous_time, cfg.status_period)
+        allowed = cfg.max_bus_voltage_rate * spacing + 0.1 + 1e-9  # + one count of STATUS_5
+        if abs(v_in - previous) > allowed:
+            return (f'VESC {cfg.controller_id} input voltage jumped from {previous:.1f} V to '
+                    f'{v_in:.1f} V within {spacing * 1e3:.0f} ms (max_bus_voltage_rate '
+                    f'{cfg.max_bus_voltage_rate:g} V/s): implausible, another node may be '
+                    f'sending STATUS_5 with this controller id')
+        return ''
+
+    def _bus_voltage_problems(self) -> list[str]:
+        """The current reading outside the window, and the first implausible one since
+        connect or recover (still a fault until `recover`)."""
+        with self._lock:
+            reported, latched = self._v_in_reported, self._v_in_problem
+        out = []
+        if reported is not None:
+            outside = self._outside_window(reported)
+            if outside:
+                out.append(outside)
+        if latched and latched not in out:
+            out.append(latched)
+        return out
+
     def connect(self, bus, timeout: float) -> None:
         self.bus = bus
         cfg = self.config
@@ -295,6 +373,8 @@ class VescProtocol(DriveProtocol):
             # nothing from an earlier connection counts
             self._status_time = self._status5_time = self._status4_time = None
             self._pid_angle = self._load = self._load_time = None
+            self._v_in = self._v_in_reported = self._v_in_reported_time = None
+            self._v_in_problem, self._v_in_latest_ok = '', False
             self._mode = 'released'
             while self._status_time is None or self._status5_time is None \
                     or (cfg.angle_source == 'pid_pos' and self._status4_time is None):
@@ -326,10 +406,11 @@ class VescProtocol(DriveProtocol):
 
     def enable(self) -> None:
         v_in = self.bus_voltage
-        if v_in is None or v_in < self.config.min_bus_voltage:
-            raise BackendError(f'VESC {self.config.controller_id} on {self._where()}: input '
-                               f'voltage {v_in} V below min_bus_voltage '
-                               f'{self.config.min_bus_voltage:g} V; cannot enable')
+        problems = self._bus_voltage_problems()
+        if v_in is None or problems:
+            reason = problems[0] if problems else 'no plausible input voltage reported yet'
+            raise BackendError(f'VESC {self.config.controller_id} on {self._where()}: {reason}; '
+                               f'cannot enable')
         self._mode = 'duty'
         if self.command_voltage(0.0) is None:
             self._mode = 'released'
@@ -348,6 +429,9 @@ class VescProtocol(DriveProtocol):
             self.command_voltage(0.0)
 
     def recover(self) -> tuple[bool, str]:
+        with self._lock:
+            if self._v_in_latest_ok:  # the bus voltage reads plausibly again
+                self._v_in_problem = ''
         faults = self.faults()
         if faults:
             return False, faults[0]
@@ -358,7 +442,8 @@ class VescProtocol(DriveProtocol):
             return None
         mode = self._mode
         v_in = self.bus_voltage
-        if mode == 'duty' and v_in and v_in >= self.config.min_bus_voltage:
+        # no duty from a bus voltage in doubt: this very frame releases the motor instead
+        if mode == 'duty' and v_in and not self._bus_voltage_problems():
             limit = self.config.max_duty
             duty = max(-limit, min(limit, volts / v_in))
             duty = round(duty * 1e5) / 1e5  # what the frame can carry
@@ -371,11 +456,7 @@ class VescProtocol(DriveProtocol):
         return 0.0 if ok else None
 
     def faults(self) -> list[str]:
-        v_in = self.bus_voltage
-        if v_in is not None and v_in < self.config.min_bus_voltage:
-            return [f'VESC {self.config.controller_id} input voltage {v_in:.1f} V below '
-                    f'min_bus_voltage {self.config.min_bus_voltage:g} V']
-        return []
+        return self._bus_voltage_problems()
 
     def feedback(self) -> DriveFeedback | None:
         cfg = self.config
@@ -406,6 +487,8 @@ class VescProtocol(DriveProtocol):
         with self._lock:
             out = {'controller_id': self.config.controller_id, 'mode': self._mode,
                    'bus_voltage': self._v_in if self._v_in is not None else -1.0,
+                   'bus_voltage_reported': (self._v_in_reported
+                                            if self._v_in_reported is not None else -1.0),
                    'duty': self._duty}
             if self._status4 is not None:
                 out['temp_fet'], out['temp_motor'], out['current_in'] = self._status4[:3]

@@ -32,7 +32,7 @@ from std_msgs.msg import Float64
 from std_srvs.srv import SetBool, Trigger
 
 from ..hardware import ConveyorBackend, Feedback, Health
-from ..plant.parameters import INF
+from ..plant.parameters import INF, ParameterError
 from .params import declare, runtime_guard
 
 
@@ -69,9 +69,21 @@ SIMULATED_TIME_PARAMETERS = {
 }
 
 READ_ONLY = ('rate_hz', 'publish_clock', 'realtime_priority')
+JOINT_NAMES = ('motor_joint_name', 'load_joint_name')
 SPIN_MARGIN = 0.0002  # s
 LATENESS_WINDOW = 2000  # cycles kept for the lateness percentiles in diagnostics
 SENSOR_QOS = 10
+
+
+def check_joint_names(settings: dict) -> None:
+    """Two distinct, non-empty JointState names (a controller finds its joint by name)."""
+    motor, load = (settings[name] for name in JOINT_NAMES)
+    for name in JOINT_NAMES:
+        if not settings[name].strip():
+            raise ParameterError(name, settings[name], 'a non-empty name')
+    if motor == load:
+        raise ParameterError('load_joint_name', load,
+                             f'a name other than motor_joint_name ({motor!r})')
 
 
 @dataclasses.dataclass
@@ -98,12 +110,18 @@ class ConveyorInterface:
             specs.update(SIMULATED_TIME_PARAMETERS)
         self._lock = threading.RLock()  # cycle() holds it while reading the command
         self.settings = declare(node, specs, read_only=READ_ONLY)
+        check_joint_names(self.settings)
+        self._diag_timer = None
         node.add_on_set_parameters_callback(runtime_guard(specs, self._apply_settings))
+        node.add_post_set_parameters_callback(self._after_settings)
         self.period = 1.0 / self.settings['rate_hz']
         self.backend: ConveyorBackend = make_backend(self.period)
         self._lock = threading.RLock()  # cycle() holds it while reading the command
         self.command = CommandState()
         self._applied = 0.0
+        self._halted = False  # a signal: 0 V from now on, whatever the command
+        self._limited_at = None  # the voltage_limit last logged as cutting the held command
+        self._fault_logged = ''  # the backend fault last logged (once per fault)
         self._paused = False
         self._watchdog_tripped = False
         self._lateness = collections.deque(maxlen=LATENESS_WINDOW)
@@ -136,12 +154,21 @@ class ConveyorInterface:
                            if self.settings.get('publish_clock') else None)
         node.create_service(Trigger, '~/reset', self._on_reset)
         node.create_service(SetBool, '~/pause', self._on_pause)
-        self._diag_timer = None
 
     # ------------------------------------------------------------------ parameters
     def _apply_settings(self, changes: dict) -> None:
         with self._lock:
+            check_joint_names({**self.settings, **changes})  # ValueError: refused with the reason
             self.settings.update(changes)
+
+    def _after_settings(self, parameters) -> None:
+        """Side effects of an accepted change (declarations pass here too)."""
+        if self._diag_timer is not None and any(p.name == 'diagnostics_period'
+                                                for p in parameters):
+            # a new timer: rcl's change of period would only count after the next old-period call
+            self.node.destroy_timer(self._diag_timer)
+            self._diag_timer = self.node.create_timer(self.settings['diagnostics_period'],
+                                                      self.publish_diagnostics)
 
     # ------------------------------------------------------------------ commands
     def _throttled(self, key: str, message: str, every: float = 1.0) -> None:
@@ -175,15 +202,33 @@ class ConveyorInterface:
 
     def _voltage_to_apply(self, now: float) -> float:
         with self._lock:
+            if self._halted:
+                return 0.0
             timeout = self.settings['command_timeout']
             age = now - self.command.received_at
             tripped = timeout > 0.0 and age > timeout
             if tripped and not self._watchdog_tripped and self.command.count:
                 self._throttled('watchdog', f'no voltage command for {timeout:g} s: applying 0 V')
             self._watchdog_tripped = tripped
-            if timeout == 0.0 and self.command.count == 0:
+            if tripped or self.command.count == 0:
                 return 0.0
-            return 0.0 if tripped else self.command.requested
+            # the limit as it is now, every period: lowering it also limits the command held
+            limit = self.settings['voltage_limit']
+            voltage = max(-limit, min(limit, self.command.requested))
+            if voltage == self.command.requested:
+                self._limited_at = None
+            elif self._limited_at != limit:  # once per limit that cuts the held command
+                self._limited_at = limit
+                self.node.get_logger().warning(
+                    f'held command {self.command.requested:g} V limited to {voltage:g} V '
+                    f'(voltage_limit now {limit:g} V)')
+            return voltage
+
+    def halt(self) -> None:
+        """0 V from the next period on, for good (a signal: the node is going down). Called
+        from any thread; the loop keeps running until ``stop``."""
+        self._halted = True
+        self.backend.write(0.0)
 
     # ------------------------------------------------------------------ services
     def _on_reset(self, request, response):
@@ -250,8 +295,8 @@ class ConveyorInterface:
 
     def _loop(self) -> None:
         self._raise_priority()
-        deadline = start = time.monotonic()
-        first_cycle = self._cycles
+        deadline = time.monotonic()
+        anchor = None  # (cycles, monotonic s) where the drift measurement starts again
         while self._running.is_set():
             rtf = self.settings.get('real_time_factor', 1.0)
             now = time.monotonic()
@@ -285,9 +330,14 @@ class ConveyorInterface:
                 deadline += missed * self.period
                 self._skipped += missed
             if self.simulated_clock and rtf == 1.0 and not self._paused:
-                # simulated minus wall time since the loop started (s)
-                drift = (self._cycles - first_cycle) * self.period - (time.monotonic() - start)
+                # simulated minus wall time (s) since the loop started, or since it last ran
+                # in real time: time paused, or run at another real_time_factor, is not drift
+                if anchor is None:
+                    anchor = (self._cycles, time.monotonic())
+                drift = (self._cycles - anchor[0]) * self.period - (time.monotonic() - anchor[1])
                 self._drift = (min(self._drift[0], drift), max(self._drift[1], drift))
+            else:
+                anchor = None
 
     def cycle(self, now: float) -> None:
         """One control period: command in, plant advanced, state out."""
@@ -299,11 +349,16 @@ class ConveyorInterface:
             self.backend.update(self.period)
             feedback = self.backend.read()
             applied = self.backend.applied_voltage()
+            fault = self.backend.fault()
             self._cycles += 1
             received = self.command.received_at
             fresh = self.command.count != self._last_count
             self._last_count = self.command.count
         self._applied = applied
+        if fault != self._fault_logged:  # once per fault, not only in diagnostics
+            if fault:
+                self.node.get_logger().error(fault)
+            self._fault_logged = fault
         self.publish_state(feedback, applied)
         if fresh:  # a command that arrived since the last cycle: its way to the published state
             self._command_path.append(time.monotonic() - received)

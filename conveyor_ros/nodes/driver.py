@@ -20,7 +20,7 @@ from ..drive.bus import BusConfig
 from ..hardware import BackendError
 from .conveyor_interface import ConveyorInterface
 from .params import declare
-from .run import run
+from .run import reason, run
 
 DRIVER_PARAMETERS = {
     'protocol': ('cia402', {'description': 'drive protocol', 'choices': sorted(PROTOCOLS)}),
@@ -45,8 +45,10 @@ def config_specs(config_cls, prefix: str) -> dict:
 
 
 class DriverNode(LifecycleNode):
-    def __init__(self):
-        super().__init__('conveyor_driver')
+    NODE_NAME = 'conveyor_driver'
+
+    def __init__(self, **node_options):
+        super().__init__(self.NODE_NAME, **node_options)
         self.driver_settings = declare(self, DRIVER_PARAMETERS, read_only=DRIVER_PARAMETERS)
         self.interface = ConveyorInterface(self, self._make_backend, simulated_clock=False)
         self.backend = self.interface.backend
@@ -54,9 +56,17 @@ class DriverNode(LifecycleNode):
         for name, handler in (('enable', self._on_enable), ('disable', self._on_disable),
                               ('recover', self._on_recover)):
             self.create_service(Trigger, f'~/{name}', handler)
+
+    def start(self) -> None:
+        """``autostart``: configure and activate. After construction, so that a signal during
+        configure (finding the drive can take seconds) still finds a node to shut down."""
         if self.driver_settings['autostart']:
             if self.trigger_configure() == TransitionCallbackReturn.SUCCESS:
                 self.trigger_activate()
+
+    def halt(self) -> None:
+        """On a signal, at once: 0 V from the next control period on (the rest follows)."""
+        self.interface.halt()
 
     def _make_backend(self, period: float):
         protocol = self.driver_settings['protocol']
@@ -72,7 +82,7 @@ class DriverNode(LifecycleNode):
         try:
             self.backend.configure()
         except BackendError as error:
-            self.get_logger().error(f'configure failed: {error}')
+            self.get_logger().error(f'configure failed: {reason(error)}')
             return TransitionCallbackReturn.FAILURE
         self.get_logger().info(f'{self.backend.name} drive found on {self.backend.bus_config.interface}'
                                f' {self.backend.bus_config.channel}')
@@ -82,7 +92,7 @@ class DriverNode(LifecycleNode):
         try:
             self.backend.activate()
         except BackendError as error:
-            self.get_logger().error(f'activate failed: {error}')
+            self.get_logger().error(f'activate failed: {reason(error)}')
             return TransitionCallbackReturn.FAILURE
         self.interface.start()
         self._active = True
@@ -125,7 +135,7 @@ class DriverNode(LifecycleNode):
         try:
             self.backend.activate()
         except BackendError as error:
-            response.success, response.message = False, str(error)
+            response.success, response.message = False, reason(error)
             return response
         self.interface.start()
         self._active = True
@@ -143,7 +153,8 @@ class DriverNode(LifecycleNode):
 
 
 def main(args=None) -> int:
-    return run(DriverNode, args, on_exit=lambda node: node.shutdown_drive())
+    return run(DriverNode, args, start=DriverNode.start, on_signal=DriverNode.halt,
+               on_exit=DriverNode.shutdown_drive)
 
 
 if __name__ == '__main__':

@@ -12,6 +12,7 @@ import math
 import re
 from typing import Any, Iterable, Mapping
 
+import yaml
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 ParameterType, SetParametersResult)
 from rclpy.parameter import Parameter
@@ -133,3 +134,125 @@ def runtime_guard(specs: Mapping[str, tuple[Any, Mapping[str, Any]]], apply) -> 
         return SetParametersResult(successful=True)
 
     return callback
+
+
+# ------------------------------------------------------------------ command-line -p values
+# rcl parses each ``-p name:=value`` into the same variant as the params files before it, but
+# sets only the field of the new value's type: ``drive.node_id: 1`` from a file and
+# ``-p drive.node_id:=1.5`` leave both an integer and a double there, and rclpy reads the first
+# one set (bool, integer, double, string, ...), so the command line lost silently whenever its
+# type came later in that list. A params file replaces the variant whole, so files are fine. The
+# command line's values are therefore parsed here, with rcl's rules, and given to the node as
+# its ``parameter_overrides``, which take precedence: the value of the last -p counts, with its
+# own type, and is checked like any other (1.5 is refused for an integer).
+
+_TRUE = {'Y', 'y', 'yes', 'Yes', 'YES', 'true', 'True', 'TRUE', 'on', 'On', 'ON'}
+_FALSE = {'N', 'n', 'no', 'No', 'NO', 'false', 'False', 'FALSE', 'off', 'Off', 'OFF'}
+_INT = re.compile(r'\s*([+-]?)(0[xX][0-9a-fA-F]+|0[0-7]*|[1-9][0-9]*)')  # strtol, base 0
+_FLOAT = re.compile(r'\s*[+-]?(([0-9]+\.?[0-9]*|\.[0-9]+)([eE][+-]?[0-9]+)?|inf|infinity|nan)',
+                    re.IGNORECASE)  # strtod
+_YAML_FLOAT = {'.nan': math.nan, '.NaN': math.nan, '.NAN': math.nan}
+_YAML_FLOAT.update({sign + inf: (-math.inf if sign == '-' else math.inf)
+                    for sign in ('', '+', '-') for inf in ('.inf', '.Inf', '.INF')})
+_VALUE_FLAGS = {'--params-file', '-r', '--remap', '--log-level', '--log-config-file', '-e',
+                '--enclave'}
+
+
+def _scalar(text: str, quoted: bool):
+    """A scalar as rcl_yaml_param_parser's get_value types it."""
+    if quoted:
+        return text
+    if text in _TRUE:
+        return True
+    if text in _FALSE:
+        return False
+    match = _INT.fullmatch(text)
+    if match:
+        sign, digits = match.groups()
+        base = 16 if digits[:2] in ('0x', '0X') else 8 if len(digits) > 1 else 10
+        value = int(digits, base) * (-1 if sign == '-' else 1)
+        if -2**63 <= value < 2**63:
+            return value
+    if text in _YAML_FLOAT:
+        return _YAML_FLOAT[text]
+    if _FLOAT.fullmatch(text):
+        return float(text)
+    return text
+
+
+def _rule_value(text: str):
+    """The value of one -p rule, or None where rcl's own parsing should decide (or refuse)."""
+    try:
+        node = yaml.compose(text)
+    except yaml.YAMLError:
+        return None
+    if isinstance(node, yaml.ScalarNode):
+        return _scalar(node.value, node.style in ("'", '"'))
+    if isinstance(node, yaml.SequenceNode) and node.value \
+            and all(isinstance(item, yaml.ScalarNode) for item in node.value):
+        items = [_scalar(item.value, item.style in ("'", '"')) for item in node.value]
+        kinds = {type(item) for item in items}
+        return items if len(kinds) == 1 else None
+    return None
+
+
+def _file_names(path: str) -> set[str]:
+    """Every parameter name a params file sets, under any node."""
+    try:
+        with open(path) as stream:
+            document = yaml.safe_load(stream)
+    except (OSError, yaml.YAMLError):
+        return set()
+    names = set()
+
+    def walk(prefix, mapping):
+        for key, value in mapping.items():
+            if isinstance(value, dict):
+                walk(f'{prefix}{key}.', value)
+            else:
+                names.add(f'{prefix}{key}')
+    for section in (document or {}).values() if isinstance(document, dict) else ():
+        if isinstance(section, dict) and isinstance(section.get('ros__parameters'), dict):
+            walk('', section['ros__parameters'])
+    return names
+
+
+def command_line_overrides(argv: list[str], node_name: str | None = None) -> list[Parameter]:
+    """The ``-p``/``--param`` values of ``argv``'s ``--ros-args`` sections as Parameters.
+
+    Rules prefixed with another node's name are left out; so is a rule that a later params file
+    sets again (there the file's value counts, as in rcl, and rcl gets it right)."""
+    values = {}
+    inside = False
+    tokens = argv[1:]
+    index = 0
+    while index < len(tokens):
+        token = tokens[index]
+        following = tokens[index + 1] if index + 1 < len(tokens) else None
+        index += 1
+        if token == '--ros-args':
+            inside = True
+        elif token == '--':
+            inside = False
+        elif not inside:
+            continue
+        elif token in ('-p', '--param') and following is not None:
+            index += 1
+            target, separator, text = following.partition(':=')
+            if not separator:
+                continue
+            prefix, _, name = target.rpartition(':')
+            if prefix and prefix.lstrip('/') not in (node_name, '**'):
+                continue
+            value = _rule_value(text)
+            if value is None:
+                values.pop(name, None)
+            else:
+                values[name] = value
+        elif token == '--params-file' and following is not None:
+            index += 1
+            for name in _file_names(following) & set(values):
+                del values[name]
+        elif token in _VALUE_FLAGS:
+            index += 1
+    return [Parameter(name, value=value) for name, value in values.items()]

@@ -4,15 +4,23 @@ A PID on the load position that talks to the conveyor only through its topics
 (``load_position`` in, ``voltage_cmd`` out), so it runs unchanged against the simulator or the
 CAN driver. Setpoint from the ``setpoint`` parameter or the ``load_position_setpoint`` topic.
 
+It integrates only while the plant applies what it asks: ``voltage_applied`` (the conveyor
+interface publishes it every period) within ``applied_tolerance`` of the range of its own
+outputs of the last ``APPLIED_WINDOW`` s (the plant's report lags by its feedback delay). A
+faulted, disabled or limited drive applies something else (0 V), and integrating the error
+then would only wind the integrator up.
+
 Default gains (kp 2 V/m, ki 1 V/(m s), kd 0) were chosen on the nonlinear plant; see the
 README for their margins on the linearized model and why the frictionless linear model's
 +-63.48j belt mode cannot be damped by any feedback of x_m.
 """
 from __future__ import annotations
 
+import collections
 import math
 import sys
 
+from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64
@@ -37,7 +45,15 @@ PID_PARAMETERS = {
     'rate_hz': (100.0, {'unit': 'Hz', 'description': 'control rate', 'min': 0.0, 'max': 10000.0}),
     'best_effort': (False, {'description': 'publish voltage_cmd best effort instead of reliable',
                             'type_of': bool}),
+    'applied_tolerance': _gain(0.05, 'V', 'voltage_applied this close to our recent outputs: '
+                               'the plant applies what we ask, so the integrator runs',
+                               0.0, 1000.0),
 }
+APPLIED_WINDOW = 1.0  # s: outputs this recent may be what voltage_applied reports (latency)
+APPLIED_STALE = 1.0  # s: no voltage_applied for this long: the plant is not known to apply
+HOLD_LOG_AFTER = 1.0  # s: a hold this long is logged (a step or a fast approach holds briefly)
+HOLD_LOG_EVERY = 10.0  # s: at most one such line this often
+STOP_ACK_TIMEOUT = 0.2  # s: the last 0 V is waited for this long at most
 
 
 class PidLaw:
@@ -49,7 +65,10 @@ class PidLaw:
         self.derivative = 0.0
         self._previous = None
 
-    def update(self, setpoint: float, measurement: float, dt: float) -> float:
+    def update(self, setpoint: float, measurement: float, dt: float,
+               integrate: bool = True) -> float:
+        """The output for this period; ``integrate`` False holds the integrator (the plant
+        does not apply what we ask)."""
         error = setpoint - measurement
         if self._previous is not None and dt > 0.0:
             # derivative of the measurement (no kick on setpoint steps), first-order filtered
@@ -59,25 +78,33 @@ class PidLaw:
         unclamped = self.kp * error + self.ki * self.integral + self.kd * self.derivative
         output = max(-self.limit, min(self.limit, unclamped))
         # integrate only when that does not push further into the clamp
-        if output == unclamped or (unclamped > self.limit) != (error > 0.0):
+        if integrate and (output == unclamped or (unclamped > self.limit) != (error > 0.0)):
             self.integral += error * dt
         return output
 
 
 class PidController(Node):
-    def __init__(self):
-        super().__init__('pid_controller')
+    NODE_NAME = 'pid_controller'
+
+    def __init__(self, **node_options):
+        super().__init__(self.NODE_NAME, **node_options)
         self.settings = declare(self, PID_PARAMETERS, read_only=('rate_hz', 'best_effort'))
         self.add_on_set_parameters_callback(runtime_guard(PID_PARAMETERS, self._retune))
         self.law = self._make_law(self.settings)
         self.setpoint = self.settings['setpoint']
         self.measurement = None
         self._last_time = None
+        self._applied = None  # (volts, time s) of the latest voltage_applied
+        self._outputs = collections.deque()  # (time s, volts) of our recent outputs
+        self._held_since = None  # time the integrator was first held in this episode
+        self._hold_logged = False
+        self._hold_logged_at = -math.inf
         qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT
                          if self.settings['best_effort'] else ReliabilityPolicy.RELIABLE)
         self.publisher = self.create_publisher(Float64, 'voltage_cmd', qos)
         self.create_subscription(Float64, 'load_position', self._on_measurement, 10)
         self.create_subscription(Float64, 'load_position_setpoint', self._on_setpoint, 10)
+        self.create_subscription(Float64, 'voltage_applied', self._on_applied, 10)
         self.create_timer(1.0 / self.settings['rate_hz'], self._tick)
         self.get_logger().info(f'PID on load_position: setpoint {self.setpoint:g} m, kp '
                                f'{self.law.kp:g}, ki {self.law.ki:g}, kd {self.law.kd:g}')
@@ -103,16 +130,61 @@ class PidController(Node):
         if math.isfinite(message.data):
             self.setpoint = message.data
 
+    def _on_applied(self, message: Float64) -> None:
+        self._applied = (message.data, self._now())
+
+    def _now(self) -> float:
+        return self.get_clock().now().nanoseconds * 1e-9
+
+    def _why_not_applied(self, now: float) -> str:
+        """'' while the plant applies one of our recent outputs, else what it does instead."""
+        # the last output always counts (at a low rate_hz it is older than the window)
+        while len(self._outputs) > 1 and self._outputs[0][0] < now - APPLIED_WINDOW:
+            self._outputs.popleft()
+        if not self._outputs:
+            return ''  # nothing asked yet
+        if self._applied is None or now - self._applied[1] > APPLIED_STALE:
+            return f'no voltage_applied from the plant for {APPLIED_STALE:g} s'
+        applied = self._applied[0]
+        tolerance = self.settings['applied_tolerance']
+        asked = [volts for _, volts in self._outputs]
+        if min(asked) - tolerance <= applied <= max(asked) + tolerance:
+            return ''
+        return (f'the plant applies {applied:g} V, not the {self._outputs[-1][1]:g} V asked '
+                f'(drive faulted, disabled or limited?)')
+
+    def _note_hold(self, why: str, now: float) -> None:
+        """Log a hold once per episode, once it has lasted HOLD_LOG_AFTER (and not more often
+        than every HOLD_LOG_EVERY)."""
+        if not why:
+            if self._hold_logged:
+                self.get_logger().info('the plant applies what is asked again: integrating')
+            self._held_since, self._hold_logged = None, False
+            return
+        if self._held_since is None:
+            self._held_since = now
+        if not self._hold_logged and now - self._held_since >= HOLD_LOG_AFTER \
+                and now - self._hold_logged_at >= HOLD_LOG_EVERY:
+            self._hold_logged, self._hold_logged_at = True, now
+            self.get_logger().warning(f'integrator held: {why}')
+
     def _tick(self) -> None:
         if self.measurement is None:
             return
-        now = self.get_clock().now().nanoseconds * 1e-9
+        now = self._now()
         dt = 0.0 if self._last_time is None else now - self._last_time
         self._last_time = now
-        self.publisher.publish(Float64(data=self.law.update(self.setpoint, self.measurement, dt)))
+        why = self._why_not_applied(now)
+        self._note_hold(why, now)
+        output = self.law.update(self.setpoint, self.measurement, dt, integrate=not why)
+        self._outputs.append((now, output))
+        self.publisher.publish(Float64(data=output))
 
     def stop_output(self) -> None:
+        """The last command: 0 V, delivered (acknowledged by reliable subscribers, within
+        STOP_ACK_TIMEOUT) before the node goes away."""
         self.publisher.publish(Float64(data=0.0))
+        self.publisher.wait_for_all_acked(Duration(seconds=STOP_ACK_TIMEOUT))
 
 
 def main(args=None) -> int:

@@ -1,48 +1,202 @@
-"""The demo_nodes_py main() pattern, shared by every node here."""
+"""The main() of every node here: init, build, start, spin until SIGINT/SIGTERM, stop safely.
+
+Start-up errors (a missing or malformed params file, rclpy.init failing, a bad parameter, a
+backend that cannot be built) are one line ``error: ...`` on stderr and exit status 2.
+
+Signals. rclpy's own handlers are off: they would shut the context down before ``on_exit``
+runs, and the PID's last "0 V" goes out over ROS. A Python signal handler runs only when the
+main thread comes back to the interpreter, and an executor waiting in rcl_wait does not (an
+inactive driver has no timer at all, so it would wait for ever). So the C half of Python's
+handler also writes the signal number to a wake-up socket, and a watcher thread reading that
+socket acts at once: ``on_signal(node)`` (0 V from the next control period on), then it wakes the
+executor and re-sends the signal to the main thread (whatever it waits in returns), where the
+handler raises KeyboardInterrupt, which ends the spin, a configure or a start-up alike.
+"""
 from __future__ import annotations
 
+import os
+import re
 import signal
+import socket
 import sys
+import tempfile
+import threading
 
 import rclpy
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
 
+from ..hardware import BackendError
 from ..plant.parameters import ParameterError
+from .params import command_line_overrides
+
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+#: what a node's construction or start raises for bad configuration: one line, exit status 2
+STARTUP_ERRORS = (ParameterError, ValueError, BackendError)
 
 
-def _interrupt(signum, frame):
-    raise KeyboardInterrupt
+class StartupError(Exception):
+    """rclpy could not start with these arguments (the message says why)."""
 
 
-def run(make_node, args=None, on_exit=None) -> int:
-    """Init, build the node, spin until SIGINT/SIGTERM, then ``on_exit(node)``, destroy,
-    try_shutdown. A bad parameter is one line on stderr and exit status 2.
+def reason(error: BaseException) -> str:
+    """An exception's message for one line; its type name when the message is empty."""
+    text = ' '.join(str(error).split())
+    return text or type(error).__name__
 
-    rclpy's own signal handlers are off: they would shut the context down before ``on_exit``
-    runs, and then a last "0 V" could no longer be sent. SIGINT and SIGTERM both end the spin.
+
+class _SignalWatch:
+    """SIGINT/SIGTERM handling that works whatever the main thread is blocked in."""
+
+    def __init__(self):
+        self.node = None
+        self.executor = None
+        self.on_signal = None
+        self.received: int | None = None
+        self._armed = True  # the handler raises KeyboardInterrupt once, while armed
+        self._main = threading.main_thread().ident
+        self._reader, self._writer = socket.socketpair()
+        self._writer.setblocking(False)
+        self._previous_fd = signal.set_wakeup_fd(self._writer.fileno(), warn_on_full_buffer=False)
+        for signum in STOP_SIGNALS:
+            signal.signal(signum, self._handler)
+        self._thread = threading.Thread(target=self._watch, name='signal-watch', daemon=True)
+        self._thread.start()
+
+    def _handler(self, signum, frame):
+        # main thread; once only, so that a second Ctrl-C cannot cut on_exit short
+        if self._armed:
+            self._armed = False
+            raise KeyboardInterrupt
+
+    def _watch(self) -> None:
+        while True:
+            try:
+                data = self._reader.recv(64)
+            except OSError:
+                return
+            if not data:
+                return
+            for signum in data:
+                if signum in STOP_SIGNALS and self.received is None:
+                    self.received = signum
+                    self._act(signum)
+
+    def _act(self, signum: int) -> None:
+        node, on_signal, executor = self.node, self.on_signal, self.executor
+        if node is not None and on_signal is not None:
+            try:
+                on_signal(node)  # first: zero volts, before anything slow
+            except Exception as error:  # noqa: BLE001 - the watcher must go on
+                print(f'on_signal failed: {error!r}', file=sys.stderr)
+        if executor is not None:
+            try:
+                executor.wake()
+            except Exception:  # noqa: BLE001 - already shut down
+                pass
+        if self._armed:
+            # the signal may have gone to another thread, leaving the main thread in a wait that
+            # does not return for it (a lock, a sleep, an SDO reply): send it there too
+            try:
+                signal.pthread_kill(self._main, signum)
+            except (OSError, ValueError):
+                pass
+
+    def disarm(self) -> None:
+        """From now on signals change nothing but on_signal: cleanup must run to its end."""
+        self._armed = False
+        for signum in STOP_SIGNALS:
+            signal.signal(signum, signal.SIG_IGN)
+
+    def close(self) -> None:
+        self.disarm()
+        signal.set_wakeup_fd(self._previous_fd)
+        for end in (self._writer, self._reader):
+            try:
+                end.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                pass
+            end.close()
+        self._thread.join(timeout=1.0)
+
+
+def _rcl_message(error: BaseException) -> str:
+    """rcl's error text on one line, without its source locations (", at file.c:123")."""
+    return re.sub(r',?\s*at \S+:\d+', '', reason(error)).strip()
+
+
+def _check_params_files(argv: list[str]) -> None:
+    for flag, path in zip(argv, argv[1:]):
+        if flag == '--params-file' and not os.path.isfile(path):
+            raise StartupError(f'params file {path!r} not found')
+        if flag == '--params-file' and not os.access(path, os.R_OK):
+            raise StartupError(f'params file {path!r} is not readable')
+
+
+def _init(argv: list[str]) -> None:
+    """rclpy.init; rcl's own log lines about bad arguments are dropped when it fails (the one
+    ``error:`` line says it all) and passed on when it succeeds."""
+    _check_params_files(argv)
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as captured:
+        os.dup2(captured.fileno(), 2)
+        try:
+            rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
+        except Exception as error:  # noqa: BLE001 - whatever rcl refused: a start-up error
+            raise StartupError(_rcl_message(error)) from None
+        finally:
+            sys.stderr.flush()
+            os.dup2(saved, 2)
+            os.close(saved)
+        captured.seek(0)
+        text = captured.read()
+    if text:
+        os.write(2, text)
+
+
+def run(make_node, args=None, on_exit=None, on_signal=None, start=None,
+        stop_on: tuple = ()) -> int:
+    """Init, ``node = make_node()``, ``start(node)``, spin until SIGINT or SIGTERM (or one of
+    the exceptions ``stop_on`` out of a callback: a node that has finished), then
+    ``on_exit(node)``, destroy, shutdown. Returns the exit status: 0, or 2 after a start-up error.
+
+    ``on_signal(node)`` runs on the watcher thread the moment a signal arrives (keep it short:
+    command zero volts). A ``make_node`` with a ``NODE_NAME`` (the node classes here) gets the
+    command line's ``-p`` values as ``parameter_overrides`` (see
+    ``params.command_line_overrides``; NODE_NAME selects the node-prefixed ones).
     """
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    signal.signal(signal.SIGINT, _interrupt)
-    signal.signal(signal.SIGTERM, _interrupt)
+    argv = list(sys.argv if args is None else args)
+    watch = _SignalWatch()
     node = None
     status = 0
     try:
-        node = make_node()
+        _init(argv)
         executor = SingleThreadedExecutor()
+        watch.executor = executor
+        node_name = getattr(make_node, 'NODE_NAME', None)
+        if node_name is None:
+            node = make_node()
+        else:
+            node = make_node(parameter_overrides=command_line_overrides(argv, node_name))
+        watch.node, watch.on_signal = node, on_signal
+        if watch.received is not None and on_signal is not None:
+            on_signal(node)  # a signal while it was being built
         executor.add_node(node)
+        if start is not None:
+            start(node)
         executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
+    except (KeyboardInterrupt, ExternalShutdownException, *stop_on):
         pass
-    except (ParameterError, ValueError) as error:
-        print(f'error: {error}', file=sys.stderr)
+    except (StartupError, *STARTUP_ERRORS) as error:
+        print(f'error: {reason(error)}', file=sys.stderr)
         status = 2
     finally:
-        signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not skip on_exit
-        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        watch.disarm()
         if node is not None:
             if on_exit is not None:
                 on_exit(node)
             node.destroy_node()
         rclpy.try_shutdown()
+        watch.close()
     return status

@@ -42,9 +42,14 @@ INITIAL_STATE_PARAMETERS['initial_section_positions'] = (
 
 
 class SimulatorNode(Node):
-    def __init__(self):
-        super().__init__('conveyor_simulator')
+    NODE_NAME = 'conveyor_simulator'
+
+    def __init__(self, **node_options):
+        super().__init__(self.NODE_NAME, **node_options)
         self.interface = ConveyorInterface(self, self._make_backend, simulated_clock=True)
+
+    def start(self) -> None:
+        """Run the plant (after construction, so that a signal meanwhile finds a whole node)."""
         self.interface.backend.activate()
         self.interface.start()
         s = self.interface.settings
@@ -80,7 +85,8 @@ def _shutdown(node: SimulatorNode) -> None:
 
 
 def main(args=None) -> int:
-    return run(SimulatorNode, args, on_exit=_shutdown)
+    return run(SimulatorNode, args, start=SimulatorNode.start,
+               on_signal=lambda node: node.interface.halt(), on_exit=_shutdown)
 
 
 if __name__ == '__main__':

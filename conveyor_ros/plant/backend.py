@@ -91,8 +91,7 @@ class SimulatedConveyor(ConveyorBackend):
         voltage = self.applied_voltage()
         if not self._fault:
             if not self.plant.advance_steps(voltage, self.steps_per_period):
-                self._fault = (f'plant state became non-finite at t = {self.plant.time:.6f} s: '
-                               f'stepping stopped at 0 V; call ~/reset')
+                self._fault = self._non_finite()
         self._history.append(self._measure())
 
     def read(self) -> Feedback:
@@ -100,6 +99,19 @@ class SimulatedConveyor(ConveyorBackend):
 
     def applied_voltage(self) -> float:
         return 0.0 if (self._fault or not self._active) else self._voltage
+
+    def fault(self) -> str:
+        return self._fault
+
+    def _non_finite(self) -> str:
+        """The fault's reason: when, and the largest component of the last finite state (the
+        stepper keeps that one), which says what ran away."""
+        state = self.plant.state
+        index = int(np.argmax(np.abs(state)))
+        name = self.plant.model.state_names[index]
+        return (f'plant state became non-finite at t = {self.plant.time:.6f} s (largest '
+                f'component of the last finite state: {name} = {state[index]:.6g}): stepping '
+                f'stopped at 0 V; call ~/reset')
 
     def status(self) -> Status:
         values = {'model': self.plant.model_name, 'sections': self.plant.params.sections,

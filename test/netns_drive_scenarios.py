@@ -1,0 +1,245 @@
+"""Drive-layer scenarios over udp_multicast, for a private network namespace only.
+
+    unshare -n sh -c 'ip link set lo up && ip route add 224.0.0.0/4 dev lo && \\
+        exec python test/netns_drive_scenarios.py SCENARIO [PROTOCOL]'
+
+(``test/test_drive_netns.py`` runs them.) Each prints one ``RESULT ok ...`` or
+``RESULT fail: ...`` line and exits 0 only on success.
+
+* ``garbage``: undecodable datagrams must not hold up the frames queued behind them. 200 of
+  them, then one CAN frame: the receive thread must hand the frame on at once (python-can's
+  udp_multicast raises on each undecodable datagram; a 10 ms pause per error made that 2 s).
+* ``stall PROTOCOL``: the driver node (its own process) drives the emulated drive (this
+  process) at 6 V; it is stopped with SIGSTOP for 1 s while the drive keeps sending, then
+  continued. From then on every command it sends must be 0 V until ``~/recover``, however
+  fresh the backlog it decodes looks; after ``~/recover`` it drives again; SIGTERM exits 0.
+  Needs ROS_DOMAIN_ID.
+"""
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import sys
+import threading
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+sys.path.insert(0, os.path.join(ROOT, 'test'))
+
+GROUP = '239.74.163.4'  # multicast group on the namespace's loopback only
+PORT = 43113  # python-can's udp_multicast default
+
+
+def garbage() -> int:
+    import can
+    from conveyor_ros.drive.bus import BusConfig, DriveBus
+
+    seen = {}
+    got = threading.Event()
+
+    def handler(msg):
+        if msg.arbitration_id == 0x123:
+            seen['at'] = time.monotonic()
+            got.set()
+        return True
+
+    bus = DriveBus(BusConfig(interface='udp_multicast', channel=GROUP), handler=handler)
+    bus.open()
+    peer = can.Bus(interface='udp_multicast', channel=GROUP)
+    raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    raw.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 1)
+    try:
+        # the path works: a frame arrives
+        peer.send(can.Message(arbitration_id=0x123, is_extended_id=False, data=b'\x01'))
+        if not got.wait(10.0):
+            print('RESULT fail: no frame arrived at all over udp_multicast', flush=True)
+            return 1
+        got.clear()
+        count = 200
+        start = time.monotonic()
+        for i in range(count):  # 0xC1 is never valid msgpack
+            raw.sendto(b'\xc1not a CAN frame' + bytes([i]), (GROUP, PORT))
+        peer.send(can.Message(arbitration_id=0x123, is_extended_id=False, data=b'\x02'))
+        sent = time.monotonic()
+        if not got.wait(30.0):
+            print(f'RESULT fail: the frame after {count} undecodable datagrams did not arrive '
+                  f'within 30 s', flush=True)
+            return 1
+        delay = seen['at'] - sent
+        errors = bus.counters['receive_errors']
+        summary = (f'delay={delay * 1e3:.0f}ms sending={(sent - start) * 1e3:.0f}ms '
+                   f'receive_errors={errors} '
+                   f'undecodable={bus.counters.get("undecodable_inputs")}')
+        # a pause of 10 ms per undecodable datagram would hold the frame back 2 s
+        if delay > 1.0:
+            print(f'RESULT fail: the frame behind {count} undecodable datagrams was held back '
+                  f'{delay:.2f} s ({summary})', flush=True)
+            return 1
+        if errors != count or bus.faults():
+            print(f'RESULT fail: {errors} receive errors counted for {count} undecodable '
+                  f'datagrams, faults {bus.faults()} ({summary})', flush=True)
+            return 1
+        print(f'RESULT ok {summary}', flush=True)
+        return 0
+    finally:
+        raw.close()
+        peer.shutdown()
+        bus.close()
+
+
+# the drive's own watchdogs (heartbeat consumer, command deadline, VESC timeout) get 5 s: the
+# driver alone must notice its 1 s stall. Feedback and loop timing are relaxed for this shared
+# machine (stale after 0.3 s / 0.6 s), still well below the stall.
+STALL = 1.0
+DRIVER = {'rate_hz': 200.0, 'command_timeout': 0.0, 'realtime_priority': 0,
+          'drive.connect_timeout': 20.0}
+DRIVE = {
+    'cia402': {'drive.tpdo_period': 0.1, 'drive.command_timeout': 5.0,
+               'drive.master_heartbeat_timeout': 5.0, 'drive.drive_heartbeat_timeout': 5.0},
+    'vesc': {'drive.status_period': 0.2},
+}
+
+
+def stall(protocol: str) -> int:
+    domain_id = os.environ.get('ROS_DOMAIN_ID')
+    if not domain_id:
+        print('RESULT fail: ROS_DOMAIN_ID not set', flush=True)
+        return 2
+    from scenario_children import Child, ros_env, ros_node
+    env = ros_env(domain_id)
+    os.environ.update(ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+    os.environ.pop('ROS_LOCALHOST_ONLY', None)
+
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from std_msgs.msg import Float64
+    from std_srvs.srv import Trigger
+
+    from conveyor_ros.drive.bus import BusConfig
+    from conveyor_ros.drive.emulator import DcMotorStandIn, make_emulator
+
+    extra = {'command_timeout': 5.0} if protocol == 'vesc' else {}
+    emulator = make_emulator(protocol, DcMotorStandIn(),
+                             BusConfig(interface='udp_multicast', channel=GROUP), **extra)
+    commands: list[tuple[float, float]] = []  # (receive time, volts the drive applies)
+    record = emulator._record_command
+
+    def recorded(volts):
+        commands.append((time.monotonic(), volts))
+        record(volts)
+    emulator._record_command = recorded
+    emulator.open()
+    emulator.start(500.0)
+
+    context = rclpy.context.Context()
+    rclpy.init(context=context, domain_id=int(domain_id))
+    node = rclpy.create_node('netns_stall_probe', context=context)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    publisher = node.create_publisher(Float64, 'voltage_cmd', 10)
+    node.create_timer(0.05, lambda: publisher.publish(Float64(data=6.0)))
+    recover = node.create_client(Trigger, '/conveyor_driver/recover')
+    spinning = True
+
+    def spin():
+        while spinning and context.ok():
+            try:
+                executor.spin_once(timeout_sec=0.05)
+            except Exception:  # noqa: BLE001 - shutting down
+                return
+    spinner = threading.Thread(target=spin, daemon=True)
+    spinner.start()
+
+    def wait(condition, timeout):
+        deadline = time.monotonic() + timeout
+        while not condition():
+            if time.monotonic() > deadline:
+                return False
+            time.sleep(0.02)
+        return True
+
+    def volts_since(t):
+        return [v for at, v in list(commands) if at > t]
+
+    driver = Child('driver', ros_node('conveyor_ros.nodes.driver', {
+        'protocol': protocol, 'bus.interface': 'udp_multicast', 'bus.channel': GROUP,
+        **DRIVER, **DRIVE[protocol]}), env)
+    why = None
+    summary = ''
+    try:
+        if not wait(lambda: emulator.last_command_volts == 6.0, 60.0):
+            why = f'the driver never commanded 6 V (last {emulator.last_command_volts})'
+        else:
+            before = time.monotonic()
+            time.sleep(1.0)
+            steady = volts_since(before)
+            if not steady or any(v != 6.0 for v in steady):
+                why = f'not a steady 6 V before the stall: {sorted(set(steady))}'
+        if why is None:
+            driver.send_signal(signal.SIGSTOP)
+            stopped = time.monotonic()
+            time.sleep(STALL)
+            driver.send_signal(signal.SIGCONT)
+            time.sleep(1.0)
+            # whatever arrived after the stall's midpoint was sent after SIGCONT
+            after = volts_since(stopped + STALL / 2)
+            summary = f'commands after SIGCONT: {len(after)}, volts {sorted(set(after))}'
+            if not after:
+                why = 'no command frames after SIGCONT'
+            elif any(v != 0.0 for v in after):
+                first = next(i for i, v in enumerate(after) if v != 0.0)
+                why = f'{after[first]} V commanded after the stall (frame {first + 1} after ' \
+                      f'SIGCONT): the stall went unnoticed'
+        if why is None:
+            if not recover.wait_for_service(timeout_sec=10.0):
+                why = '~/recover not available'
+            else:
+                deadline = time.monotonic() + 20.0
+                recovered = False
+                while not recovered and time.monotonic() < deadline:
+                    future = recover.call_async(Trigger.Request())
+                    if wait(future.done, 5.0) and future.result().success:
+                        recovered = True
+                    else:
+                        time.sleep(0.2)
+                if not recovered:
+                    why = 'recover did not succeed within 20 s'
+                elif not wait(lambda: emulator.last_command_volts == 6.0, 10.0):
+                    why = 'no 6 V again after recover'
+        if why is None:
+            code = driver.stop(signal.SIGTERM)
+            if code != 0:
+                why = f'driver exit status {code} on SIGTERM'
+            elif emulator.last_command_volts != 0.0:
+                why = f'last command {emulator.last_command_volts} V after SIGTERM'
+        if why is None:
+            print(f'RESULT ok {summary}', flush=True)
+        else:
+            print(f'RESULT fail: {why} ({summary})', flush=True)
+            driver.kill()
+            print(f'--- driver output tail ---\n{driver.tail()}', flush=True)
+        return 0 if why is None else 1
+    finally:
+        driver.kill()
+        spinning = False
+        spinner.join(timeout=2)
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
+        emulator.close()
+
+
+def main() -> int:
+    scenario = sys.argv[1] if len(sys.argv) > 1 else ''
+    if scenario == 'garbage':
+        return garbage()
+    if scenario == 'stall' and len(sys.argv) > 2 and sys.argv[2] in ('cia402', 'vesc'):
+        return stall(sys.argv[2])
+    print('usage: netns_drive_scenarios.py garbage | stall cia402|vesc', file=sys.stderr)
+    return 2
+
+
+if __name__ == '__main__':
+    sys.exit(main())

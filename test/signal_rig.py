@@ -1,0 +1,71 @@
+"""Signal tests of the driver node, in one process with python-can's virtual bus.
+
+    python test/signal_rig.py hold PROTOCOL CHANNEL [ros args...]
+        test/drive_rig.py (driver + emulated drive, same stdin commands), and at exit also
+        ``LAST_NONZERO_AT=<monotonic>``: when the drive last received a command frame that was
+        not 0 V (CLOCK_MONOTONIC is system-wide: the test compares it with its signal's time).
+    python test/signal_rig.py configure CHANNEL [ros args...]
+        a CiA 402 driver and no drive: at the master's first SDO request (configure looking for
+        the drive) this process sends itself SIGTERM (``SIGNALLED_AT=<monotonic>``); prints
+        ``DRIVER_EXIT=<status>`` when the driver's main() returns.
+"""
+import os
+import signal
+import sys
+import threading
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import can  # noqa: E402
+
+import drive_rig  # noqa: E402
+from conveyor_ros.drive.emulator import DriveEmulator  # noqa: E402
+from conveyor_ros.nodes import driver  # noqa: E402
+
+LAST_NONZERO = {'at': None}
+
+
+def hold() -> None:
+    record = DriveEmulator._record_command
+
+    def recording(self, volts):
+        if volts != 0.0:
+            LAST_NONZERO['at'] = time.monotonic()
+        return record(self, volts)
+    DriveEmulator._record_command = recording
+    report = drive_rig.report
+
+    def reporting(emulator):
+        report(emulator)
+        print(f'LAST_NONZERO_AT={LAST_NONZERO["at"]}', flush=True)
+    drive_rig.report = reporting
+    sys.argv = [sys.argv[0]] + sys.argv[2:]
+    drive_rig.main()
+
+
+def configure() -> None:
+    channel, ros_args = sys.argv[2], sys.argv[3:]
+    node_id = 1
+    listener = can.Bus(interface='virtual', channel=channel)
+
+    def signal_at_first_sdo_request():
+        while True:
+            message = listener.recv(0.1)
+            if message is not None and message.arbitration_id == 0x600 + node_id:
+                print(f'SIGNALLED_AT={time.monotonic()}', flush=True)
+                os.kill(os.getpid(), signal.SIGTERM)
+                return
+    threading.Thread(target=signal_at_first_sdo_request, daemon=True).start()
+    args = ['driver', '--ros-args', '-p', 'protocol:=cia402', '-p', 'bus.interface:=virtual',
+            '-p', f'bus.channel:={channel}', '-p', f'drive.node_id:={node_id}',
+            '-p', 'drive.connect_timeout:=20.0', '-p', 'realtime_priority:=0', *ros_args]
+    code = driver.main(args)
+    print(f'DRIVER_EXIT={code}', flush=True)
+    listener.shutdown()
+    sys.exit(code)
+
+
+if __name__ == '__main__':
+    {'hold': hold, 'configure': configure}[sys.argv[1]]()

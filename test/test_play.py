@@ -1,0 +1,59 @@
+"""``play``: a voltage profile on voltage_cmd, played to the simulator as separate processes."""
+import signal
+
+import pytest
+from std_msgs.msg import Float64
+
+pytestmark = pytest.mark.timeout(120)
+PLAYER = 'conveyor_ros.nodes.play'
+
+
+def applied_values(probe):
+    with probe.lock:
+        return [m.data for _, m in probe.messages.get('voltage_applied', [])]
+
+
+@pytest.fixture
+def simulator(launch, probe):
+    sim = launch('conveyor_ros.nodes.simulator', params={'command_timeout': 0.2})
+    probe.record(Float64, 'voltage_applied', reliable=False)
+    probe.wait_for(lambda: probe.count('voltage_applied') > 0, 60, 'simulator states', sim)
+    return sim
+
+
+def test_play_applies_the_profile_then_zero_volts_and_exits(tmp_path, simulator, launch, probe):
+    profile = tmp_path / 'steps.csv'
+    profile.write_text('time [s],voltage [V]\n0,0\n0.3,4\n1.3,-2\n2.3,-2\n')
+    player = launch(PLAYER, argv=[str(profile), '--rate-hz', '50'])
+    probe.wait_for(lambda: 4.0 in applied_values(probe), 30, '4 V applied', player)
+    probe.wait_for(lambda: -2.0 in applied_values(probe), 10, '-2 V applied', player)
+    assert player.wait(20) == 0, player.text
+    probe.wait_for(lambda: applied_values(probe)[-1] == 0.0, 5, '0 V after the profile')
+    # held through the end of the profile by the re-sends, not by the watchdog (0.2 s)
+    values = applied_values(probe)
+    first, last = values.index(-2.0), len(values) - 1 - values[::-1].index(-2.0)
+    assert last - first > 600, f'-2 V held {last - first} periods, expected about 1000'
+    assert 'play [' in player.text
+
+
+@pytest.mark.parametrize('sig', [signal.SIGTERM, signal.SIGINT])
+def test_a_signal_mid_profile_leaves_zero_volts(tmp_path, simulator, launch, probe, sig):
+    profile = tmp_path / 'long.csv'
+    profile.write_text('0,5\n60,5\n')
+    player = launch(PLAYER, argv=[str(profile), '--loop'])
+    probe.wait_for(lambda: 5.0 in applied_values(probe), 30, '5 V applied', player)
+    assert player.stop(sig, timeout=5) == 0, player.text
+    probe.clear('voltage_applied')
+    probe.wait_for(lambda: probe.count('voltage_applied') > 50, 5, 'states after the stop')
+    # the player's last word was 0 V, so the simulator holds 0 V (before its watchdog would)
+    assert applied_values(probe)[:20] == [0.0] * 20
+    assert 'Traceback' not in player.text, player.text
+
+
+def test_bad_profile_is_one_line_and_exit_2(tmp_path, launch):
+    bad = tmp_path / 'bad.csv'
+    bad.write_text('0,1\n0.5,x\n')
+    player = launch(PLAYER, argv=[str(bad)])
+    assert player.wait(30) == 2
+    lines = player.text.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith('play: error:') and 'bad.csv:2' in lines[0]
