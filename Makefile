@@ -15,8 +15,13 @@ ROS_DOMAIN_ID ?= 42
 export ROS_DOMAIN_ID
 
 PARAMS ?= config/conveyor.yaml
-# `make run CONTROLLER=1` also starts the example PID controller beside the simulator.
+# `make run CONTROLLER=1` also starts the example PID controller beside the simulator;
+# `make run SCOPE=0` leaves out the live scope (conveyorctl scope on 127.0.0.1:$(SCOPE_PORT)).
 CONTROLLER ?= 0
+SCOPE ?= 1
+SCOPE_PORT ?= 8080
+# the scope's browser test drives Debian's chromium (Playwright never downloads a browser)
+CHROMIUM := /usr/bin/chromium
 PYTEST_ARGS ?=
 
 .PHONY: run test venv figures benchmark clean
@@ -34,16 +39,23 @@ $(STAMP): requirements.txt setup.py setup.cfg
 	@touch $@
 
 run: $(STAMP)
-	@if [ "$(CONTROLLER)" = 1 ]; then \
-	  $(PY) -m conveyor_ros.nodes.pid_controller --ros-args --params-file $(PARAMS) & \
-	  trap "kill -INT $$! 2>/dev/null" EXIT; \
+	@pids=; \
+	if [ "$(CONTROLLER)" = 1 ]; then \
+	  $(PY) -m conveyor_ros.nodes.pid_controller --ros-args --params-file $(PARAMS) & pids="$$pids $$!"; \
 	fi; \
+	if [ "$(SCOPE)" = 1 ]; then \
+	  $(PY) -m conveyor_ros.ctl.cli scope --port $(SCOPE_PORT) & pids="$$pids $$!"; \
+	fi; \
+	trap 'kill -INT $$pids 2>/dev/null; wait' EXIT; \
 	$(PY) -m conveyor_ros.nodes.simulator --ros-args --params-file $(PARAMS)
 
 figures: $(STAMP)
 	$(PY) -m conveyor_ros.plant.cli paper --out out/paper
 
-test: $(STAMP)
+$(CHROMIUM):
+	apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium
+
+test: $(STAMP) $(CHROMIUM)
 	$(PY) -m pytest test $(PYTEST_ARGS)
 
 benchmark: $(STAMP)

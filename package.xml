@@ -26,6 +26,9 @@
   <exec_depend>python3-canopen</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
+  <exec_depend>rcl_interfaces</exec_depend>
+  <exec_depend>python3-websockets</exec_depend>
+  <exec_depend>mcap-ros2-support</exec_depend>  <!-- pip on rosdep; brings mcap -->
 
   <test_depend>python3-pytest</test_depend>
 

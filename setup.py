@@ -12,6 +12,9 @@ setup(
         ('share/ament_index/resource_index/packages', ['resource/' + PACKAGE]),
         ('share/' + PACKAGE, ['package.xml']),
         ('share/' + PACKAGE + '/config', glob('config/*')),
+        # conveyorctl scope's page and uPlot (with its LICENCE), for an installed (colcon) copy
+        ('share/' + PACKAGE + '/static', glob('conveyor_ros/ctl/static/*.*')),
+        ('share/' + PACKAGE + '/static/uplot', glob('conveyor_ros/ctl/static/uplot/*')),
     ],
     install_requires=['setuptools'],
     zip_safe=True,
@@ -27,6 +30,8 @@ setup(
             'pid_controller = conveyor_ros.nodes.pid_controller:main',
             'drive_emulator = conveyor_ros.drive.emulator_cli:main',
             'driver = conveyor_ros.nodes.driver:main',
+            'play = conveyor_ros.nodes.play:main',
+            'conveyorctl = conveyor_ros.ctl.cli:main',
         ],
     },
 )

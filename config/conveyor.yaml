@@ -46,6 +46,7 @@ conveyor_simulator:
     realtime_priority: 50     # SCHED_FIFO priority of the loop thread, 0 = normal (needs rtprio)
     motor_joint_name: motor
     load_joint_name: load
+    record_file: ""           # MCAP file recording every control period; empty: off
     publish_clock: false      # publish /clock with the simulation time
     real_time_factor: 1.0     # 0 = as fast as possible (with publish_clock, for use_sim_time)
 

@@ -34,6 +34,7 @@ from std_srvs.srv import SetBool, Trigger
 from ..hardware import ConveyorBackend, Feedback, Health
 from ..plant.parameters import INF, ParameterError
 from .params import declare, runtime_guard
+from .recorder import LoopRecorder
 
 
 def _number(default, unit, description, low, high=INF, low_inclusive=True, integer=False):
@@ -58,6 +59,9 @@ INTERFACE_PARAMETERS = {
                                    'type_of': str}),
     'load_joint_name': ('load', {'description': 'JointState name of the load joint',
                                  'type_of': str}),
+    'record_file': ('', {'description': 'MCAP file recording every control period (empty: '
+                         'off); ~/reset and each new start continue in NAME-1.mcap, ...',
+                         'type_of': str}),
 }
 
 #: Only meaningful when the backend's clock is simulated.
@@ -112,6 +116,7 @@ class ConveyorInterface:
         self.settings = declare(node, specs, read_only=READ_ONLY)
         check_joint_names(self.settings)
         self._diag_timer = None
+        self._running = threading.Event()  # the loop runs (the callbacks below ask)
         node.add_on_set_parameters_callback(runtime_guard(specs, self._apply_settings))
         node.add_post_set_parameters_callback(self._after_settings)
         self.period = 1.0 / self.settings['rate_hz']
@@ -136,10 +141,12 @@ class ConveyorInterface:
         self._last_count = 0
         self._skipped = 0  # periods a drive's loop skipped after a stall
         self._thread = None
-        self._running = threading.Event()
         self._monotonic_to_wall = time.time() - time.monotonic()
         self._origin_ns = 0 if self.settings.get('publish_clock') else time.time_ns()
         self._log_every = {}
+        self._recorder: LoopRecorder | None = None
+        self._recorded_files = 0  # files made so far: the next one is numbered after them
+        self._last_stamp_ns = self._origin_ns
 
         # Best effort matches both reliable and best-effort publishers.
         command_qos = QoSProfile(depth=10, history=HistoryPolicy.KEEP_LAST,
@@ -163,6 +170,9 @@ class ConveyorInterface:
 
     def _after_settings(self, parameters) -> None:
         """Side effects of an accepted change (declarations pass here too)."""
+        if self._running.is_set() and any(p.name == 'record_file' for p in parameters):
+            self._stop_recording()
+            self._start_recording()
         if self._diag_timer is not None and any(p.name == 'diagnostics_period'
                                                 for p in parameters):
             # a new timer: rcl's change of period would only count after the next old-period call
@@ -179,6 +189,9 @@ class ConveyorInterface:
 
     def _on_command(self, message: Float64) -> None:
         value = message.data
+        recorder = self._recorder
+        if recorder is not None:  # as received, before any limit; at its arrival
+            recorder.command(self._now_ns(), value)
         with self._lock:
             command = self.command
             if not math.isfinite(value):
@@ -234,6 +247,9 @@ class ConveyorInterface:
     def _on_reset(self, request, response):
         with self._lock:
             ok, message = self.backend.reset()
+            if ok and self._recorder is not None:  # one continuous run per file
+                self._recorder.next_file()
+                message += f'; recording goes on in the next file after {self._recorder.path}'
         response.success, response.message = ok, message
         return response
 
@@ -243,6 +259,31 @@ class ConveyorInterface:
         response.success = True
         response.message = 'paused' if request.data else 'running'
         return response
+
+    # ------------------------------------------------------------------ recording
+    def _start_recording(self) -> None:
+        path = self.settings['record_file']
+        if not path:
+            return
+        from .recorder import numbered
+        node = self.node
+        metadata = {name: (list(p.value) if isinstance(p.value, (list, tuple)) or
+                           type(p.value).__name__ == 'array' else p.value)
+                    for name, p in node.get_parameters_by_prefix('').items()}
+        metadata.update(node=node.get_fully_qualified_name(), backend=self.backend.name,
+                        namespace=node.get_namespace())
+        self._recorder = LoopRecorder(numbered(path, self._recorded_files), metadata,
+                                      node.get_namespace(), node.get_logger())
+        node.get_logger().info(f'recording every period to {self._recorder.path}')
+
+    def _stop_recording(self) -> None:
+        recorder, self._recorder = self._recorder, None
+        if recorder is not None:
+            recorder.close()
+            self._recorded_files += len(recorder.files)
+            self.node.get_logger().info(
+                f'recorded {recorder.periods} periods to {", ".join(recorder.files)}'
+                f'{f" ({recorder.dropped} records dropped)" if recorder.dropped else ""}')
 
     # ------------------------------------------------------------------ loop
     def start(self) -> None:
@@ -254,6 +295,7 @@ class ConveyorInterface:
         # out of the collector's reach, so a full collection stays short inside a period.
         gc.collect()
         gc.freeze()
+        self._start_recording()
         self._running.set()
         self._thread = threading.Thread(target=self._loop, name='conveyor-loop', daemon=True)
         self._thread.start()
@@ -272,6 +314,7 @@ class ConveyorInterface:
         with self._lock:
             self.backend.write(0.0)
         self._applied = 0.0
+        self._stop_recording()
 
     def _raise_priority(self) -> None:
         priority = self.settings['realtime_priority']
@@ -351,6 +394,8 @@ class ConveyorInterface:
             applied = self.backend.applied_voltage()
             fault = self.backend.fault()
             self._cycles += 1
+            # the stamp of this period's state, with the count (diagnostics read both together)
+            stamp_ns = self._last_stamp_ns = self.stamp_ns(feedback)
             received = self.command.received_at
             fresh = self.command.count != self._last_count
             self._last_count = self.command.count
@@ -359,23 +404,30 @@ class ConveyorInterface:
             if fault:
                 self.node.get_logger().error(fault)
             self._fault_logged = fault
-        self.publish_state(feedback, applied)
+        self.publish_state(feedback, applied, stamp_ns)
         if fresh:  # a command that arrived since the last cycle: its way to the published state
             self._command_path.append(time.monotonic() - received)
 
     # ------------------------------------------------------------------ output
-    def stamp_of(self, feedback: Feedback) -> Time:
+    def stamp_ns(self, feedback: Feedback) -> int:
         """Simulation: origin + simulated time (origin 0 with /clock, else the start's wall
         time, so stamps stay comparable with other nodes' clocks). Drive: its receive time.
         Integer nanoseconds: a float of epoch seconds would blur the 1 ms steps."""
         if self.simulated_clock:
-            nanoseconds = self._origin_ns + int(round(feedback.time * 1e9))
-        else:  # a drive's feedback time is time.monotonic() at reception
-            nanoseconds = int(round((feedback.time + self._monotonic_to_wall) * 1e9))
-        return Time(sec=nanoseconds // 10**9, nanosec=nanoseconds % 10**9)
+            return self._origin_ns + int(round(feedback.time * 1e9))
+        # a drive's feedback time is time.monotonic() at reception
+        return int(round((feedback.time + self._monotonic_to_wall) * 1e9))
 
-    def publish_state(self, feedback: Feedback, applied: float) -> None:
-        stamp = self.stamp_of(feedback)
+    def _now_ns(self) -> int:
+        """Now on the stamps' clock: the last state's simulated time, or the wall clock."""
+        return self._last_stamp_ns if self.simulated_clock else time.time_ns()
+
+    def publish_state(self, feedback: Feedback, applied: float, nanoseconds: int) -> None:
+        recorder = self._recorder
+        if recorder is not None:
+            recorder.period(nanoseconds, applied, feedback.motor_angle, feedback.motor_velocity,
+                            feedback.motor_torque, feedback.load_position, feedback.load_velocity)
+        stamp = Time(sec=nanoseconds // 10**9, nanosec=nanoseconds % 10**9)
         if self._clock_pub is not None:
             self._clock_pub.publish(Clock(clock=stamp))
         self._applied_pub.publish(Float64(data=applied))
@@ -397,6 +449,7 @@ class ConveyorInterface:
             timeout = self.settings['command_timeout']
             tripped = self._watchdog_tripped
             paused = self._paused
+            cycles, stamp_ns = self._cycles, self._last_stamp_ns
         lateness = np.array(self._lateness) if self._lateness else np.zeros(1)
         path = np.array(self._command_path) if self._command_path else np.zeros(1)
         level = int(status.health)
@@ -410,7 +463,7 @@ class ConveyorInterface:
         values = {
             'backend': self.backend.name,
             'period': self.period,
-            'cycles': self._cycles,
+            'cycles': cycles,
             'applied_voltage': self._applied,
             'requested_voltage': command.requested,
             'command_age': round(age, 4) if math.isfinite(age) else 'never',
@@ -431,9 +484,16 @@ class ConveyorInterface:
             'paused': paused,
             **status.values,
         }
+        recorder = self._recorder
+        if recorder is not None:
+            values.update(recorder.status())
         diag = DiagnosticStatus(level=bytes([level]), name=f'{self.node.get_name()}: conveyor',
                                 message='; '.join(messages), hardware_id=self.backend.name,
                                 values=[KeyValue(key=k, value=str(v)) for k, v in values.items()])
         array = DiagnosticArray(status=[diag])
         array.header.stamp = self.node.get_clock().now().to_msg()
         self._diag_pub.publish(array)
+        if recorder is not None:
+            recorder.diagnostics(stamp_ns, {
+                'level': level, 'name': diag.name, 'message': diag.message,
+                'hardware_id': diag.hardware_id, 'values': values})

@@ -308,6 +308,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--duration', type=float, default=10.0, help='s')
     p.add_argument('--step', type=float, default=DEFAULT_STEP, help='s')
     p.set_defaults(func=cmd_paper)
+
+    from ..twin.cli import add_subcommands  # excite, fit, validate: the digital twin
+    add_subcommands(sub)
     return parser
 
 

@@ -78,3 +78,63 @@ def save(figure, path: str, dpi: int = 110) -> None:
 
 def plot_trajectories(path: str, trajectories, title: str) -> None:
     save(trajectory_figure(trajectories, title), path)
+
+
+# ------------------------------------------------------------------ recorded runs (conveyorctl)
+#: one colour per signal of a recorded run, the same in ``conveyorctl plot`` and the live scope
+#: (hex: the scope's page uses them too)
+SIGNAL_COLOURS = {'x_m': '#1f77b4', 'setpoint': '#7f7f7f', 'theta': '#1f77b4',
+                  'voltage_applied': '#1f77b4', 'voltage_cmd': '#ff7f0e', 'current': '#2ca02c',
+                  'torque': '#2ca02c'}
+#: axis and legend labels of a recorded run's signals, with units
+RUN_LABELS = {
+    'x_m': LABELS['x_m'],
+    'setpoint': 'setpoint [m]',
+    'theta': LABELS['theta'],
+    'voltage': LABELS['voltage'],
+    'voltage_applied': 'applied [V]',
+    'voltage_cmd': 'commanded [V]',
+    'current': LABELS['i_a'],
+    'torque': 'motor torque K_m i_a [N m]',
+}
+
+
+def recorded_run_figure(time, x_m, theta, voltage_applied, current=None, torque=None,
+                        voltage_cmd=None, setpoint=None, title: str = ''):
+    """A run recorded from the interface: load position (with the setpoint when there is one),
+    motor angle, commanded and applied voltage, and the armature current (the motor torque
+    when the torque constant is unknown), against time in s. ``voltage_cmd`` and ``setpoint``
+    are (times, values) held from each time to the next, or None."""
+    plt = _pyplot()
+    figure, axes = plt.subplots(4, 1, figsize=(9, 9.5), sharex=True)
+    c, label = SIGNAL_COLOURS, RUN_LABELS
+    axes[0].plot(time, x_m, color=c['x_m'], label='load x_m')
+    if setpoint is not None and len(setpoint[0]):
+        axes[0].step(setpoint[0], setpoint[1], where='post', color=c['setpoint'],
+                     linestyle='--', label='setpoint')
+    axes[0].set_ylabel(label['x_m'])
+    axes[1].plot(time, theta, color=c['theta'])
+    axes[1].set_ylabel(label['theta'])
+    axes[2].step(time, voltage_applied, where='pre', color=c['voltage_applied'],
+                 label='applied')
+    if voltage_cmd is not None and len(voltage_cmd[0]):
+        axes[2].step(voltage_cmd[0], voltage_cmd[1], where='post', color=c['voltage_cmd'],
+                     linestyle='--', label='commanded')
+    axes[2].set_ylabel(label['voltage'])
+    if current is not None:
+        axes[3].plot(time, current, color=c['current'])
+        axes[3].set_ylabel(label['current'])
+    elif torque is not None:
+        axes[3].plot(time, torque, color=c['torque'])
+        axes[3].set_ylabel(label['torque'])
+    axes[3].set_xlabel('time [s]')
+    axes[0].set_title(title)
+    for ax in axes:
+        ax.grid(True, alpha=0.3)
+    figure.tight_layout(rect=(0.0, 0.0, 0.82, 1.0))
+    for ax in (axes[0], axes[2]):
+        handles, labels = ax.get_legend_handles_labels()
+        if handles:
+            ax.legend(handles, labels, loc='upper left', bbox_to_anchor=(1.01, 1.0),
+                      borderaxespad=0.0)
+    return figure

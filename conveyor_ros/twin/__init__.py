@@ -1,0 +1,15 @@
+"""The digital twin: record a run, fit the plant model to it, prove the fit (issue 10).
+
+Layer 1.5: uses ``conveyor_ros.plant`` and plain Python packages (numpy, scipy, mcap,
+mcap-ros2-support, PyYAML, matplotlib), never ROS itself nor the drive and node layers, so a
+record can be fitted on any machine.
+
+- ``record_format``: the MCAP layout the recorders write (topics, schemas, metadata) and a
+  ROS-free writer for it;
+- ``data``: a record (MCAP or CSV) as arrays, checked;
+- ``excitation``: PRBS, chirp and step voltage profiles;
+- ``fit``: nonlinear least squares on the simulated output error (multiple shooting, then a
+  single-shooting polish and the covariance);
+- ``validate``: replay a record through a parameter set, fit per signal;
+- ``cli``: the ``excite``, ``fit`` and ``validate`` subcommands of ``conveyor-model``.
+"""

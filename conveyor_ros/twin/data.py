@@ -1,0 +1,268 @@
+"""A recorded run as arrays: from an MCAP record (``record_format``) or a CSV a user logged.
+
+``Record`` holds, per sample k: ``time[k]`` (s from the first sample), ``voltage[k]`` (V held
+from sample k to sample k + 1) and the measured signals present, of ``theta`` (rad), ``omega``
+(rad/s), ``current`` (A) and ``x_m`` (m); ``v_m`` (m/s) when recorded, for the initial state.
+
+- MCAP: ``joint_states`` gives the samples (header stamps) and the signals (joints matched by
+  name, from the metadata's ``motor_joint_name``/``load_joint_name`` or ``motor``/``load``;
+  current = motor effort / torque_constant, absent when the effort is NaN). The voltage held
+  *after* sample k is the ``voltage_applied`` of period k + 1 (a period's applied voltage leads
+  to the state published with it). The metadata says which plant produced the file.
+  With ``encoder_resolution`` in the metadata, theta is moved to the middle of its count
+  (``center_quantization``).
+- CSV: a header row naming the columns ``time,voltage`` and any of ``theta, omega, current
+  (or i_a), x_m, v_m``, with or without a unit (``theta [rad]``; other columns are ignored),
+  or no header and the columns ``time,voltage,theta[,omega][,current][,x_m]`` in that order.
+  The voltage of a row is held until the next row, as ``conveyor-model simulate --input csv``
+  holds it.
+
+Every problem is a ``DataError`` with a one-line message naming the file and the problem.
+"""
+from __future__ import annotations
+
+import csv
+import dataclasses
+import math
+import os
+
+import numpy as np
+
+from . import record_format as rf
+
+SIGNALS = ('theta', 'omega', 'current', 'x_m')
+UNITS = {'theta': 'rad', 'omega': 'rad/s', 'current': 'A', 'x_m': 'm', 'v_m': 'm/s',
+         'voltage': 'V'}
+LABELS = {'theta': 'motor angle theta', 'omega': 'motor velocity omega',
+          'current': 'armature current i_a', 'x_m': 'load position x_m',
+          'voltage': 'voltage V'}
+CSV_ALIASES = {'i_a': 'current', 'v': 'voltage', 't': 'time'}
+MCAP_MAGIC = b'\x89MCAP'
+
+
+class DataError(ValueError):
+    """A record cannot be used; the message is one line."""
+
+
+@dataclasses.dataclass
+class Record:
+    source: str
+    time: np.ndarray  # (K,) s, from 0, strictly increasing
+    voltage: np.ndarray  # (K,) V held from each sample to the next
+    signals: dict  # name -> (K,) measured values, for the names of SIGNALS present
+    v_m: np.ndarray | None = None  # (K,) m/s when recorded (initial state only)
+    metadata: dict = dataclasses.field(default_factory=dict)  # the record's metadata, decoded
+
+    @property
+    def duration(self) -> float:
+        return float(self.time[-1] - self.time[0])
+
+    @property
+    def samples(self) -> int:
+        return len(self.time)
+
+    def describe(self) -> str:
+        return (f'{os.path.basename(self.source)}: {self.samples} samples over '
+                f'{self.duration:.3f} s, signals {", ".join(self.signals)}')
+
+    def period(self) -> float:
+        """Median sample interval, s."""
+        return float(np.median(np.diff(self.time)))
+
+
+def load(path: str, torque_constant: float | None = None) -> Record:
+    """An MCAP or CSV record (by content, not by name). ``torque_constant`` (N m/A) converts an
+    MCAP's effort to current when the file's metadata lacks it."""
+    try:
+        with open(path, 'rb') as stream:
+            head = stream.read(5)
+    except OSError as error:
+        raise DataError(f'cannot read {path!r}: {error.strerror}') from None
+    record = (_load_mcap(path, torque_constant) if head == MCAP_MAGIC else _load_csv(path))
+    _check(record)
+    return center_quantization(record)
+
+
+def center_quantization(record: Record) -> Record:
+    """An encoder reports the count the angle is in (floor), so its reading is on average
+    half a count low; with the resolution in the metadata, theta is moved to the middle of
+    its count. Left alone, that constant offset would be fitted by bending the parameters."""
+    counts = record.metadata.get('encoder_resolution') or 0
+    if 'theta' in record.signals and isinstance(counts, (int, float)) and counts > 0:
+        record.signals = dict(record.signals)
+        record.signals['theta'] = record.signals['theta'] + math.pi / counts
+        record.metadata = dict(record.metadata, theta_centered=True)
+    return record
+
+
+def _check(record: Record) -> None:
+    name = record.source
+    if record.samples < 3:
+        raise DataError(f'{name}: {record.samples} samples: a fit needs at least 3')
+    if not record.signals:
+        raise DataError(f'{name}: no measured signal: needs at least one of {", ".join(SIGNALS)}')
+    steps = np.diff(record.time)
+    bad = np.nonzero(~(steps > 0))[0]
+    if bad.size:
+        k = int(bad[0]) + 1
+        raise DataError(f'{name}: time is not increasing at sample {k} '
+                        f'({record.time[k]:.9g} s after {record.time[k - 1]:.9g} s)')
+    for label, values in [('time', record.time), ('voltage', record.voltage),
+                          *record.signals.items()]:
+        bad = np.nonzero(~np.isfinite(values))[0]
+        if bad.size:
+            k = int(bad[0])
+            raise DataError(f'{name}: {label} is NaN or infinite at sample {k} '
+                            f'(t = {record.time[k]:.9g} s; {bad.size} such samples)')
+
+
+# ------------------------------------------------------------------ CSV
+def _load_csv(path: str) -> Record:
+    try:
+        with open(path, newline='', encoding='utf-8') as stream:
+            rows = [row for row in csv.reader(stream)
+                    if row and not row[0].strip().startswith('#')]
+    except (OSError, UnicodeDecodeError) as error:
+        reason = getattr(error, 'strerror', None) or 'not a text file'
+        raise DataError(f'cannot read {path!r}: {reason}') from None
+    if not rows:
+        raise DataError(f'{path}: no rows')
+    # names as they are, or with their unit as conveyor-model simulate writes: "theta [rad]"
+    header = [c.split('[')[0].strip().lower() for c in rows[0]]
+    if _is_number(header[0]):
+        positional = ['time', 'voltage', 'theta', 'omega', 'current', 'x_m']
+        if not 3 <= len(header) <= len(positional):
+            raise DataError(f'{path}: {len(header)} columns without a header: expected '
+                            f'time,voltage,theta[,omega][,current][,x_m] or a header row')
+        columns, body, first_line = positional[:len(header)], rows, 1
+    else:
+        columns = [CSV_ALIASES.get(c, c) for c in header]
+        body, first_line = rows[1:], 2
+        missing = [c for c in ('time', 'voltage') if c not in columns]
+        if missing:
+            raise DataError(f'{path}: no {" or ".join(missing)} column '
+                            f'(header: {",".join(header)})')
+        if not any(s in columns for s in SIGNALS):
+            raise DataError(f'{path}: no measured signal column: needs at least one of '
+                            f'{", ".join(SIGNALS)} (header: {",".join(header)})')
+    wanted = {c: i for i, c in reversed(list(enumerate(columns)))
+              if c in ('time', 'voltage', 'v_m', *SIGNALS)}
+    values = np.full((len(body), len(wanted)), np.nan)
+    for r, row in enumerate(body):
+        for j, (column, i) in enumerate(wanted.items()):
+            try:
+                values[r, j] = float(row[i])
+            except IndexError:
+                raise DataError(f'{path}:{r + first_line}: {len(row)} columns, expected '
+                                f'{len(columns)}') from None
+            except ValueError:
+                raise DataError(f'{path}:{r + first_line}: {column} {row[i]!r} is not a '
+                                f'number') from None
+    if not len(body):
+        raise DataError(f'{path}: no data rows')
+    data = {c: values[:, j] for j, c in enumerate(wanted)}
+    bad = np.nonzero(~np.all(np.isfinite(values), axis=1))[0]
+    if bad.size:
+        raise DataError(f'{path}:{int(bad[0]) + first_line}: NaN or infinite value '
+                        f'({bad.size} such rows)')
+    return Record(source=path, time=data['time'] - data['time'][0], voltage=data['voltage'],
+                  signals={s: data[s] for s in SIGNALS if s in data}, v_m=data.get('v_m'))
+
+
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+        return True
+    except ValueError:
+        return False
+
+
+# ------------------------------------------------------------------ MCAP
+def _load_mcap(path: str, torque_constant: float | None) -> Record:
+    from mcap.exceptions import McapError
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+    try:
+        with open(path, 'rb') as stream:
+            reader = make_reader(stream, decoder_factories=[DecoderFactory()])
+            metadata = {}
+            for entry in reader.iter_metadata():
+                if entry.name == rf.METADATA_NAME:
+                    metadata = rf.decode_metadata(entry.metadata)
+            summary = reader.get_summary()
+            roles = {}
+            for channel in (summary.channels.values() if summary else []):
+                role = rf.topic_role(channel.topic)
+                if role:
+                    roles.setdefault(role, []).append(channel.topic)
+            for role, topics in roles.items():
+                if len(topics) > 1:
+                    raise DataError(f'{path}: several {role} topics ({", ".join(topics)}): '
+                                    f'record one conveyor per file')
+            for role in (rf.TOPIC_JOINT_STATES, rf.TOPIC_VOLTAGE_APPLIED):
+                if role not in roles:
+                    raise DataError(f'{path}: no {role} topic: the fit needs '
+                                    f'{rf.TOPIC_JOINT_STATES} and {rf.TOPIC_VOLTAGE_APPLIED}')
+            topics = [roles[rf.TOPIC_JOINT_STATES][0], roles[rf.TOPIC_VOLTAGE_APPLIED][0]]
+            states, applied = [], []
+            for _schema, channel, message, decoded in reader.iter_decoded_messages(
+                    topics=topics, log_time_order=True):
+                if channel.topic == topics[0]:
+                    states.append(decoded)
+                else:
+                    applied.append((message.log_time, decoded.data))
+    except McapError as error:
+        raise DataError(f'{path}: not a readable MCAP file ({error})') from None
+    except (OSError, EOFError) as error:
+        raise DataError(f'{path}: cannot read the MCAP file ({error})') from None
+    if not states or not applied:
+        raise DataError(f'{path}: {len(states)} {rf.TOPIC_JOINT_STATES} and {len(applied)} '
+                        f'{rf.TOPIC_VOLTAGE_APPLIED} messages: needs both')
+    motor = str(metadata.get('motor_joint_name', rf.DEFAULT_MOTOR_JOINT))
+    load_joint = str(metadata.get('load_joint_name', rf.DEFAULT_LOAD_JOINT))
+    km = metadata.get('torque_constant', torque_constant)
+    stamps = np.empty(len(states), dtype=np.int64)
+    columns = {name: np.full(len(states), np.nan) for name in
+               ('theta', 'omega', 'effort', 'x_m', 'v_m')}
+    has = {'motor': False, 'load': False}
+    for k, msg in enumerate(states):
+        stamps[k] = msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
+        names = list(msg.name)
+        for joint, fields in ((motor, ('theta', 'omega', 'effort')), (load_joint, ('x_m', 'v_m'))):
+            if joint not in names:
+                continue
+            has['motor' if joint == motor else 'load'] = True
+            i = names.index(joint)
+            for array, name in zip((msg.position, msg.velocity, msg.effort), fields):
+                if i < len(array):
+                    columns[name][k] = array[i]
+    if not has['motor'] and not has['load']:
+        raise DataError(f'{path}: {rf.TOPIC_JOINT_STATES} has neither joint {motor!r} nor '
+                        f'{load_joint!r} (names: {", ".join(states[0].name)})')
+    # the voltage applied in each sample's period: the latest voltage_applied logged up to
+    # its stamp (the recorder logs both with the period's stamp)
+    applied_times = np.array([t for t, _ in applied], dtype=np.int64)
+    applied_values = np.array([v for _, v in applied], dtype=float)
+    index = np.searchsorted(applied_times, stamps, side='right') - 1
+    if index[0] < 0:
+        raise DataError(f'{path}: no {rf.TOPIC_VOLTAGE_APPLIED} at or before the first '
+                        f'{rf.TOPIC_JOINT_STATES} stamp')
+    in_period = applied_values[index]
+    # held after sample k = applied in period k + 1 (the last one is never used)
+    voltage = np.append(in_period[1:], in_period[-1])
+    signals = {}
+    for name, source in (('theta', 'theta'), ('omega', 'omega'), ('x_m', 'x_m')):
+        if not np.all(np.isnan(columns[source])):
+            signals[name] = columns[source]
+    if not np.all(np.isnan(columns['effort'])):
+        if km is None:
+            raise DataError(f'{path}: effort needs the torque constant to become current: '
+                            f'the file has no torque_constant metadata; pass --params')
+        signals['current'] = columns['effort'] / float(km)
+    v_m = None if np.all(np.isnan(columns['v_m'])) else columns['v_m']
+    if v_m is not None and not np.all(np.isfinite(v_m)):
+        v_m = None  # only an initial-state hint
+    signals = {s: signals[s] for s in SIGNALS if s in signals}
+    time = (stamps - stamps[0]) * 1e-9
+    return Record(source=path, time=time, voltage=voltage, signals=signals, v_m=v_m,
+                  metadata=metadata)

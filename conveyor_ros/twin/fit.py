@@ -1,0 +1,595 @@
+"""Identification: the plant parameters that make the model reproduce a record.
+
+Nonlinear least squares (``scipy.optimize.least_squares``, trust-region reflective, bounded) on
+the simulated output error, each signal normalized by its spread, ``||y - mean(y)||``, so the
+cost is the sum of the signals' squared NRMSE. Positive parameters are fitted as logarithms
+(relative steps, positivity for free, bounds at 1/1000 and 1000 times the start); ``spring_b``,
+which may be negative, and initial states as they are.
+
+Two stages, because the output error of a long record with stick-slip is not convex in the
+parameters: a slightly wrong friction level makes the load stick a period earlier or later,
+and from there the simulated and the measured run part ways for good.
+
+1. **Segment-wise**: the record is cut into segments (``segment``, 1 s), and at every segment
+   start the simulated state is moved onto the measured one (theta, x_m, omega, current where
+   recorded; the unmeasured section positions and speeds dragged along, the bristle states
+   kept, ``_batch.reset_to_measured``). No simulated run can part ways with the data for more
+   than a segment, so this cost is close to convex; it brings the parameters into the basin.
+   (It is slightly biased: each reset takes a noisy sample for the truth.)
+2. **Single-shooting polish**: one run per record over the whole record from its start, what
+   ``validate`` measures, from stage 1's estimate; its Jacobian gives the covariance.
+
+The measured start positions (theta, x_m) are unknowns too, "estimated along": a single noisy,
+quantized first sample is not the start, and a position error there never decays (friction
+holds it and a spring stays stretched by it), so it would bend the parameters. So are the
+motor's start speed and current where the record does not measure them.
+
+Sensitivities: forward finite differences over the compiled stepper (central ones for the
+covariance), all runs of one Jacobian in one batch spread over the cores (``_batch``). Both
+stages cost (free values + 1) record simulations per Jacobian.
+
+95 % intervals: from the Jacobian at the optimum, as a sandwich covariance whose middle term
+is estimated from the residuals themselves (Newey-West, Bartlett window), per signal: residuals
+of a quantized angle or of a stuck load are neither white nor equally large across signals,
+and the plain s^2 (J'J)^-1 would claim far too much. A parameter is flagged as not
+identifiable when its interval is wider than its estimate, when it correlates beyond 0.99 with
+another, or when the record does not move the outputs with it, alone or together with others
+(a null direction of the Jacobian, e.g. torque_constant, resistance and inductance scaled
+together when the current is not recorded).
+
+How far the intervals can be trusted (synthetic PRBS records, 4096-count encoder, 0.1 mm load
+noise): with white noise they equal the exact linear covariance, and over one trajectory with
+the encoder phase and noise drawn anew they covered the truth as often as they should (rms
+z 1.04). Over different trajectories they covered it in 83-88 % of cases per parameter, a
+little short of 95 %. On slow records whose motor stands still for seconds they are too
+narrow: a quantized angle that sits still is one error for the whole standstill, and a few
+such errors carry less information than the samples suggest (a 0.1 Hz sine: section_mass off
+by 0.75 % with a 0.2 % interval).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import time as _time
+
+import numpy as np
+
+from ..plant.models import StateLayout
+from ..plant.parameters import PlantParameters, parameter_metadata
+from . import record_format as rf
+from .data import SIGNALS, Record
+from .simulator import Plan, Simulator, cut, make_plan, whole_records
+
+PARAMETER_NAMES = rf.TABLE1
+INITIAL_NAMES = ('initial_load_position', 'initial_motor_angle', 'initial_load_velocity',
+                 'initial_motor_velocity', 'initial_armature_current',
+                 'initial_section_positions')
+Z95 = 1.959963984540054
+# Weak pull of every plant parameter towards its start, per unit of log (relative change):
+# where the record does not move the outputs with a parameter, the cost is flat and the
+# optimizer would wander off along it (and not stop); this keeps it where it started. Next
+# to a parameter the record does show, it is nothing: the outputs' residual moves by about
+# 0.5 per unit of log spring_k in the PRBS records of the tests, so the pull's share of the
+# curvature is (1e-4 / 0.5)^2 = 4e-8. It is left out of the covariance.
+PRIOR = 1e-4
+CORRELATION_LIMIT = 0.99
+
+
+class FitError(ValueError):
+    """Bad fit input (exit status 2); the message is one line."""
+
+
+@dataclasses.dataclass
+class Unknown:
+    """One free value: a plant parameter, or one record's initial-state entry."""
+
+    name: str  # as reported (initial entries of several records get '[file]')
+    plant_name: str | None  # the PlantParameters field, or None for an initial state entry
+    state_index: int  # for initial entries
+    record: int  # for initial entries
+    log: bool
+    start: float
+    lower: float  # bounds, in the fitted coordinate (log or plain)
+    upper: float
+    nuisance: bool = False  # estimated along, not asked for (a record's start position)
+
+    def to_x(self, value: float) -> float:
+        return math.log(value) if self.log else float(value)
+
+    def from_x(self, x: float) -> float:
+        return math.exp(x) if self.log else float(x)
+
+
+def parse_free(items: list[str], sections: int) -> list[str]:
+    """--free NAME[,NAME...] (repeatable) -> names; unknown names are a FitError."""
+    names = []
+    for item in items:
+        for name in item.split(','):
+            name = name.strip()
+            if not name:
+                continue
+            if name not in PARAMETER_NAMES and name not in INITIAL_NAMES:
+                raise FitError(f'unknown parameter {name!r} in --free: allowed '
+                               f'{", ".join(PARAMETER_NAMES + INITIAL_NAMES)}')
+            if name not in names:
+                names.append(name)
+    if not names:
+        raise FitError('--free names no parameter')
+    return names
+
+
+def initial_index(name: str, layout: StateLayout) -> list[int]:
+    return {'initial_load_position': [layout.load_position],
+            'initial_motor_angle': [layout.motor_angle],
+            'initial_load_velocity': [layout.load_velocity],
+            'initial_motor_velocity': [layout.motor_velocity],
+            'initial_armature_current': [layout.armature_current],
+            'initial_section_positions': list(range(1, layout.bodies))}[name]
+
+
+def initial_state(record: Record, params: PlantParameters, n_states: int, k: int = 0
+                  ) -> np.ndarray:
+    """The state at sample k as far as the record shows it; the rest assumed: sections spread
+    evenly between the load and the belt's contact point r theta, at the speeds in between,
+    bristles relaxed (p = 0), no current unless measured."""
+    lay = StateLayout(params.sections)
+    r, n = params.motor_radius, params.sections
+    sig = record.signals
+    theta = sig['theta'][k] if 'theta' in sig else None
+    x_m = sig['x_m'][k] if 'x_m' in sig else None
+    if theta is None:
+        theta = x_m / r if x_m is not None else 0.0
+    if x_m is None:
+        x_m = r * theta
+    omega = sig['omega'][k] if 'omega' in sig else (
+        record.v_m[k] / r if record.v_m is not None else 0.0)
+    v_m = record.v_m[k] if record.v_m is not None else r * omega
+    z = np.zeros(n_states)
+    z[lay.load_position], z[lay.motor_angle] = x_m, theta
+    z[lay.load_velocity], z[lay.motor_velocity] = v_m, omega
+    z[lay.armature_current] = sig['current'][k] if 'current' in sig else 0.0
+    for j in range(1, n + 1):
+        z[j] = x_m + j / (n + 1) * (r * theta - x_m)
+        z[lay.bodies + j] = v_m + j / (n + 1) * (r * omega - v_m)
+    return z
+
+
+@dataclasses.dataclass
+class Options:
+    model: str = 'nonlinear'
+    step: float | None = None  # s; default: the records' metadata, else their sample period
+    segment: float = 1.0  # s, segment length of the segment-wise stage (0: skip it)
+    alpha: float = 0.0
+    q: float = 0.5
+    max_nfev: int = 40  # per stage: model evaluations least_squares may ask for
+    estimate_start: bool = True  # start positions (and unmeasured speed, current) estimated
+    verbose: bool = False
+
+
+@dataclasses.dataclass
+class FitResult:
+    unknowns: list
+    estimate: np.ndarray  # plain values
+    interval: np.ndarray  # (P, 2) 95 % interval
+    std_x: np.ndarray  # standard deviation in the fitted coordinate
+    correlation: np.ndarray
+    identifiable: list  # bool per unknown
+    warnings: list  # one line each
+    nrmse_before: dict  # signal -> value, pooled over records
+    nrmse_after: dict
+    nrmse_records: list  # per record: {'before': {...}, 'after': {...}}
+    params: PlantParameters  # the base with the fitted plant values
+    converged: bool
+    reason: str
+    evaluations: float  # model evaluations, whole-record simulations
+    iterations: dict  # stage -> least_squares nfev
+    wall_time: float
+    initial_states: list  # per record, the fitted start state
+
+    def change(self) -> np.ndarray:
+        start = np.array([u.start for u in self.unknowns])
+        with np.errstate(divide='ignore', invalid='ignore'):
+            return np.where(start != 0, (self.estimate - start) / np.abs(start), np.nan)
+
+
+class Problem:
+    """The records, the model and the unknowns; evaluates residuals and Jacobians."""
+
+    def __init__(self, records: list[Record], base: PlantParameters, free: list[str],
+                 options: Options):
+        self.records = records
+        self.base = base
+        self.options = options
+        step = options.step or records[0].metadata.get('integration_step') or records[0].period()
+        self.step = float(step)
+        if not 0 < self.step <= 0.01:
+            raise FitError(f'integration step {self.step!r} s is invalid: allowed (0, 0.01] s '
+                           f'(pass --step)')
+        self.plan: Plan = make_plan(records, self.step)
+        self.sim = Simulator(options.model, base, self.step, options.alpha, options.q)
+        self.layout = StateLayout(base.sections)
+        self.unknowns = self._unknowns(free)
+        self.weights = self._weights()
+        self.z0 = [initial_state(r, base, self.sim.n_states) for r in records]
+
+    # ----------------------------------------------------------------- unknowns
+    def _unknowns(self, free: list[str]) -> list[Unknown]:
+        meta = parameter_metadata()
+        out = []
+        for name in free:
+            if name in PARAMETER_NAMES:
+                value = float(getattr(self.base, name))
+                low, high = meta[name]['min'], meta[name]['max']
+                positive = low >= 0
+                if positive and value <= 0:
+                    raise FitError(f'parameter {name!r} starts at {value!r}: a fit needs a '
+                                   f'positive start (set it in --params)')
+                if positive:
+                    lo = math.log(max(value / 1e3, low)) if low > 0 else math.log(value / 1e3)
+                    hi = math.log(min(value * 1e3, high))
+                    if lo >= math.log(value):  # a start on its lower bound (stiction_ratio 1)
+                        lo = math.log(value) - 1e-9
+                else:
+                    lo, hi = low, high
+                out.append(Unknown(name, name, -1, -1, positive, value, lo, hi))
+            else:
+                out.extend(self._initial_unknowns(name, False))
+        # The measured start positions are estimated along: one noisy, quantized first
+        # sample is not the start, and a position error there never decays (friction holds
+        # it; a spring stays stretched by it), so it would bend the parameters.
+        # The same for the motor's speed and current where they are not measured: the first
+        # sample may well be taken while the motor is running.
+        if self.options.estimate_start:
+            for name, signal, when in (('initial_motor_angle', 'theta', True),
+                                       ('initial_load_position', 'x_m', True),
+                                       ('initial_motor_velocity', 'omega', False),
+                                       ('initial_armature_current', 'current', False)):
+                if name not in free:
+                    out.extend(u for u in self._initial_unknowns(name, True)
+                               if (signal in self.records[u.record].signals) == when)
+        return out
+
+    def _initial_unknowns(self, name: str, nuisance: bool) -> list[Unknown]:
+        out = []
+        for r, record in enumerate(self.records):
+            indices = initial_index(name, self.layout)
+            for j, index in enumerate(indices):
+                label = name if len(indices) == 1 else f'{name}[{j}]'
+                if len(self.records) > 1:
+                    label += f'[{record.source}]'
+                out.append(Unknown(label, None, index, r, False, math.nan, -math.inf,
+                                   math.inf, nuisance))
+        return out
+
+    def apply_initial(self, starts: np.ndarray, x: np.ndarray) -> np.ndarray:
+        """Each record's start state (rows of ``starts``) with the initial unknowns set. A new
+        load position or motor angle drags the section positions along (they were assumed
+        spread between the two), unless those are unknowns themselves."""
+        starts = np.array(starts, dtype=float)
+        lay, r = self.layout, self.base.motor_radius
+        n = self.base.sections
+        share = np.arange(1, n + 1) / (n + 1)
+        for u, value in zip(self.unknowns, x):
+            if u.plant_name is not None:
+                continue
+            z = starts[u.record]
+            change = value - z[u.state_index]
+            z[u.state_index] = value
+            if not self.sections_free:
+                if u.state_index == lay.load_position:
+                    z[1:lay.bodies] += change * (1.0 - share)
+                elif u.state_index == lay.motor_angle:
+                    z[1:lay.bodies] += change * r * share
+        return starts
+
+    @property
+    def sections_free(self) -> bool:
+        return any(u.name.startswith('initial_section_positions') for u in self.unknowns)
+
+    @property
+    def plant_unknowns(self) -> list[int]:
+        return [i for i, u in enumerate(self.unknowns) if u.plant_name]
+
+    def params_of(self, x: np.ndarray) -> PlantParameters:
+        meta = parameter_metadata()
+        changes = {}
+        for u, value in zip(self.unknowns, x):
+            if u.plant_name:
+                v = u.from_x(value)
+                low = meta[u.plant_name]['min']
+                if meta[u.plant_name].get('min_inclusive'):
+                    v = max(v, low)  # the log bound may sit a hair below an inclusive limit
+                changes[u.plant_name] = v
+        return self.base.replace(**changes)
+
+    # ----------------------------------------------------------------- residuals
+    def _weights(self) -> np.ndarray:
+        """(K, 4): 1 / ||y - mean(y)|| per record and signal, 0 where not measured."""
+        w = np.zeros((self.plan.samples, len(SIGNALS)))
+        for (lo, hi), record in zip(self.plan.bounds, self.records):
+            for o, name in enumerate(SIGNALS):
+                if name in record.signals:
+                    y = record.signals[name]
+                    spread = float(np.linalg.norm(y - y.mean()))
+                    if spread > 0:
+                        w[lo:hi, o] = 1.0 / spread
+        if not np.any(w):
+            raise FitError('every measured signal is constant: nothing to fit')
+        return w
+
+    def nrmse(self, outputs: np.ndarray) -> tuple[dict, list]:
+        """Pooled and per-record NRMSE ||y - y_sim|| / ||y - mean(y)|| of each signal."""
+        pooled, per_record = {}, []
+        num, den = {}, {}
+        for (lo, hi), record in zip(self.plan.bounds, self.records):
+            values = {}
+            for o, name in enumerate(SIGNALS):
+                if name not in record.signals:
+                    continue
+                y = record.signals[name]
+                e = float(np.linalg.norm(np.nan_to_num(outputs[lo:hi, o], nan=1e30) - y))
+                d = float(np.linalg.norm(y - y.mean()))
+                values[name] = e / d if d > 0 else math.nan
+                num[name] = num.get(name, 0.0) + e * e
+                den[name] = den.get(name, 0.0) + d * d
+            per_record.append(values)
+        for name in num:
+            pooled[name] = math.sqrt(num[name] / den[name]) if den[name] > 0 else math.nan
+        return pooled, per_record
+
+
+def _finite_residual(r: np.ndarray) -> np.ndarray:
+    """A run that blew up gets a huge but finite residual, so the step is just rejected."""
+    return np.clip(np.where(np.isfinite(r), r, 1e6), -1e6, 1e6)
+
+
+class _SingleShooting:
+    """Unknowns: the free plant parameters and initial entries; residuals: every measured
+    sample, plus a weak pull of each plant parameter towards its start (``PRIOR``)."""
+
+    def __init__(self, problem: Problem, starts: list[np.ndarray], x_start: np.ndarray,
+                 resets: np.ndarray | None = None, label: str = 'single shooting'):
+        self.p = problem
+        self.segments = whole_records(problem.plan)
+        self.starts = np.array(starts)  # (R, n)
+        self.resets = resets
+        self.label = label
+        self.mask = problem.weights > 0
+        self.x_start = np.array(x_start, dtype=float)
+        self.prior = np.array([PRIOR / (1.0 if u.log else max(abs(u.start), 1.0))
+                               if u.plant_name else 0.0 for u in problem.unknowns])
+        self.cache = (None, None)
+
+    def _states(self, x: np.ndarray) -> np.ndarray:
+        return self.p.apply_initial(self.starts, x)
+
+    def simulate(self, xs: list[np.ndarray]) -> np.ndarray:
+        params = [self.p.params_of(x) for x in xs]
+        starts = np.stack([self._states(x) for x in xs])
+        if self.resets is not None:
+            return self.p.sim.run_with_resets(params, starts, self.p.plan, self.resets)
+        outputs, _ = self.p.sim.run(params, starts, self.p.plan, self.segments)
+        return outputs
+
+    def residual_of(self, outputs: np.ndarray) -> np.ndarray:
+        y = np.nan_to_num(self.p.plan.measured)
+        return _finite_residual(((outputs - y) * self.p.weights)[self.mask])
+
+    def outputs_residual(self, x: np.ndarray) -> np.ndarray:
+        if self.cache[0] is not None and np.array_equal(self.cache[0], x):
+            return self.cache[1]
+        r = self.residual_of(self.simulate([x])[0])
+        self.cache = (x.copy(), r)
+        if self.p.options.verbose:
+            print(f'  {self.label}: cost {0.5 * float(r @ r):.6g}', flush=True)
+        return r
+
+    def fun(self, x: np.ndarray) -> np.ndarray:
+        return np.concatenate([self.outputs_residual(x), self.prior * (x - self.x_start)])
+
+    def jac(self, x: np.ndarray, central: bool = False, prior: bool = True) -> np.ndarray:
+        h = _fd_steps(self.p.unknowns, x)
+        xs = []
+        for i in range(len(x)):
+            e = np.zeros(len(x))
+            e[i] = h[i]
+            xs.append(x + e)
+            if central:
+                xs.append(x - e)
+        outputs = self.simulate(xs)
+        r = [self.residual_of(o) for o in outputs]
+        if central:
+            cols = [(r[2 * i] - r[2 * i + 1]) / (2 * h[i]) for i in range(len(x))]
+        else:
+            r0 = self.outputs_residual(x)
+            cols = [(r[i] - r0) / h[i] for i in range(len(x))]
+        J = np.column_stack(cols)
+        return np.vstack([J, np.diag(self.prior)]) if prior else J
+
+
+def _fd_steps(unknowns: list[Unknown], x: np.ndarray) -> np.ndarray:
+    return np.array([1e-6 if u.log else 1e-6 * max(abs(v), 1e-3)
+                     for u, v in zip(unknowns, x)])
+
+
+def run(records: list[Record], base: PlantParameters, free: list[str],
+        options: Options = Options()) -> FitResult:
+    from scipy.optimize import least_squares
+    started = _time.perf_counter()
+    problem = Problem(records, base, free, options)
+    unknowns = problem.unknowns
+    x_plant0 = np.array([u.to_x(u.start) if u.plant_name else 0.0 for u in unknowns])
+    for i, u in enumerate(unknowns):
+        if u.plant_name is None:
+            x_plant0[i] = problem.z0[u.record][u.state_index]
+            u.start = x_plant0[i]
+    lower = np.array([u.lower for u in unknowns])
+    upper = np.array([u.upper for u in unknowns])
+    single = _SingleShooting(problem, problem.z0, x_plant0)
+    before = single.simulate([x_plant0])[0]
+    nrmse_before, per_before = problem.nrmse(before)
+    iterations, x_plant = {}, x_plant0
+
+    segments = cut(problem.plan, options.segment) if options.segment > 0 else None
+    if segments is not None and segments.count > len(records):
+        resets = np.zeros(problem.plan.samples, dtype=bool)
+        resets[segments.begin] = True
+        stage = _SingleShooting(problem, problem.z0, x_plant0, resets, 'segment-wise')
+        if options.verbose:
+            print(f'segment-wise: {segments.count} segments, {len(unknowns)} unknowns', flush=True)
+        sol = least_squares(stage.fun, x_plant0, jac=stage.jac, bounds=(lower, upper),
+                            method='trf', x_scale='jac', max_nfev=options.max_nfev,
+                            ftol=1e-8, xtol=1e-8, gtol=1e-8)
+        iterations['segment_wise'] = int(sol.nfev)
+        x_plant = sol.x
+
+    if options.verbose:
+        print(f'single shooting polish: {len(unknowns)} unknowns', flush=True)
+    sol = least_squares(single.fun, x_plant, jac=single.jac, bounds=(lower, upper),
+                        method='trf', x_scale='jac', max_nfev=options.max_nfev, ftol=1e-10,
+                        xtol=1e-9, gtol=1e-10)
+    iterations['single_shooting'] = int(sol.nfev)
+    converged = sol.status > 0
+    reason = (sol.message if converged else
+              f'no convergence within {options.max_nfev} iterations ({sol.message})')
+    x = sol.x
+    after = single.simulate([x])[0]
+    nrmse_after, per_after = problem.nrmse(after)
+    if not np.all(np.isfinite(after[np.isfinite(problem.plan.measured)])):
+        converged, reason = False, 'the simulation with the best estimate became non-finite'
+
+    J = single.jac(x, central=True, prior=False)
+    residual = single.outputs_residual(x)
+    std_x, corr, null_groups = _covariance(J, residual, single.mask)
+    estimate = np.array([u.from_x(v) for u, v in zip(unknowns, x)])
+    interval = np.empty((len(x), 2))
+    for i, u in enumerate(unknowns):
+        lo_x, hi_x = x[i] - Z95 * std_x[i], x[i] + Z95 * std_x[i]
+        interval[i] = (u.from_x(lo_x), u.from_x(hi_x)) if np.isfinite(std_x[i]) else (
+            -math.inf if not u.log else 0.0, math.inf)
+    warnings, identifiable = _identifiability(unknowns, estimate, interval, corr, null_groups)
+    if not converged:
+        warnings.insert(0, f'the fit did not converge: {reason}')
+    params = problem.params_of(x)
+    fitted_starts = single._states(x)
+    return FitResult(
+        unknowns=unknowns, estimate=estimate, interval=interval, std_x=std_x,
+        correlation=corr, identifiable=identifiable, warnings=warnings,
+        nrmse_before=nrmse_before, nrmse_after=nrmse_after,
+        nrmse_records=[{'before': b, 'after': a} for b, a in zip(per_before, per_after)],
+        params=params, converged=converged, reason=reason,
+        evaluations=problem.sim.evaluations, iterations=iterations,
+        wall_time=_time.perf_counter() - started,
+        initial_states=[list(map(float, z)) for z in fitted_starts])
+
+
+def _covariance(J: np.ndarray, residual: np.ndarray, mask: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray, list]:
+    """Standard deviations (fitted coordinates), correlation matrix and the groups of
+    unknowns that move along a direction the outputs do not see (null directions of the
+    Jacobian), from a sandwich covariance with a Newey-West middle term per signal."""
+    p = J.shape[1]
+    norms = np.linalg.norm(J, axis=0)
+    null = norms == 0
+    groups = [[i] for i in np.nonzero(null)[0]]
+    scale = np.where(null, 1.0, 1.0 / np.where(null, 1.0, norms))
+    Js = J * scale
+    bread = Js.T @ Js
+    w, v = np.linalg.eigh(bread)
+    tiny = w < 1e-12 * max(w.max(), 1e-300)
+    for k in np.nonzero(tiny)[0]:  # whoever takes part in an unseen direction is flagged
+        members = [int(i) for i in np.nonzero((np.abs(v[:, k]) > 0.1) & ~null)[0]]
+        if members:
+            groups.append(members)
+    for members in groups:
+        null[members] = True
+    w_inv = np.where(tiny, 0.0, 1.0 / np.where(tiny, 1.0, w))
+    bread_inv = (v * w_inv) @ v.T
+    # the residual rows are ordered (sample, signal) row-major: split them per signal
+    row_signal = np.nonzero(mask)[1]
+    meat = np.zeros((p, p))
+    for o in np.unique(row_signal):
+        rows = row_signal == o
+        meat += _newey_west(Js[rows] * residual[rows, None], residual[rows])
+    cov_s = bread_inv @ meat @ bread_inv
+    cov = cov_s * np.outer(scale, scale)
+    var = np.diag(cov).copy()
+    var[null] = np.inf
+    std = np.sqrt(np.maximum(var, 0.0))
+    with np.errstate(divide='ignore', invalid='ignore'):
+        d = np.sqrt(np.diag(cov))
+        corr = cov / np.outer(d, d)
+    corr[~np.isfinite(corr)] = 0.0
+    np.fill_diagonal(corr, 1.0)
+    return std, corr, groups
+
+
+def _newey_west(scores: np.ndarray, residual: np.ndarray) -> np.ndarray:
+    """sum_t sum_u s_t s_u' w(t - u), Bartlett window w(l) = 1 - |l|/(L+1) for |l| <= L.
+
+    L from the residual's own correlation: four times its integrated autocorrelation time
+    (summed up to the first zero crossing), at least 1, at most a quarter of the samples. A
+    quantized angle that sits still for seconds has a small but long-lived correlation that
+    a first-drop rule misses, and it is what makes a slow record less informative than its
+    sample count. Computed in the frequency domain (Parseval)."""
+    m = scores.shape[0]
+    size = 1 << int(math.ceil(math.log2(2 * m)))
+    e = residual - residual.mean()
+    spec = np.fft.rfft(e, size)
+    acf = np.fft.irfft(spec * np.conj(spec), size)[:m]
+    if acf[0] > 0:
+        acf = acf / acf[0]
+        crossing = np.nonzero(acf[1:] <= 0)[0]
+        window = int(crossing[0]) + 1 if crossing.size else m
+        tau = 1.0 + 2.0 * float(np.sum(acf[1:window]))
+    else:
+        tau = 1.0
+    L = int(min(max(math.ceil(4 * tau), 1), max(1, m // 4)))
+    weights = np.zeros(size)
+    lags = np.arange(L + 1)
+    weights[lags] = 1.0 - lags / (L + 1)
+    weights[size - lags[1:]] = weights[lags[1:]]
+    f = np.fft.fft(scores, size, axis=0)
+    gain = np.real(np.fft.fft(weights))
+    meat = np.real((f * gain[:, None]).T @ np.conj(f)) / size
+    return 0.5 * (meat + meat.T)
+
+
+def _identifiability(unknowns, estimate, interval, corr, null_groups) -> tuple[list, list]:
+    """Warnings (one line each) and a flag per unknown. The interval test is for plant
+    parameters only: an initial state may well be 0. Nuisance unknowns are only reported
+    through the plant parameters they are entangled with."""
+    warnings, ok = [], [True] * len(unknowns)
+    null = set()
+    for members in null_groups:
+        null.update(members)
+        for i in members:
+            ok[i] = False
+        shown = [i for i in members if not unknowns[i].nuisance]
+        if not shown:
+            continue
+        names = ', '.join(unknowns[i].name for i in shown)
+        if len(members) == 1:
+            warnings.append(f'{names} is not identifiable: the record does not move the outputs '
+                            f'with it (it stays at its start, {estimate[shown[0]]:.6g})')
+        else:
+            values = ', '.join(f'{estimate[i]:.4g}' for i in shown)
+            warnings.append(f'{names} are not identifiable from this record: changed together '
+                            f'they leave the outputs as they are ({values} is one fit of many); '
+                            f'fix all but one of them')
+    for i, u in enumerate(unknowns):
+        if i not in null and u.plant_name and not (
+                interval[i, 1] - interval[i, 0] <= abs(estimate[i])):
+            ok[i] = False
+            warnings.append(f'{u.name} is not identifiable from this record: its 95 % interval '
+                            f'[{interval[i, 0]:.4g}, {interval[i, 1]:.4g}] is wider than the '
+                            f'estimate {estimate[i]:.4g}')
+    for i in range(len(unknowns)):
+        for j in range(i + 1, len(unknowns)):
+            a, b = unknowns[i], unknowns[j]
+            if abs(corr[i, j]) > CORRELATION_LIMIT and not (i in null or j in null) and not (
+                    a.nuisance and b.nuisance):
+                ok[i] = ok[j] = False
+                warnings.append(f'{a.name} and {b.name} are not separately identifiable from '
+                                f'this record: correlation {corr[i, j]:+.4f}; fix one of them')
+    return warnings, ok

@@ -1,0 +1,399 @@
+"""``conveyorctl scope`` in a real browser: headless Chromium (Debian's ``chromium`` package)
+driven by Playwright, against the simulator; scope and simulator are separate processes.
+
+The page must work without any network but the scope, its plots advance, its controls reach
+the node (slider -> voltage_applied, reset, pause), the CSV download has rows; a stalled
+WebSocket client beside it holds nothing up; killing the browser or the scope leaves the node
+as it was (a voltage the killed page held is released by the scope: 0 V)."""
+import base64
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray
+from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+from rcl_interfaces.srv import SetParameters
+from std_msgs.msg import Float64
+from std_srvs.srv import SetBool
+
+from ros_helpers import ROOT, NodeProcess, Probe, diagnostic_values, new_domain_id, ros_env
+
+CHROMIUM = '/usr/bin/chromium'
+SIM = 'conveyor_ros.nodes.simulator'
+OUT = os.path.join(ROOT, 'out')
+pytestmark = pytest.mark.timeout(300)
+
+
+def _require_browser():
+    if not os.access(CHROMIUM, os.X_OK):
+        pytest.fail(f'{CHROMIUM} missing: this test drives Debian\'s chromium (apt-get install '
+                    f'chromium; `make test` installs it)', pytrace=False)
+    try:
+        import playwright.sync_api  # noqa: F401 - only whether it is there
+    except ImportError:
+        pytest.fail('the playwright Python package is missing (it is in requirements.txt: '
+                    'run `make venv`)', pytrace=False)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(('127.0.0.1', 0))
+        return s.getsockname()[1]
+
+
+class Scope:
+    """``conveyorctl scope`` as a process."""
+
+    def __init__(self, domain: int, port: int):
+        self.process = subprocess.Popen(
+            [sys.executable, '-m', 'conveyor_ros.ctl.cli', 'scope', '--port', str(port)],
+            env=ros_env(domain), cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+            text=True)
+        self.first = self.process.stdout.readline()
+        self.output = [self.first]
+        threading.Thread(target=lambda: self.output.extend(self.process.stdout), daemon=True
+                         ).start()
+        assert self.first.startswith(f'scope: http://127.0.0.1:{port}/ (loopback only'), \
+            self.first + ''.join(self.output)
+
+    def stop(self):
+        if self.process.poll() is None:
+            self.process.send_signal(signal.SIGINT)
+            try:
+                self.process.wait(10)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+                self.process.wait(5)
+                raise AssertionError('the scope did not stop on SIGINT:\n' + ''.join(self.output))
+        return self.process.returncode
+
+
+class Rig:
+    def __init__(self, playwright):
+        self.domain = new_domain_id()
+        self.probe = Probe(self.domain, 'scope_probe')
+        self.applied = self.probe.record(Float64, '/voltage_applied', reliable=False)
+        self.probe.record(DiagnosticArray, '/diagnostics')
+        self.sim = NodeProcess(SIM, self.domain)
+        self.probe.wait_for(lambda: len(self.applied) > 10, 40.0, 'voltage_applied', self.sim)
+        self.port = free_port()
+        self.url = f'http://127.0.0.1:{self.port}/'
+        self.scope = Scope(self.domain, self.port)
+        self.stalled = self._stalled_client()
+        self.playwright = playwright
+        self.browser = playwright.chromium.launch(executable_path=CHROMIUM, headless=True)
+        self.page, self.blocked = self.open(self.browser)
+
+    def _stalled_client(self):
+        """A page that connects and never reads (nor answers pings): the scope drops its frames,
+        then the page itself."""
+        sock = socket.create_connection(('127.0.0.1', self.port), timeout=10)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)  # backpressure soon
+        key = base64.b64encode(os.urandom(16)).decode()
+        sock.sendall(f'GET /ws HTTP/1.1\r\nHost: 127.0.0.1:{self.port}\r\nUpgrade: websocket\r\n'
+                     f'Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\n'
+                     f'Sec-WebSocket-Version: 13\r\n\r\n'.encode())
+        answer = sock.recv(256)  # the handshake's answer; nothing is read after it
+        assert answer.startswith(b'HTTP/1.1 101'), answer
+        return sock
+
+    def open(self, browser):
+        """A page on the scope; every request elsewhere is refused and kept in ``blocked``."""
+        page = browser.new_page(viewport={'width': 1280, 'height': 900}, accept_downloads=True)
+        blocked = []
+
+        def route(r):
+            if r.request.url.startswith(self.url):
+                r.continue_()
+            else:
+                blocked.append(r.request.url)
+                r.abort()
+        page.route('**/*', route)
+        page.goto(self.url)
+        page.wait_for_function('window.scope && window.scope.frames > 3', timeout=60000)
+        return page, blocked
+
+    def applied_now(self):
+        message = self.probe.latest('/voltage_applied')
+        return None if message is None else message.data
+
+    def wait_applied(self, volts, timeout=15.0):
+        self.probe.wait_for(lambda: self.applied_now() is not None
+                            and abs(self.applied_now() - volts) < 1e-6, timeout,
+                            f'voltage_applied {volts} V (last {self.applied_now()})', self.sim)
+
+    def set_parameter(self, name, value: float):
+        request = SetParameters.Request(parameters=[Parameter(
+            name=name, value=ParameterValue(type=ParameterType.PARAMETER_DOUBLE,
+                                            double_value=value))])
+        response = self.probe.call(SetParameters, '/conveyor_simulator/set_parameters', request)
+        assert response.results[0].successful, response.results[0].reason
+
+    def tmax(self, page=None):
+        return (page or self.page).evaluate('window.scope.tmax')
+
+    def close(self):
+        for close in (self.browser.close, self.stalled.close, self.scope.stop, self.sim.stop,
+                      self.probe.close):
+            try:
+                close()
+            except Exception:  # noqa: BLE001 - the tests may have killed some of these
+                pass
+
+
+@pytest.fixture(scope='module')
+def rig():
+    _require_browser()
+    from playwright.sync_api import sync_playwright
+    with sync_playwright() as playwright:
+        r = Rig(playwright)
+        try:
+            yield r
+        finally:
+            r.close()
+
+
+def eventually(predicate, timeout, what):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return
+        time.sleep(0.05)
+    raise AssertionError(f'timed out after {timeout} s waiting for {what}')
+
+
+def settle(get, what, quiet=0.5, timeout=20.0):
+    """Wait until get() has not changed for ``quiet`` s (what was in flight has arrived)."""
+    deadline = time.monotonic() + timeout
+    last = get()
+    while time.monotonic() < deadline:
+        time.sleep(quiet)
+        now = get()
+        if now == last:
+            return
+        last = now
+    raise AssertionError(f'timed out after {timeout} s waiting for {what}')
+
+
+class Commanding:
+    """The probe commands a voltage at 50 Hz in the background (a controller's part)."""
+
+    def __init__(self, rig, volts):
+        self.publisher = rig.probe.publisher(Float64, '/voltage_cmd')
+        self.volts, self.running = volts, True
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self):
+        while self.running:
+            self.publisher.publish(Float64(data=self.volts))
+            time.sleep(0.02)
+
+    def stop(self):
+        self.running = False
+        self.thread.join()
+        for _ in range(3):
+            self.publisher.publish(Float64(data=0.0))
+
+
+def test_page_loads_without_network_and_its_plots_advance(rig):
+    page = rig.page
+    assert rig.blocked == [], f'the page asked for something off the scope: {rig.blocked}'
+    assert page.evaluate('typeof uPlot') == 'function'  # the shipped uPlot, from the scope
+    eventually(lambda: page.locator('#node').inner_text().startswith('/conveyor_simulator'),
+               20, 'the node found')
+    eventually(lambda: page.locator('#health').inner_text() in ('OK', 'WARN'), 10,
+               'a health badge')
+    first = page.evaluate('[window.scope.tmax, window.scope.draws, '
+                          'window.scope.charts.load.plot.scales.x.max]')
+    time.sleep(1.5)
+    later = page.evaluate('[window.scope.tmax, window.scope.draws, '
+                          'window.scope.charts.load.plot.scales.x.max]')
+    assert later[0] > first[0] and later[1] > first[1] and later[2] > first[2], (first, later)
+    # the plot's x range is the last 10 s and its data reach up to its right edge
+    assert later[2] == pytest.approx(later[0], abs=0.5)
+    # the stalled client beside the page (connected before it) held nothing up
+
+
+def test_only_its_own_pages_may_command_through_the_scope(rig):
+    """Another web site open in the same browser must not reach the WebSocket (Origin), nor a
+    DNS name rebound to 127.0.0.1 the page (Host)."""
+    import urllib.request
+
+    def status(path, **headers):
+        request = urllib.request.Request(rig.url.rstrip('/') + path, headers=headers)
+        try:
+            with urllib.request.urlopen(request, timeout=10) as response:
+                return response.status
+        except urllib.error.HTTPError as error:
+            return error.code
+    upgrade = {'Upgrade': 'websocket', 'Connection': 'Upgrade', 'Sec-WebSocket-Version': '13',
+               'Sec-WebSocket-Key': base64.b64encode(os.urandom(16)).decode()}
+    assert status('/ws', Origin='http://evil.example', **upgrade) == 403
+    assert status('/', Host='evil.example') == 403
+    assert status('/') == 200 and status('/nope') == 404
+
+
+def test_slider_voltage_shows_up_as_voltage_applied_on_the_node(rig):
+    page = rig.page
+    rig.set_parameter('command_timeout', 0.0)  # only the page's release can zero it now
+    try:
+        page.locator('#voltage').fill('3')
+        rig.wait_applied(3.0)
+        eventually(lambda: 'this page holds 3.00 V' in page.locator('#holding').inner_text(),
+                   10, 'the page says it holds 3 V')
+        page.locator('#steps button', has_text='+1 V').click()
+        rig.wait_applied(4.0)
+        # and the page plots what the node applied
+        eventually(lambda: 4.0 in page.evaluate('window.scope.data.voltage_applied.slice(-50)'),
+                   10, 'the applied 4 V on the page')
+        page.click('#release')
+        rig.wait_applied(0.0)
+        time.sleep(0.5)
+        assert rig.applied_now() == 0.0  # released: nothing re-sends the old voltage
+        eventually(lambda: 'commands nothing' in page.locator('#holding').inner_text(), 10,
+                   'the page says it commands nothing')
+    finally:
+        rig.set_parameter('command_timeout', 0.2)
+
+
+def test_reset_and_pause_work_from_the_page(rig):
+    page = rig.page
+    page.locator('#voltage').fill('6')
+    rig.wait_applied(6.0)
+    time.sleep(1.5)
+    page.click('#release')
+    rig.wait_applied(0.0)
+    last_x = 'window.scope.data.x_m[window.scope.data.x_m.length - 1]'
+    assert abs(page.evaluate(last_x)) > 0.05, 'the load should have moved'
+    page.click('#reset')
+    eventually(lambda: page.locator('#answer').inner_text() ==
+               'reset: plant back to its initial state', 10, 'the reset answer')
+    eventually(lambda: abs(page.evaluate(last_x)) < 1e-3, 10, 'the load back at 0 on the page')
+
+    page.click('#pause')
+    eventually(lambda: page.locator('#answer').inner_text() == 'pause: paused', 10,
+               'the pause answer')
+    eventually(lambda: page.locator('#paused').inner_text() == 'yes', 10, 'paused: yes')
+    settle(lambda: (rig.tmax(), len(rig.applied)), 'the states to stop')  # in flight: delivered
+    frozen, count = rig.tmax(), len(rig.applied)
+    time.sleep(1.0)
+    assert rig.tmax() == frozen and len(rig.applied) == count, 'time went on while paused'
+    page.click('#resume')
+    eventually(lambda: page.locator('#answer').inner_text() == 'resume: running', 10,
+               'the resume answer')
+    eventually(lambda: rig.tmax() > frozen + 0.5, 10, 'the plots advancing again')
+
+
+def test_csv_download_has_rows_and_a_screenshot_is_saved(rig):
+    page = rig.page
+    with page.expect_download(timeout=30000) as download:
+        page.click('#download')
+    path = download.value.path()
+    assert download.value.suggested_filename.startswith('conveyor_simulator_')
+    lines = open(path).read().splitlines()
+    assert lines[0].startswith('# conveyorctl scope: last 60 s of /conveyor_simulator')
+    header = lines[1].split(',')
+    assert header[:2] == ['time', 'voltage'] and 'x_m' in header and 'current' in header
+    rows = [line.split(',') for line in lines[2:]]
+    assert len(rows) > 1000, len(rows)  # every state, not the display's decimation
+    times = [float(r[0]) for r in rows]
+    assert all(b > a for a, b in zip(times, times[1:]))
+    assert 6.0 in {float(r[header.index('voltage_applied')]) for r in rows}  # the last test's
+    os.makedirs(OUT, exist_ok=True)
+    shot = os.path.join(OUT, 'scope_browser.png')
+    page.screenshot(path=shot, full_page=True)
+    assert open(shot, 'rb').read(8) == b'\x89PNG\r\n\x1a\n'
+
+
+def _chromium_roots() -> set:
+    """Main Chromium processes started below this test process (by its Playwright)."""
+    parent, command = {}, {}
+    for entry in os.listdir('/proc'):
+        if entry.isdigit():
+            try:
+                parent[int(entry)] = int(open(f'/proc/{entry}/stat').read()
+                                         .rsplit(')', 1)[1].split()[1])
+                command[int(entry)] = open(f'/proc/{entry}/cmdline', 'rb').read().split(b'\0')[0]
+            except (OSError, IndexError, ValueError):
+                continue
+
+    def ours(pid):
+        while pid > 1:
+            pid = parent.get(pid, 0)
+            if pid == os.getpid():
+                return True
+        return False
+    chromium = {pid for pid, cmd in command.items() if cmd.endswith(b'/chromium')}
+    return {pid for pid in chromium if parent.get(pid) not in chromium and ours(pid)}
+
+
+def test_killing_the_browser_changes_nothing_on_the_node(rig):
+    before = _chromium_roots()
+    browser = rig.playwright.chromium.launch(executable_path=CHROMIUM, headless=True)
+    page, _ = rig.open(browser)
+    pid, = _chromium_roots() - before
+    rig.set_parameter('command_timeout', 0.0)
+    try:
+        # a page that holds a voltage and dies: the scope ends that voltage (0 V)
+        page.locator('#voltage').fill('2')
+        rig.wait_applied(2.0)
+        os.kill(pid, signal.SIGKILL)
+        rig.wait_applied(0.0, 30.0)
+        # a page that holds nothing and dies: the node goes on exactly as it was
+        second = rig.playwright.chromium.launch(executable_path=CHROMIUM, headless=True)
+        rig.open(second)
+        pid, = _chromium_roots() - before
+        commanding = Commanding(rig, 1.5)
+        try:
+            rig.wait_applied(1.5)
+            count = len(rig.applied)
+            os.kill(pid, signal.SIGKILL)
+            time.sleep(2.0)
+            with rig.probe.lock:
+                since = [m.data for _, m in rig.applied[count:]]
+            assert len(since) > 100 and set(since) == {1.5}, set(since)
+        finally:
+            commanding.stop()
+        assert rig.sim.process.poll() is None and rig.scope.process.poll() is None
+        t = rig.tmax()
+        eventually(lambda: rig.tmax() > t + 0.5, 10, 'the other page still advancing')
+    finally:
+        rig.set_parameter('command_timeout', 0.2)
+        for b in (browser, locals().get('second')):
+            try:
+                b.close()
+            except Exception:  # noqa: BLE001 - killed
+                pass
+
+
+def test_killing_the_scope_changes_nothing_on_the_node(rig):
+    page = rig.page
+    commanding = Commanding(rig, 1.5)
+    try:
+        rig.wait_applied(1.5)
+        count = len(rig.applied)
+        rig.scope.process.kill()
+        rig.scope.process.wait(10)
+        eventually(lambda: 'disconnected' in page.locator('#link').inner_text(), 10,
+                   'the page saying it lost the scope')
+        time.sleep(1.5)
+        with rig.probe.lock:
+            since = [m.data for _, m in rig.applied[count:]]
+        assert len(since) > 100 and set(since) == {1.5}, set(since)
+        answer = rig.probe.call(SetBool, '/conveyor_simulator/pause', SetBool.Request(data=False))
+        assert answer.success and rig.sim.process.poll() is None
+        assert diagnostic_values(rig.probe.latest('/diagnostics'))['_level'] in (0, 1)
+    finally:
+        commanding.stop()
+    # a new scope on the same port: the page reconnects by itself
+    rig.scope = Scope(rig.domain, rig.port)
+    eventually(lambda: page.locator('#link').inner_text() == 'live', 30, 'the page back live')
+    eventually(lambda: rig.tmax() is not None, 20, 'data from the new scope')
+    t = rig.tmax()  # the new scope's time axis starts where it first heard the node
+    eventually(lambda: rig.tmax() > t + 0.5, 20, 'the plots advancing again')

@@ -1,0 +1,138 @@
+"""Identification on synthetic records (issue 10, section 4): a "true" conveyor far from
+Table 1 is recorded with encoder quantization and noise, the fit starts from Table 1.
+
+The fits run as a user runs them (``conveyor-model fit``/``validate`` processes). Each 95 %
+interval must cover the truth: intervals are statistical, so for a given record that holds
+or not. These records (seeds) are fixed; over other PRBS records the intervals covered the
+truth in 83-88 % of cases per parameter, so some other seeds would fail here (see the
+docstring of twin/fit.py).
+"""
+import json
+
+import pytest
+import yaml
+
+from conveyor_ros.plant.parameters import PlantParameters
+from conveyor_ros.twin import paramfile
+from twin_helpers import SIX, record_run, truth, twin_cli
+
+
+def _check_recovery(report, true, tolerance=0.05):
+    for name in SIX:
+        entry = report['parameters'][name]
+        actual = getattr(true, name)
+        assert abs(entry['estimate'] / actual - 1) < tolerance, (name, entry, actual)
+        low, high = entry['interval95']
+        assert low <= actual <= high, (name, entry, actual)
+        assert entry['identifiable'], name
+    assert report['converged'] and not report['unidentifiable'], report['warnings']
+    for signal, after in report['nrmse']['after'].items():
+        assert after < 0.01 * report['nrmse']['before'][signal], report['nrmse']
+
+
+@pytest.fixture(scope='module')
+def one_section(tmp_path_factory):
+    folder = tmp_path_factory.mktemp('n1')
+    true = truth(1)
+    record_run(true, 'prbs', 20.0, seed=5, noise_seed=105).write_mcap(folder / 'prbs.mcap')
+    record_run(true, 'chirp', 20.0, noise_seed=9).write_mcap(folder / 'chirp.mcap')
+    return folder, true
+
+
+def test_fit_recovers_six_parameters_n1_from_mcap_and_validates_on_a_chirp(one_section):
+    folder, true = one_section
+    out, png = folder / 'fitted.yaml', folder / 'fit.png'
+    result = twin_cli('fit', '--data', folder / 'prbs.mcap', '--free', ','.join(SIX),
+                      '--out', out, '--plot', png, '--json')
+    report = json.loads(result.stdout)
+    assert report['data'][0]['signals'] == ['theta', 'omega', 'current', 'x_m']
+    _check_recovery(report, true)
+    assert png.read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
+
+    # fitted.yaml is the simulator's params file: config/conveyor.yaml with the six replaced
+    text = out.read_text()
+    assert text.startswith('# Fitted by `conveyor-model fit`') and 'prbs.mcap' in text
+    fitted = yaml.safe_load(text)['conveyor_simulator']['ros__parameters']
+    config = paramfile.read_simulator_parameters(paramfile.default_config())
+    assert set(fitted) == set(config)
+    for name, value in config.items():
+        if name not in SIX:
+            assert fitted[name] == value, name
+    loaded = PlantParameters.from_yaml(str(out))
+    for name in SIX:
+        assert getattr(loaded, name) == pytest.approx(report['parameters'][name]['estimate'])
+
+    # validation on a different record: the fitted model replays it; Table 1 does not
+    result = twin_cli('validate', '--data', folder / 'chirp.mcap', '--params', out, '--json',
+                      '--plot', folder / 'cmp.png', '--min-fit', '90')
+    fits = json.loads(result.stdout)['records'][0]['fit_percent']
+    assert fits['theta'] >= 95.0 and fits['x_m'] >= 90.0, fits
+    table1 = twin_cli('validate', '--data', folder / 'chirp.mcap', '--params',
+                      'config/conveyor.yaml', '--json', '--min-fit', '90', check=False)
+    assert table1.returncode == 1 and 'below --min-fit 90' in table1.stderr
+    start = json.loads(table1.stdout)['records'][0]['fit_percent']
+    assert start['x_m'] < fits['x_m'] - 5, (start, fits)
+
+
+def test_fit_recovers_six_parameters_n3_from_angle_and_position_only(tmp_path):
+    """N = 3 from a CSV of time, voltage, theta, x_m: what a user logs from any drive."""
+    true = truth(3)
+    record_run(true, 'prbs', 20.0, seed=5, noise_seed=105).write_csv(tmp_path / 'prbs.csv')
+    record_run(true, 'chirp', 20.0, noise_seed=4).write_mcap(tmp_path / 'chirp.mcap')
+    out = tmp_path / 'fitted.yaml'
+    result = twin_cli('fit', '--data', tmp_path / 'prbs.csv', '--sections', '3',
+                      '--free', ','.join(SIX), '--out', out, '--json')
+    report = json.loads(result.stdout)
+    assert report['sections'] == 3 and report['data'][0]['signals'] == ['theta', 'x_m']
+    _check_recovery(report, true)
+    fits = json.loads(twin_cli('validate', '--data', tmp_path / 'chirp.mcap', '--params', out,
+                               '--json').stdout)['records'][0]['fit_percent']
+    assert fits['theta'] >= 95.0 and fits['x_m'] >= 90.0, fits
+
+
+def test_parameters_the_record_cannot_see_are_flagged_not_reported_as_found(tmp_path):
+    """Without a current signal, torque_constant, resistance and inductance scaled together
+    leave theta and x_m as they are: the fit must say so. With the current, it finds them.
+    (Issue 10 suggests section_mass from a slow record; in this model a section's mass also
+    sets its Coulomb level, coulomb_per_kg x mass, so slow records do show it.)"""
+    true = PlantParameters().replace(resistance=1.2)
+    run = record_run(true, 'prbs', 10.0)
+    run.write_csv(tmp_path / 'no_current.csv', signals=('theta', 'x_m'))
+    run.write_mcap(tmp_path / 'with_current.mcap')
+    motor = 'torque_constant,resistance,inductance'
+    blind = twin_cli('fit', '--data', tmp_path / 'no_current.csv', '--free', motor,
+                     '--out', tmp_path / 'blind.yaml', '--json')
+    report = json.loads(blind.stdout)
+    assert report['unidentifiable'] == motor.split(','), report['warnings']
+    assert not any(report['parameters'][n]['identifiable'] for n in motor.split(','))
+    assert ('warning: torque_constant, resistance, inductance are not identifiable'
+            in blind.stderr), blind.stderr
+    assert 'WARNING: torque_constant, resistance, inductance' in (
+        tmp_path / 'blind.yaml').read_text()
+    # what the record does show, it shows: the ratios
+    est = {n: report['parameters'][n]['estimate'] for n in motor.split(',')}
+    assert est['resistance'] / est['torque_constant'] == pytest.approx(0.6, rel=1e-3)
+
+    seen = json.loads(twin_cli('fit', '--data', tmp_path / 'with_current.mcap', '--free', motor,
+                               '--out', tmp_path / 'seen.yaml', '--json').stdout)
+    assert not seen['unidentifiable'] and not seen['warnings']
+    for name in motor.split(','):
+        entry = seen['parameters'][name]
+        assert entry['estimate'] == pytest.approx(getattr(true, name), rel=0.01)
+        assert entry['interval95'][0] <= getattr(true, name) <= entry['interval95'][1]
+
+
+def test_fit_takes_several_records_mcap_and_csv_alike(tmp_path):
+    """--data twice: each record runs from its own start; the plant is one."""
+    true = truth(1)
+    record_run(true, 'prbs', 6.0, seed=1).write_mcap(tmp_path / 'a.mcap')
+    record_run(true, 'steps', 6.0).write_csv(tmp_path / 'b.csv')
+    result = twin_cli('fit', '--data', tmp_path / 'a.mcap', '--data', tmp_path / 'b.csv',
+                      '--free', ','.join(SIX), '--out', tmp_path / 'f.yaml', '--json')
+    report = json.loads(result.stdout)
+    assert [d['signals'] for d in report['data']] == [['theta', 'omega', 'current', 'x_m'],
+                                                      ['theta', 'x_m']]
+    assert len(report['nrmse']['per_record']) == 2
+    assert {f'initial_motor_angle[{tmp_path / n}]' for n in ('a.mcap', 'b.csv')} <= set(
+        report['parameters'])
+    _check_recovery(report, true)

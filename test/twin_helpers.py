@@ -1,0 +1,40 @@
+"""Shared by the test_twin_* tests: the "true" conveyor and synthetic records of it."""
+import os
+import subprocess
+import sys
+
+from conveyor_ros.plant.backend import SensorModel
+from conveyor_ros.plant.parameters import PlantParameters
+from conveyor_ros.twin import excitation, synthetic
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+# Far from Table 1, as issue 10 asks: the fit starts from Table 1 and must find these.
+TRUE_FACTORS = {'spring_k': 1.3, 'spring_b': 0.6, 'coulomb_per_kg': 1.5, 'lugre_sigma1': 0.7,
+                'viscous_friction': 1.4, 'resistance': 1.2}
+SIX = list(TRUE_FACTORS)
+# a 4096-count encoder on the motor, 0.1 mm of noise on the load position
+SENSORS = dict(encoder_resolution=4096, load_position_noise=1e-4)
+
+
+def truth(sections: int) -> PlantParameters:
+    table1 = PlantParameters(sections=sections)
+    return table1.replace(**{k: getattr(table1, k) * f for k, f in TRUE_FACTORS.items()})
+
+
+def record_run(params: PlantParameters, kind: str, duration: float, seed: int = 1,
+               amplitude: float = 4.0, noise_seed: int = 7) -> synthetic.Run:
+    """The conveyor `params` driven by an excitation profile, sampled as the node does."""
+    times, values = excitation.profile(kind, amplitude, duration, seed=seed)
+    return synthetic.run(params, times, values, duration,
+                         SensorModel(noise_seed=noise_seed, **SENSORS))
+
+
+def twin_cli(*args, check=True, timeout=600):
+    """conveyor-model's excite/fit/validate as a user runs them: a separate process."""
+    env = dict(os.environ, PYTHONPATH=ROOT)
+    result = subprocess.run([sys.executable, '-m', 'conveyor_ros.twin.cli', *map(str, args)],
+                            capture_output=True, text=True, env=env, timeout=timeout, cwd=ROOT)
+    if check:
+        assert result.returncode == 0, result.stderr
+    return result
