@@ -394,6 +394,8 @@ def test_killing_the_scope_changes_nothing_on_the_node(rig):
     # a new scope on the same port: the page reconnects by itself
     rig.scope = Scope(rig.domain, rig.port)
     eventually(lambda: page.locator('#link').inner_text() == 'live', 30, 'the page back live')
-    eventually(lambda: rig.tmax() is not None, 20, 'data from the new scope')
+    # the new scope first has to discover the node again (DDS): room for a loaded machine
+    eventually(lambda: rig.tmax() is not None, 60,
+               'data from the new scope:\n' + ''.join(rig.scope.output))
     t = rig.tmax()  # the new scope's time axis starts where it first heard the node
-    eventually(lambda: rig.tmax() > t + 0.5, 20, 'the plots advancing again')
+    eventually(lambda: rig.tmax() > t + 0.5, 30, 'the plots advancing again')

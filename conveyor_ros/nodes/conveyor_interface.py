@@ -271,7 +271,9 @@ class ConveyorInterface:
                            type(p.value).__name__ == 'array' else p.value)
                     for name, p in node.get_parameters_by_prefix('').items()}
         metadata.update(node=node.get_fully_qualified_name(), backend=self.backend.name,
-                        namespace=node.get_namespace())
+                        namespace=node.get_namespace(),
+                        # a drive without a load sensor publishes r * theta as load_position
+                        load_position_is_estimate=bool(self.backend.read().load_is_estimate))
         self._recorder = LoopRecorder(numbered(path, self._recorded_files), metadata,
                                       node.get_namespace(), node.get_logger())
         node.get_logger().info(f'recording every period to {self._recorder.path}')
@@ -395,7 +397,10 @@ class ConveyorInterface:
             fault = self.backend.fault()
             self._cycles += 1
             # the stamp of this period's state, with the count (diagnostics read both together)
-            stamp_ns = self._last_stamp_ns = self.stamp_ns(feedback)
+            stamp_ns = self.stamp_ns(feedback)
+            # the period's own time: the simulated time, or a drive's wall clock at this cycle
+            period_ns = self._last_stamp_ns = stamp_ns if self.simulated_clock else int(
+                round((now + self._monotonic_to_wall) * 1e9))
             received = self.command.received_at
             fresh = self.command.count != self._last_count
             self._last_count = self.command.count
@@ -404,7 +409,7 @@ class ConveyorInterface:
             if fault:
                 self.node.get_logger().error(fault)
             self._fault_logged = fault
-        self.publish_state(feedback, applied, stamp_ns)
+        self.publish_state(feedback, applied, stamp_ns, period_ns)
         if fresh:  # a command that arrived since the last cycle: its way to the published state
             self._command_path.append(time.monotonic() - received)
 
@@ -419,14 +424,17 @@ class ConveyorInterface:
         return int(round((feedback.time + self._monotonic_to_wall) * 1e9))
 
     def _now_ns(self) -> int:
-        """Now on the stamps' clock: the last state's simulated time, or the wall clock."""
+        """Now on the periods' clock: the last period's simulated time, or the wall clock."""
         return self._last_stamp_ns if self.simulated_clock else time.time_ns()
 
-    def publish_state(self, feedback: Feedback, applied: float, nanoseconds: int) -> None:
+    def publish_state(self, feedback: Feedback, applied: float, nanoseconds: int,
+                      period_ns: int) -> None:
+        """``nanoseconds``: the state's stamp; ``period_ns``: this period's time (recorded)."""
         recorder = self._recorder
         if recorder is not None:
             recorder.period(nanoseconds, applied, feedback.motor_angle, feedback.motor_velocity,
-                            feedback.motor_torque, feedback.load_position, feedback.load_velocity)
+                            feedback.motor_torque, feedback.load_position, feedback.load_velocity,
+                            period_ns)
         stamp = Time(sec=nanoseconds // 10**9, nanosec=nanoseconds % 10**9)
         if self._clock_pub is not None:
             self._clock_pub.publish(Clock(clock=stamp))

@@ -61,8 +61,8 @@ class LoopRecorder:
         self._queue.append(record)
 
     def period(self, stamp_ns: int, applied: float, theta: float, omega: float,
-               motor_effort: float, x_m: float, v_m: float) -> None:
-        self._put(('period', stamp_ns, applied, theta, omega, motor_effort, x_m, v_m))
+               motor_effort: float, x_m: float, v_m: float, log_ns: int) -> None:
+        self._put(('period', stamp_ns, applied, theta, omega, motor_effort, x_m, v_m, log_ns))
 
     def command(self, arrival_ns: int, voltage: float) -> None:
         self._put(('command', arrival_ns, voltage))
@@ -95,7 +95,8 @@ class LoopRecorder:
     def _write(self, record: tuple) -> None:
         kind = record[0]
         if kind == 'period':
-            self._writer.write_period(*record[1:])
+            *values, log_ns = record[1:]
+            self._writer.write_period(*values, log_ns=log_ns)
             self.periods += 1
         elif kind == 'command':
             self._writer.write_command(*record[1:])

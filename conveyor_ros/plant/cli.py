@@ -21,6 +21,7 @@ import sys
 import numpy as np
 
 from . import inputs
+from .argtypes import positive_int
 from .models import MODEL_NAMES, NonlinearModel, equilibrium, make_model
 from .parameters import ParameterError, PlantParameters
 from .simulation import DEFAULT_STEP, InitialState, simulate
@@ -237,16 +238,6 @@ def cmd_paper(args) -> int:
     return 0
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f'{text!r} is not an integer') from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f'{value} is invalid: allowed integer >= 1')
-    return value
-
-
 class _OneLineErrors(argparse.ArgumentParser):
     """argparse, but a usage error is one line (and exit 2), like every other error here."""
 
@@ -265,7 +256,7 @@ def build_parser() -> argparse.ArgumentParser:
                                 f'(default {default_model})')
         else:
             p.add_argument('--model', choices=MODEL_NAMES, default=default_model)
-        p.add_argument('--sections', '-N', type=_positive_int, default=None,
+        p.add_argument('--sections', '-N', type=positive_int, default=None,
                        help='number of belt sections N (default from the parameters: 1)')
         p.add_argument('--params', help='a ROS 2 params YAML (e.g. config/conveyor.yaml)')
         p.add_argument('--alpha', type=float, default=0.0,
@@ -303,7 +294,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser('paper', help="regenerate the paper's Fig. 3 and Fig. 4")
     p.add_argument('--out', default='out/paper', help='folder')
-    p.add_argument('--sections', '-N', type=_positive_int, default=None)
+    p.add_argument('--sections', '-N', type=positive_int, default=None)
     p.add_argument('--params', help='a ROS 2 params YAML')
     p.add_argument('--duration', type=float, default=10.0, help='s')
     p.add_argument('--step', type=float, default=DEFAULT_STEP, help='s')

@@ -18,6 +18,7 @@ import math
 import os
 import sys
 
+from ..plant.argtypes import non_negative_float, positive_float, positive_int
 from ..plant.models import MODEL_NAMES
 
 PROG = 'conveyor-model'
@@ -25,36 +26,6 @@ PROG = 'conveyor-model'
 
 class TwinError(ValueError):
     """A usage problem found by a handler (one line, exit status 2)."""
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f'{text!r} is not an integer') from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f'{value} is invalid: allowed integer >= 1')
-    return value
-
-
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f'{text!r} is not a number') from None
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f'{value} is invalid: allowed (0, inf)')
-    return value
-
-
-def _non_negative_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f'{text!r} is not a number') from None
-    if not (math.isfinite(value) and value >= 0):
-        raise argparse.ArgumentTypeError(f'{value} is invalid: allowed [0, inf)')
-    return value
 
 
 def add_subcommands(subparsers) -> None:
@@ -66,10 +37,10 @@ def add_subcommands(subparsers) -> None:
                               '(steady-state friction and motor constants). See '
                               'conveyor_ros/twin/excitation.py for which suits which.')
     p.add_argument('--kind', choices=KINDS, required=True)
-    p.add_argument('--amplitude', type=_positive_float, required=True, help='V')
-    p.add_argument('--duration', type=_positive_float, required=True, help='s')
+    p.add_argument('--amplitude', type=positive_float, required=True, help='V')
+    p.add_argument('--duration', type=positive_float, required=True, help='s')
     p.add_argument('--seed', type=int, default=0, help='prbs: random seed (default 0)')
-    p.add_argument('--rate-hz', type=_positive_float, default=1000.0,
+    p.add_argument('--rate-hz', type=positive_float, default=1000.0,
                    help='time grid of the holds and the chirp samples (default 1000)')
     p.add_argument('--out', help='CSV file (default: standard output)')
     p.set_defaults(func=cmd_excite)
@@ -83,7 +54,7 @@ def add_subcommands(subparsers) -> None:
                         'repeat for several')
     p.add_argument('--model', choices=MODEL_NAMES, default=None,
                    help='default: the base params file\'s model (nonlinear)')
-    p.add_argument('--sections', '-N', type=_positive_int, default=None,
+    p.add_argument('--sections', '-N', type=positive_int, default=None,
                    help='belt sections N (default: the base params file\'s)')
     p.add_argument('--params', help='base params YAML: start values and everything not fitted '
                                     '(default config/conveyor.yaml)')
@@ -92,11 +63,11 @@ def add_subcommands(subparsers) -> None:
     p.add_argument('--out', required=True, help='the fitted params YAML to write')
     p.add_argument('--plot', help='PNG of measured vs start and fitted, with residuals')
     p.add_argument('--json', action='store_true', help='the result as JSON on standard output')
-    p.add_argument('--step', type=_positive_float, default=None,
+    p.add_argument('--step', type=positive_float, default=None,
                    help='integration step, s (default: the record\'s, else its sample period)')
-    p.add_argument('--segment', type=_non_negative_float, default=1.0,
+    p.add_argument('--segment', type=non_negative_float, default=1.0,
                    help='segment length of the segment-wise stage, s (0 skips it; default 1)')
-    p.add_argument('--max-evaluations', type=_positive_int, default=40,
+    p.add_argument('--max-evaluations', type=positive_int, default=40,
                    help='least_squares evaluations per stage before giving up (default 40)')
     p.set_defaults(func=cmd_fit)
 
@@ -108,8 +79,8 @@ def add_subcommands(subparsers) -> None:
     p.add_argument('--params', required=True, help='params YAML (e.g. the fitted.yaml)')
     p.add_argument('--model', choices=MODEL_NAMES, default=None,
                    help='default: the params file\'s model (nonlinear)')
-    p.add_argument('--sections', '-N', type=_positive_int, default=None)
-    p.add_argument('--step', type=_positive_float, default=None, help='integration step, s')
+    p.add_argument('--sections', '-N', type=positive_int, default=None)
+    p.add_argument('--step', type=positive_float, default=None, help='integration step, s')
     p.add_argument('--plot', help='PNG of measured vs simulated, with residuals')
     p.add_argument('--json', action='store_true')
     p.add_argument('--min-fit', type=float, default=None, metavar='PERCENT',

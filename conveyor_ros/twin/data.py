@@ -204,11 +204,12 @@ def _load_mcap(path: str, torque_constant: float | None) -> Record:
                     raise DataError(f'{path}: no {role} topic: the fit needs '
                                     f'{rf.TOPIC_JOINT_STATES} and {rf.TOPIC_VOLTAGE_APPLIED}')
             topics = [roles[rf.TOPIC_JOINT_STATES][0], roles[rf.TOPIC_VOLTAGE_APPLIED][0]]
-            states, applied = [], []
+            states, applied, logs = [], [], []
             for _schema, channel, message, decoded in reader.iter_decoded_messages(
                     topics=topics, log_time_order=True):
                 if channel.topic == topics[0]:
                     states.append(decoded)
+                    logs.append(message.log_time)
                 else:
                     applied.append((message.log_time, decoded.data))
     except McapError as error:
@@ -220,7 +221,8 @@ def _load_mcap(path: str, torque_constant: float | None) -> Record:
                         f'{rf.TOPIC_VOLTAGE_APPLIED} messages: needs both')
     motor = str(metadata.get('motor_joint_name', rf.DEFAULT_MOTOR_JOINT))
     load_joint = str(metadata.get('load_joint_name', rf.DEFAULT_LOAD_JOINT))
-    km = metadata.get('torque_constant', torque_constant)
+    # the simulator's Table 1 value, or the driver's drive.torque_constant (its effort = K_m i_a)
+    km = metadata.get('torque_constant', metadata.get('drive.torque_constant', torque_constant))
     stamps = np.empty(len(states), dtype=np.int64)
     columns = {name: np.full(len(states), np.nan) for name in
                ('theta', 'omega', 'effort', 'x_m', 'v_m')}
@@ -239,8 +241,32 @@ def _load_mcap(path: str, torque_constant: float | None) -> Record:
     if not has['motor'] and not has['load']:
         raise DataError(f'{path}: {rf.TOPIC_JOINT_STATES} has neither joint {motor!r} nor '
                         f'{load_joint!r} (names: {", ".join(states[0].name)})')
+    # One sample per control period, at its log time. A simulator stamps its state with the
+    # period's time, so stamps and log times agree; a drive stamps each state with the receive
+    # time of the frame it came from (feedback every few periods, at its own times): there each
+    # signal is interpolated from its receive times onto the periods.
+    logs = np.array(logs, dtype=np.int64)
+    if np.any(stamps != logs):
+        first = np.concatenate(([True], np.diff(stamps) > 0))  # each frame once
+        measured = stamps[first]
+        if len(measured) < 2 or np.any(np.diff(measured) <= 0):
+            raise DataError(f'{path}: {rf.TOPIC_JOINT_STATES} stamps go back in time')
+        # the loop's periods jitter (and a stall skips some): one uniform grid at the rate
+        rate = metadata.get('rate_hz')
+        period_ns = int(round(1e9 / rate)) if isinstance(rate, (int, float)) and rate > 0 \
+            else int(np.median(np.diff(logs)))
+        grid = np.arange(logs[0], logs[-1] + 1, period_ns, dtype=np.int64)
+        for name, column in columns.items():
+            values = column[first]
+            columns[name] = (np.interp(grid, measured, values) if np.all(np.isfinite(values))
+                             else np.full(len(grid), np.nan))
+        logs = grid
+    if metadata.get('load_position_is_estimate') is True:
+        columns['x_m'][:] = np.nan  # r * theta, not a measurement of the load
+        columns['v_m'][:] = np.nan
+    stamps = logs
     # the voltage applied in each sample's period: the latest voltage_applied logged up to
-    # its stamp (the recorder logs both with the period's stamp)
+    # its log time (the recorder logs both with the period's time)
     applied_times = np.array([t for t, _ in applied], dtype=np.int64)
     applied_values = np.array([v for _, v in applied], dtype=float)
     index = np.searchsorted(applied_times, stamps, side='right') - 1

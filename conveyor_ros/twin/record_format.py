@@ -172,14 +172,18 @@ class RecordWriter:
 
     def write_period(self, stamp_ns: int, applied: float, theta: float, omega: float,
                      motor_effort: float, x_m: float, v_m: float,
-                     load_effort: float = math.nan) -> None:
-        """One control period: the applied voltage and the state published with it."""
-        self._write(TOPIC_VOLTAGE_APPLIED, {'data': float(applied)}, stamp_ns)
+                     load_effort: float = math.nan, log_ns: int | None = None) -> None:
+        """One control period: the applied voltage and the state published with it.
+
+        ``stamp_ns``: the state's header stamp (when it was measured); ``log_ns``: the period's
+        time, both messages' log time (default: the stamp, as in simulation)."""
+        log_ns = stamp_ns if log_ns is None else log_ns
+        self._write(TOPIC_VOLTAGE_APPLIED, {'data': float(applied)}, log_ns)
         self._write(TOPIC_JOINT_STATES, {
             'header': {'stamp': _time_msg(stamp_ns), 'frame_id': ''},
             'name': [self.motor_joint, self.load_joint],
             'position': [float(theta), float(x_m)], 'velocity': [float(omega), float(v_m)],
-            'effort': [float(motor_effort), float(load_effort)]}, stamp_ns)
+            'effort': [float(motor_effort), float(load_effort)]}, log_ns)
         self.periods += 1
 
     def write_command(self, arrival_ns: int, voltage: float) -> None:
