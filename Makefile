@@ -24,7 +24,7 @@ SCOPE_PORT ?= 8080
 CHROMIUM := /usr/bin/chromium
 PYTEST_ARGS ?=
 
-.PHONY: run test venv figures benchmark clean
+.PHONY: run test lint venv figures benchmark clean
 
 venv: $(STAMP)
 
@@ -55,7 +55,12 @@ figures: $(STAMP)
 $(CHROMIUM):
 	apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium
 
+# ruff (config in ruff.toml): lint and import order
+lint: $(STAMP)
+	$(VENV)/bin/ruff check .
+
 test: $(STAMP) $(CHROMIUM)
+	$(VENV)/bin/ruff check .
 	$(PY) -m pytest test $(PYTEST_ARGS)
 
 benchmark: $(STAMP)

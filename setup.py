@@ -20,7 +20,8 @@ setup(
     zip_safe=True,
     maintainer='conveyor_ros maintainers',
     maintainer_email='maintainers@conveyor-ros.org',
-    description='Servo-driven conveyor plant: real-time simulator and SocketCAN driver on one ROS 2 interface',
+    description='Servo-driven conveyor plant: real-time simulator and SocketCAN driver on one '
+                'ROS 2 interface',
     license='Apache-2.0',
     entry_points={
         'console_scripts': [

@@ -64,13 +64,14 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 sys.path.insert(0, os.path.join(ROOT, 'test'))
 
+from ros_helpers import new_domain_id, ros_env  # noqa: E402
+
 from conveyor_ros.drive import vesc  # noqa: E402
 from conveyor_ros.drive.backend import make_backend  # noqa: E402
 from conveyor_ros.drive.bus import BusConfig  # noqa: E402
 from conveyor_ros.drive.cia402 import Cia402Config  # noqa: E402
 from conveyor_ros.drive.emulator import make_emulator, make_plant  # noqa: E402
 from conveyor_ros.drive.vesc import Packet, VescConfig  # noqa: E402
-from ros_helpers import new_domain_id, ros_env  # noqa: E402
 
 PROTOCOLS = ('cia402', 'vesc')
 RATE_HZ = 1000.0
@@ -237,7 +238,7 @@ class Loop:
             t0 = time.monotonic()
             self.cycle(volts)  # write(v); update(period): the frame is sent; read()
             give_up = t0 + 0.1
-            self.run_cycles(volts, lambda: self.answer is not None
+            self.run_cycles(volts, lambda give_up=give_up: self.answer is not None
                             or time.monotonic() > give_up, deadline)
             if self.answer is None:
                 lost += 1
@@ -249,7 +250,8 @@ class Loop:
                 echoes += echo
             self.target = None
             hold_until = time.monotonic() + rng.randrange(10) * PERIOD
-            self.run_cycles(volts, lambda: time.monotonic() >= hold_until, deadline)
+            self.run_cycles(volts, lambda hold_until=hold_until: time.monotonic() >= hold_until,
+                            deadline)
         return dict(total=np.array(total), applied=np.array(applied),
                     received=np.array(received), echoes=echoes, lost=lost,
                     recoveries=self.recoveries)

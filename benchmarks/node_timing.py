@@ -3,7 +3,8 @@
 
 For N = 1 and N = 20, the node runs for DURATION s (default 30) while this process, a second
 process, commands it and listens. Printed:
-- period jitter of the received voltage_applied (one per period, like joint_states) (p50 / p99 / max of |interval - 1 ms|);
+- period jitter of the received voltage_applied (one per period, like joint_states)
+  (p50 / p99 / max of |interval - 1 ms|);
 - the node's own lateness p99 (from /diagnostics) beside that of a bare Python sleep loop run at
   the same time in another process (the machine's noise);
 - simulation-minus-wall drift, as the node measures it (from /diagnostics);
@@ -29,8 +30,8 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(ROOT, 'test'))
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 
-from ros_helpers import NodeProcess, Probe, diagnostic_values, new_domain_id  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
+from ros_helpers import NodeProcess, Probe, diagnostic_values, new_domain_id  # noqa: E402
 from std_msgs.msg import Float64  # noqa: E402
 
 PRIORITY = int(os.environ.get('REALTIME_PRIORITY', '50'))  # the node's realtime_priority

@@ -15,9 +15,9 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(ROOT, 'test'))
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 
-from ros_helpers import NodeProcess, Probe, diagnostic_values, new_domain_id  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from mcap.reader import make_reader  # noqa: E402
+from ros_helpers import NodeProcess, Probe, diagnostic_values, new_domain_id  # noqa: E402
 from std_msgs.msg import Float64  # noqa: E402
 
 

@@ -34,6 +34,7 @@ PORT = 43113  # python-can's udp_multicast default
 
 def garbage() -> int:
     import can
+
     from conveyor_ros.drive.bus import BusConfig, DriveBus
 
     seen = {}

@@ -20,6 +20,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(ROOT, 'test'))
 
 from scenario_children import Child, ros_env, ros_node  # noqa: E402
+
 GROUP = '239.74.163.3'  # multicast group on the namespace's loopback only
 SETPOINT = 0.3
 TOLERANCE = 0.01

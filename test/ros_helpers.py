@@ -78,7 +78,7 @@ class NodeProcess:
             except subprocess.TimeoutExpired:
                 self.process.kill()
                 self.wait(5)
-                raise AssertionError(f'{self.args[2]} did not exit on {sig!r}:\n{self.text}')
+                raise AssertionError(f'{self.args[2]} did not exit on {sig!r}:\n{self.text}') from None
         return self.process.returncode
 
 

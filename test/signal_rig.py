@@ -19,8 +19,8 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import can  # noqa: E402
-
 import drive_rig  # noqa: E402
+
 from conveyor_ros.drive.emulator import DriveEmulator  # noqa: E402
 from conveyor_ros.nodes import driver  # noqa: E402
 

@@ -46,6 +46,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(ROOT, 'test'))
 
 from scenario_children import ForkServer, ros_env, ros_node  # noqa: E402
+
 CHANNEL = 'vcan0'
 SETPOINT = 0.3
 TOLERANCE = 0.01

@@ -16,9 +16,8 @@ import pytest
 from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
 from rcl_interfaces.srv import GetParameters, SetParameters
-from std_msgs.msg import Float64
-
 from ros_helpers import ROOT, NodeProcess, Probe, diagnostic_values, new_domain_id, ros_env
+from std_msgs.msg import Float64
 from test_driver_node import rig_factory  # noqa: F401 - the driver rig's fixture
 
 SIM = 'conveyor_ros.nodes.simulator'
@@ -305,7 +304,7 @@ def test_record_mcap_opens_with_the_mcap_reader_and_decodes(sim, tmp_path):
         assert {s.encoding for s in summary_record.schemas.values()} == {'ros2msg'}
         assert {c.message_encoding for c in summary_record.channels.values()} == {'cdr'}
         metadata = {m.name: m.metadata for m in reader.iter_metadata()}
-        for _schema, channel, message, decoded in reader.iter_decoded_messages():
+        for _schema, channel, _message, decoded in reader.iter_decoded_messages():
             counts[channel.topic] = counts.get(channel.topic, 0) + 1
             if channel.topic == '/joint_states':
                 names.add(tuple(decoded.name))
@@ -476,6 +475,7 @@ def test_serialized_joint_states_read_as_rclpy_reads_them():
     rclpy's own conversion, whatever the string lengths and alignment."""
     from rclpy.serialization import serialize_message
     from sensor_msgs.msg import JointState
+
     from conveyor_ros.ctl.samples import joint_state_of, parse_float64, parse_joint_state
     for frame, names, values in (('', ['motor', 'load'], [1.5, -0.25]), ('abc', ['m'], [2.0]),
                                  ('frame_id', ['a' * 7, 'bb', 'c'], [1e-9, 3.0, -7.5]),

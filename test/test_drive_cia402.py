@@ -8,7 +8,12 @@ from conveyor_ros.drive.backend import make_backend
 from conveyor_ros.drive.bus import BusConfig
 from conveyor_ros.drive.emulator import EMCY_CURRENT, EMCY_HEARTBEAT
 from conveyor_ros.drive.testing import (
-    PERIOD, cia402_test_config, make_rig, unique_channel, wait_until)
+    PERIOD,
+    cia402_test_config,
+    make_rig,
+    unique_channel,
+    wait_until,
+)
 from conveyor_ros.hardware import BackendError, Health
 
 pytestmark = pytest.mark.timeout(120)

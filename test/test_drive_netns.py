@@ -9,7 +9,6 @@ import subprocess
 import sys
 
 import pytest
-
 from ros_helpers import new_domain_id, ros_env
 
 pytestmark = pytest.mark.timeout(240)

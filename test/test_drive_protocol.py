@@ -12,7 +12,13 @@ from conveyor_ros.drive import vesc
 from conveyor_ros.drive.backend import PROTOCOLS, load_drive_config, make_backend
 from conveyor_ros.drive.bus import BusConfig, decode_error_frame, make_error_frame, matches
 from conveyor_ros.drive.cia402 import (
-    Cia402Config, Cia402Protocol, default_eds_path, encode_count, ensure_object, statusword_state)
+    Cia402Config,
+    Cia402Protocol,
+    default_eds_path,
+    encode_count,
+    ensure_object,
+    statusword_state,
+)
 from conveyor_ros.drive.protocol import config_from_dict, parameters
 from conveyor_ros.drive.vesc import Packet, VescConfig
 

@@ -16,10 +16,15 @@ from conveyor_ros.drive import cia402
 from conveyor_ros.drive.backend import make_backend
 from conveyor_ros.drive.bus import BusConfig, DriveBus, receive_time
 from conveyor_ros.drive.emulator_cli import main as emulator_main
-from conveyor_ros.drive.testing import (
-    cia402_test_config, make_rig, unique_channel, wait_until)
-from conveyor_ros.drive.vesc import Packet, VescConfig, VescProtocol, can_id, encode_status
-from conveyor_ros.drive.vesc import encode_status_5
+from conveyor_ros.drive.testing import cia402_test_config, make_rig, unique_channel, wait_until
+from conveyor_ros.drive.vesc import (
+    Packet,
+    VescConfig,
+    VescProtocol,
+    can_id,
+    encode_status,
+    encode_status_5,
+)
 from conveyor_ros.hardware import BackendError, Health
 
 pytestmark = pytest.mark.timeout(120)

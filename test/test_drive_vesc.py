@@ -6,7 +6,12 @@ import pytest
 from conveyor_ros.drive.backend import make_backend
 from conveyor_ros.drive.bus import BusConfig
 from conveyor_ros.drive.testing import (
-    PERIOD, make_rig, unique_channel, vesc_test_config, wait_until)
+    PERIOD,
+    make_rig,
+    unique_channel,
+    vesc_test_config,
+    wait_until,
+)
 from conveyor_ros.drive.vesc import Packet
 from conveyor_ros.hardware import BackendError, Health
 

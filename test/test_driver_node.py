@@ -10,10 +10,9 @@ import pytest
 from diagnostic_msgs.msg import DiagnosticArray
 from lifecycle_msgs.msg import Transition
 from lifecycle_msgs.srv import ChangeState
+from ros_helpers import ROOT, diagnostic_values, ros_env
 from std_msgs.msg import Float64
 from std_srvs.srv import Trigger
-
-from ros_helpers import ROOT, diagnostic_values, ros_env
 
 PID = 'conveyor_ros.nodes.pid_controller'
 PROTOCOLS = ['cia402', 'vesc']
@@ -55,7 +54,7 @@ class Rig:
                 self.process.wait(timeout)
             except subprocess.TimeoutExpired:
                 self.process.kill()
-                raise AssertionError(f'rig did not exit on {sig!r}:\n{self.text}')
+                raise AssertionError(f'rig did not exit on {sig!r}:\n{self.text}') from None
         time.sleep(0.2)
         return self.process.returncode
 

@@ -11,9 +11,8 @@ import pytest
 from diagnostic_msgs.msg import DiagnosticArray
 from lifecycle_msgs.msg import Transition
 from lifecycle_msgs.srv import ChangeState, GetState
-from std_msgs.msg import Float64
-
 from ros_helpers import ROOT, diagnostic_values, ros_env
+from std_msgs.msg import Float64
 
 DRIVER = 'conveyor_ros.nodes.driver'
 SIM = 'conveyor_ros.nodes.simulator'
@@ -75,7 +74,7 @@ def test_simulator_stops_on_signal(launch, probe, sig):
 
 @pytest.mark.parametrize('sig', SIGNALS)
 def test_pid_controller_stops_on_signal_with_a_last_zero(launch, probe, sig):
-    commands = probe.record(Float64, '/voltage_cmd')
+    probe.record(Float64, '/voltage_cmd')
     loads = probe.node.create_publisher(Float64, '/load_position', 10)
     controller = launch(PID, params={'setpoint': 1.0})
 
@@ -156,7 +155,7 @@ def test_active_driver_holding_a_voltage_stops_at_once_at_zero_volts(probe, doma
         try:
             code = rig.process.wait(EXIT_BOUND)
         except subprocess.TimeoutExpired:
-            raise AssertionError(f'still running {EXIT_BOUND} s after {sig}:\n{rig.text}')
+            raise AssertionError(f'still running {EXIT_BOUND} s after {sig}:\n{rig.text}') from None
         rig._reader.join(5)
         assert code == 0, rig.text
         assert float(rig.value('LAST_COMMAND_VOLTS')) == 0.0, rig.text
@@ -183,7 +182,7 @@ def test_deactivated_driver_stops_on_signal(probe, domain_id, sig):
         try:
             code = rig.process.wait(EXIT_BOUND)
         except subprocess.TimeoutExpired:
-            raise AssertionError(f'still running {EXIT_BOUND} s after {sig}:\n{rig.text}')
+            raise AssertionError(f'still running {EXIT_BOUND} s after {sig}:\n{rig.text}') from None
         rig._reader.join(5)
         assert code == 0, rig.text
         assert float(rig.value('LAST_COMMAND_VOLTS')) == 0.0, rig.text
@@ -209,7 +208,7 @@ def test_signal_during_configure_ends_the_driver(domain_id):
             process.wait(EXIT_BOUND)
         except subprocess.TimeoutExpired:
             raise AssertionError(f'still running {EXIT_BOUND} s after a SIGTERM during '
-                                 f'configure:\n{"".join(output)}')
+                                 f'configure:\n{"".join(output)}') from None
         reader.join(5)
         text = ''.join(output)
         assert process.returncode == 0, text

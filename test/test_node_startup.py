@@ -5,10 +5,10 @@ import os
 import pytest
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.parameter import Parameter
+from ros_helpers import ROOT, diagnostic_values
 
 from conveyor_ros.drive.backend import make_backend
 from conveyor_ros.hardware import BackendError
-from ros_helpers import ROOT, diagnostic_values
 
 SIM = 'conveyor_ros.nodes.simulator'
 DRIVER = 'conveyor_ros.nodes.driver'

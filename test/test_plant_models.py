@@ -6,8 +6,13 @@ import pytest
 import scipy.linalg
 
 from conveyor_ros.plant import inputs
-from conveyor_ros.plant.models import (LinearizedModel, LinearModel, NonlinearModel, StateLayout,
-                                       equilibrium)
+from conveyor_ros.plant.models import (
+    LinearizedModel,
+    LinearModel,
+    NonlinearModel,
+    StateLayout,
+    equilibrium,
+)
 from conveyor_ros.plant.parameters import ParameterError, PlantParameters
 from conveyor_ros.plant.simulation import InitialState, Plant, simulate
 

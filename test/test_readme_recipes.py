@@ -13,7 +13,6 @@ import threading
 import time
 
 import pytest
-
 from ros_helpers import ROOT, new_domain_id, ros_env
 
 pytestmark = pytest.mark.timeout(120)

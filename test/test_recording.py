@@ -93,7 +93,7 @@ def test_after_kill_9_the_file_reads_up_to_its_last_chunk(tmp_path, launch, prob
     with open(path, 'rb') as stream:
         reader = NonSeekingReader(stream, decoder_factories=[DecoderFactory()])
         try:  # in file order: a time-ordered read would first need the (missing) end
-            for _schema, channel, _message, decoded in reader.iter_decoded_messages(
+            for _schema, channel, _message, _decoded in reader.iter_decoded_messages(
                     log_time_order=False):
                 count += channel.topic == '/joint_states'
         except Exception:  # noqa: BLE001 - the cut-off end of the file, as expected

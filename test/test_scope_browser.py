@@ -18,10 +18,9 @@ import pytest
 from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
 from rcl_interfaces.srv import SetParameters
+from ros_helpers import ROOT, NodeProcess, Probe, diagnostic_values, new_domain_id, ros_env
 from std_msgs.msg import Float64
 from std_srvs.srv import SetBool
-
-from ros_helpers import ROOT, NodeProcess, Probe, diagnostic_values, new_domain_id, ros_env
 
 CHROMIUM = '/usr/bin/chromium'
 SIM = 'conveyor_ros.nodes.simulator'
@@ -69,7 +68,8 @@ class Scope:
             except subprocess.TimeoutExpired:
                 self.process.kill()
                 self.process.wait(5)
-                raise AssertionError('the scope did not stop on SIGINT:\n' + ''.join(self.output))
+                raise AssertionError('the scope did not stop on SIGINT:\n'
+                                     + ''.join(self.output)) from None
         return self.process.returncode
 
 

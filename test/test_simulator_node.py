@@ -10,6 +10,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.msg import Parameter as ParameterMsg
 from rcl_interfaces.msg import ParameterType, ParameterValue
 from rcl_interfaces.srv import SetParameters
+from ros_helpers import ROOT, diagnostic_values
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64
@@ -17,7 +18,6 @@ from std_srvs.srv import SetBool, Trigger
 
 from conveyor_ros.plant.parameters import PlantParameters
 from conveyor_ros.plant.simulation import Plant
-from ros_helpers import ROOT, diagnostic_values
 
 SIM = 'conveyor_ros.nodes.simulator'
 PID = 'conveyor_ros.nodes.pid_controller'

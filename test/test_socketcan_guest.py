@@ -15,7 +15,6 @@ import sys
 import time
 
 import pytest
-
 from ros_helpers import new_domain_id
 
 HERE = pathlib.Path(__file__).resolve().parent

@@ -17,9 +17,9 @@ import sys
 import numpy as np
 import pytest
 import yaml
-
 from ros_helpers import ROOT, new_domain_id, ros_env
 from twin_helpers import SIX, TRUE_FACTORS
+
 from conveyor_ros.plant.parameters import PlantParameters
 from conveyor_ros.twin import data
 

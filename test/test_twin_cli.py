@@ -5,11 +5,11 @@ import json
 
 import numpy as np
 import pytest
+from twin_helpers import record_run, truth, twin_cli
 
 from conveyor_ros.plant import inputs
 from conveyor_ros.plant.parameters import PlantParameters
 from conveyor_ros.twin import record_format as rf
-from twin_helpers import record_run, truth, twin_cli
 
 
 def _rows(path):

@@ -11,10 +11,10 @@ import json
 
 import pytest
 import yaml
+from twin_helpers import SIX, record_run, truth, twin_cli
 
 from conveyor_ros.plant.parameters import PlantParameters
 from conveyor_ros.twin import paramfile
-from twin_helpers import SIX, record_run, truth, twin_cli
 
 
 def _check_recovery(report, true, tolerance=0.05):

@@ -8,10 +8,11 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
+from twin_helpers import record_run, truth
 
 from conveyor_ros.plant.parameters import PlantParameters
-from conveyor_ros.twin import data, record_format as rf
-from twin_helpers import record_run, truth
+from conveyor_ros.twin import data
+from conveyor_ros.twin import record_format as rf
 
 
 @pytest.fixture(scope='module')

@@ -345,8 +345,8 @@ def _show(value) -> str:
 
 
 def cmd_record(session, args) -> int:
-    from .record import record
     from .client import install_interrupt_handlers
+    from .record import record
     install_interrupt_handlers()
     print(record(session, args.duration, args.out, args.topics, args.timeout))
     return 0
@@ -354,6 +354,7 @@ def cmd_record(session, args) -> int:
 
 def cmd_plot(args) -> int:
     import os
+
     from ..plant import plotting
     from .runfile import load_run
     if not args.out.lower().endswith('.png'):

@@ -37,10 +37,8 @@ import time
 import numpy as np
 
 from ..plant import plotting
-from .client import (HEALTH, CtlError, Session, diagnostic_values, join, normalize_namespace,
-                     number)
+from .client import HEALTH, CtlError, Session, diagnostic_values, join, normalize_namespace, number
 from .samples import COL, Assembler, Ring, rows_to_csv
-
 
 
 def static_dir() -> str:

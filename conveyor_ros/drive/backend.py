@@ -25,11 +25,11 @@ import typing
 
 import yaml
 
-from conveyor_ros.hardware import BackendError, ConveyorBackend, Feedback, Health, Status
 from conveyor_ros.drive.bus import BusConfig, BusFactory, DriveBus
 from conveyor_ros.drive.cia402 import Cia402Config, Cia402Protocol
 from conveyor_ros.drive.protocol import DriveConfig, DriveProtocol, config_from_dict
 from conveyor_ros.drive.vesc import VescConfig, VescProtocol
+from conveyor_ros.hardware import BackendError, ConveyorBackend, Feedback, Health, Status
 
 logger = logging.getLogger(__name__)
 

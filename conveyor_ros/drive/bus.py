@@ -36,8 +36,8 @@ import typing
 
 import can
 
-from conveyor_ros.hardware import BackendError
 from conveyor_ros.drive.protocol import ConfigBase, param
+from conveyor_ros.hardware import BackendError
 
 logger = logging.getLogger(__name__)
 

@@ -41,9 +41,9 @@ from canopen.nmt import NMT_STATES
 from canopen.profiles.p402 import State402
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
-from conveyor_ros.hardware import BackendError
 from conveyor_ros.drive.bus import DriveBus, PeriodicSender
 from conveyor_ros.drive.protocol import DriveConfig, DriveFeedback, DriveProtocol, param
+from conveyor_ros.hardware import BackendError
 
 logger = logging.getLogger(__name__)
 
@@ -488,7 +488,7 @@ class Cia402Protocol(DriveProtocol):
         self.command_voltage(0.0)
 
     def _configure_pdos(self) -> None:
-        cfg, node, nid = self.config, self.node, self.config.node_id
+        cfg, node = self.config, self.node
         v = self._vars
         rpdos = {1: [(0x6040, 0), (cfg.voltage_index, cfg.voltage_subindex)]}
         tpdos = {1: [(0x6041, 0), (cfg.position_index, cfg.position_subindex)],

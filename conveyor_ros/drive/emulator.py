@@ -31,7 +31,12 @@ import canopen
 from conveyor_ros.drive import vesc
 from conveyor_ros.drive.bus import BusConfig, DriveBus, LogThrottle, make_error_frame
 from conveyor_ros.drive.cia402 import (
-    BusNetwork, Cia402Config, encode_count, FAULT_STATES, load_dictionary)
+    FAULT_STATES,
+    BusNetwork,
+    Cia402Config,
+    encode_count,
+    load_dictionary,
+)
 from conveyor_ros.drive.vesc import Packet, VescConfig
 
 logger = logging.getLogger(__name__)

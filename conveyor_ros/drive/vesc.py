@@ -39,8 +39,8 @@ import time
 
 import can
 
-from conveyor_ros.hardware import BackendError
 from conveyor_ros.drive.protocol import DriveConfig, DriveFeedback, DriveProtocol, param
+from conveyor_ros.hardware import BackendError
 
 logger = logging.getLogger(__name__)
 

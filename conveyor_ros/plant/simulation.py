@@ -160,7 +160,7 @@ def reference(model: str, params: PlantParameters, duration: float, voltage,
         mask = (times >= start) & (times <= end)
         t_eval = np.unique(np.append(times[mask], end))  # end last, to restart from
         solution = scipy.integrate.solve_ivp(
-            lambda t, y: m.rhs(y, u), (start, end), z, method=method, rtol=rtol, atol=atol,
+            lambda t, y, u=u: m.rhs(y, u), (start, end), z, method=method, rtol=rtol, atol=atol,
             jac=jac, t_eval=t_eval)
         if not solution.success:
             raise RuntimeError(f'reference solver failed: {solution.message}')

@@ -9,9 +9,7 @@ finite-difference Jacobian is one call.
 """
 import math
 
-
 from ..plant import kernels
-
 from ..plant._jit import njit as _jit
 
 try:

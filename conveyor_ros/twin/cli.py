@@ -147,8 +147,8 @@ def _interval(estimate: float, low: float, high: float) -> tuple[str, str]:
 
 # ---------------------------------------------------------------------------- fit
 def cmd_fit(args) -> int:
-    from . import fit, paramfile, validate
     from ..plant.parameters import parameter_metadata
+    from . import fit, paramfile, validate
     values, base_source = paramfile.base_values(args.params)
     base = _plant(values, args.sections)
     model = _model_of(values, args.model)
