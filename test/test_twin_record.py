@@ -59,9 +59,15 @@ def test_record_opens_with_the_mcap_reader_and_every_topic_decodes(tmp_path, sho
 
 def test_schemas_are_the_ros2_definitions_as_rosbag2_concatenates_them():
     """Each schema's own part and every 'MSG:' part is the .msg file (comments dropped)."""
-    share = os.path.join(sys.prefix, 'share')
+    try:  # a ROS install: the ament index; the venv's wheels: share/ beside the interpreter
+        from ament_index_python.packages import get_package_share_directory
+        share = os.path.dirname(get_package_share_directory('sensor_msgs'))
+    except (ImportError, LookupError):
+        share = os.path.join(sys.prefix, 'share')
     if not os.path.isdir(os.path.join(share, 'sensor_msgs')):
-        pytest.skip(f'no ROS 2 interface definitions under {share}')
+        pytest.fail(f'no ROS 2 interface definitions (.msg files) under {share}: install '
+                    f'requirements.txt (ros-jazzy-common-interfaces) or source a ROS 2 install',
+                    pytrace=False)
 
     def fields(text):
         lines = (line.split('#')[0].strip() for line in text.splitlines())
