@@ -62,7 +62,7 @@ def test_schemas_are_the_ros2_definitions_as_rosbag2_concatenates_them():
     try:  # a ROS install: the ament index; the venv's wheels: share/ beside the interpreter
         from ament_index_python.packages import get_package_share_directory
         share = os.path.dirname(get_package_share_directory('sensor_msgs'))
-    except (ImportError, LookupError):
+    except (ImportError, LookupError, OSError):  # OSError: no AMENT_PREFIX_PATH set
         share = os.path.join(sys.prefix, 'share')
     if not os.path.isdir(os.path.join(share, 'sensor_msgs')):
         pytest.fail(f'no ROS 2 interface definitions (.msg files) under {share}: install '
