@@ -73,8 +73,10 @@ RELAXED_DRIVE = {
     'cia402': {'drive.tpdo_period': 0.1, 'drive.stale_periods': 10.0,
                'drive.master_heartbeat_timeout': 5.0,
                'drive.drive_heartbeat_timeout': 5.0, 'drive.command_timeout': 2.0},
-    # the emulator sends every 50 ms (drive file below); the driver expects 200 ms: stale 600 ms
-    'vesc': {'drive.status_period': 0.2, 'drive.angle_source': 'pid_pos'},
+    # the emulator sends every 50 ms (drive file below); the driver expects 200 ms; stale (and
+    # decoded too late: a driver stall) after 1 s, as the CiA 402's: TCG stalls passed 0.6 s
+    'vesc': {'drive.status_period': 0.2, 'drive.angle_source': 'pid_pos',
+             'drive.stale_min_time': 1.0},
 }
 # The PID detuned from its defaults (kp 2, ki 1) for the guest's feedback delay (feedback every
 # 0.2 s, plus up to ~0.3 s of CPU stalls): on the nonlinear plant the defaults diverge with that
