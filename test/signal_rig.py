@@ -8,6 +8,10 @@
         a CiA 402 driver and no drive: at the master's first SDO request (configure looking for
         the drive) this process sends itself SIGTERM (``SIGNALLED_AT=<monotonic>``); prints
         ``DRIVER_EXIT=<status>`` when the driver's main() returns.
+    python test/signal_rig.py inside-rclpy [ros args...]
+        a node whose timer sends this process SIGINT the way it lands inside rclpy's C++ (a
+        message being taken): pybind11 turns the handler's KeyboardInterrupt into a
+        RuntimeError. Prints ``ON_EXIT`` from on_exit and ``RUN_EXIT=<status>`` after run().
 """
 import os
 import signal
@@ -67,5 +71,30 @@ def configure() -> None:
     sys.exit(code)
 
 
+def inside_rclpy() -> None:
+    from rclpy.node import Node
+
+    from conveyor_ros.nodes.run import run
+
+    class Interrupted(Node):
+        def __init__(self):
+            super().__init__('interrupted')
+            self.create_timer(0.05, self.take)
+
+        def take(self):
+            try:
+                signal.raise_signal(signal.SIGINT)
+                time.sleep(1.0)  # the handler runs here, as it would in a message conversion
+            except KeyboardInterrupt:
+                # what rclpy's take_message raises then (seen in CI)
+                raise RuntimeError("Unable to convert call argument '0' to Python object") \
+                    from None
+
+    code = run(Interrupted, ['inside-rclpy', *sys.argv[2:]],
+               on_exit=lambda node: print('ON_EXIT', flush=True))
+    print(f'RUN_EXIT={code}', flush=True)
+    sys.exit(code)
+
+
 if __name__ == '__main__':
-    {'hold': hold, 'configure': configure}[sys.argv[1]]()
+    {'hold': hold, 'configure': configure, 'inside-rclpy': inside_rclpy}[sys.argv[1]]()

@@ -116,6 +116,34 @@ def test_a_stalled_driver_faults_whatever_its_backlog_says(request, protocol):
 
 
 @pytest.mark.parametrize('protocol', PROTOCOLS)
+def test_a_stalled_control_loop_faults_before_its_next_frame_even_with_fresh_feedback(
+        request, protocol):
+    """Issue 8 item 1, the other order: after SIGCONT the receive thread may drain the backlog
+    (or only fresh frames may be waiting) before the control loop runs again, so no frame looks
+    old or late. The loop's own gap still says the drive went unsupervised: 0 V first."""
+    config = cia402_test_config(command_timeout=5.0) if protocol == 'cia402' else None
+    rig = active_rig(protocol, request, drive_config=config)
+    try:
+        rig.run(0.5, 6.0)
+        assert rig.backend.applied_voltage() == pytest.approx(6.0, abs=1e-3)
+        time.sleep(1.0)  # no update(); decoding goes on, feedback stays fresh
+        assert rig.backend.status().health == Health.OK, rig.backend.status().message
+        commands = record_commands(rig.emulator)
+        rig.tick(6.0)
+        status = rig.backend.status()
+        assert status.health == Health.ERROR and 'stalled' in status.fault, status.message
+        wait_until(lambda: commands)
+        assert commands[0][1] == 0.0, f'first command after the stall: {commands[0][1]} V'
+        rig.run(0.3, 6.0)
+        assert all(volts == 0.0 for _, volts in commands), commands
+        rig.wait(lambda: rig.backend.recover()[0], timeout=10.0)
+        rig.wait(lambda: rig.emulator.last_command_volts == pytest.approx(6.0, abs=1e-3),
+                 voltage=6.0)
+    finally:
+        rig.close()
+
+
+@pytest.mark.parametrize('protocol', PROTOCOLS)
 def test_stale_limit_has_a_floor_in_time(protocol):
     """Issue 8 item 19: max(stale_periods periods, stale_min_time)."""
     fast = {'cia402': {'tpdo_period': 0.005}, 'vesc': {'status_period': 0.01}}[protocol]

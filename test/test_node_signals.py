@@ -219,3 +219,14 @@ def test_signal_during_configure_ends_the_driver(domain_id):
         if process.poll() is None:
             process.kill()
             process.wait(5)
+
+
+def test_a_signal_that_lands_inside_rclpy_is_still_a_clean_stop(domain_id):
+    """Seen in CI: SIGINT while the executor took a message; pybind11 turned the handler's
+    KeyboardInterrupt into RuntimeError and the driver died with a traceback, status 1."""
+    result = subprocess.run([sys.executable, 'test/signal_rig.py', 'inside-rclpy'], cwd=ROOT,
+                            env=ros_env(domain_id), stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, timeout=60)
+    assert result.returncode == 0, result.stdout
+    assert 'ON_EXIT' in result.stdout and 'RUN_EXIT=0' in result.stdout, result.stdout
+    assert 'Traceback' not in result.stdout, result.stdout

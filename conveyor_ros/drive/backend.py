@@ -8,7 +8,9 @@ failures), the drive (heartbeat, EMCY, CiA 402 fault, ...) and feedback freshnes
 sooner than `stale_min_time` (default 0.1 s). Feedback times are the frames' receive times (the
 kernel's), and while the drive is enabled a frame decoded later than that same limit after its
 reception is a fault too: the driver itself stalled (e.g. SIGSTOP), and the backlog it decodes
-afterwards must not pass for fresh feedback.
+afterwards must not pass for fresh feedback. For the same reason a gap between two updates
+longer than that limit faults before the next frame goes out (the drive was left on an old
+command meanwhile, and the backlog may be decoded only after that frame).
 
 Any fault latches: the frame of that same period commands 0 V with the drive disabled,
 `status()` is ERROR with the reason, `applied_voltage()` is 0, until `recover()` finds every
@@ -57,6 +59,7 @@ class CanDriveBackend(ConveyorBackend):
         self._voltage = 0.0  # V, what the node asked for
         self._applied = 0.0  # V, what the last frame commanded the drive to apply
         self._period = 0.0
+        self._last_update: float | None = None  # monotonic time of the last update while active
         self._fault = ''
         self._fault_reasons: list[str] = []
         self._fault_count = 0
@@ -99,6 +102,7 @@ class CanDriveBackend(ConveyorBackend):
             self._voltage = 0.0
             # a stall while the drive was disabled endangered nothing; from now on it counts
             self.bus.reset_lateness()
+            self._last_update = None
             self.protocol.enable()  # leaves the drive enabled at 0 V
             self._active = True
 
@@ -145,8 +149,12 @@ class CanDriveBackend(ConveyorBackend):
             self._period = period
             if not self._fault:
                 causes = self._causes()
+                stalled = self._stalled()
+                if stalled:
+                    causes.append(stalled)
                 if causes:
                     self._enter_fault(causes)
+            self._last_update = time.monotonic() if self._active else None
             drive = self._active and not self._fault
             applied = self.protocol.command_voltage(self._voltage if drive else 0.0)
             if applied is None and not self._fault:
@@ -184,6 +192,17 @@ class CanDriveBackend(ConveyorBackend):
         if lateness > limit:
             return f'feedback stale: a frame was decoded {lateness * 1e3:.0f} ms after it ' \
                    f'arrived (limit {limit * 1e3:.0f} ms): the driver stalled'
+        return ''
+
+    def _stalled(self) -> str:
+        """The control loop itself stopped longer than the stale limit while enabled."""
+        if not self._active or self._last_update is None:
+            return ''
+        gap = time.monotonic() - self._last_update
+        limit = self._stale_limit()
+        if gap > limit:
+            return f'control loop stalled: no update for {gap * 1e3:.0f} ms ' \
+                   f'(limit {limit * 1e3:.0f} ms)'
         return ''
 
     def _stale(self) -> str:
@@ -276,6 +295,7 @@ class CanDriveBackend(ConveyorBackend):
             if bus_faults:
                 return False, f'cannot recover: {bus_faults[0]}'
             self.bus.reset_lateness()  # the stall is over; a new one will count again
+            self._last_update = None
             ok, message = self.protocol.recover()
             if not ok:
                 return False, f'cannot recover: {message}'

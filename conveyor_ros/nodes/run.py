@@ -11,6 +11,9 @@ handler also writes the signal number to a wake-up socket, and a watcher thread 
 socket acts at once: ``on_signal(node)`` (0 V from the next control period on), then it wakes the
 executor and re-sends the signal to the main thread (whatever it waits in returns), where the
 handler raises KeyboardInterrupt, which ends the spin, a configure or a start-up alike.
+Where it lands inside rclpy's C++ (a message being taken), pybind11 turns it into another
+exception (RuntimeError "Unable to convert call argument"): after a signal, whatever ends the
+spin is that signal's stop, not a crash.
 """
 from __future__ import annotations
 
@@ -54,6 +57,7 @@ class _SignalWatch:
         self.on_signal = None
         self.received: int | None = None
         self._armed = True  # the handler raises KeyboardInterrupt once, while armed
+        self._interrupted = False  # the handler ran (it may run before the watcher reads)
         self._main = threading.main_thread().ident
         self._reader, self._writer = socket.socketpair()
         self._writer.setblocking(False)
@@ -67,6 +71,7 @@ class _SignalWatch:
         # main thread; once only, so that a second Ctrl-C cannot cut on_exit short
         if self._armed:
             self._armed = False
+            self._interrupted = True
             raise KeyboardInterrupt
 
     def _watch(self) -> None:
@@ -101,6 +106,11 @@ class _SignalWatch:
                 signal.pthread_kill(self._main, signum)
             except (OSError, ValueError):
                 pass
+
+    @property
+    def signalled(self) -> bool:
+        """A stop signal arrived (seen by the watcher or by the main thread's handler)."""
+        return self.received is not None or self._interrupted
 
     def disarm(self) -> None:
         """From now on signals change nothing but on_signal: cleanup must run to its end."""
@@ -189,8 +199,12 @@ def run(make_node, args=None, on_exit=None, on_signal=None, start=None,
     except (KeyboardInterrupt, ExternalShutdownException, *stop_on):
         pass
     except (StartupError, *STARTUP_ERRORS) as error:
-        print(f'error: {reason(error)}', file=sys.stderr)
-        status = 2
+        if not watch.signalled:
+            print(f'error: {reason(error)}', file=sys.stderr)
+            status = 2
+    except Exception:
+        if not watch.signalled:
+            raise
     finally:
         watch.disarm()
         if node is not None:
