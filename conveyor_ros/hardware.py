@@ -66,6 +66,9 @@ class ConveyorBackend(abc.ABC):
 
     #: short name shown in diagnostics ("simulator", "cia402", "vesc")
     name: str = 'backend'
+    #: its time is its own (simulated): it can stop while paused, run faster or slower than the
+    #: wall clock and be published as /clock. A real drive's time is the wall clock's.
+    can_freeze_time: bool = False
 
     @abc.abstractmethod
     def configure(self) -> None:

@@ -41,17 +41,19 @@ def test_every_field_describes_itself(cls):
 
 
 def test_out_of_range_names_parameter_and_range():
-    with pytest.raises(ValueError, match=r'drive\.node_id=200 is out of range: allowed \[1, 127\]'):
+    with pytest.raises(ValueError, match=r"parameter 'drive\.node_id' = 200 is invalid: "
+                                         r"allowed integer in \[1, 127\]"):
         config_from_dict(Cia402Config, {'node_id': 200}, prefix='drive.')
-    with pytest.raises(ValueError, match=r"angle_source='hall'.*'tachometer', 'pid_pos'"):
+    with pytest.raises(ValueError, match=r"'angle_source' = 'hall' is invalid: allowed one of "
+                                         r".*tachometer.*pid_pos"):
         VescConfig(angle_source='hall').validate()
-    with pytest.raises(ValueError, match='max_duty=0.99 is out of range'):
+    with pytest.raises(ValueError, match=r"'max_duty' = 0.99 is invalid: allowed \["):
         VescConfig(max_duty=0.99).validate()
     with pytest.raises(ValueError, match=r'unknown parameter\(s\) bus\.speed'):
         config_from_dict(BusConfig, {'speed': 1}, prefix='bus.')
     with pytest.raises(ValueError, match='master_node_id=1 must differ'):
         Cia402Config(node_id=1, master_node_id=1).validate()
-    with pytest.raises(ValueError, match='must be a number'):
+    with pytest.raises(ValueError, match="'tpdo_period' = 'fast' is invalid: allowed"):
         Cia402Config(tpdo_period='fast').validate()
 
 
@@ -73,9 +75,10 @@ def test_factory_chooses_by_name_and_rejects_others():
                            {'controller_id': 9})
     assert backend.name == 'vesc' and backend.protocol.config.controller_id == 9
     assert make_backend('cia402', BusConfig(interface='virtual'), {}).name == 'cia402'
-    with pytest.raises(ValueError, match="protocol='canopen' is not allowed"):
+    with pytest.raises(ValueError, match="'protocol' = 'canopen' is invalid: allowed one of "
+                                         "cia402, vesc"):
         make_backend('canopen', {}, {})
-    with pytest.raises(ValueError, match=r'drive\.controller_id=300'):
+    with pytest.raises(ValueError, match=r"'drive\.controller_id' = 300 is invalid"):
         make_backend('vesc', {}, {'controller_id': 300})
 
 

@@ -246,7 +246,7 @@ def test_applied_voltage_reports_what_the_duty_limit_leaves(request):
 def test_bus_voltage_window_and_rate_are_checked_parameters():
     with pytest.raises(ValueError, match='max_bus_voltage=12.0 must exceed'):
         VescConfig(min_bus_voltage=18.0, max_bus_voltage=12.0).validate()
-    with pytest.raises(ValueError, match='max_bus_voltage_rate=-1.0 is out of range'):
+    with pytest.raises(ValueError, match="'max_bus_voltage_rate' = -1.0 is invalid: allowed"):
         VescConfig(max_bus_voltage_rate=-1.0).validate()
     proto = VescProtocol(VescConfig(status_period=0.01))
     frames = [(24.0, 0.0), (22.0, 0.01), (22.1, 0.0101), (12.0, 0.1)]  # 2 V / 10 ms is fine

@@ -261,4 +261,4 @@ def test_emulator_cli_rejects_bad_arguments(capsys):
     assert '--rate-hz must be positive' in capsys.readouterr().err
     assert main(['--protocol', 'vesc', '--interface', 'virtual', '--channel', 'x',
                  '--node-id', '999']) == 2
-    assert 'drive.controller_id=999 is out of range' in capsys.readouterr().err
+    assert "parameter 'drive.controller_id' = 999 is invalid" in capsys.readouterr().err

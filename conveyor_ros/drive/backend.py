@@ -27,6 +27,7 @@ import typing
 
 import yaml
 
+from conveyor_ros.config import ParameterError
 from conveyor_ros.drive.bus import BusConfig, BusFactory, DriveBus
 from conveyor_ros.drive.cia402 import Cia402Config, Cia402Protocol
 from conveyor_ros.drive.protocol import DriveConfig, DriveProtocol, config_from_dict
@@ -328,8 +329,7 @@ def make_backend(protocol: str, bus_config: BusConfig | typing.Mapping,
     Raises ValueError naming a wrong parameter.
     """
     if protocol not in PROTOCOLS:
-        raise ValueError(f'parameter protocol={protocol!r} is not allowed: choose one of '
-                         f'{", ".join(map(repr, PROTOCOLS))}')
+        raise ParameterError('protocol', protocol, 'one of ' + ', '.join(PROTOCOLS))
     protocol_cls, config_cls = PROTOCOLS[protocol]
     if not isinstance(bus_config, BusConfig):
         bus_config = config_from_dict(BusConfig, bus_config, prefix='bus.')
@@ -359,8 +359,7 @@ def load_drive_config(path: str | pathlib.Path) -> tuple[str, BusConfig, DriveCo
         raise ValueError(f'{path}: expected a mapping with protocol, bus and drive')
     protocol = document['protocol']
     if protocol not in PROTOCOLS:
-        raise ValueError(f'{path}: parameter protocol={protocol!r} is not allowed: choose one of '
-                         f'{", ".join(map(repr, PROTOCOLS))}')
+        raise ValueError(f'{path}: {ParameterError("protocol", protocol, "one of " + ", ".join(PROTOCOLS))}')
     bus = config_from_dict(BusConfig, document.get('bus'), prefix='bus.')
     drive = config_from_dict(PROTOCOLS[protocol][1], document.get('drive'), prefix='drive.')
     return protocol, bus, drive

@@ -15,11 +15,11 @@ from __future__ import annotations
 
 import abc
 import dataclasses
-import math
 import typing
 
 import can
 
+from conveyor_ros.config import setting, specs
 from conveyor_ros.hardware import BackendError
 
 __all__ = [
@@ -30,88 +30,40 @@ __all__ = [
 
 def param(default, description: str, *, unit: str = '', min: float | None = None,
           max: float | None = None, choices: typing.Sequence | None = None):
-    """A config field with the metadata the ROS node turns into a ParameterDescriptor."""
-    metadata = {'description': description, 'unit': unit}
-    if min is not None:
-        metadata['min'] = min
-    if max is not None:
-        metadata['max'] = max
-    if choices is not None:
-        metadata['choices'] = list(choices)
-    return dataclasses.field(default=default, metadata=metadata)
+    """A drive or bus setting: `config.setting`, read-only (the bus and drive are set up from
+    it once, at configure)."""
+    return setting(default, description, unit=unit, min=min, max=max, choices=choices,
+                   read_only=True)
 
 
 def parameters(config_cls_or_obj) -> list[dict]:
-    """Describe every field: name, type, default, description, unit, min/max or choices.
-
-    This is all the ROS node needs to declare parameters generically.
-    """
-    out = []
-    for f in dataclasses.fields(config_cls_or_obj):
-        entry = {'name': f.name, 'type': _field_type(f), 'default': f.default}
-        entry.update(f.metadata)
-        out.append(entry)
-    return out
-
-
-def _field_type(f: dataclasses.Field) -> type:
-    t = f.type if isinstance(f.type, type) else {'int': int, 'float': float, 'str': str,
-                                                  'bool': bool}.get(str(f.type), str)
-    return t
+    """Describe every field: name, type, default, description, unit, min/max or choices."""
+    return [dict(spec.meta, name=spec.name, type=spec.kind, default=spec.default)
+            for spec in specs(config_cls_or_obj)]
 
 
 def config_from_dict(cls, values: typing.Mapping | None, *, prefix: str = ''):
     """Build ``cls`` from a mapping, rejecting unknown keys by name, coercing ints to floats."""
     values = dict(values or {})
-    names = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = sorted(set(values) - set(names))
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - names)
     if unknown:
         raise ValueError(f'unknown parameter(s) {", ".join(prefix + u for u in unknown)}; '
                          f'known: {", ".join(sorted(names))}')
-    kwargs = {}
-    for key, value in values.items():
-        kind = _field_type(names[key])
-        if kind is float and isinstance(value, int) and not isinstance(value, bool):
-            value = float(value)
-        kwargs[key] = value
-    config = cls(**kwargs)
+    config = cls(**values)
     config.validate(prefix=prefix)
     return config
 
 
 @dataclasses.dataclass
 class ConfigBase:
-    """Generic validation from field metadata; subclasses add cross-field checks."""
+    """Validation by `config.check` (one validator, one message); subclasses add cross-field
+    checks in ``validate``."""
 
     def validate(self, prefix: str = '') -> None:
-        """Raise ValueError naming the parameter and what is allowed."""
-        for f in dataclasses.fields(self):
-            value = getattr(self, f.name)
-            name = prefix + f.name
-            kind = _field_type(f)
-            unit = f.metadata.get('unit', '')
-            if kind is float and isinstance(value, int) and not isinstance(value, bool):
-                value = float(value)
-                setattr(self, f.name, value)
-            if kind in (int, float) and (isinstance(value, bool)
-                                         or not isinstance(value, (int, float))):
-                raise ValueError(f'parameter {name} must be a number, got {value!r}')
-            if kind is int and not isinstance(value, int):
-                raise ValueError(f'parameter {name} must be an integer, got {value!r}')
-            if kind is float and not math.isfinite(value):
-                raise ValueError(f'parameter {name} must be finite, got {value!r}')
-            if kind is str and not isinstance(value, str):
-                raise ValueError(f'parameter {name} must be a string, got {value!r}')
-            if kind is bool and not isinstance(value, bool):
-                raise ValueError(f'parameter {name} must be true or false, got {value!r}')
-            lo, hi = f.metadata.get('min'), f.metadata.get('max')
-            if (lo is not None and value < lo) or (hi is not None and value > hi):
-                raise ValueError(f'parameter {name}={value!r} is out of range: allowed '
-                                 f'[{lo}, {hi}]{" " + unit if unit else ""}')
-            choices = f.metadata.get('choices')
-            if choices is not None and value not in choices:
-                raise ValueError(f'parameter {name}={value!r} is not allowed: choose one of '
-                                 f'{", ".join(map(repr, choices))}')
+        """Raise ParameterError (a ValueError) naming the parameter and what is allowed."""
+        for spec in specs(self):
+            setattr(self, spec.name, spec.check(getattr(self, spec.name), prefix + spec.name))
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

@@ -31,63 +31,62 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64
 from std_srvs.srv import SetBool, Trigger
 
+from ..config import ParameterError, Settings, setting, specs
 from ..hardware import ConveyorBackend, Feedback, Health
-from ..plant.parameters import INF, ParameterError
-from .params import declare, runtime_guard
+from .params import bind, declare_settings
 from .recorder import LoopRecorder
 
 
-def _number(default, unit, description, low, high=INF, low_inclusive=True, integer=False):
-    return (default, {'unit': unit, 'description': description, 'min': low, 'max': high,
-                      'min_inclusive': low_inclusive, 'integer': integer})
+def _name(default: str, description: str):
+    return setting(default, description)
 
 
-#: Parameters every conveyor node has (simulator and driver alike).
-INTERFACE_PARAMETERS = {
-    'rate_hz': _number(1000.0, 'Hz', 'control rate: one command and one state per period',
-                       1.0, 10000.0),
-    'voltage_limit': _number(24.0, 'V', 'commands beyond +-limit are clamped', 0.0, 1000.0,
-                             low_inclusive=False),
-    'command_timeout': _number(0.2, 's', 'no command for this long: 0 V (0 disables)', 0.0, 3600.0),
-    'diagnostics_period': _number(1.0, 's', 'period of /diagnostics', 0.05, 60.0),
+@dataclasses.dataclass(frozen=True)
+class InterfaceSettings(Settings):
+    """What every conveyor node has (simulator and driver alike)."""
+
+    rate_hz: float = setting(1000.0, 'control rate: one command and one state per period',
+                             unit='Hz', min=1.0, max=10000.0, read_only=True)
+    voltage_limit: float = setting(24.0, 'commands beyond +-limit are clamped', unit='V',
+                                   min=0.0, max=1000.0, min_inclusive=False)
+    command_timeout: float = setting(0.2, 'no command for this long: 0 V (0 disables)',
+                                     unit='s', min=0.0, max=3600.0)
+    diagnostics_period: float = setting(1.0, 'period of /diagnostics', unit='s', min=0.05,
+                                        max=60.0)
     # 50 as ros2_control's controller_manager asks for its loop; without the right to it the
     # loop runs on with normal scheduling and a warning
-    'realtime_priority': _number(50, '', 'SCHED_FIFO priority of the control loop thread '
-                                 '(0 = normal scheduling; needs CAP_SYS_NICE or rtprio)', 0, 98,
-                                 integer=True),
-    'motor_joint_name': ('motor', {'description': 'JointState name of the motor joint',
-                                   'type_of': str}),
-    'load_joint_name': ('load', {'description': 'JointState name of the load joint',
-                                 'type_of': str}),
-    'record_file': ('', {'description': 'MCAP file recording every control period (empty: '
-                         'off); ~/reset and each new start continue in NAME-1.mcap, ...',
-                         'type_of': str}),
-}
+    realtime_priority: int = setting(50, 'SCHED_FIFO priority of the control loop thread '
+                                     '(0 = normal scheduling; needs CAP_SYS_NICE or rtprio)',
+                                     min=0, max=98, read_only=True)
+    motor_joint_name: str = _name('motor', 'JointState name of the motor joint')
+    load_joint_name: str = _name('load', 'JointState name of the load joint')
+    record_file: str = setting('', 'MCAP file recording every control period (empty: off); '
+                               '~/reset and each new start continue in NAME-1.mcap, ...')
 
-#: Only meaningful when the backend's clock is simulated.
-SIMULATED_TIME_PARAMETERS = {
-    'publish_clock': (False, {'description': 'publish /clock with the simulation time',
-                              'type_of': bool}),
-    'real_time_factor': _number(1.0, '', 'simulated seconds per wall second (0 = as fast as '
-                                'possible)', 0.0, 1000.0),
-}
+    def check_fields(self) -> None:
+        """Two distinct, non-empty JointState names (a controller finds its joint by name)."""
+        for name in JOINT_NAMES:
+            if not getattr(self, name).strip():
+                raise ParameterError(name, getattr(self, name), 'a non-empty name')
+        if self.motor_joint_name == self.load_joint_name:
+            raise ParameterError('load_joint_name', self.load_joint_name,
+                                 f'a name other than motor_joint_name ({self.motor_joint_name!r})')
 
-READ_ONLY = ('rate_hz', 'publish_clock', 'realtime_priority')
+
+@dataclasses.dataclass(frozen=True)
+class SimulatedTimeSettings(Settings):
+    """Only for a backend whose time is its own (``ConveyorBackend.can_freeze_time``)."""
+
+    publish_clock: bool = setting(False, 'publish /clock with the simulation time',
+                                  read_only=True)
+    real_time_factor: float = setting(1.0, 'simulated seconds per wall second (0 = as fast as '
+                                      'possible)', min=0.0, max=1000.0)
+
+
 JOINT_NAMES = ('motor_joint_name', 'load_joint_name')
 SPIN_MARGIN = 0.0002  # s
 LATENESS_WINDOW = 2000  # cycles kept for the lateness percentiles in diagnostics
 SENSOR_QOS = 10
-
-
-def check_joint_names(settings: dict) -> None:
-    """Two distinct, non-empty JointState names (a controller finds its joint by name)."""
-    motor, load = (settings[name] for name in JOINT_NAMES)
-    for name in JOINT_NAMES:
-        if not settings[name].strip():
-            raise ParameterError(name, settings[name], 'a non-empty name')
-    if motor == load:
-        raise ParameterError('load_joint_name', load,
-                             f'a name other than motor_joint_name ({motor!r})')
 
 
 @dataclasses.dataclass
@@ -104,24 +103,24 @@ class CommandState:
 class ConveyorInterface:
     """Wires one backend to the shared topics, services and parameters of ``node``."""
 
-    def __init__(self, node, make_backend, simulated_clock: bool = False):
+    def __init__(self, node, make_backend):
         """Declare the shared parameters, then build the backend with
-        ``make_backend(period)`` (it may declare its own parameters and raise ParameterError)."""
+        ``make_backend(period)`` (it may declare its own parameters and raise ParameterError);
+        a backend that can freeze time gets the simulated-time parameters too."""
         self.node = node
-        self.simulated_clock = simulated_clock
-        specs = dict(INTERFACE_PARAMETERS)
-        if simulated_clock:
-            specs.update(SIMULATED_TIME_PARAMETERS)
         self._lock = threading.RLock()  # cycle() holds it while reading the command
-        self.settings = declare(node, specs, read_only=READ_ONLY)
-        check_joint_names(self.settings)
+        self.settings = declare_settings(node, InterfaceSettings)
         self._diag_timer = None
         self._running = threading.Event()  # the loop runs (the callbacks below ask)
-        node.add_on_set_parameters_callback(runtime_guard(specs, self._apply_settings))
-        node.add_post_set_parameters_callback(self._after_settings)
-        self.period = 1.0 / self.settings['rate_hz']
+        self.period = 1.0 / self.settings.rate_hz
         self.backend: ConveyorBackend = make_backend(self.period)
-        self._lock = threading.RLock()  # cycle() holds it while reading the command
+        self.simulated_clock = self.backend.can_freeze_time
+        self.time_settings = (declare_settings(node, SimulatedTimeSettings)
+                              if self.simulated_clock else SimulatedTimeSettings())
+        bind(node, specs(InterfaceSettings), self._apply_settings,
+             check=lambda changes: self.settings.replace(**changes))
+        if self.simulated_clock:
+            bind(node, specs(SimulatedTimeSettings), self._apply_time_settings)
         self.command = CommandState()
         self._applied = 0.0
         self._halted = False  # a signal: 0 V from now on, whatever the command
@@ -142,7 +141,7 @@ class ConveyorInterface:
         self._skipped = 0  # periods a drive's loop skipped after a stall
         self._thread = None
         self._monotonic_to_wall = time.time() - time.monotonic()
-        self._origin_ns = 0 if self.settings.get('publish_clock') else time.time_ns()
+        self._origin_ns = 0 if self.time_settings.publish_clock else time.time_ns()
         self._log_every = {}
         self._recorder: LoopRecorder | None = None
         self._recorded_files = 0  # files made so far: the next one is numbered after them
@@ -158,27 +157,27 @@ class ConveyorInterface:
         self._applied_pub = node.create_publisher(Float64, 'voltage_applied', SENSOR_QOS)
         self._diag_pub = node.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self._clock_pub = (node.create_publisher(Clock, '/clock', 10)
-                           if self.settings.get('publish_clock') else None)
+                           if self.time_settings.publish_clock else None)
         node.create_service(Trigger, '~/reset', self._on_reset)
         node.create_service(SetBool, '~/pause', self._on_pause)
 
     # ------------------------------------------------------------------ parameters
     def _apply_settings(self, changes: dict) -> None:
+        """An accepted change (post-set): the new settings, then their side effects."""
         with self._lock:
-            check_joint_names({**self.settings, **changes})  # ValueError: refused with the reason
-            self.settings.update(changes)
-
-    def _after_settings(self, parameters) -> None:
-        """Side effects of an accepted change (declarations pass here too)."""
-        if self._running.is_set() and any(p.name == 'record_file' for p in parameters):
+            self.settings = self.settings.replace(**changes)
+        if self._running.is_set() and 'record_file' in changes:
             self._stop_recording()
             self._start_recording()
-        if self._diag_timer is not None and any(p.name == 'diagnostics_period'
-                                                for p in parameters):
+        if self._diag_timer is not None and 'diagnostics_period' in changes:
             # a new timer: rcl's change of period would only count after the next old-period call
             self.node.destroy_timer(self._diag_timer)
-            self._diag_timer = self.node.create_timer(self.settings['diagnostics_period'],
+            self._diag_timer = self.node.create_timer(self.settings.diagnostics_period,
                                                       self.publish_diagnostics)
+
+    def _apply_time_settings(self, changes: dict) -> None:
+        with self._lock:
+            self.time_settings = self.time_settings.replace(**changes)
 
     # ------------------------------------------------------------------ commands
     def _throttled(self, key: str, message: str, every: float = 1.0) -> None:
@@ -198,7 +197,7 @@ class ConveyorInterface:
                 command.rejected += 1
                 rejected = command.rejected
             else:
-                limit = self.settings['voltage_limit']
+                limit = self.settings.voltage_limit
                 if abs(value) > limit:
                     command.clamped += 1
                     value = math.copysign(limit, value)
@@ -217,7 +216,7 @@ class ConveyorInterface:
         with self._lock:
             if self._halted:
                 return 0.0
-            timeout = self.settings['command_timeout']
+            timeout = self.settings.command_timeout
             age = now - self.command.received_at
             tripped = timeout > 0.0 and age > timeout
             if tripped and not self._watchdog_tripped and self.command.count:
@@ -226,7 +225,7 @@ class ConveyorInterface:
             if tripped or self.command.count == 0:
                 return 0.0
             # the limit as it is now, every period: lowering it also limits the command held
-            limit = self.settings['voltage_limit']
+            limit = self.settings.voltage_limit
             voltage = max(-limit, min(limit, self.command.requested))
             if voltage == self.command.requested:
                 self._limited_at = None
@@ -262,7 +261,7 @@ class ConveyorInterface:
 
     # ------------------------------------------------------------------ recording
     def _start_recording(self) -> None:
-        path = self.settings['record_file']
+        path = self.settings.record_file
         if not path:
             return
         from .recorder import numbered
@@ -301,7 +300,7 @@ class ConveyorInterface:
         self._running.set()
         self._thread = threading.Thread(target=self._loop, name='conveyor-loop', daemon=True)
         self._thread.start()
-        self._diag_timer = self.node.create_timer(self.settings['diagnostics_period'],
+        self._diag_timer = self.node.create_timer(self.settings.diagnostics_period,
                                                   self.publish_diagnostics)
 
     def stop(self) -> None:
@@ -319,7 +318,7 @@ class ConveyorInterface:
         self._stop_recording()
 
     def _raise_priority(self) -> None:
-        priority = self.settings['realtime_priority']
+        priority = self.settings.realtime_priority
         if not priority:
             self._scheduling = 'normal (realtime_priority 0)'
             return
@@ -343,7 +342,7 @@ class ConveyorInterface:
         deadline = time.monotonic()
         anchor = None  # (cycles, monotonic s) where the drift measurement starts again
         while self._running.is_set():
-            rtf = self.settings.get('real_time_factor', 1.0)
+            rtf = self.time_settings.real_time_factor
             now = time.monotonic()
             if rtf > 0.0 and now < deadline:
                 # sleep to just short of the deadline (the kernel wakes us ~0.1 ms late), then
@@ -441,7 +440,7 @@ class ConveyorInterface:
         self._applied_pub.publish(Float64(data=applied))
         joints = JointState()
         joints.header.stamp = stamp
-        joints.name = [self.settings['motor_joint_name'], self.settings['load_joint_name']]
+        joints.name = [self.settings.motor_joint_name, self.settings.load_joint_name]
         joints.position = [feedback.motor_angle, feedback.load_position]
         joints.velocity = [feedback.motor_velocity, feedback.load_velocity]
         joints.effort = [feedback.motor_torque, math.nan]  # no force sensor on the load
@@ -454,7 +453,7 @@ class ConveyorInterface:
         with self._lock:
             status = self.backend.status()
             command = dataclasses.replace(self.command)
-            timeout = self.settings['command_timeout']
+            timeout = self.settings.command_timeout
             tripped = self._watchdog_tripped
             paused = self._paused
             cycles, stamp_ns = self._cycles, self._last_stamp_ns

@@ -9,39 +9,28 @@ Extra services: ``~/enable``, ``~/disable``, ``~/recover`` (std_srvs/Trigger).
 from __future__ import annotations
 
 import dataclasses
-import math
 import sys
 
 from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from std_srvs.srv import Trigger
 
+from ..config import Settings, setting, specs
 from ..drive.backend import PROTOCOLS, make_backend
 from ..drive.bus import BusConfig
 from ..hardware import BackendError
 from .conveyor_interface import ConveyorInterface
-from .params import declare
+from .params import declare, declare_settings
 from .run import reason, run
 
-DRIVER_PARAMETERS = {
-    'protocol': ('cia402', {'description': 'drive protocol', 'choices': sorted(PROTOCOLS)}),
-    'autostart': (True, {'description': 'configure and activate at start', 'type_of': bool}),
-}
 
+@dataclasses.dataclass(frozen=True)
+class DriverSettings(Settings):
+    """The driver node's own settings; ``bus.*`` and ``drive.*`` come from the protocol's
+    config dataclasses."""
 
-def config_specs(config_cls, prefix: str) -> dict:
-    """ROS parameter specs from a drive/bus config dataclass (its ``param`` metadata)."""
-    specs = {}
-    for field in dataclasses.fields(config_cls):
-        meta = dict(field.metadata)
-        kind = field.type if isinstance(field.type, type) else {
-            'int': int, 'float': float, 'str': str, 'bool': bool}.get(str(field.type), str)
-        if kind in (int, float) and not isinstance(field.default, bool):
-            meta.update(min=meta.get('min', -math.inf), max=meta.get('max', math.inf),
-                        min_inclusive=True, integer=kind is int)
-        elif 'choices' not in meta:
-            meta['type_of'] = kind
-        specs[prefix + field.name] = (field.default, meta)
-    return specs
+    protocol: str = setting('cia402', 'drive protocol', choices=sorted(PROTOCOLS),
+                            read_only=True)
+    autostart: bool = setting(True, 'configure and activate at start', read_only=True)
 
 
 class DriverNode(LifecycleNode):
@@ -49,8 +38,8 @@ class DriverNode(LifecycleNode):
 
     def __init__(self, **node_options):
         super().__init__(self.NODE_NAME, **node_options)
-        self.driver_settings = declare(self, DRIVER_PARAMETERS, read_only=DRIVER_PARAMETERS)
-        self.interface = ConveyorInterface(self, self._make_backend, simulated_clock=False)
+        self.driver_settings = declare_settings(self, DriverSettings)
+        self.interface = ConveyorInterface(self, self._make_backend)
         self.backend = self.interface.backend
         self._active = False
         for name, handler in (('enable', self._on_enable), ('disable', self._on_disable),
@@ -60,7 +49,7 @@ class DriverNode(LifecycleNode):
     def start(self) -> None:
         """``autostart``: configure and activate. After construction, so that a signal during
         configure (finding the drive can take seconds) still finds a node to shut down."""
-        if self.driver_settings['autostart']:
+        if self.driver_settings.autostart:
             if self.trigger_configure() == TransitionCallbackReturn.SUCCESS:
                 self.trigger_activate()
 
@@ -69,10 +58,8 @@ class DriverNode(LifecycleNode):
         self.interface.halt()
 
     def _make_backend(self, period: float):
-        protocol = self.driver_settings['protocol']
-        bus_specs = config_specs(BusConfig, 'bus.')
-        drive_specs = config_specs(PROTOCOLS[protocol][1], 'drive.')
-        values = declare(self, {**bus_specs, **drive_specs}, read_only={**bus_specs, **drive_specs})
+        protocol = self.driver_settings.protocol
+        values = declare(self, specs(BusConfig, 'bus.') + specs(PROTOCOLS[protocol][1], 'drive.'))
         bus = {k[len('bus.'):]: v for k, v in values.items() if k.startswith('bus.')}
         drive = {k[len('drive.'):]: v for k, v in values.items() if k.startswith('drive.')}
         return make_backend(protocol, bus, drive)

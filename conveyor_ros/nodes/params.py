@@ -1,16 +1,16 @@
-"""Declare ROS parameters from dataclass field metadata, with descriptors, ranges and one-line
-errors naming the parameter and its allowed range.
+"""ROS parameters from `conveyor_ros.config` settings, and back.
 
-Metadata keys (as in ``plant.parameters``): ``description``, ``unit``, ``min``, ``max``,
-``min_inclusive``, ``integer`` for numbers; ``choices`` for strings. Fields without numeric
-bounds or choices (bools, strings, lists) are declared as they are.
+This module only maps: each `config.Spec` becomes a declared parameter with a descriptor (its
+description, allowed range, read-only flag); the values read back go through the one validator
+(`config.check`) and build the Settings dataclass. At runtime `bind` validates a change in the
+on-set callback (a refused change never reaches the running loop) and applies it in the
+post-set callback (rclpy's ``add_post_set_parameters_callback``).
 """
 from __future__ import annotations
 
-import dataclasses
 import math
 import re
-from typing import Any, Iterable, Mapping
+from typing import Any, Callable, Iterable, Mapping
 
 import yaml
 from rcl_interfaces.msg import (
@@ -23,122 +23,99 @@ from rcl_interfaces.msg import (
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rclpy.parameter import Parameter
 
-from ..plant.parameters import ParameterError, check_value, describe_range
+from ..config import ParameterError, Spec, specs
 
-_ROS_MAX = 1e300  # ROS ranges are finite and inclusive; the exact bound is checked by check_value
+__all__ = ['ParameterError', 'bind', 'declare', 'declare_settings', 'specs']
 
-
-def spec_of(field: dataclasses.Field) -> dict:
-    return dict(field.metadata)
+_ROS_MAX = 1e300  # ROS ranges are finite and inclusive; the exact bound is checked by config.check
 
 
-def validate(name: str, value: Any, meta: Mapping[str, Any]) -> Any:
-    """Check one value against its metadata; return it normalized or raise ParameterError."""
-    if 'choices' in meta:
-        if value not in meta['choices']:
-            raise ParameterError(name, value, 'one of ' + ', '.join(map(str, meta['choices'])))
-        return value
-    if 'min' in meta:
-        return check_value(name, value, meta)
-    if isinstance(meta.get('type_of'), type) and not isinstance(value, meta['type_of']):
-        raise ParameterError(name, value, f'a {meta["type_of"].__name__}')
-    if meta.get('finite_list'):
-        value = list(value)
-        if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in value):
-            raise ParameterError(name, value, 'a list of finite numbers')
-        return [float(v) for v in value]
-    return value
-
-
-def _descriptor(name: str, meta: Mapping[str, Any], read_only: bool) -> ParameterDescriptor:
-    text = meta.get('description', '')
-    if 'min' in meta:
-        constraints = describe_range(meta)
-    elif 'choices' in meta:
-        constraints = 'one of ' + ', '.join(map(str, meta['choices']))
-    else:
-        constraints = meta.get('unit', '')
-    descriptor = ParameterDescriptor(name=name, description=text,
-                                     additional_constraints=constraints, read_only=read_only)
-    if 'min' in meta:
+def _descriptor(spec: Spec) -> ParameterDescriptor:
+    descriptor = ParameterDescriptor(name=spec.name, description=spec.description,
+                                     additional_constraints=spec.allowed,
+                                     read_only=spec.read_only)
+    if spec.kind in (int, float):
         # numbers accept int or float from YAML (``rate_hz: 1000``); ranges still documented
         descriptor.dynamic_typing = True
-        low = meta['min'] if math.isfinite(meta['min']) else -_ROS_MAX
-        high = meta['max'] if math.isfinite(meta['max']) else _ROS_MAX
-        if meta.get('integer'):
+        low = spec.meta.get('min', -math.inf)
+        high = spec.meta.get('max', math.inf)
+        low = low if math.isfinite(low) else -_ROS_MAX
+        high = high if math.isfinite(high) else _ROS_MAX
+        if spec.kind is int:
             descriptor.integer_range = [IntegerRange(
                 from_value=int(max(low, -2**62)), to_value=int(min(high, 2**62)), step=0)]
         else:
             descriptor.floating_point_range = [FloatingPointRange(
                 from_value=float(low), to_value=float(high), step=0.0)]
-    elif isinstance(meta.get('default'), list):
+    elif spec.kind is tuple:
         descriptor.type = ParameterType.PARAMETER_DOUBLE_ARRAY
     return descriptor
 
 
-def declare(node, specs: Mapping[str, tuple[Any, Mapping[str, Any]]],
-            read_only: Iterable[str] = ()) -> dict:
-    """Declare each ``name: (default, metadata)``; return the validated values.
+def declare(node, settings: Iterable[Spec]) -> dict[str, Any]:
+    """Declare each setting; return ``{name: value}`` checked by `config.check`.
 
     Raises ParameterError (one line: name, value, allowed range) on the first bad value.
     """
-    read_only = set(read_only)
     values = {}
-    for name, (default, meta) in specs.items():
-        meta = dict(meta, default=default)
+    for spec in settings:
         # an empty list has no type of its own: declare the type, read [] for "not set"
-        initial = Parameter.Type.DOUBLE_ARRAY if default == [] else default
+        default = list(spec.default) if spec.kind is tuple else spec.default
+        initial = Parameter.Type.DOUBLE_ARRAY if spec.kind is tuple and not default else default
         try:
-            value = node.declare_parameter(name, initial,
-                                           _descriptor(name, meta, name in read_only)).value
-            if value is None and default == []:
-                value = []
+            value = node.declare_parameter(spec.name, initial, _descriptor(spec)).value
         except (InvalidParameterValueException, InvalidParameterTypeException) as error:
             found = re.search(r"value \((.*?)\) for|to '(.*?)' of type", str(error))
             shown = next((g for g in (found.groups() if found else ()) if g), '?')
-            allowed = (describe_range(meta) if 'min' in meta else
-                       'one of ' + ', '.join(map(str, meta['choices'])) if 'choices' in meta
-                       else f'a value like {default!r}')
-            raise ParameterError(name, shown, allowed) from None
-        values[name] = validate(name, value, meta)
+            raise ParameterError(spec.name, shown, spec.allowed) from None
+        if value is None and spec.kind is tuple:
+            value = ()
+        values[spec.name] = spec.check(value)
     return values
 
 
-def specs_from_dataclass(cls, prefix: str = '', skip: Iterable[str] = ()) -> dict:
-    skip = set(skip)
-    result = {}
-    for field in dataclasses.fields(cls):
-        if field.name in skip:
-            continue
-        default = field.default if field.default is not dataclasses.MISSING else field.default_factory()
-        if isinstance(default, tuple):
-            default = list(default)
-        result[prefix + field.name] = (default, field.metadata)
-    return result
+def declare_settings(node, cls, prefix: str = ''):
+    """Declare every setting of a Settings dataclass as ``prefix + field``; return the instance
+    (cross-field rules included: ParameterError names the parameter)."""
+    values = declare(node, specs(cls, prefix))
+    return cls.from_mapping({name[len(prefix):]: value for name, value in values.items()},
+                            prefix=prefix)
 
 
-def runtime_guard(specs: Mapping[str, tuple[Any, Mapping[str, Any]]], apply) -> Any:
-    """An on-set-parameters callback: validate every changed value against ``specs``; refuse the
-    whole change with the reason if any is bad, else ``apply({name: value})``."""
+def bind(node, settings: Iterable[Spec], apply: Callable[[dict], None],
+         check: Callable[[dict], None] | None = None) -> None:
+    """Runtime changes of ``settings``: each new value is checked, then ``check(changes)`` (the
+    cross-field rules; it raises ParameterError or ValueError to refuse) in the on-set
+    callback, which refuses the whole change with the reason; ``apply(changes)`` runs in the
+    post-set callback, with the values as checked, only for a change that was accepted."""
+    by_name = {spec.name: spec for spec in settings}
 
-    def callback(parameters) -> SetParametersResult:
-        accepted = {}
-        for parameter in parameters:
-            if parameter.name not in specs:
-                continue
-            default, meta = specs[parameter.name]
-            try:
-                accepted[parameter.name] = validate(parameter.name, parameter.value,
-                                                    dict(meta, default=default))
-            except ParameterError as error:
-                return SetParametersResult(successful=False, reason=str(error))
+    def checked(parameters) -> dict:
+        return {p.name: by_name[p.name].check(() if p.value is None and by_name[p.name].kind
+                                              is tuple else p.value)
+                for p in parameters if p.name in by_name}
+
+    def on_set(parameters) -> SetParametersResult:
         try:
-            apply(accepted)
-        except ValueError as error:
+            changes = checked(parameters)
+            if changes and check is not None:
+                check(changes)
+        except ValueError as error:  # ParameterError included
             return SetParametersResult(successful=False, reason=str(error))
         return SetParametersResult(successful=True)
 
-    return callback
+    def post_set(parameters) -> None:
+        changes = checked(parameters)
+        if changes:
+            apply(changes)
+
+    node.add_on_set_parameters_callback(on_set)
+    node.add_post_set_parameters_callback(post_set)
+
+
+def values_of(settings_obj, prefix: str = '') -> Mapping[str, Any]:
+    """``{prefix + field: value}`` of a Settings instance (as the node's parameters)."""
+    return {prefix + name: value for name, value in settings_obj.to_dict().items()}
 
 
 # ------------------------------------------------------------------ command-line -p values

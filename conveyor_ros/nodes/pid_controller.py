@@ -17,6 +17,7 @@ README for their margins on the linearized model and why the frictionless linear
 from __future__ import annotations
 
 import collections
+import dataclasses
 import math
 import sys
 
@@ -25,30 +26,35 @@ from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64
 
-from .params import declare, runtime_guard
+from ..config import Settings, setting, specs
+from .params import bind, declare_settings
 from .run import run
 
 
 def _gain(default, unit, description, low=0.0, high=1e6):
-    return (default, {'unit': unit, 'description': description, 'min': low, 'max': high,
-                      'min_inclusive': True})
+    return setting(default, description, unit=unit, min=low, max=high)
 
 
-PID_PARAMETERS = {
-    'setpoint': _gain(0.0, 'm', 'load position setpoint (also: load_position_setpoint topic)',
-                      -1e6),
-    'kp': _gain(2.0, 'V/m', 'proportional gain'),
-    'ki': _gain(1.0, 'V/(m s)', 'integral gain'),
-    'kd': _gain(0.0, 'V s/m', 'derivative gain (on the measurement, filtered)'),
-    'derivative_filter': _gain(0.02, 's', 'time constant of the derivative filter', 0.0, 10.0),
-    'output_limit': _gain(24.0, 'V', 'output clamp; the integrator stops while clamped', 0.0, 1000.0),
-    'rate_hz': (100.0, {'unit': 'Hz', 'description': 'control rate', 'min': 0.0, 'max': 10000.0}),
-    'best_effort': (False, {'description': 'publish voltage_cmd best effort instead of reliable',
-                            'type_of': bool}),
-    'applied_tolerance': _gain(0.05, 'V', 'voltage_applied this close to our recent outputs: '
-                               'the plant applies what we ask, so the integrator runs',
-                               0.0, 1000.0),
-}
+@dataclasses.dataclass(frozen=True)
+class PidSettings(Settings):
+    setpoint: float = _gain(0.0, 'm', 'load position setpoint (also: load_position_setpoint '
+                            'topic)', -1e6)
+    kp: float = _gain(2.0, 'V/m', 'proportional gain')
+    ki: float = _gain(1.0, 'V/(m s)', 'integral gain')
+    kd: float = _gain(0.0, 'V s/m', 'derivative gain (on the measurement, filtered)')
+    derivative_filter: float = _gain(0.02, 's', 'time constant of the derivative filter', 0.0,
+                                     10.0)
+    output_limit: float = _gain(24.0, 'V', 'output clamp; the integrator stops while clamped',
+                                0.0, 1000.0)
+    rate_hz: float = setting(100.0, 'control rate', unit='Hz', min=0.0, max=10000.0,
+                             min_inclusive=False, read_only=True)
+    best_effort: bool = setting(False, 'publish voltage_cmd best effort instead of reliable',
+                                read_only=True)
+    applied_tolerance: float = _gain(0.05, 'V', 'voltage_applied this close to our recent '
+                                     'outputs: the plant applies what we ask, so the '
+                                     'integrator runs', 0.0, 1000.0)
+
+
 APPLIED_WINDOW = 1.0  # s: outputs this recent may be what voltage_applied reports (latency)
 APPLIED_STALE = 1.0  # s: no voltage_applied for this long: the plant is not known to apply
 HOLD_LOG_AFTER = 1.0  # s: a hold this long is logged (a step or a fast approach holds briefly)
@@ -88,10 +94,10 @@ class PidController(Node):
 
     def __init__(self, **node_options):
         super().__init__(self.NODE_NAME, **node_options)
-        self.settings = declare(self, PID_PARAMETERS, read_only=('rate_hz', 'best_effort'))
-        self.add_on_set_parameters_callback(runtime_guard(PID_PARAMETERS, self._retune))
+        self.settings = declare_settings(self, PidSettings)
+        bind(self, specs(PidSettings), self._retune)
         self.law = self._make_law(self.settings)
-        self.setpoint = self.settings['setpoint']
+        self.setpoint = self.settings.setpoint
         self.measurement = None
         self._last_time = None
         self._applied = None  # (volts, time s) of the latest voltage_applied
@@ -100,21 +106,21 @@ class PidController(Node):
         self._hold_logged = False
         self._hold_logged_at = -math.inf
         qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT
-                         if self.settings['best_effort'] else ReliabilityPolicy.RELIABLE)
+                         if self.settings.best_effort else ReliabilityPolicy.RELIABLE)
         self.publisher = self.create_publisher(Float64, 'voltage_cmd', qos)
         self.create_subscription(Float64, 'load_position', self._on_measurement, 10)
         self.create_subscription(Float64, 'load_position_setpoint', self._on_setpoint, 10)
         self.create_subscription(Float64, 'voltage_applied', self._on_applied, 10)
-        self.create_timer(1.0 / self.settings['rate_hz'], self._tick)
+        self.create_timer(1.0 / self.settings.rate_hz, self._tick)
         self.get_logger().info(f'PID on load_position: setpoint {self.setpoint:g} m, kp '
                                f'{self.law.kp:g}, ki {self.law.ki:g}, kd {self.law.kd:g}')
 
     @staticmethod
-    def _make_law(s) -> PidLaw:
-        return PidLaw(s['kp'], s['ki'], s['kd'], s['output_limit'], s['derivative_filter'])
+    def _make_law(s: PidSettings) -> PidLaw:
+        return PidLaw(s.kp, s.ki, s.kd, s.output_limit, s.derivative_filter)
 
     def _retune(self, changes: dict) -> None:
-        self.settings.update(changes)
+        self.settings = self.settings.replace(**changes)
         if 'setpoint' in changes:
             self.setpoint = changes['setpoint']
         for name in ('kp', 'ki', 'kd', 'output_limit', 'derivative_filter'):
@@ -146,7 +152,7 @@ class PidController(Node):
         if self._applied is None or now - self._applied[1] > APPLIED_STALE:
             return f'no voltage_applied from the plant for {APPLIED_STALE:g} s'
         applied = self._applied[0]
-        tolerance = self.settings['applied_tolerance']
+        tolerance = self.settings.applied_tolerance
         asked = [volts for _, volts in self._outputs]
         if min(asked) - tolerance <= applied <= max(asked) + tolerance:
             return ''

@@ -10,40 +10,32 @@ import math
 
 import numpy as np
 
+from ..config import INF, Settings, setting
 from ..hardware import ConveyorBackend, Feedback, Health, Status
-from .parameters import INF, PlantParameters, check_value
+from .parameters import PlantParameters
 from .simulation import InitialState, Plant, steps_in
 
 
-def _field(default, unit, description, low, high=INF, low_inclusive=True, integer=False):
-    return dataclasses.field(default=default, metadata={
-        'unit': unit, 'description': description, 'min': low, 'max': high,
-        'min_inclusive': low_inclusive, 'integer': integer})
-
-
 @dataclasses.dataclass(frozen=True)
-class SensorModel:
+class SensorModel(Settings):
     """How the simulated sensors differ from the true state."""
 
-    encoder_resolution: int = _field(0, 'counts/rev', 'motor encoder counts per revolution '
-                                     '(0 = ideal)', 0, 1 << 30, integer=True)
-    motor_angle_noise: float = _field(0.0, 'rad', 'std. dev. of white noise on the motor angle', 0.0)
-    load_position_noise: float = _field(0.0, 'm', 'std. dev. of white noise on the load position',
-                                        0.0)
-    measurement_delay: float = _field(0.0, 's', 'sensor delay, rounded to whole periods', 0.0, 1.0)
-    noise_seed: int = _field(0, '', 'seed of the noise generator (runs are repeatable)', 0,
-                             2**31 - 1, integer=True)
-
-    def __post_init__(self):
-        for f in dataclasses.fields(self):
-            object.__setattr__(self, f.name, check_value(f.name, getattr(self, f.name), f.metadata))
+    encoder_resolution: int = setting(0, 'motor encoder counts per revolution (0 = ideal)',
+                                      unit='counts/rev', min=0, max=1 << 30, read_only=True)
+    motor_angle_noise: float = setting(0.0, 'std. dev. of white noise on the motor angle',
+                                       unit='rad', min=0.0, max=INF, read_only=True)
+    load_position_noise: float = setting(0.0, 'std. dev. of white noise on the load position',
+                                         unit='m', min=0.0, max=INF, read_only=True)
+    measurement_delay: float = setting(0.0, 'sensor delay, rounded to whole periods', unit='s',
+                                       min=0.0, max=1.0, read_only=True)
+    noise_seed: int = setting(0, 'seed of the noise generator (runs are repeatable)', min=0,
+                              max=2**31 - 1, read_only=True)
 
 
 class SimulatedConveyor(ConveyorBackend):
     """The paper's plant stepped in fixed steps; one ``update`` = one control period."""
 
     name = 'simulator'
-    clock_is_simulated = True
     can_freeze_time = True
 
     def __init__(self, params: PlantParameters, model: str = 'nonlinear', step: float = 1e-3,

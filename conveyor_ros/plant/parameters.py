@@ -13,63 +13,23 @@ from typing import Any, Mapping
 
 import yaml
 
-INF = math.inf
+from ..config import INF, ParameterError, Settings, setting
+
+__all__ = ['INF', 'ParameterError', 'PlantParameters', 'load_ros_parameters']
 
 
 def _field(default, unit: str, description: str, low: float, high: float = INF,
-           low_inclusive: bool = False, integer: bool = False):
-    return dataclasses.field(default=default, metadata={
-        'unit': unit, 'description': description, 'min': low, 'max': high,
-        'min_inclusive': low_inclusive, 'integer': integer})
-
-
-class ParameterError(ValueError):
-    """A parameter is outside its allowed range; the message names it and the range."""
-
-    def __init__(self, name: str, value: Any, allowed: str):
-        super().__init__(f'parameter {name!r} = {value!r} is invalid: allowed {allowed}')
-        self.name = name
-        self.value = value
-        self.allowed = allowed
-
-
-def describe_range(meta: Mapping[str, Any]) -> str:
-    """Human-readable allowed range, e.g. '(0, inf) kg' or 'integer in [1, 500]'."""
-    low_bracket = '[' if meta.get('min_inclusive') else '('
-    high_bracket = ']' if meta['max'] != INF else ')'
-    kind = 'integer in ' if meta.get('integer') else ''
-    unit = f" {meta['unit']}" if meta.get('unit') else ''
-    return f"{kind}{low_bracket}{meta['min']:g}, {meta['max']:g}{high_bracket}{unit}"
-
-
-def check_value(name: str, value: Any, meta: Mapping[str, Any]) -> float | int:
-    """Validate one value against its metadata; return it converted (int or float)."""
-    allowed = describe_range(meta)
-    if isinstance(value, bool):
-        raise ParameterError(name, value, allowed)
-    if meta.get('integer'):
-        if isinstance(value, float) and value.is_integer():
-            value = int(value)
-        if not isinstance(value, int):
-            raise ParameterError(name, value, allowed)
-    else:
-        if not isinstance(value, (int, float)):
-            raise ParameterError(name, value, allowed)
-        value = float(value)
-        if not math.isfinite(value):
-            raise ParameterError(name, value, allowed)
-    low, high = meta['min'], meta['max']
-    too_low = value < low if meta.get('min_inclusive') else value <= low
-    if too_low or value > high:
-        raise ParameterError(name, value, allowed)
-    return value
+           low_inclusive: bool = False):
+    """Table 1 values are positive unless said otherwise: the low bound is exclusive."""
+    return setting(default, description, unit=unit, min=low, max=high,
+                   min_inclusive=low_inclusive, read_only=True)
 
 
 @dataclasses.dataclass(frozen=True)
-class PlantParameters:
+class PlantParameters(Settings):
     """Physical parameters of the conveyor (Table 1), SI units."""
 
-    sections: int = _field(1, '', 'number N of belt sections', 1, 500, True, integer=True)
+    sections: int = _field(1, '', 'number N of belt sections', 1, 500, True)
     load_mass: float = _field(0.5, 'kg', 'load mass M', 0.0)
     section_mass: float = _field(0.01, 'kg', 'mass m_i of each belt section', 0.0)
     spring_k: float = _field(20.0, 'N/m', 'linear stiffness k of every belt spring', 0.0)
@@ -90,10 +50,6 @@ class PlantParameters:
     stiction_ratio: float = _field(2.0, '', 'stiction over Coulomb level F_s / F_c', 1.0, INF, True)
     stribeck_velocity: float = _field(0.001, 'm/s', 'Stribeck velocity v_s', 0.0)
 
-    def __post_init__(self):
-        for f in dataclasses.fields(self):
-            object.__setattr__(self, f.name, check_value(f.name, getattr(self, f.name), f.metadata))
-
     # Per-body and per-spring views, so the models can treat each body and spring alike.
     @property
     def masses(self) -> list[float]:
@@ -106,24 +62,16 @@ class PlantParameters:
         return [self.coulomb_per_kg * m for m in self.masses]
 
     @classmethod
-    def from_mapping(cls, values: Mapping[str, Any]) -> 'PlantParameters':
-        """Build from a mapping; keys that are not plant parameters are ignored."""
-        names = {f.name for f in dataclasses.fields(cls)}
-        return cls(**{k: v for k, v in values.items() if k in names})
+    def from_mapping(cls, values: Mapping[str, Any] | None, *, prefix: str = '',
+                     strict: bool = False) -> 'PlantParameters':
+        """Build from a mapping; keys that are not plant parameters are ignored (a node's
+        parameters hold other settings too)."""
+        return super().from_mapping(values, prefix=prefix, strict=strict)
 
     @classmethod
     def from_yaml(cls, path: str) -> 'PlantParameters':
         return cls.from_mapping(load_ros_parameters(path))
 
-    def replace(self, **changes) -> 'PlantParameters':
-        return dataclasses.replace(self, **changes)
-
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
-
-
-def parameter_metadata(cls=PlantParameters) -> dict[str, Mapping[str, Any]]:
-    return {f.name: f.metadata for f in dataclasses.fields(cls)}
 
 
 def load_ros_parameters(path: str) -> dict:

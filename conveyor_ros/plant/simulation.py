@@ -6,10 +6,43 @@ import math
 
 import numpy as np
 
+from ..config import Settings, setting
 from .models import MODEL_NAMES, StateLayout, make_model
-from .parameters import PlantParameters, check_value
+from .parameters import PlantParameters
 
 DEFAULT_STEP = 1e-3  # s; the simulator node's default integration step (one per 1 kHz period)
+_BIG = 1e9  # bounds of initial values: any finite value a user means
+
+
+def _initial(unit: str, description: str):
+    return setting(0.0, description, unit=unit, min=-_BIG, max=_BIG, read_only=True)
+
+
+@dataclasses.dataclass(frozen=True)
+class SimulationSettings(Settings):
+    """How the plant is simulated: which model, the step, the linearization, the start."""
+
+    model: str = setting('nonlinear', "which of the paper's models runs", choices=MODEL_NAMES,
+                         read_only=True)
+    integration_step: float = setting(DEFAULT_STEP, 'fixed integration step; a whole fraction '
+                                      'of 1/rate_hz', unit='s', min=0.0, max=0.01,
+                                      min_inclusive=False, read_only=True)
+    linearization_alpha: float = setting(0.0, 'equilibrium alpha of the linearized model '
+                                         '(eq. 15)', unit='m', min=-1e6, max=1e6, read_only=True)
+    linearization_q: float = setting(0.5, 'generalized Jacobian weight q', min=0.0, max=1.0,
+                                     read_only=True)
+    initial_load_position: float = _initial('m', 'x_m at start and after ~/reset')
+    initial_motor_angle: float = _initial('rad', 'theta at start and after ~/reset')
+    initial_load_velocity: float = _initial('m/s', 'v_m at start')
+    initial_motor_velocity: float = _initial('rad/s', 'omega at start')
+    initial_armature_current: float = _initial('A', 'i_a at start')
+    initial_section_positions: tuple[float, ...] = setting(
+        (), 'x_1..x_N at start (empty: all 0)', unit='m', read_only=True)
+
+    def initial_state(self) -> 'InitialState':
+        return InitialState(self.initial_load_position, self.initial_motor_angle,
+                            self.initial_load_velocity, self.initial_motor_velocity,
+                            self.initial_armature_current, self.initial_section_positions)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,10 +92,7 @@ class Plant:
     def __init__(self, params: PlantParameters, model: str = 'nonlinear',
                  step: float = DEFAULT_STEP, initial: InitialState = InitialState(),
                  alpha: float = 0.0, q: float = 0.5):
-        if model not in MODEL_NAMES:
-            raise ValueError(f'parameter \'model\' = {model!r} is invalid: allowed one of '
-                             f'{", ".join(MODEL_NAMES)}')
-        check_value('integration_step', step, {'unit': 's', 'min': 0.0, 'max': 0.01})
+        SimulationSettings(model=model, integration_step=step)  # the same rules as the node's
         self.params = params
         self.model_name = model
         self.model = make_model(model, params, alpha=alpha, q=q)
