@@ -282,3 +282,28 @@ def test_exception_in_a_callback_leaves_last_frame_at_zero_volts(rig_factory, pr
     time.sleep(0.3)
     assert 'injected failure' in rig.text
     assert rig.last_command_volts() == 0.0, rig.text
+
+
+@pytest.mark.parametrize('protocol', PROTOCOLS)
+def test_enable_and_disable_are_the_lifecycle_transitions(rig_factory, probe, protocol):
+    """Issue 9: ~/disable deactivates (0 V, lifecycle 'inactive'), ~/enable activates again
+    (lifecycle 'active'), so get_state always says whether the drive is enabled."""
+    from lifecycle_msgs.srv import GetState
+
+    def state():
+        return probe.call(GetState, '/conveyor_driver/get_state',
+                          GetState.Request()).current_state.label
+
+    rig = start(rig_factory, probe, protocol, '-p', 'command_timeout:=5.0')
+    drive_until_applied(probe, 4.0)
+    assert state() == 'active'
+    answer = probe.call(Trigger, '/conveyor_driver/disable', Trigger.Request())
+    assert answer.success, answer.message
+    assert state() == 'inactive'
+    rig.inject('last')
+    probe.wait_for(lambda: rig.last_command_volts() == 0.0, 10.0, 'the drive told 0 V')
+    answer = probe.call(Trigger, '/conveyor_driver/enable', Trigger.Request())
+    assert answer.success, answer.message
+    assert state() == 'active'
+    drive_until_applied(probe, 4.0)
+    assert rig.process.poll() is None, rig.text

@@ -4,7 +4,9 @@ interface as the simulator (topics, services, parameters, diagnostics, watchdog,
 A lifecycle node: configure opens the bus and finds the drive; activate enables it at 0 V and
 starts the control loop; deactivate, cleanup, shutdown and errors command 0 V and disable.
 With ``autostart: true`` (default) it walks itself to active, so ``ros2 run`` just works.
-Extra services: ``~/enable``, ``~/disable``, ``~/recover`` (std_srvs/Trigger).
+Extra services: ``~/enable`` (configure if needed, then activate), ``~/disable`` (deactivate),
+``~/recover`` (std_srvs/Trigger): enable and disable are the lifecycle transitions, so
+``get_state`` always says whether the drive is enabled.
 """
 from __future__ import annotations
 
@@ -42,6 +44,7 @@ class DriverNode(LifecycleNode):
         self.interface = ConveyorInterface(self, self._make_backend)
         self.backend = self.interface.backend
         self._active = False
+        self._last_error = ''  # why the last transition failed (the services' answer)
         for name, handler in (('enable', self._on_enable), ('disable', self._on_disable),
                               ('recover', self._on_recover)):
             self.create_service(Trigger, f'~/{name}', handler)
@@ -69,7 +72,8 @@ class DriverNode(LifecycleNode):
         try:
             self.backend.configure()
         except BackendError as error:
-            self.get_logger().error(f'configure failed: {reason(error)}')
+            self._last_error = f'configure failed: {reason(error)}'
+            self.get_logger().error(self._last_error)
             return TransitionCallbackReturn.FAILURE
         self.get_logger().info(f'{self.backend.name} drive found on {self.backend.bus_config.interface}'
                                f' {self.backend.bus_config.channel}')
@@ -79,7 +83,8 @@ class DriverNode(LifecycleNode):
         try:
             self.backend.activate()
         except BackendError as error:
-            self.get_logger().error(f'activate failed: {reason(error)}')
+            self._last_error = f'activate failed: {reason(error)}'
+            self.get_logger().error(self._last_error)
             return TransitionCallbackReturn.FAILURE
         self.interface.start()
         self._active = True
@@ -114,23 +119,36 @@ class DriverNode(LifecycleNode):
         self._zero_and_disable()
         self.backend.cleanup()
 
-    # --- services ---
+    # --- services: ~/enable and ~/disable are the lifecycle transitions, so the node's
+    # lifecycle state always says whether the drive is enabled ---
+    def _state(self) -> str:
+        return self._state_machine.current_state[1]
+
     def _on_enable(self, request, response):
-        if self._active:
+        if self._state() == 'active':
             response.success, response.message = True, 'already enabled'
             return response
-        try:
-            self.backend.activate()
-        except BackendError as error:
-            response.success, response.message = False, reason(error)
+        self._last_error = ''
+        if self._state() == 'unconfigured' and \
+                self.trigger_configure() != TransitionCallbackReturn.SUCCESS:
+            response.success = False
+            response.message = self._last_error or 'configure failed'
             return response
-        self.interface.start()
-        self._active = True
+        if self._state() != 'inactive':
+            response.success, response.message = False, f'cannot enable from {self._state()}'
+            return response
+        if self.trigger_activate() != TransitionCallbackReturn.SUCCESS:
+            response.success = False
+            response.message = self._last_error or 'activate failed'
+            return response
         response.success, response.message = True, 'drive enabled at 0 V'
         return response
 
     def _on_disable(self, request, response):
-        self._zero_and_disable()
+        if self._state() == 'active':
+            self.trigger_deactivate()
+        else:
+            self._zero_and_disable()  # whatever the state: 0 V and disabled
         response.success, response.message = True, 'drive disabled at 0 V'
         return response
 
