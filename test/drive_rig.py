@@ -32,15 +32,15 @@ def _with_injector(protocol, bus_config, drive_config=None, bus_factory=None):
 
 
 def _arm_callbacks():
-    original = conveyor_interface.ConveyorInterface._on_command
+    original = conveyor_interface.ConveyorNodeCore._on_command
 
     def on_command(self, message):
         if ARMED['explode']:
             raise RuntimeError('injected failure in the voltage_cmd callback')
         return original(self, message)
-    conveyor_interface.ConveyorInterface._on_command = on_command
+    conveyor_interface.ConveyorNodeCore._on_command = on_command
 
-    cycle = conveyor_interface.ConveyorInterface.cycle
+    cycle = conveyor_interface.ConveyorNodeCore.cycle
 
     def stalling_cycle(self, now):
         if ARMED['stall']:  # this one control cycle takes that long, as in a machine stall
@@ -48,7 +48,7 @@ def _arm_callbacks():
             ARMED['stall'] = 0.0
             print(f'STALL_END={time.monotonic()}', flush=True)
         return cycle(self, now)
-    conveyor_interface.ConveyorInterface.cycle = stalling_cycle
+    conveyor_interface.ConveyorNodeCore.cycle = stalling_cycle
 
 
 def report(emulator):

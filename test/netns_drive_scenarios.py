@@ -108,8 +108,8 @@ def stall(protocol: str) -> int:
     if not domain_id:
         print('RESULT fail: ROS_DOMAIN_ID not set', flush=True)
         return 2
-    from scenario_children import Child, ros_env, ros_node
-    env = ros_env(domain_id)
+    from scenario_children import Child, child_ros_env, ros_node
+    env = child_ros_env(domain_id)
     os.environ.update(ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
     os.environ.pop('ROS_LOCALHOST_ONLY', None)
 

@@ -19,7 +19,7 @@ import time
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(ROOT, 'test'))
 
-from scenario_children import Child, ros_env, ros_node  # noqa: E402
+from scenario_children import Child, child_ros_env, ros_node  # noqa: E402
 
 GROUP = '239.74.163.3'  # multicast group on the namespace's loopback only
 SETPOINT = 0.3
@@ -53,7 +53,7 @@ def main() -> int:
         print('RESULT fail: ROS_DOMAIN_ID not set', flush=True)
         return 2
     # Before rclpy is imported: this process keeps to loopback too.
-    env = ros_env(domain_id)
+    env = child_ros_env(domain_id)
     os.environ.update(ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
     os.environ.pop('ROS_LOCALHOST_ONLY', None)
 

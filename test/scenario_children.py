@@ -332,7 +332,7 @@ class ForkedChild:
         return ''.join(self.lines[-lines:])
 
 
-def ros_env(domain_id: str) -> dict:
+def child_ros_env(domain_id: str) -> dict:
     env = dict(os.environ)
     env.update(ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', ROS_DOMAIN_ID=domain_id,
                PYTHONUNBUFFERED='1', PYTHONFAULTHANDLER='1',

@@ -45,7 +45,7 @@ import can
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(ROOT, 'test'))
 
-from scenario_children import ForkServer, ros_env, ros_node  # noqa: E402
+from scenario_children import ForkServer, child_ros_env, ros_node  # noqa: E402
 
 CHANNEL = 'vcan0'
 SETPOINT = 0.3
@@ -129,7 +129,7 @@ def restore_link() -> None:
     subprocess.run([tool('tc'), 'qdisc', 'del', 'dev', CHANNEL, 'root'], capture_output=True)
 
 
-class Probe:
+class GuestProbe:
     """The test's ROS node; one DriveView per protocol (namespace)."""
 
     def __init__(self, domain_id: int, protocols: list[str]):
@@ -559,7 +559,7 @@ def cpu_report(children: dict) -> str:
     return ', '.join(parts)
 
 
-def run_all(probe: Probe, servers: dict[str, ForkServer], env: dict, protocols: list[str],
+def run_all(probe: GuestProbe, servers: dict[str, ForkServer], env: dict, protocols: list[str],
             cases: list[str], tmpdir: str) -> None:
     children: dict = {}
     t0 = time.monotonic()
@@ -675,7 +675,7 @@ def main() -> int:
         print(f'RESULT setup fail: {CHANNEL} is {link_state()} (not in the vcan_guest?)',
               flush=True)
         return 2
-    env = ros_env(domain_id)
+    env = child_ros_env(domain_id)
     os.environ.update(ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
     os.environ.pop('ROS_LOCALHOST_ONLY', None)
     start = time.monotonic()
@@ -690,7 +690,7 @@ def main() -> int:
     }
     try:
         with tempfile.TemporaryDirectory() as tmpdir:
-            probe = Probe(int(domain_id), protocols)
+            probe = GuestProbe(int(domain_id), protocols)
             run_all(probe, servers, env, protocols, cases, tmpdir)
     except Exception as exc:  # noqa: BLE001
         result('setup', False, f'{type(exc).__name__}: {exc}')

@@ -18,7 +18,7 @@ PID = 'conveyor_ros.nodes.pid_controller'
 PROTOCOLS = ['cia402', 'vesc']
 
 
-class Rig:
+class DriverRig:
     """test/drive_rig.py as a process: driver node + emulated drive on a private virtual bus."""
 
     def __init__(self, protocol, domain_id, *ros_args):
@@ -64,7 +64,7 @@ def rig_factory(domain_id):
     rigs = []
 
     def make(protocol, *ros_args):
-        rig = Rig(protocol, domain_id, *ros_args)
+        rig = DriverRig(protocol, domain_id, *ros_args)
         rigs.append(rig)
         return rig
     yield make

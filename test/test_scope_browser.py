@@ -73,7 +73,7 @@ class Scope:
         return self.process.returncode
 
 
-class Rig:
+class ScopeRig:
     def __init__(self, playwright):
         self.domain = new_domain_id()
         self.probe = Probe(self.domain, 'scope_probe')
@@ -151,7 +151,7 @@ def rig():
     _require_browser()
     from playwright.sync_api import sync_playwright
     with sync_playwright() as playwright:
-        r = Rig(playwright)
+        r = ScopeRig(playwright)
         try:
             yield r
         finally:

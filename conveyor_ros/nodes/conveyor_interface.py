@@ -100,7 +100,7 @@ class CommandState:
     rejected: int = 0
 
 
-class ConveyorInterface:
+class ConveyorNodeCore:
     """Wires one backend to the shared topics, services and parameters of ``node``."""
 
     def __init__(self, node, make_backend):

@@ -20,7 +20,7 @@ from ..config import Settings, setting, specs
 from ..drive.backend import PROTOCOLS, make_backend
 from ..drive.bus import BusConfig
 from ..hardware import BackendError
-from .conveyor_interface import ConveyorInterface
+from .conveyor_interface import ConveyorNodeCore
 from .params import declare, declare_settings
 from .run import reason, run
 
@@ -41,7 +41,7 @@ class DriverNode(LifecycleNode):
     def __init__(self, **node_options):
         super().__init__(self.NODE_NAME, **node_options)
         self.driver_settings = declare_settings(self, DriverSettings)
-        self.interface = ConveyorInterface(self, self._make_backend)
+        self.interface = ConveyorNodeCore(self, self._make_backend)
         self.backend = self.interface.backend
         self._active = False
         self._last_error = ''  # why the last transition failed (the services' answer)

@@ -9,7 +9,7 @@ from rclpy.node import Node
 from ..plant.backend import SensorModel, SimulatedConveyor
 from ..plant.parameters import PlantParameters
 from ..plant.simulation import SimulationSettings
-from .conveyor_interface import ConveyorInterface
+from .conveyor_interface import ConveyorNodeCore
 from .params import declare_settings
 from .run import run
 
@@ -22,7 +22,7 @@ class SimulatorNode(Node):
 
     def __init__(self, **node_options):
         super().__init__(self.NODE_NAME, **node_options)
-        self.interface = ConveyorInterface(self, self._make_backend)
+        self.interface = ConveyorNodeCore(self, self._make_backend)
 
     def start(self) -> None:
         """Run the plant (after construction, so that a signal meanwhile finds a whole node)."""

@@ -78,7 +78,14 @@ def equilibrium(params: PlantParameters, alpha: float = 0.0) -> np.ndarray:
     return z
 
 
-class NonlinearModel:
+class _MotorTorque:
+    """What every model has: the motor's torque K_m i_a from a state (``params``, ``layout``)."""
+
+    def motor_torque(self, z: np.ndarray) -> float:
+        return self.params.torque_constant * z[self.layout.armature_current]
+
+
+class NonlinearModel(_MotorTorque):
     """Cubic springs + LuGre friction. ``friction=False`` drops friction (p' = 0, F_f = 0)."""
 
     name = 'nonlinear'
@@ -132,9 +139,6 @@ class NonlinearModel:
     def stepper(self, step: float) -> 'NonlinearStepper':
         return NonlinearStepper(self, step)
 
-    def motor_torque(self, z: np.ndarray) -> float:
-        return self.params.torque_constant * z[self.layout.armature_current]
-
 
 class NonlinearStepper:
     """Fixed-step RODAS4 (see ``kernels.rodas4_advance``), input held over each step."""
@@ -153,7 +157,7 @@ class NonlinearStepper:
         return kernels.rodas4_advance(z, float(voltage), self.step, int(steps), *self._tail)
 
 
-class _LinearTimeInvariant:
+class _LinearTimeInvariant(_MotorTorque):
     """Shared by the linear and linearized models: dz/dt = A z + B V, y = C z + D V."""
 
     name = 'lti'
@@ -187,9 +191,6 @@ class _LinearTimeInvariant:
 
     def stepper(self, step: float) -> 'ExactStepper':
         return ExactStepper(self, step)
-
-    def motor_torque(self, z: np.ndarray) -> float:
-        return self.params.torque_constant * z[self.layout.armature_current]
 
 
 class ExactStepper:
