@@ -18,7 +18,8 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from conveyor_ros.drive import backend as drive_backend  # noqa: E402
+from std_msgs.msg import Float64  # noqa: E402
+
 from conveyor_ros.drive.bus import BusConfig  # noqa: E402
 from conveyor_ros.drive.emulator import FaultInjector, make_emulator, make_plant  # noqa: E402
 from conveyor_ros.nodes import conveyor_interface, driver  # noqa: E402
@@ -27,19 +28,20 @@ INJECTOR = FaultInjector()
 ARMED = {'explode': False, 'stall': 0.0}
 
 
-def _with_injector(protocol, bus_config, drive_config=None, bus_factory=None):
-    return drive_backend.make_backend(protocol, bus_config, drive_config, INJECTOR)
+class RigDriver(driver.DriverNode):
+    """The driver node with one more voltage_cmd callback, which raises once armed: an
+    exception out of a callback of the node's executor."""
+
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        self.create_subscription(Float64, 'voltage_cmd', self._maybe_explode, 10)
+
+    def _maybe_explode(self, message):
+        if ARMED['explode']:
+            raise RuntimeError('injected failure in the voltage_cmd callback')
 
 
 def _arm_callbacks():
-    original = conveyor_interface.ConveyorNodeCore._on_command
-
-    def on_command(self, message):
-        if ARMED['explode']:
-            raise RuntimeError('injected failure in the voltage_cmd callback')
-        return original(self, message)
-    conveyor_interface.ConveyorNodeCore._on_command = on_command
-
     cycle = conveyor_interface.ConveyorNodeCore.cycle
 
     def stalling_cycle(self, now):
@@ -89,7 +91,6 @@ def commands(emulator):
 def main():
     protocol, channel, ros_args = sys.argv[1], sys.argv[2], sys.argv[3:]
     bus = BusConfig(interface='virtual', channel=channel)
-    driver.make_backend = _with_injector  # the driver's bus can be made to fail on demand
     _arm_callbacks()
     emulator = make_emulator(protocol, make_plant(), bus)
     emulator.open()
@@ -115,7 +116,8 @@ def main():
                  '-p', 'drive.master_heartbeat_timeout:=2.0']
     args += ros_args
     try:
-        code = driver.main(args)
+        # the driver's bus can be made to fail on demand
+        code = driver.main(args, node_class=RigDriver, bus_factory=INJECTOR)
     finally:
         report(emulator)  # what the drive was told last, after the node is gone
         emulator.close()

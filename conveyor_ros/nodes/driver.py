@@ -11,6 +11,7 @@ Extra services: ``~/enable`` (configure if needed, then activate), ``~/disable``
 from __future__ import annotations
 
 import dataclasses
+import functools
 import sys
 
 from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
@@ -18,7 +19,7 @@ from std_srvs.srv import Trigger
 
 from ..config import Settings, setting, specs
 from ..drive.backend import PROTOCOLS, make_backend
-from ..drive.bus import BusConfig
+from ..drive.bus import BusConfig, BusFactory
 from ..hardware import BackendError
 from .conveyor_interface import ConveyorNodeCore
 from .params import declare, declare_settings
@@ -38,8 +39,11 @@ class DriverSettings(Settings):
 class DriverNode(LifecycleNode):
     NODE_NAME = 'conveyor_driver'
 
-    def __init__(self, **node_options):
+    def __init__(self, bus_factory: BusFactory | None = None, **node_options):
+        """``bus_factory`` makes the python-can bus (default: ``can.Bus``); tests pass one whose
+        buses fail on demand (``drive.testing.FaultInjector``)."""
         super().__init__(self.NODE_NAME, **node_options)
+        self._bus_factory = bus_factory
         self.driver_settings = declare_settings(self, DriverSettings)
         self.interface = ConveyorNodeCore(self, self._make_backend)
         self.backend = self.interface.backend
@@ -65,7 +69,7 @@ class DriverNode(LifecycleNode):
         values = declare(self, specs(BusConfig, 'bus.') + specs(PROTOCOLS[protocol][1], 'drive.'))
         bus = {k[len('bus.'):]: v for k, v in values.items() if k.startswith('bus.')}
         drive = {k[len('drive.'):]: v for k, v in values.items() if k.startswith('drive.')}
-        return make_backend(protocol, bus, drive)
+        return make_backend(protocol, bus, drive, self._bus_factory)
 
     # --- lifecycle ---
     def on_configure(self, state) -> TransitionCallbackReturn:
@@ -157,9 +161,13 @@ class DriverNode(LifecycleNode):
         return response
 
 
-def main(args=None) -> int:
-    return run(DriverNode, args, start=DriverNode.start, on_signal=DriverNode.halt,
-               on_exit=DriverNode.shutdown_drive)
+def main(args=None, node_class: type[DriverNode] = DriverNode,
+         bus_factory: BusFactory | None = None) -> int:
+    """``node_class`` and ``bus_factory`` are seams for tests (a subclass that adds a fault, a
+    bus that fails on demand); ``ros2 run`` uses the defaults."""
+    return run(functools.partial(node_class, bus_factory=bus_factory), args,
+               start=node_class.start, on_signal=node_class.halt,
+               on_exit=node_class.shutdown_drive, node_name=node_class.NODE_NAME)
 
 
 if __name__ == '__main__':

@@ -166,7 +166,7 @@ def _init(argv: list[str]) -> None:
 
 
 def run(make_node, args=None, on_exit=None, on_signal=None, start=None,
-        stop_on: tuple = ()) -> int:
+        stop_on: tuple = (), node_name: str | None = None) -> int:
     """Init, ``node = make_node()``, ``start(node)``, spin until SIGINT or SIGTERM (or one of
     the exceptions ``stop_on`` out of a callback: a node that has finished), then
     ``on_exit(node)``, destroy, shutdown. Returns the exit status: 0, or 2 after a start-up error.
@@ -174,7 +174,8 @@ def run(make_node, args=None, on_exit=None, on_signal=None, start=None,
     ``on_signal(node)`` runs on the watcher thread the moment a signal arrives (keep it short:
     command zero volts). A ``make_node`` with a ``NODE_NAME`` (the node classes here) gets the
     command line's ``-p`` values as ``parameter_overrides`` (see
-    ``params.command_line_overrides``; NODE_NAME selects the node-prefixed ones).
+    ``params.command_line_overrides``; NODE_NAME selects the node-prefixed ones), and so does
+    any ``make_node`` when ``node_name`` is given.
     """
     argv = list(sys.argv if args is None else args)
     watch = _SignalWatch()
@@ -184,7 +185,7 @@ def run(make_node, args=None, on_exit=None, on_signal=None, start=None,
         _init(argv)
         executor = SingleThreadedExecutor()
         watch.executor = executor
-        node_name = getattr(make_node, 'NODE_NAME', None)
+        node_name = node_name or getattr(make_node, 'NODE_NAME', None)
         if node_name is None:
             node = make_node()
         else:
