@@ -70,7 +70,7 @@ from conveyor_ros.drive import vesc  # noqa: E402
 from conveyor_ros.drive.backend import make_backend  # noqa: E402
 from conveyor_ros.drive.bus import BusConfig  # noqa: E402
 from conveyor_ros.drive.cia402 import Cia402Config  # noqa: E402
-from conveyor_ros.drive.emulator import make_emulator, make_plant  # noqa: E402
+from conveyor_ros.drive.emulation import make_emulator, make_plant  # noqa: E402
 from conveyor_ros.drive.vesc import Packet, VescConfig  # noqa: E402
 
 PROTOCOLS = ('cia402', 'vesc')
@@ -98,7 +98,7 @@ def configured_frames(protocol: str) -> list[tuple[str, int, bool, float, str]]:
     if protocol == 'cia402':
         c = Cia402Config()
         # RPDO1 = controlword (2) + voltage INTEGER16 (2); TPDO1 = statusword (2) + position
-        # INTEGER32 (4); TPDO2 = velocity INTEGER32 (4) + current INTEGER16 (2) (cia402.py)
+        # INTEGER32 (4); TPDO2 = velocity INTEGER32 (4) + current INTEGER16 (2) (cia402/master.py)
         return [('RPDO1 cmd 0x201', 4, False, RATE_HZ, 'driver'),
                 ('master heartbeat 0x77F', 1, False, 1 / c.master_heartbeat_period, 'driver'),
                 ('TPDO1 0x181', 6, False, 1 / c.tpdo_period, 'drive'),
@@ -298,7 +298,7 @@ import os, sys, threading, time
 import can
 from conveyor_ros.drive.backend import make_backend
 from conveyor_ros.drive.bus import BusConfig
-from conveyor_ros.drive.emulator import make_emulator, make_plant
+from conveyor_ros.drive.emulation import make_emulator, make_plant
 
 protocol, channel, seconds = sys.argv[1], sys.argv[2], float(sys.argv[3])
 period = 1e-3

@@ -20,7 +20,8 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from conveyor_ros.drive import backend as drive_backend  # noqa: E402
 from conveyor_ros.drive.bus import BusConfig  # noqa: E402
-from conveyor_ros.drive.emulator import FaultInjector, make_emulator, make_plant  # noqa: E402
+from conveyor_ros.drive.emulation import make_emulator, make_plant  # noqa: E402
+from conveyor_ros.drive.testing import FaultInjector  # noqa: E402
 from conveyor_ros.nodes import conveyor_interface, driver  # noqa: E402
 
 INJECTOR = FaultInjector()

@@ -119,10 +119,10 @@ def stall(protocol: str) -> int:
     from std_srvs.srv import Trigger
 
     from conveyor_ros.drive.bus import BusConfig
-    from conveyor_ros.drive.emulator import DcMotorStandIn, make_emulator
+    from conveyor_ros.drive.emulation import make_emulator, make_plant
 
     extra = {'command_timeout': 5.0} if protocol == 'vesc' else {}
-    emulator = make_emulator(protocol, DcMotorStandIn(),
+    emulator = make_emulator(protocol, make_plant(),
                              BusConfig(interface='udp_multicast', channel=GROUP), **extra)
     commands: list[tuple[float, float]] = []  # (receive time, volts the drive applies)
     record = emulator._record_command

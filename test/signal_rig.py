@@ -25,7 +25,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import can  # noqa: E402
 import drive_rig  # noqa: E402
 
-from conveyor_ros.drive.emulator import DriveEmulator  # noqa: E402
+from conveyor_ros.drive.emulation import DriveEmulator  # noqa: E402
 from conveyor_ros.nodes import driver  # noqa: E402
 
 LAST_NONZERO = {'at': None}

@@ -686,7 +686,7 @@ def main() -> int:
         'nodes': ForkServer(['conveyor_ros.nodes.driver', 'conveyor_ros.nodes.pid_controller'],
                             name='nodes'),
         'emulators': ForkServer(['conveyor_ros.drive.emulator_cli'],
-                                warm='conveyor_ros.drive.emulator:make_plant', name='emulators'),
+                                warm='conveyor_ros.drive.emulation:make_plant', name='emulators'),
     }
     try:
         with tempfile.TemporaryDirectory() as tmpdir:

@@ -98,9 +98,11 @@ def test_installed_cia402_driver_and_emulator_find_the_eds(workspace):
     script = ('from conveyor_ros.drive.bus import BusConfig; '
               'from conveyor_ros.drive.cia402 import Cia402Config, Cia402Protocol, '
               'default_eds_path; '
-              'from conveyor_ros.drive.emulator import Cia402DriveEmulator, DcMotorStandIn; '
+              'from conveyor_ros.drive.emulation import Cia402DriveEmulator; '
+              'from conveyor_ros.plant.parameters import PlantParameters; '
+              'from conveyor_ros.plant.simulation import Plant; '
               'Cia402Protocol(Cia402Config()); '
-              "Cia402DriveEmulator(DcMotorStandIn(), BusConfig(interface='virtual')); "
+              "Cia402DriveEmulator(Plant(PlantParameters()), BusConfig(interface='virtual')); "
               'print(default_eds_path())')
     result = in_workspace(workspace, f'python -c "{script}"')
     assert result.returncode == 0, result.stderr

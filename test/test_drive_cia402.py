@@ -6,7 +6,7 @@ import pytest
 
 from conveyor_ros.drive.backend import make_backend
 from conveyor_ros.drive.bus import BusConfig
-from conveyor_ros.drive.emulator import EMCY_CURRENT, EMCY_HEARTBEAT
+from conveyor_ros.drive.emulation import EMCY_CURRENT, EMCY_HEARTBEAT
 from conveyor_ros.drive.testing import (
     PERIOD,
     cia402_test_config,

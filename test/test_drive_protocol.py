@@ -7,6 +7,7 @@ import struct
 import can
 import canopen
 import pytest
+from canopen.profiles.p402 import State402
 
 from conveyor_ros.drive import vesc
 from conveyor_ros.drive.backend import PROTOCOLS, load_drive_config, make_backend
@@ -18,6 +19,12 @@ from conveyor_ros.drive.cia402 import (
     encode_count,
     ensure_object,
     statusword_state,
+)
+from conveyor_ros.drive.cia402.state import (
+    STATUSWORDS,
+    SW_REMOTE,
+    TRANSITIONS,
+    controlword_command,
 )
 from conveyor_ros.drive.protocol import config_from_dict, parameters
 from conveyor_ros.drive.vesc import Packet, VescConfig
@@ -186,6 +193,39 @@ def test_vesc_load_sensor_frame():
     (0x0001, 'UNKNOWN')])
 def test_statusword_states(statusword, state):
     assert statusword_state(statusword) == state
+
+
+def test_the_emulated_drive_sends_the_statusword_of_each_state():
+    """What the emulated drive sends, read back by the master, is the state it is in (the
+    tables come from canopen: a canopen upgrade that changed them shows here)."""
+    for state, word in STATUSWORDS.items():
+        assert statusword_state(word | SW_REMOTE) == state, (state, hex(word))
+    assert STATUSWORDS['OPERATION ENABLED'] == 0x0037 and STATUSWORDS['FAULT'] == 0x0008
+
+
+@pytest.mark.parametrize('controlword, command', [
+    (0x0000, 'disable voltage'), (0x0004, 'disable voltage'), (0x0002, 'quick stop'),
+    (0x000A, 'quick stop'), (0x0006, 'shutdown'), (0x000E, 'shutdown'), (0x0007, 'switch on'),
+    (0x000F, 'enable operation'), (0x008F, 'enable operation'), (0x0003, 'quick stop')])
+def test_controlword_commands(controlword, command):
+    assert controlword_command(controlword) == command
+
+
+def test_drive_transitions_are_cia402s():
+    """Transitions 2-12 and 16 of the CiA 402 state machine, as the emulated drive follows
+    them (1, 13, 14 happen by themselves, 15 is the fault reset)."""
+    rtso, so, oe, sod, qsa = ('READY TO SWITCH ON', 'SWITCHED ON', 'OPERATION ENABLED',
+                              'SWITCH ON DISABLED', 'QUICK STOP ACTIVE')
+    assert TRANSITIONS == {
+        (sod, 'shutdown'): rtso, (rtso, 'switch on'): so, (rtso, 'enable operation'): so,
+        (rtso, 'disable voltage'): sod, (rtso, 'quick stop'): sod, (so, 'enable operation'): oe,
+        (so, 'shutdown'): rtso, (so, 'disable voltage'): sod, (so, 'quick stop'): sod,
+        (oe, 'switch on'): so, (oe, 'shutdown'): rtso, (oe, 'disable voltage'): sod,
+        (oe, 'quick stop'): qsa, (qsa, 'disable voltage'): sod, (qsa, 'enable operation'): oe}
+    # every transition the master commands, with canopen's controlword, lands where it aims
+    for (state, following), controlword in State402.TRANSITIONTABLE.items():
+        if (state, controlword_command(controlword)) in TRANSITIONS:
+            assert TRANSITIONS[(state, controlword_command(controlword))] == following
 
 
 def test_eds_is_a_402_drive_with_the_default_objects():

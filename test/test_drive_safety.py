@@ -12,9 +12,9 @@ import time
 import can
 import pytest
 
-from conveyor_ros.drive import cia402
 from conveyor_ros.drive.backend import make_backend
 from conveyor_ros.drive.bus import BusConfig, DriveBus, receive_time
+from conveyor_ros.drive.cia402 import config as cia402_config
 from conveyor_ros.drive.emulator_cli import main as emulator_main
 from conveyor_ros.drive.testing import cia402_test_config, make_rig, unique_channel, wait_until
 from conveyor_ros.drive.vesc import (
@@ -271,22 +271,22 @@ def test_an_installed_package_finds_its_eds_through_the_ament_index(tmp_path, mo
     (prefix / 'share' / 'ament_index' / 'resource_index' / 'packages' / 'conveyor_ros').touch()
     eds = prefix / 'share' / 'conveyor_ros' / 'config' / 'cia402_drive.eds'
     eds.parent.mkdir(parents=True)
-    eds.write_bytes(open(cia402.default_eds_path(), 'rb').read())
+    eds.write_bytes(open(cia402_config.default_eds_path(), 'rb').read())
     module = prefix / 'lib' / 'python3.12' / 'site-packages' / 'conveyor_ros' / 'drive'
     module.mkdir(parents=True)
-    monkeypatch.setattr(cia402, '__file__', str(module / 'cia402.py'))
+    monkeypatch.setattr(cia402_config, '__file__', str(module / 'cia402' / 'config.py'))
     monkeypatch.setenv('AMENT_PREFIX_PATH', str(prefix))
-    assert cia402.default_eds_path() == str(eds)
-    assert cia402.Cia402Config().eds == str(eds)
+    assert cia402_config.default_eds_path() == str(eds)
+    assert cia402_config.Cia402Config().eds == str(eds)
 
 
 def test_no_eds_anywhere_is_one_line_naming_drive_eds_file_and_the_paths(tmp_path, monkeypatch,
                                                                          capsys):
     module = tmp_path / 'site-packages' / 'conveyor_ros' / 'drive'
     module.mkdir(parents=True)
-    monkeypatch.setattr(cia402, '__file__', str(module / 'cia402.py'))
+    monkeypatch.setattr(cia402_config, '__file__', str(module / 'cia402' / 'config.py'))
     monkeypatch.delenv('AMENT_PREFIX_PATH', raising=False)
-    monkeypatch.setattr(cia402.sys, 'prefix', str(tmp_path / 'venv'))
+    monkeypatch.setattr(cia402_config.sys, 'prefix', str(tmp_path / 'venv'))
     with pytest.raises(ValueError) as error:
         make_backend('cia402', BusConfig(interface='virtual', channel='noeds'), {})
     message = str(error.value)

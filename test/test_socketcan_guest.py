@@ -42,7 +42,7 @@ def _no_guest(reason: str) -> None:
 
 
 def _warm_numba_cache(env: dict) -> None:
-    code = ('from conveyor_ros.drive.emulator import make_plant; '
+    code = ('from conveyor_ros.drive.emulation import make_plant; '
             'make_plant(None).advance(0.0, 1e-3)')
     done = subprocess.run([sys.executable, '-c', code], env=env, cwd=str(ROOT),
                           capture_output=True, text=True, timeout=300)

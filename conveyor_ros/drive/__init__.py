@@ -2,7 +2,10 @@
 
 * `bus` - `DriveBus`: python-can bus, receive thread, error frames, ENOBUFS retry, reopen.
 * `protocol` - `DriveProtocol` (one small interface) and self-describing config dataclasses.
-* `cia402` - CANopen CiA 402 drive via ``canopen``; `vesc` - VESC CAN protocol.
+* `cia402` - CANopen CiA 402 drive via ``canopen`` (config, object dictionary, network, state
+  machine tables, master); `vesc` - VESC CAN protocol (config, frames, master).
 * `backend` - `CanDriveBackend` and the `make_backend(protocol, bus_config, drive_config)` factory.
-* `emulator`, `emulator_cli` - emulated drives driving the plant; `testing` - test rigs.
+* `emulation` - emulated drives driving the plant, one module per protocol, beside the masters
+  (they share the protocols' config / frame / state modules, never a master); `emulator_cli` -
+  the ``drive_emulator`` executable; `testing` - test rigs and the `FaultInjector` bus double.
 """

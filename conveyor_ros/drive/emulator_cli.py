@@ -17,7 +17,7 @@ import threading
 
 from conveyor_ros.drive.backend import PROTOCOLS, load_drive_config
 from conveyor_ros.drive.bus import BusConfig
-from conveyor_ros.drive.emulator import make_emulator, make_plant
+from conveyor_ros.drive.emulation import make_emulator, make_plant
 from conveyor_ros.drive.protocol import config_from_dict
 
 

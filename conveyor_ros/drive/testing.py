@@ -1,4 +1,6 @@
-"""Test rigs for the drive layer: an emulated drive and a `CanDriveBackend` on one private bus.
+"""Test rigs and doubles for the drive layer: an emulated drive and a `CanDriveBackend` on one
+private bus, and `FaultInjector`, a bus factory whose buses can report a full transmit queue
+(ENOBUFS) or vanish (ENODEV).
 
 Used by test/test_drive_*.py and handy in a Python shell. Timing is generous on purpose (heartbeat
 and staleness limits of hundreds of ms): tests check behaviour, never speed, and must pass on a
@@ -7,16 +9,20 @@ loaded machine. No ROS imports.
 from __future__ import annotations
 
 import dataclasses
+import errno
 import itertools
 import os
+import threading
 import time
 import typing
 
+import can
+
 from conveyor_ros.drive.backend import CanDriveBackend, make_backend
 from conveyor_ros.drive.bus import BusConfig
-from conveyor_ros.drive.cia402 import Cia402Config
-from conveyor_ros.drive.emulator import FaultInjector, make_emulator, make_plant
-from conveyor_ros.drive.vesc import VescConfig
+from conveyor_ros.drive.cia402.config import Cia402Config
+from conveyor_ros.drive.emulation import make_emulator, make_plant
+from conveyor_ros.drive.vesc.config import VescConfig
 
 #: control period handed to update(); the stale limit is 3 of these, at least 0.5 s
 PERIOD = 0.1
@@ -65,6 +71,71 @@ def vesc_test_config(**changes) -> VescConfig:
     return VescConfig(**values)
 
 
+# bus fault injection (driver side) -------------------------------------------------------------
+class FaultInjector:
+    """A bus factory for `DriveBus` whose buses can fail on demand.
+
+    ``tx_full``: every send raises ENOBUFS (as SocketCAN does when the queue is full);
+    ``fail_sends``: that many next sends raise ENOBUFS; ``vanish()``: recv and send raise ENODEV
+    and reopening fails until ``restore()``.
+    """
+
+    def __init__(self):
+        self.tx_full = False
+        self.fail_sends = 0
+        self.vanished = False
+        self.opened = 0
+        self._lock = threading.Lock()
+
+    def __call__(self, **kwargs) -> 'InjectableBus':
+        if self.vanished:
+            raise can.CanInitializationError('No such device', errno.ENODEV)
+        self.opened += 1
+        kwargs.pop('can_filters', None)
+        return InjectableBus(can.Bus(**kwargs), self)
+
+    def vanish(self) -> None:
+        self.vanished = True
+
+    def restore(self) -> None:
+        self.vanished = False
+
+    def _send_error(self) -> can.CanOperationError | None:
+        with self._lock:
+            if self.vanished:
+                return can.CanOperationError('Failed to transmit: No such device', errno.ENODEV)
+            if self.tx_full or self.fail_sends > 0:
+                self.fail_sends = max(0, self.fail_sends - 1)
+                return can.CanOperationError('Failed to transmit: No buffer space available',
+                                             errno.ENOBUFS)
+        return None
+
+
+class InjectableBus:
+    """Wraps a python-can bus; raises what `FaultInjector` asks for."""
+
+    def __init__(self, bus: can.BusABC, injector: FaultInjector):
+        self._bus = bus
+        self._injector = injector
+        self.channel_info = getattr(bus, 'channel_info', 'injectable')
+
+    def recv(self, timeout=None):
+        if self._injector.vanished:
+            time.sleep(min(timeout or 0.0, 0.01))
+            raise can.CanOperationError('Failed to receive: No such device', errno.ENODEV)
+        return self._bus.recv(timeout)
+
+    def send(self, msg, timeout=None):
+        error = self._injector._send_error()
+        if error is not None:
+            raise error
+        self._bus.send(msg, timeout)
+
+    def shutdown(self):
+        self._bus.shutdown()
+
+
+# rigs ------------------------------------------------------------------------------------------
 @dataclasses.dataclass
 class Rig:
     """An emulator and a backend on a private virtual channel."""

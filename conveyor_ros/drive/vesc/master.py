@@ -1,15 +1,5 @@
-"""The VESC CAN protocol (vedderb/bldc ``comm/comm_can.c``), on a `DriveBus`.
-
-Frames use 29-bit ids ``command << 8 | controller_id``; payloads are big-endian:
-
-* SET_DUTY (0): int32 duty * 1e5. The voltage command is sent as duty = V / V_bus, clamped to
-  +-max_duty (0.95: the VESC cannot reach 100 % duty), V_bus from STATUS_5.
-* SET_CURRENT (1): int32 A * 1e3; 0 releases the motor (our "disabled").
-* SET_CURRENT_BRAKE (2): int32 A * 1e3 (quick stop).
-* STATUS (9): int32 ERPM, int16 motor current * 10, int16 duty * 1000.
-* STATUS_4 (16): int16 FET temp * 10, int16 motor temp * 10, int16 input current * 10,
-  int16 PID position (deg) * 50.
-* STATUS_5 (27): int32 tachometer, int16 input voltage * 10, int16 reserved.
+"""The VESC CAN protocol (vedderb/bldc ``comm/comm_can.c``), master side, on a `DriveBus`; the
+frames are in `conveyor_ros.drive.vesc.frames`.
 
 The VESC stops the motor by itself when no command arrives within its app timeout, so the node
 must call `command_voltage` every period (the backend's `update` does): the resent command is
@@ -29,200 +19,29 @@ electrical revolution (6 on a stock VESC). No ROS imports.
 """
 from __future__ import annotations
 
-import dataclasses
-import enum
 import logging
 import math
-import struct
 import threading
 import time
 
 import can
 
-from conveyor_ros.drive.protocol import DriveConfig, DriveFeedback, DriveProtocol, param
+from conveyor_ros.drive.protocol import DriveFeedback, DriveProtocol
+from conveyor_ros.drive.vesc.config import VescConfig
+from conveyor_ros.drive.vesc.frames import (
+    Packet,
+    can_id,
+    decode_scalar,
+    decode_status,
+    decode_status_4,
+    decode_status_5,
+    encode_current,
+    encode_duty,
+    scalar_size,
+)
 from conveyor_ros.hardware import BackendError
 
 logger = logging.getLogger(__name__)
-
-
-class Packet(enum.IntEnum):
-    """CAN_PACKET_ID values from vedderb/bldc datatypes.h used here."""
-
-    SET_DUTY = 0
-    SET_CURRENT = 1
-    SET_CURRENT_BRAKE = 2
-    SET_RPM = 3
-    SET_POS = 4
-    STATUS = 9
-    STATUS_4 = 16
-    STATUS_5 = 27
-
-
-#: packets a VESC receives (commands); a master sees them only as echoes or from other masters
-COMMANDS = {Packet.SET_DUTY, Packet.SET_CURRENT, Packet.SET_CURRENT_BRAKE, Packet.SET_RPM,
-            Packet.SET_POS}
-
-_STATUS = struct.Struct('>ihh')
-_STATUS_4 = struct.Struct('>hhhh')
-_STATUS_5 = struct.Struct('>ihh')
-_INT32 = struct.Struct('>i')
-
-#: load sensor payload types: struct code and size
-SCALAR_TYPES = {'int8': 'b', 'uint8': 'B', 'int16': 'h', 'uint16': 'H', 'int32': 'i',
-                'uint32': 'I', 'float32': 'f'}
-
-
-def can_id(packet: int, controller_id: int) -> int:
-    return (int(packet) << 8) | controller_id
-
-
-def _i32(value: float) -> int:
-    return int(max(-2**31, min(2**31 - 1, value)))
-
-
-def _i16(value: float) -> int:
-    return int(max(-2**15, min(2**15 - 1, value)))
-
-
-def encode_duty(duty: float) -> bytes:
-    return _INT32.pack(_i32(round(duty * 1e5)))
-
-
-def encode_current(amps: float) -> bytes:
-    return _INT32.pack(_i32(round(amps * 1e3)))
-
-
-def decode_int32_command(data: bytes, scale: float) -> float:
-    return _INT32.unpack_from(data)[0] / scale
-
-
-def encode_status(erpm: float, current: float, duty: float) -> bytes:
-    return _STATUS.pack(_i32(round(erpm)), _i16(round(current * 10)), _i16(round(duty * 1000)))
-
-
-def decode_status(data: bytes) -> tuple[int, float, float]:
-    """-> (ERPM, motor current A, duty)"""
-    erpm, current, duty = _STATUS.unpack(data)
-    return erpm, current / 10.0, duty / 1000.0
-
-
-def encode_status_4(temp_fet: float, temp_motor: float, current_in: float,
-                    pid_pos_deg: float) -> bytes:
-    return _STATUS_4.pack(_i16(round(temp_fet * 10)), _i16(round(temp_motor * 10)),
-                          _i16(round(current_in * 10)), _i16(round(pid_pos_deg * 50)))
-
-
-def decode_status_4(data: bytes) -> tuple[float, float, float, float]:
-    """-> (FET temperature degC, motor temperature degC, input current A, PID position deg)"""
-    fet, motor, current_in, pid_pos = _STATUS_4.unpack(data)
-    return fet / 10.0, motor / 10.0, current_in / 10.0, pid_pos / 50.0
-
-
-def encode_status_5(tachometer: int, v_in: float) -> bytes:
-    return _STATUS_5.pack(_i32(tachometer), _i16(round(v_in * 10)), 0)
-
-
-def decode_status_5(data: bytes) -> tuple[int, float]:
-    """-> (tachometer counts, input voltage V)"""
-    tacho, v_in, _reserved = _STATUS_5.unpack(data)
-    return tacho, v_in / 10.0
-
-
-def scalar_size(data_type: str) -> int:
-    return struct.calcsize(SCALAR_TYPES[data_type])
-
-
-def encode_scalar(value: float, data_type: str, byte_order: str) -> bytes:
-    code = SCALAR_TYPES[data_type]
-    if code != 'f':
-        bits = 8 * struct.calcsize(code)
-        lo, hi = (-(1 << (bits - 1)), (1 << (bits - 1)) - 1) if code.islower() else (0, (1 << bits) - 1)
-        value = int(max(lo, min(hi, round(value))))
-    return struct.pack(('>' if byte_order == 'big' else '<') + code, value)
-
-
-def decode_scalar(data: bytes, offset: int, data_type: str, byte_order: str) -> float:
-    code = ('>' if byte_order == 'big' else '<') + SCALAR_TYPES[data_type]
-    return struct.unpack_from(code, data, offset)[0]
-
-
-@dataclasses.dataclass
-class VescConfig(DriveConfig):
-    """A VESC: controller id, motor scaling, duty limit, status timing, optional load sensor."""
-
-    controller_id: int = param(1, 'VESC controller id (App settings > General)', min=0, max=254)
-    pole_pairs: int = param(1, 'Motor pole pairs (ERPM = RPM * pole pairs; 1 for a brushed DC '
-                            'motor)', min=1, max=100)
-    gear_ratio: float = param(1.0, 'VESC rotor revolutions per motor_angle revolution',
-                              min=1e-6, max=1e6)
-    tacho_counts_per_erev: int = param(6, 'Tachometer counts per electrical revolution (6 on a '
-                                       'stock VESC)', min=1, max=1_000_000)
-    angle_source: str = param('tachometer', 'motor_angle from the STATUS_5 tachometer, or '
-                              'unwrapped from the STATUS_4 PID position (needs an encoder, '
-                              'finer)', choices=['tachometer', 'pid_pos'])
-    max_duty: float = param(0.95, 'Largest duty cycle commanded; duty = voltage / bus voltage',
-                            min=0.0, max=0.95)
-    min_bus_voltage: float = param(18.0, 'Fault below this VESC input voltage: the lower end '
-                                   'of the plausible supply (24 V supply: 18 V); a reading '
-                                   'outside [min_bus_voltage, max_bus_voltage] is a fault and is '
-                                   'never used for the duty', unit='V', min=0.0, max=200.0)
-    max_bus_voltage: float = param(30.0, 'Fault above this VESC input voltage: the upper end of '
-                                   'the plausible supply (24 V supply: 30 V)', unit='V',
-                                   min=0.0, max=200.0)
-    max_bus_voltage_rate: float = param(200.0, 'Largest plausible change of the input voltage '
-                                        'between two STATUS_5 frames, per second of their '
-                                        'spacing (at least status_period; plus 0.1 V, one count): '
-                                        'a faster jump is a fault. 200 V/s allows 2 V per 10 ms '
-                                        'frame; raise it for a supply that sags harder under '
-                                        'load', unit='V/s', min=0.0, max=1e6)
-    status_period: float = param(0.01, 'Expected period of the VESC status frames (VESC: CAN '
-                                 'status rate)', unit='s', min=0.001, max=1.0)
-    quick_stop_brake_current: float = param(5.0, 'Brake current of a quick stop', unit='A',
-                                            min=0.0, max=500.0)
-    load_can_id: int = param(0, 'CAN id of a load position sensor frame; 0 = no sensor, load '
-                             'position is estimated as motor_radius * motor_angle',
-                             min=0, max=0x1FFFFFFF)
-    load_extended_id: bool = param(False, 'The load sensor frame uses a 29-bit id')
-    load_byte_offset: int = param(0, 'Byte offset of the load position in its frame', min=0,
-                                  max=7)
-    load_data_type: str = param('int32', 'Type of the load position value',
-                                choices=list(SCALAR_TYPES))
-    load_byte_order: str = param('big', 'Byte order of the load position value',
-                                 choices=['big', 'little'])
-    load_metres_per_count: float = param(1e-6, 'Load position per count', unit='m', min=1e-15,
-                                         max=1e6)
-
-    def validate(self, prefix: str = '') -> None:
-        super().validate(prefix)
-        if self.max_bus_voltage <= self.min_bus_voltage:
-            raise ValueError(f'parameter {prefix}max_bus_voltage={self.max_bus_voltage} must '
-                             f'exceed {prefix}min_bus_voltage={self.min_bus_voltage}')
-        if self.load_can_id:
-            if not self.load_extended_id and self.load_can_id > 0x7FF:
-                raise ValueError(f'parameter {prefix}load_can_id=0x{self.load_can_id:X} needs '
-                                 f'{prefix}load_extended_id=true (above 0x7FF)')
-            if self.load_byte_offset + scalar_size(self.load_data_type) > 8:
-                raise ValueError(f'parameter {prefix}load_byte_offset={self.load_byte_offset} '
-                                 f'leaves no room for a {self.load_data_type} in 8 bytes')
-
-    # scaling shared by the protocol and the emulator
-    def erpm_to_motor_velocity(self, erpm: float) -> float:
-        return erpm / self.pole_pairs * 2.0 * math.pi / 60.0 / self.gear_ratio
-
-    def motor_velocity_to_erpm(self, motor_velocity: float) -> float:
-        return motor_velocity * self.gear_ratio * 60.0 / (2.0 * math.pi) * self.pole_pairs
-
-    def tacho_to_motor_angle(self, tacho: float) -> float:
-        return tacho / (self.tacho_counts_per_erev * self.pole_pairs) * 2.0 * math.pi \
-            / self.gear_ratio
-
-    def motor_angle_to_tacho(self, motor_angle: float) -> int:
-        return round(motor_angle * self.gear_ratio / (2.0 * math.pi) * self.pole_pairs
-                     * self.tacho_counts_per_erev)
-
-    def load_frame_matches(self, msg: can.Message) -> bool:
-        return bool(self.load_can_id) and msg.arbitration_id == self.load_can_id \
-            and msg.is_extended_id == self.load_extended_id
 
 
 class VescProtocol(DriveProtocol):

@@ -1,0 +1,154 @@
+"""CiA 402 drive settings: node ids, heartbeat timing, PDO objects and their scaling, and where
+this package's EDS is. Shared by the master and the emulated drive. No ROS imports."""
+from __future__ import annotations
+
+import dataclasses
+import pathlib
+import sys
+
+from canopen import objectdictionary as od
+
+from conveyor_ros.drive.protocol import DriveConfig, param
+from conveyor_ros.hardware import BackendError
+
+#: configurable object data types -> canopen data type codes
+DATA_TYPES = {
+    'INTEGER8': od.INTEGER8, 'INTEGER16': od.INTEGER16, 'INTEGER32': od.INTEGER32,
+    'UNSIGNED8': od.UNSIGNED8, 'UNSIGNED16': od.UNSIGNED16, 'UNSIGNED32': od.UNSIGNED32,
+    'REAL32': od.REAL32,
+}
+
+
+EDS_NAME = 'cia402_drive.eds'
+PACKAGE = 'conveyor_ros'
+
+
+class EdsError(BackendError, ValueError):
+    """The EDS cannot be found or used: a configuration error (one line, names drive.eds_file)."""
+
+
+def eds_candidates() -> list[pathlib.Path]:
+    """Where this package's EDS may be, in order: the source tree this module runs from, the
+    package's share folder in the ament index (a colcon install), and ``sys.prefix/share``
+    (a pip install with data files)."""
+    here = pathlib.Path(__file__).resolve()
+    out = [here.parents[3] / 'config' / EDS_NAME]  # <root>/conveyor_ros/drive/cia402/config.py
+    try:  # imported here: the drive layer must work without ROS
+        from ament_index_python.packages import get_package_share_directory
+        out.append(pathlib.Path(get_package_share_directory(PACKAGE)) / 'config' / EDS_NAME)
+    except Exception:  # noqa: BLE001 - no ament, no AMENT_PREFIX_PATH, package not indexed
+        pass
+    out.append(pathlib.Path(sys.prefix) / 'share' / PACKAGE / 'config' / EDS_NAME)
+    return list(dict.fromkeys(out))
+
+
+def default_eds_path() -> str:
+    """This package's config/cia402_drive.eds (see `eds_candidates`). Raises EdsError naming
+    every path tried when none has it."""
+    candidates = eds_candidates()
+    for candidate in candidates:
+        if candidate.is_file():
+            return str(candidate)
+    raise EdsError(f"parameter drive.eds_file is empty and this package's {EDS_NAME} is not "
+                   f"where it should be (tried {', '.join(map(str, candidates))}): set "
+                   f"drive.eds_file to the drive's EDS")
+
+
+def _index(description: str, default: int):
+    return param(default, description, min=0, max=0xFFFF)
+
+
+def _subindex(description: str):
+    return param(0, description, min=0, max=0xFF)
+
+
+def _type(description: str, default: str):
+    return param(default, description, choices=list(DATA_TYPES))
+
+
+@dataclasses.dataclass
+class Cia402Config(DriveConfig):
+    """A CiA 402 drive: node ids, heartbeat timing, PDO objects and their scaling."""
+
+    node_id: int = param(1, 'CANopen node id of the drive', min=1, max=127)
+    master_node_id: int = param(127, 'Node id this master produces its heartbeat with '
+                                '(COB-ID 0x700 + id); the drive consumes it', min=1, max=127)
+    eds_file: str = param('', 'EDS of the drive; empty: config/cia402_drive.eds of this package '
+                          '(the source tree, else the share folder of the colcon install)')
+    master_heartbeat_period: float = param(0.05, 'Period of the master heartbeat', unit='s',
+                                           min=0.005, max=10.0)
+    drive_heartbeat_period: float = param(0.05, 'Heartbeat period set in the drive (0x1017)',
+                                          unit='s', min=0.005, max=10.0)
+    drive_heartbeat_timeout: float = param(0.25, 'The drive is lost when its heartbeat is '
+                                           'silent this long', unit='s', min=0.01, max=60.0)
+    master_heartbeat_timeout: float = param(0.25, 'Set in the drive (0x1016:01): it faults and '
+                                            'stops when the master heartbeat is silent this long',
+                                            unit='s', min=0.01, max=60.0)
+    sdo_timeout: float = param(0.3, 'Wait for each SDO reply (up to 3 attempts) while configuring',
+                               unit='s', min=0.01, max=10.0)
+    tpdo_period: float = param(0.005, 'Event timer of the feedback TPDOs', unit='s', min=0.001,
+                               max=1.0)
+    command_timeout: float = param(0.1, 'RPDO deadline set in the drive (0x1400:05): it faults '
+                                   'when no command arrives this long while enabled; 0 = off',
+                                   unit='s', min=0.0, max=60.0)
+    voltage_index: int = _index('Object the voltage command is written to (vendor specific '
+                                'for brushed DC drives)', 0x2000)
+    voltage_subindex: int = _subindex('Subindex of the voltage command object')
+    voltage_data_type: str = _type('Data type of the voltage command object', 'INTEGER16')
+    voltage_counts_per_volt: float = param(1000.0, 'Voltage command counts per volt (e.g. '
+                                           '32767 / bus voltage for a fraction-of-bus command)',
+                                           unit='1/V', min=1e-9, max=1e9)
+    position_index: int = _index('Position feedback object', 0x6064)
+    position_subindex: int = _subindex('Subindex of the position object')
+    position_data_type: str = _type('Data type of the position object', 'INTEGER32')
+    position_counts_per_rev: float = param(16384.0, 'Position counts per motor revolution',
+                                           unit='1/rev', min=1e-9, max=1e12)
+    velocity_index: int = _index('Velocity feedback object', 0x606C)
+    velocity_subindex: int = _subindex('Subindex of the velocity object')
+    velocity_data_type: str = _type('Data type of the velocity object', 'INTEGER32')
+    velocity_counts_per_rev: float = param(16384.0, 'Velocity counts per motor revolution per '
+                                           'velocity_time_unit', unit='1/rev', min=1e-9, max=1e12)
+    velocity_time_unit: float = param(1.0, 'Time unit of the velocity object (1 for counts/s, '
+                                      '60 for counts/min)', unit='s', min=1e-6, max=3600.0)
+    current_index: int = _index('Armature current feedback object', 0x6078)
+    current_subindex: int = _subindex('Subindex of the current object')
+    current_data_type: str = _type('Data type of the current object', 'INTEGER16')
+    current_amps_per_count: float = param(0.01, 'Current per count (0x6078 is per mille of the '
+                                          'rated current: rated current / 1000)', unit='A',
+                                          min=1e-12, max=1e6)
+    load_index: int = _index('Load position sensor object mapped in TPDO3; 0 = no sensor, '
+                             'load position is estimated as motor_radius * motor_angle', 0)
+    load_subindex: int = _subindex('Subindex of the load position object')
+    load_data_type: str = _type('Data type of the load position object', 'INTEGER32')
+    load_metres_per_count: float = param(1e-6, 'Load position per count', unit='m', min=1e-15,
+                                         max=1e6)
+
+    def validate(self, prefix: str = '') -> None:
+        super().validate(prefix)
+        if self.master_node_id == self.node_id:
+            raise ValueError(f'parameter {prefix}master_node_id={self.master_node_id} must differ '
+                             f'from {prefix}node_id')
+        if self.drive_heartbeat_timeout <= self.drive_heartbeat_period:
+            raise ValueError(f'parameter {prefix}drive_heartbeat_timeout='
+                             f'{self.drive_heartbeat_timeout} must exceed '
+                             f'{prefix}drive_heartbeat_period={self.drive_heartbeat_period}')
+        if self.master_heartbeat_timeout <= self.master_heartbeat_period:
+            raise ValueError(f'parameter {prefix}master_heartbeat_timeout='
+                             f'{self.master_heartbeat_timeout} must exceed '
+                             f'{prefix}master_heartbeat_period={self.master_heartbeat_period}')
+        for name in ('voltage', 'position', 'velocity', 'current'):
+            if getattr(self, f'{name}_index') == 0:
+                raise ValueError(f'parameter {prefix}{name}_index must name an object (1..0xFFFF)')
+
+    @property
+    def eds(self) -> str:
+        return self.eds_file or default_eds_path()
+
+    def objects(self) -> dict[str, tuple[int, int, str]]:
+        """name -> (index, subindex, data type) of every configurable object in use."""
+        out = {name: (getattr(self, f'{name}_index'), getattr(self, f'{name}_subindex'),
+                      getattr(self, f'{name}_data_type'))
+               for name in ('voltage', 'position', 'velocity', 'current')}
+        if self.load_index:
+            out['load'] = (self.load_index, self.load_subindex, self.load_data_type)
+        return out

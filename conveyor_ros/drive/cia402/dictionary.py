@@ -1,0 +1,82 @@
+"""The drive's object dictionary: loaded from its EDS, completed with the configured objects,
+and a physical value in counts as an object holds it. Shared by the master and the emulated drive.
+No ROS imports."""
+from __future__ import annotations
+
+import canopen
+from canopen import objectdictionary as od
+
+from conveyor_ros.drive.cia402.config import DATA_TYPES, Cia402Config, EdsError
+
+_TYPE_NAMES = {code: name for name, code in DATA_TYPES.items()}
+
+
+def load_dictionary(config: Cia402Config) -> tuple[od.ObjectDictionary,
+                                                   dict[str, od.ODVariable]]:
+    """The drive's object dictionary from its EDS, with every configured object (added where the
+    EDS lacks it). Raises EdsError, one line naming drive.eds_file, never a traceback."""
+    path = config.eds  # EdsError when the default is missing
+    try:
+        dictionary = canopen.import_od(path, config.node_id)
+        objects = {name: ensure_object(dictionary, index, sub, dtype, f'{name} (config)',
+                                       'rw' if name == 'voltage' else 'ro')
+                   for name, (index, sub, dtype) in config.objects().items()}
+    except Exception as exc:  # noqa: BLE001 - canopen's parsers raise anything on a bad file
+        detail = exc.strerror if isinstance(exc, OSError) and exc.strerror else exc
+        raise EdsError(f'cannot use EDS {path!r} (drive.eds_file) for node {config.node_id}: '
+                       f'{detail}') from exc
+    return dictionary, objects
+
+
+def ensure_object(dictionary: od.ObjectDictionary, index: int, subindex: int, data_type: str,
+                  name: str, access: str) -> od.ODVariable:
+    """The object at index:subindex; added from the config when the EDS lacks it.
+
+    Raises ValueError when the EDS has it with another data type than configured.
+    """
+    code = DATA_TYPES[data_type]
+    try:
+        obj = dictionary[index]
+    except KeyError:
+        obj = None
+    if isinstance(obj, od.ODVariable) and subindex == 0:
+        var = obj
+    elif obj is not None and not isinstance(obj, od.ODVariable):
+        var = obj[subindex] if subindex in obj else None
+    else:
+        var = None
+    if var is not None:
+        if var.data_type != code:
+            raise ValueError(f'object 0x{index:04X}:{subindex:02X} is '
+                             f'{_TYPE_NAMES.get(var.data_type, hex(var.data_type))} in the EDS, '
+                             f'not the configured {data_type}')
+        return var
+    var = od.ODVariable(name, index, subindex)
+    var.data_type = code
+    var.access_type = access
+    var.pdo_mappable = True
+    if subindex == 0 and obj is None:
+        dictionary.add_object(var)
+    else:
+        if obj is None:
+            obj = od.ODRecord(name, index)
+            count = od.ODVariable('Highest sub-index supported', index, 0)
+            count.data_type = od.UNSIGNED8
+            count.access_type = 'const'
+            count.default = subindex
+            obj.add_member(count)
+            dictionary.add_object(obj)
+        obj.add_member(var)
+    return var
+
+
+def encode_count(var: od.ODVariable, value: float) -> int | float:
+    """A physical value already in counts -> what the object can hold (rounded, clamped)."""
+    if var.data_type in od.FLOAT_TYPES:
+        return float(value)
+    bits = len(var)
+    if var.data_type in od.SIGNED_TYPES:
+        lo, hi = -(1 << (bits - 1)), (1 << (bits - 1)) - 1
+    else:
+        lo, hi = 0, (1 << bits) - 1
+    return int(min(max(round(value), lo), hi))

@@ -1,0 +1,190 @@
+"""What both drive emulators share: a `DriveBus`, the plant they drive, a real-time thread, the
+command record and frame injection.
+
+Each emulator owns a `DriveBus` and a plant with the API of ``conveyor_ros.plant.simulation.Plant``
+(``advance(voltage, duration)``, ``time``, ``motor_angle``, ``motor_velocity``,
+``armature_current``, ``load_position``, ``load_velocity``, ``reset()``). It runs either in real
+time (`start`: a thread stepping the plant each period) or by hand (`step`, for deterministic
+tests). The emulators use the protocols' own config, frame and object-dictionary modules (never
+their masters), so both sides agree on scaling, and the CiA 402 one loads the same EDS.
+
+Fault injection hooks (for tests): stop heartbeat / status frames, EMCY, fault state, garbage /
+wrong-length / unknown-id frames, error frames (bus-off, error passive). Every emulator records
+the last command frame it received, decoded to volts. No ROS imports.
+"""
+from __future__ import annotations
+
+import abc
+import collections
+import logging
+import threading
+import time
+
+import can
+
+from conveyor_ros.drive.bus import BusConfig, DriveBus, LogThrottle, make_error_frame
+
+logger = logging.getLogger(__name__)
+
+
+def make_plant(params_file: str | None = None, step: float = 1e-3, model: str = 'nonlinear'):
+    """The conveyor plant (``conveyor_ros.plant.simulation.Plant``) with parameters from
+    ``params_file`` (config/conveyor.yaml; Table 1 defaults without one)."""
+    # imported here: numba and the plant's kernels load only when an emulator needs a plant
+    from conveyor_ros.plant.parameters import PlantParameters
+    from conveyor_ros.plant.simulation import Plant
+    params = PlantParameters.from_yaml(params_file) if params_file else PlantParameters()
+    plant = Plant(params, model=model, step=step)
+    # the first step loads or compiles the numba kernels (up to seconds): do it now, not while
+    # the emulator must answer SDO requests in time
+    plant.advance(0.0, step)
+    plant.reset()
+    return plant
+
+
+class DriveEmulator(abc.ABC):
+    """Shared by both emulators: bus, plant, real-time thread, command record, frame injection."""
+
+    def __init__(self, plant, bus_config: BusConfig, filters: list[dict], name: str):
+        self.plant = plant
+        self.bus = DriveBus(bus_config, filters, self._handle, name=f'{name}-emulator')
+        self._lock = threading.RLock()
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._status_enabled = True
+        #: decoded volts of the last command frame received, its monotonic time, and count
+        self.last_command_volts: float | None = None
+        self.last_command_time: float | None = None
+        self.commands_received = 0
+        self.applied_voltage = 0.0  # V, what the plant got in the last step
+        self.steps = 0
+        #: malformed frames received, by kind: counted, logged once per kind (throttled)
+        self.malformed: collections.Counter = collections.Counter()
+        self._malformed_log = LogThrottle(logger)
+
+    def _note_malformed(self, kind: str, detail: str) -> None:
+        self.malformed[kind] += 1
+        self._malformed_log(kind, logging.WARNING, 'emulated drive: malformed frame ignored '
+                            '(%s): %s', kind, detail)
+
+    # lifecycle
+    def open(self) -> None:
+        self.bus.open()
+        self._boot()
+
+    def start(self, rate_hz: float = 1000.0) -> None:
+        """Step the plant in real time on a thread at ``rate_hz``."""
+        if self._thread is not None:
+            return
+        period = 1.0 / rate_hz
+        self._stop.clear()
+
+        def run():
+            next_time = time.monotonic()
+            while not self._stop.is_set():
+                self.step(period)
+                next_time += period
+                delay = next_time - time.monotonic()
+                if delay < -0.1:  # far behind (machine stalled): do not race to catch up
+                    next_time = time.monotonic()
+                self._stop.wait(max(0.0, delay))
+
+        self._thread = threading.Thread(target=run, daemon=True, name='drive-emulator')
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+            self._thread = None
+
+    def close(self) -> None:
+        self.stop()
+        self._shutdown()
+        self.bus.close()
+
+    def __enter__(self):
+        self.open()
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def step(self, dt: float) -> None:
+        """Supervise, then advance the plant by ``dt`` (whole plant steps) at the voltage the
+        drive applies, then send the status frames that are due."""
+        with self._lock:
+            self._supervise(time.monotonic())  # watchdogs act before the power stage
+            volts = self._voltage()
+            self.applied_voltage = volts
+            plant_step = getattr(self.plant, 'step', dt) or dt
+            self.plant.advance(volts, max(1, round(dt / plant_step)) * plant_step)
+            self.steps += 1
+            if self._status_enabled:
+                self._send_status(self.plant.time)
+
+    def _record_command(self, volts: float) -> None:
+        self.last_command_volts = volts
+        self.last_command_time = time.monotonic()
+        self.commands_received += 1
+
+    def _send(self, msg: can.Message) -> bool:
+        return self.bus.send(msg)
+
+    # injection shared by both
+    def stop_status(self) -> None:
+        """Stop sending feedback frames (heartbeats go on)."""
+        self._status_enabled = False
+
+    def resume_status(self) -> None:
+        self._status_enabled = True
+
+    def send_error_frame(self, *, bus_off: bool = False, error_passive: bool = False,
+                         error_active: bool = False, restarted: bool = False) -> None:
+        """What the kernel delivers on controller state changes (linux/can/error.h)."""
+        self._send(make_error_frame(bus_off=bus_off, error_passive=error_passive,
+                                    error_active=error_active, restarted=restarted))
+
+    def send_garbage(self) -> None:
+        self._send(self.garbage_frame())
+
+    def send_wrong_length(self) -> None:
+        self._send(self.wrong_length_frame())
+
+    def send_unknown_id(self) -> None:
+        self._send(self.unknown_id_frame())
+
+    # protocol specific
+    @abc.abstractmethod
+    def _handle(self, msg: can.Message) -> bool:
+        """Receive thread: decode one frame addressed to the drive."""
+
+    @abc.abstractmethod
+    def _voltage(self) -> float:
+        """The voltage the power stage applies now."""
+
+    @abc.abstractmethod
+    def _supervise(self, now: float) -> None:
+        """Watchdogs (command timeout, heartbeat consumer)."""
+
+    @abc.abstractmethod
+    def _send_status(self, sim_time: float) -> None:
+        """Send the feedback frames that are due at plant time ``sim_time``."""
+
+    def _boot(self) -> None:
+        """Announce the drive on the bus."""
+
+    def _shutdown(self) -> None:
+        """Stop background senders."""
+
+    @abc.abstractmethod
+    def garbage_frame(self) -> can.Message:
+        """A frame with an expected id and length but a payload no drive sends."""
+
+    @abc.abstractmethod
+    def wrong_length_frame(self) -> can.Message:
+        """A feedback frame with the wrong length."""
+
+    @abc.abstractmethod
+    def unknown_id_frame(self) -> can.Message:
+        """A frame that passes the master's filters but that it does not know."""

@@ -1,0 +1,416 @@
+"""An emulated CiA 402 brushed-DC drive on a CAN bus, driving a simulated plant: a canopen
+``LocalNode`` with the shared EDS. It uses the CiA 402 config, object-dictionary, network and
+state modules, never the master. No ROS imports.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import struct
+import threading
+import time
+
+import can
+import canopen
+
+from conveyor_ros.drive.bus import BusConfig
+from conveyor_ros.drive.cia402.config import Cia402Config
+from conveyor_ros.drive.cia402.dictionary import encode_count, load_dictionary
+from conveyor_ros.drive.cia402.network import BusNetwork
+from conveyor_ros.drive.cia402.state import (
+    CW_FAULT_RESET,
+    FAULT_STATES,
+    STATUSWORDS,
+    SW_REMOTE,
+    TRANSITIONS,
+    controlword_command,
+)
+from conveyor_ros.drive.emulation.base import DriveEmulator
+
+logger = logging.getLogger(__name__)
+
+
+class _SdoServerErrors(logging.Filter):
+    """canopen's SDO server catches every exception a malformed request raises (a segment
+    outside a transfer, ...), answers with an abort, as a drive should, and logs a traceback or an
+    error line, which a drive would not. While an emulator hands a frame to canopen, such a
+    record becomes one count in that emulator's `malformed` (logged throttled, one line per
+    kind) instead."""
+
+    _local = threading.local()
+    _installed = False
+    _install_lock = threading.Lock()
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        emulator = getattr(self._local, 'emulator', None)
+        if emulator is None or record.levelno < logging.WARNING:
+            return True
+        if record.exc_info:
+            exc = record.exc_info[1]
+            kind, detail = type(exc).__name__, f'{type(exc).__name__}: {exc}'
+        else:  # e.g. 'Block download is not supported'
+            kind = detail = record.getMessage()
+        emulator._note_malformed(f'SDO request ({kind})', f'{detail}; answered with an abort')
+        return False
+
+    @classmethod
+    def catching(cls, emulator):
+        with cls._install_lock:
+            if not cls._installed:
+                logging.getLogger('canopen.sdo.server').addFilter(cls())
+                cls._installed = True
+        return _Catching(cls._local, emulator)
+
+
+class _Catching:
+    """Context manager: records of canopen's SDO server on this thread go to ``emulator``."""
+
+    def __init__(self, local, emulator):
+        self._local, self._emulator = local, emulator
+
+    def __enter__(self):
+        self._previous = getattr(self._local, 'emulator', None)
+        self._local.emulator = self._emulator
+
+    def __exit__(self, *exc):
+        self._local.emulator = self._previous
+        return False
+
+
+EMCY_CURRENT = 0x2310  # continuous over-current
+EMCY_HEARTBEAT = 0x8130  # life guard / heartbeat error
+EMCY_RPDO_TIMEOUT = 0x8250
+ERR_GENERIC, ERR_CURRENT, ERR_COMMUNICATION = 0x01, 0x02, 0x10
+
+
+class Cia402DriveEmulator(DriveEmulator):
+    """A CiA 402 brushed-DC drive: canopen LocalNode with the shared EDS.
+
+    Real state machine; heartbeat producer (0x1017); heartbeat consumer of the master (0x1016:01)
+    that faults and stops the motor on loss; RPDO deadline (0x1400:05) likewise; EMCY on every
+    fault; TPDOs as mapped by the master; voltage from the mapped RPDO object.
+    """
+
+    def __init__(self, plant, bus_config: BusConfig, config: Cia402Config | None = None):
+        self.config = config = config or Cia402Config()
+        nid = config.node_id
+        filters = [{'can_id': cob, 'can_mask': 0x7FF, 'extended': False}
+                   for cob in (0x000, 0x600 + nid, 0x200 + nid, 0x300 + nid, 0x400 + nid,
+                               0x500 + nid, 0x700 + config.master_node_id)]
+        super().__init__(plant, bus_config, filters, 'cia402')
+        dictionary, self._vars = load_dictionary(config)  # EdsError: one line
+        self._keys = {(index, sub): name for name, (index, sub, _) in config.objects().items()}
+        self.network = BusNetwork(self.bus)
+        self.node = canopen.LocalNode(nid, dictionary)
+        self.network.add_node(self.node)
+        self.node.add_write_callback(self._on_write)
+        self.network.subscribe(0x000, self._on_nmt)  # after the NMT slave's own handler
+        self.network.subscribe(0x700 + config.master_node_id, self._on_master_heartbeat)
+        self.state = 'NOT READY TO SWITCH ON'
+        self._controlword = 0
+        self._command_volts = 0.0
+        self._fault_persistent = False
+        self._fault_code = 0
+        self._error_register = 0
+        self._consumer: tuple[int, float] | None = None  # (master node id, timeout s)
+        self._master_seen: float | None = None
+        self._last_rpdo: float | None = None
+        self._rpdo_deadline = 0.0
+        self._tpdos: list = []  # (pdo map, period s)
+        self._tpdo_sent: dict[int, float] = {}
+        self._pdo_dirty = True
+        self._heartbeat_time_ms = 0
+        self.last_controlword: int | None = None
+
+    # object dictionary helpers
+    def _store(self, index: int, subindex: int, value) -> None:
+        obj = self.node.object_dictionary[index]
+        if not isinstance(obj, canopen.objectdictionary.ODVariable):
+            obj = obj[subindex]
+        self.node.data_store.setdefault(index, {})[subindex] = obj.encode_raw(value)
+
+    def _statusword(self) -> int:
+        return STATUSWORDS[self.state] | SW_REMOTE
+
+    # boot / NMT
+    def _boot(self) -> None:
+        with self._lock:
+            self.state = 'SWITCH ON DISABLED'  # transition 1 happens by itself
+            self._store(0x1001, 0, 0)
+            self._store(0x6041, 0, self._statusword())
+            self._command_volts = 0.0
+        self.node.nmt.send_command(0x81)  # INITIALISING: sends the boot-up message
+        self.node.nmt.send_command(0x80)  # PRE-OPERATIONAL: starts the 0x1017 heartbeat
+
+    def _shutdown(self) -> None:
+        self.node.nmt.stop_heartbeat()
+        self.network.disconnect()
+
+    def _on_nmt(self, can_id, data, timestamp) -> None:
+        if len(data) < 2 or data[1] not in (0, self.config.node_id):
+            return
+        command = data[0]
+        with self._lock:
+            if command in (0x81, 0x82):  # reset node / communication: reboot
+                self._consumer, self._master_seen = None, None
+                if command == 0x81:
+                    self.node.data_store.clear()
+                self._pdo_dirty = True
+                self.state = 'NOT READY TO SWITCH ON'
+            elif self.node.nmt.state == 'OPERATIONAL':
+                self._apply_pdo_config()
+            else:
+                # PDOs stop outside OPERATIONAL: the drive can no longer be commanded
+                if self.state in ('OPERATION ENABLED', 'QUICK STOP ACTIVE', 'SWITCHED ON',
+                                  'READY TO SWITCH ON'):
+                    self.state = 'SWITCH ON DISABLED'
+                self._tpdos = []
+        if command in (0x81, 0x82):
+            self._boot()
+
+    def _on_write(self, index, subindex, od, data) -> None:
+        if index == 0x1016 and subindex == 1:
+            value = struct.unpack('<I', bytes(data).ljust(4, b'\0'))[0]
+            node, ms = (value >> 16) & 0x7F, value & 0xFFFF
+            with self._lock:
+                self._consumer = (node, ms / 1000.0) if ms and node else None
+                self._master_seen = None  # armed by the next heartbeat (CiA 301)
+        elif index == 0x1017:
+            self._heartbeat_time_ms = struct.unpack('<H', bytes(data)[:2])[0]
+        elif 0x1400 <= index <= 0x1BFF:
+            self._pdo_dirty = True
+
+    def _on_master_heartbeat(self, can_id, data, timestamp) -> None:
+        with self._lock:
+            self._master_seen = timestamp  # receive time, monotonic clock (`_handle`)
+
+    def _apply_pdo_config(self) -> None:
+        """Read the PDO configuration the master wrote (via SDO) into the object dictionary."""
+        for maps in (self.node.rpdo, self.node.tpdo):
+            for pdo_map in maps.map.values():
+                if pdo_map.cob_id is not None:
+                    callbacks = self.network.subscribers.get(pdo_map.cob_id, [])
+                    if pdo_map.on_message in callbacks:
+                        self.network.unsubscribe(pdo_map.cob_id, pdo_map.on_message)
+                pdo_map.read()
+        self._rpdo_deadline = 0.0
+        for pdo_map in self.node.rpdo.map.values():
+            if pdo_map.enabled:
+                if self._on_rpdo not in pdo_map.callbacks:
+                    pdo_map.add_callback(self._on_rpdo)
+                if pdo_map.event_timer:  # CiA 301 v4.2: RPDO deadline monitoring
+                    self._rpdo_deadline = pdo_map.event_timer / 1000.0
+        self._tpdos = []
+        for pdo_map in self.node.tpdo.map.values():
+            if pdo_map.enabled:
+                period = (pdo_map.event_timer or 10) / 1000.0
+                self._tpdos.append((pdo_map, period))
+        self._tpdo_sent.clear()
+        self._pdo_dirty = False
+
+    # RPDO: controlword and voltage
+    def _handle(self, msg: can.Message, stamp: float | None = None) -> bool:
+        if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
+            return False
+        cob_id = msg.arbitration_id
+        if cob_id not in self.network.subscribers:
+            return False
+        # frames canopen's handlers would choke on (struct errors, SDO server tracebacks):
+        # a real drive ignores them, so the emulator counts them instead
+        expected = None
+        for pdo_map in self.node.rpdo.map.values():
+            if pdo_map.enabled and pdo_map.cob_id == cob_id:
+                expected = len(pdo_map.data)
+        if expected is not None and len(msg.data) != expected:
+            self._note_malformed('RPDO length', f'0x{cob_id:03X} with {len(msg.data)} bytes, '
+                                 f'{expected} mapped')
+            return False
+        if cob_id == 0x000 and len(msg.data) != 2:
+            self._note_malformed('NMT length', f'NMT command with {len(msg.data)} bytes, not 2')
+            return False
+        if cob_id == 0x600 + self.config.node_id and len(msg.data) != 8:
+            self._note_malformed('SDO length', f'SDO request with {len(msg.data)} bytes, not 8')
+            return False
+        if cob_id == 0x700 + self.config.master_node_id and len(msg.data) != 1:
+            self._note_malformed('heartbeat length', f'master heartbeat with {len(msg.data)} '
+                                 f'bytes, not 1')
+            return False
+        with _SdoServerErrors.catching(self):
+            try:
+                self.network.notify(cob_id, bytearray(msg.data),
+                                    time.monotonic() if stamp is None else stamp)
+            except Exception as exc:  # noqa: BLE001 - one bad frame must not cost the drive
+                self._note_malformed(f'{type(exc).__name__} in canopen',
+                                     f'0x{cob_id:03X} {bytes(msg.data).hex()}: {exc}')
+                return False
+        return True
+
+    def _on_rpdo(self, pdo_map) -> None:
+        with self._lock:
+            if self.node.nmt.state != 'OPERATIONAL':
+                return
+            volts = None
+            controlword = None
+            for var in pdo_map:
+                name = self._keys.get((var.index, var.subindex))
+                if var.index == 0x6040:
+                    controlword = int(var.raw)
+                elif name == 'voltage':
+                    volts = var.raw / self.config.voltage_counts_per_volt
+            if controlword is not None:
+                self._on_controlword(controlword)
+            if volts is not None:
+                self._command_volts = volts
+                self._record_command(volts)
+            self._last_rpdo = time.monotonic()
+
+    def _on_controlword(self, controlword: int) -> None:
+        previous, self._controlword = self._controlword, controlword
+        self.last_controlword = controlword
+        if self.state in FAULT_STATES:
+            if controlword & CW_FAULT_RESET and not previous & CW_FAULT_RESET \
+                    and self.state == 'FAULT' and not self._fault_persistent:
+                self._clear_fault()
+            return
+        target = TRANSITIONS.get((self.state, controlword_command(controlword)))
+        if target == 'QUICK STOP ACTIVE':
+            self._command_volts = 0.0
+            option = self.node.sdo[0x605A].raw if 0x605A in self.node.object_dictionary else 6
+            if 1 <= option <= 4:  # stop, then switch on disabled
+                target = 'SWITCH ON DISABLED'
+        if target is not None:
+            self.state = target
+            self._store(0x6041, 0, self._statusword())
+
+    # faults
+    def inject_fault(self, code: int = EMCY_CURRENT, register: int = ERR_CURRENT,
+                     persistent: bool = False) -> None:
+        """Enter FAULT REACTION ACTIVE (then FAULT) and send EMCY ``code``. A ``persistent``
+        fault refuses fault resets until `clear_fault_cause`."""
+        with self._lock:
+            self._fault_persistent = persistent
+            self._enter_fault(code, register)
+
+    def clear_fault_cause(self) -> None:
+        with self._lock:
+            self._fault_persistent = False
+
+    def _enter_fault(self, code: int, register: int) -> None:
+        if self.state not in FAULT_STATES:
+            self.state = 'FAULT REACTION ACTIVE'
+        self._command_volts = 0.0
+        self._fault_code = code
+        self._error_register |= register | ERR_GENERIC
+        self._store(0x603F, 0, code)
+        self._store(0x1001, 0, self._error_register)
+        self._store(0x6041, 0, self._statusword())
+        try:
+            self.node.emcy.send(code, self._error_register)
+        except can.CanError:
+            logger.warning('emulated drive could not send EMCY 0x%04X', code)
+
+    def _clear_fault(self) -> None:
+        self.state = 'SWITCH ON DISABLED'  # transition 15
+        self._fault_code = 0
+        self._error_register = 0
+        self._store(0x603F, 0, 0)
+        self._store(0x1001, 0, 0)
+        self._store(0x6041, 0, self._statusword())
+        try:
+            self.node.emcy.reset()  # EMCY 0x0000: error reset / no error
+        except can.CanError:
+            pass
+
+    def send_emcy(self, code: int, register: int = ERR_GENERIC) -> None:
+        """An EMCY (and error register bits) without a state change."""
+        with self._lock:
+            self._error_register |= register
+            self._store(0x1001, 0, self._error_register)
+        self.node.emcy.send(code, register)
+
+    def clear_emcy(self) -> None:
+        """Clear the error register and send the EMCY error reset."""
+        with self._lock:
+            if self.state not in FAULT_STATES:
+                self._error_register = 0
+                self._store(0x1001, 0, 0)
+        self.node.emcy.reset()
+
+    def stop_heartbeat(self) -> None:
+        self.node.nmt.stop_heartbeat()
+
+    def resume_heartbeat(self) -> None:
+        ms = self._heartbeat_time_ms or self.node.sdo[0x1017].raw
+        self.node.nmt.start_heartbeat(ms)
+
+    @property
+    def error_register(self) -> int:
+        return self._error_register
+
+    # plant loop
+    def _voltage(self) -> float:
+        if self.state == 'OPERATION ENABLED' and self.node.nmt.state == 'OPERATIONAL':
+            return self._command_volts
+        return 0.0
+
+    def _supervise(self, now: float) -> None:
+        if self._pdo_dirty and self.node.nmt.state == 'OPERATIONAL':
+            self._apply_pdo_config()
+        if self.state == 'FAULT REACTION ACTIVE':
+            self.state = 'FAULT'  # transition 14: the reaction (0 V) is immediate here
+            self._store(0x6041, 0, self._statusword())
+        if self.state in FAULT_STATES:
+            return
+        if self._consumer is not None and self._master_seen is not None \
+                and now - self._master_seen > self._consumer[1]:
+            logger.warning('emulated drive: master heartbeat lost, faulting')
+            self._master_seen = None
+            self._enter_fault(EMCY_HEARTBEAT, ERR_COMMUNICATION)
+        elif self.state == 'OPERATION ENABLED' and self._rpdo_deadline and \
+                self._last_rpdo is not None and now - self._last_rpdo > self._rpdo_deadline:
+            logger.warning('emulated drive: no command for %.3f s, faulting',
+                           now - self._last_rpdo)
+            self._enter_fault(EMCY_RPDO_TIMEOUT, ERR_COMMUNICATION)
+
+    def _send_status(self, sim_time: float) -> None:
+        if self.node.nmt.state != 'OPERATIONAL' or not self._tpdos:
+            return
+        cfg, plant = self.config, self.plant
+        values = {
+            'position': plant.motor_angle / (2 * math.pi) * cfg.position_counts_per_rev,
+            'velocity': plant.motor_velocity / (2 * math.pi) * cfg.velocity_counts_per_rev
+            * cfg.velocity_time_unit,
+            'current': plant.armature_current / cfg.current_amps_per_count,
+            'load': plant.load_position / cfg.load_metres_per_count,
+        }
+        for pdo_map, period in self._tpdos:
+            last = self._tpdo_sent.get(pdo_map.cob_id)
+            if last is not None and sim_time - last < period - 1e-9:
+                continue
+            for var in pdo_map:
+                if var.index == 0x6041:
+                    var.raw = self._statusword()
+                    continue
+                name = self._keys.get((var.index, var.subindex))
+                if name in values:
+                    var.raw = encode_count(self._vars[name], values[name])
+            self._tpdo_sent[pdo_map.cob_id] = sim_time
+            try:
+                pdo_map.transmit()
+            except can.CanError:
+                pass  # counted by the bus
+
+    # frames for injection
+    def garbage_frame(self) -> can.Message:
+        # TPDO1 with a statusword no CiA 402 state has (0x0001: ready to switch on alone)
+        return can.Message(arbitration_id=0x180 + self.config.node_id, is_extended_id=False,
+                           data=bytes([0x01, 0x00, 0, 0, 0, 0]))
+
+    def wrong_length_frame(self) -> can.Message:
+        return can.Message(arbitration_id=0x180 + self.config.node_id, is_extended_id=False,
+                           data=bytes([0x37, 0x02]))
+
+    def unknown_id_frame(self) -> can.Message:
+        # TPDO4 of this node: passes the master's filters, but the master disabled it
+        return can.Message(arbitration_id=0x480 + self.config.node_id, is_extended_id=False,
+                           data=bytes(8))

@@ -1,0 +1,126 @@
+"""An emulated VESC on a CAN bus, driving a simulated plant. It uses the VESC config and frame
+modules, never the master. No ROS imports.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import struct
+import time
+
+import can
+
+from conveyor_ros.drive.bus import BusConfig
+from conveyor_ros.drive.emulation.base import DriveEmulator
+from conveyor_ros.drive.vesc.config import VescConfig
+from conveyor_ros.drive.vesc.frames import (
+    Packet,
+    can_id,
+    decode_int32_command,
+    encode_scalar,
+    encode_status,
+    encode_status_4,
+    encode_status_5,
+)
+
+logger = logging.getLogger(__name__)
+
+
+class VescEmulator(DriveEmulator):
+    """A VESC: SET_DUTY / SET_CURRENT / SET_CURRENT_BRAKE in, STATUS / STATUS_4 / STATUS_5 out,
+    and its own command timeout (app config ``timeout_msec``) that drops the duty to 0."""
+
+    def __init__(self, plant, bus_config: BusConfig, config: VescConfig | None = None,
+                 bus_voltage: float = 24.0, command_timeout: float = 0.5,
+                 status_period: float | None = None):
+        self.config = config = config or VescConfig()
+        super().__init__(plant, bus_config,
+                         [{'can_id': config.controller_id, 'can_mask': 0xFF, 'extended': True}],
+                         'vesc')
+        self.bus_voltage = bus_voltage  # V, input voltage reported in STATUS_5
+        self.command_timeout = command_timeout  # s
+        self.status_period = status_period or config.status_period  # s
+        self.mode = 'released'  # 'duty', 'released', 'brake', 'timeout'
+        self.duty = 0.0
+        self._last_command = None
+        self._last_status = None
+        self.last_command_packet: Packet | None = None
+
+    def _handle(self, msg: can.Message, stamp: float | None = None) -> bool:
+        cid = self.config.controller_id
+        if not msg.is_extended_id or msg.is_error_frame or (msg.arbitration_id & 0xFF) != cid:
+            return False
+        packet = msg.arbitration_id >> 8
+        data = bytes(msg.data)
+        if packet not in (Packet.SET_DUTY, Packet.SET_CURRENT, Packet.SET_CURRENT_BRAKE):
+            return False
+        if len(data) < 4:
+            self._note_malformed('command length', f'packet {packet} with {len(data)} bytes')
+            return False
+        with self._lock:
+            self._last_command = time.monotonic() if stamp is None else stamp
+            self.last_command_packet = Packet(packet)
+            if packet == Packet.SET_DUTY:
+                duty = decode_int32_command(data, 1e5)
+                self.duty = max(-0.95, min(0.95, duty))  # the VESC's own l_max_duty
+                self.mode = 'duty'
+                self._record_command(self.duty * self.bus_voltage)
+            elif packet == Packet.SET_CURRENT and decode_int32_command(data, 1e3) == 0.0:
+                self.duty, self.mode = 0.0, 'released'
+                self._record_command(0.0)
+            else:  # brake, or a current command we treat as "no voltage"
+                self.duty, self.mode = 0.0, 'brake'
+                self._record_command(0.0)
+        return True
+
+    def _voltage(self) -> float:
+        return self.duty * self.bus_voltage if self.mode == 'duty' else 0.0
+
+    def _supervise(self, now: float) -> None:
+        if self.mode == 'duty' and self.command_timeout and self._last_command is not None \
+                and now - self._last_command > self.command_timeout:
+            logger.warning('emulated VESC: no command for %.3f s, releasing the motor',
+                           now - self._last_command)
+            self.mode, self.duty = 'timeout', 0.0
+
+    def _send_status(self, sim_time: float) -> None:
+        if self._last_status is not None and sim_time - self._last_status < \
+                self.status_period - 1e-9:
+            return
+        self._last_status = sim_time
+        cfg, plant = self.config, self.plant
+        cid = cfg.controller_id
+        current = plant.armature_current
+        erpm = cfg.motor_velocity_to_erpm(plant.motor_velocity)
+        rotor_deg = math.degrees(plant.motor_angle * cfg.gear_ratio) % 360.0
+        frames = [
+            (Packet.STATUS, encode_status(erpm, current, self._voltage() / self.bus_voltage)),
+            (Packet.STATUS_4, encode_status_4(30.0, 30.0, current * abs(self.duty),
+                                                   rotor_deg)),
+            (Packet.STATUS_5, encode_status_5(cfg.motor_angle_to_tacho(plant.motor_angle),
+                                                   self.bus_voltage)),
+        ]
+        for packet, payload in frames:
+            self._send(can.Message(arbitration_id=can_id(packet, cid), is_extended_id=True,
+                                   data=payload))
+        if cfg.load_can_id:
+            payload = bytearray(8)
+            value = encode_scalar(plant.load_position / cfg.load_metres_per_count,
+                                       cfg.load_data_type, cfg.load_byte_order)
+            payload[cfg.load_byte_offset:cfg.load_byte_offset + len(value)] = value
+            self._send(can.Message(arbitration_id=cfg.load_can_id,
+                                   is_extended_id=cfg.load_extended_id, data=bytes(payload)))
+
+    def garbage_frame(self) -> can.Message:
+        # STATUS claiming 3000 % duty
+        return can.Message(arbitration_id=can_id(Packet.STATUS, self.config.controller_id),
+                           is_extended_id=True, data=struct.pack('>ihh', 0, 0, 30000))
+
+    def wrong_length_frame(self) -> can.Message:
+        return can.Message(arbitration_id=can_id(Packet.STATUS, self.config.controller_id),
+                           is_extended_id=True, data=bytes(3))
+
+    def unknown_id_frame(self) -> can.Message:
+        # STATUS_2 (amp hours): this master does not use it
+        return can.Message(arbitration_id=can_id(14, self.config.controller_id),
+                           is_extended_id=True, data=bytes(8))

@@ -1,0 +1,90 @@
+"""VESC settings: controller id, motor scaling, duty limit, status timing, optional load sensor.
+Shared by the master and the emulated VESC. No ROS imports."""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import can
+
+from conveyor_ros.drive.protocol import DriveConfig, param
+from conveyor_ros.drive.vesc.frames import SCALAR_TYPES, scalar_size
+
+
+@dataclasses.dataclass
+class VescConfig(DriveConfig):
+    """A VESC: controller id, motor scaling, duty limit, status timing, optional load sensor."""
+
+    controller_id: int = param(1, 'VESC controller id (App settings > General)', min=0, max=254)
+    pole_pairs: int = param(1, 'Motor pole pairs (ERPM = RPM * pole pairs; 1 for a brushed DC '
+                            'motor)', min=1, max=100)
+    gear_ratio: float = param(1.0, 'VESC rotor revolutions per motor_angle revolution',
+                              min=1e-6, max=1e6)
+    tacho_counts_per_erev: int = param(6, 'Tachometer counts per electrical revolution (6 on a '
+                                       'stock VESC)', min=1, max=1_000_000)
+    angle_source: str = param('tachometer', 'motor_angle from the STATUS_5 tachometer, or '
+                              'unwrapped from the STATUS_4 PID position (needs an encoder, '
+                              'finer)', choices=['tachometer', 'pid_pos'])
+    max_duty: float = param(0.95, 'Largest duty cycle commanded; duty = voltage / bus voltage',
+                            min=0.0, max=0.95)
+    min_bus_voltage: float = param(18.0, 'Fault below this VESC input voltage: the lower end '
+                                   'of the plausible supply (24 V supply: 18 V); a reading '
+                                   'outside [min_bus_voltage, max_bus_voltage] is a fault and is '
+                                   'never used for the duty', unit='V', min=0.0, max=200.0)
+    max_bus_voltage: float = param(30.0, 'Fault above this VESC input voltage: the upper end of '
+                                   'the plausible supply (24 V supply: 30 V)', unit='V',
+                                   min=0.0, max=200.0)
+    max_bus_voltage_rate: float = param(200.0, 'Largest plausible change of the input voltage '
+                                        'between two STATUS_5 frames, per second of their '
+                                        'spacing (at least status_period; plus 0.1 V, one count): '
+                                        'a faster jump is a fault. 200 V/s allows 2 V per 10 ms '
+                                        'frame; raise it for a supply that sags harder under '
+                                        'load', unit='V/s', min=0.0, max=1e6)
+    status_period: float = param(0.01, 'Expected period of the VESC status frames (VESC: CAN '
+                                 'status rate)', unit='s', min=0.001, max=1.0)
+    quick_stop_brake_current: float = param(5.0, 'Brake current of a quick stop', unit='A',
+                                            min=0.0, max=500.0)
+    load_can_id: int = param(0, 'CAN id of a load position sensor frame; 0 = no sensor, load '
+                             'position is estimated as motor_radius * motor_angle',
+                             min=0, max=0x1FFFFFFF)
+    load_extended_id: bool = param(False, 'The load sensor frame uses a 29-bit id')
+    load_byte_offset: int = param(0, 'Byte offset of the load position in its frame', min=0,
+                                  max=7)
+    load_data_type: str = param('int32', 'Type of the load position value',
+                                choices=list(SCALAR_TYPES))
+    load_byte_order: str = param('big', 'Byte order of the load position value',
+                                 choices=['big', 'little'])
+    load_metres_per_count: float = param(1e-6, 'Load position per count', unit='m', min=1e-15,
+                                         max=1e6)
+
+    def validate(self, prefix: str = '') -> None:
+        super().validate(prefix)
+        if self.max_bus_voltage <= self.min_bus_voltage:
+            raise ValueError(f'parameter {prefix}max_bus_voltage={self.max_bus_voltage} must '
+                             f'exceed {prefix}min_bus_voltage={self.min_bus_voltage}')
+        if self.load_can_id:
+            if not self.load_extended_id and self.load_can_id > 0x7FF:
+                raise ValueError(f'parameter {prefix}load_can_id=0x{self.load_can_id:X} needs '
+                                 f'{prefix}load_extended_id=true (above 0x7FF)')
+            if self.load_byte_offset + scalar_size(self.load_data_type) > 8:
+                raise ValueError(f'parameter {prefix}load_byte_offset={self.load_byte_offset} '
+                                 f'leaves no room for a {self.load_data_type} in 8 bytes')
+
+    # scaling shared by the protocol and the emulator
+    def erpm_to_motor_velocity(self, erpm: float) -> float:
+        return erpm / self.pole_pairs * 2.0 * math.pi / 60.0 / self.gear_ratio
+
+    def motor_velocity_to_erpm(self, motor_velocity: float) -> float:
+        return motor_velocity * self.gear_ratio * 60.0 / (2.0 * math.pi) * self.pole_pairs
+
+    def tacho_to_motor_angle(self, tacho: float) -> float:
+        return tacho / (self.tacho_counts_per_erev * self.pole_pairs) * 2.0 * math.pi \
+            / self.gear_ratio
+
+    def motor_angle_to_tacho(self, motor_angle: float) -> int:
+        return round(motor_angle * self.gear_ratio / (2.0 * math.pi) * self.pole_pairs
+                     * self.tacho_counts_per_erev)
+
+    def load_frame_matches(self, msg: can.Message) -> bool:
+        return bool(self.load_can_id) and msg.arbitration_id == self.load_can_id \
+            and msg.is_extended_id == self.load_extended_id
