@@ -96,9 +96,9 @@ class VescEmulator(DriveEmulator):
         frames = [
             (Packet.STATUS, encode_status(erpm, current, self._voltage() / self.bus_voltage)),
             (Packet.STATUS_4, encode_status_4(30.0, 30.0, current * abs(self.duty),
-                                                   rotor_deg)),
+                                              rotor_deg)),
             (Packet.STATUS_5, encode_status_5(cfg.motor_angle_to_tacho(plant.motor_angle),
-                                                   self.bus_voltage)),
+                                              self.bus_voltage)),
         ]
         for packet, payload in frames:
             self._send(can.Message(arbitration_id=can_id(packet, cid), is_extended_id=True,
@@ -106,7 +106,7 @@ class VescEmulator(DriveEmulator):
         if cfg.load_can_id:
             payload = bytearray(8)
             value = encode_scalar(plant.load_position / cfg.load_metres_per_count,
-                                       cfg.load_data_type, cfg.load_byte_order)
+                                  cfg.load_data_type, cfg.load_byte_order)
             payload[cfg.load_byte_offset:cfg.load_byte_offset + len(value)] = value
             self._send(can.Message(arbitration_id=cfg.load_can_id,
                                    is_extended_id=cfg.load_extended_id, data=bytes(payload)))
