@@ -21,7 +21,8 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from std_msgs.msg import Float64  # noqa: E402
 
 from conveyor_ros.drive.bus import BusConfig  # noqa: E402
-from conveyor_ros.drive.emulator import FaultInjector, make_emulator, make_plant  # noqa: E402
+from conveyor_ros.drive.emulation import make_emulator, make_plant  # noqa: E402
+from conveyor_ros.drive.testing import FaultInjector  # noqa: E402
 from conveyor_ros.nodes import conveyor_interface, driver  # noqa: E402
 
 INJECTOR = FaultInjector()
