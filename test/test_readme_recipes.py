@@ -1,9 +1,12 @@
-"""The README's driver + emulator recipe for machines without CAN, run as written.
+"""The documented driver + emulator recipe for machines without CAN, run as written.
 
-The recipe's first line makes a private network namespace (`unshare -n`) and sets up its
-loopback; the test runs that same set-up and then the recipe's remaining lines inside it, so the
-udp_multicast frames and DDS stay in the namespace this test made.
+The recipe lives in docs/drive-setup.md (the README links it); it is found by its marker in the
+README or any docs/*.md, and must be there exactly once. Its first line makes a private network
+namespace (`unshare -n`) and sets up its loopback; the test runs that same set-up and then the
+recipe's remaining lines inside it, so the udp_multicast frames and DDS stay in the namespace
+this test made.
 """
+import glob
 import os
 import re
 import shlex
@@ -19,10 +22,23 @@ pytestmark = pytest.mark.timeout(120)
 MARKER = '<!-- recipe: udp_multicast'
 
 
+def documents() -> list[str]:
+    return [os.path.join(ROOT, 'README.md')] + sorted(glob.glob(os.path.join(ROOT, 'docs', '*.md')))
+
+
+def recipe_text() -> str:
+    """The one document holding the udp_multicast recipe block."""
+    texts = [open(path, encoding='utf-8').read() for path in documents()]
+    holding = [text for text in texts if MARKER in text]
+    assert len(holding) == 1 and holding[0].count(MARKER) == 1, \
+        f'expected one udp_multicast recipe block in README.md and docs/*.md, found ' \
+        f'{sum(text.count(MARKER) for text in texts)}'
+    return holding[0]
+
+
 def recipe() -> tuple[str, list[str]]:
-    """(namespace set-up, the lines to run inside it) from the README block after MARKER."""
-    text = open(os.path.join(ROOT, 'README.md'), encoding='utf-8').read()
-    assert MARKER in text, 'README.md has no udp_multicast recipe block'
+    """(namespace set-up, the lines to run inside it) from the block after MARKER."""
+    text = recipe_text()
     block = text.split(MARKER, 1)[1].split('```', 2)[1]
     lines = [line for line in block.strip().splitlines() if line.strip()]
     first = shlex.split(lines[0])
