@@ -1,5 +1,6 @@
 """CanDriveBackend + emulated VESC on a private virtual bus, with the real plant."""
 import math
+import time
 
 import pytest
 
@@ -143,7 +144,15 @@ def test_vesc_timeout_stops_the_motor_when_commands_stop(active):
     assert rig.emulator.mode == 'duty'
     wait_until(lambda: rig.emulator.mode == 'timeout', timeout=5.0)  # no update() meanwhile
     assert rig.emulator.applied_voltage == 0.0
-    rig.run(0.3, 6.0)  # commands again: the VESC follows again
+    # a control loop that stopped this long (beyond the 0.5 s stale limit) is a fault of the
+    # driver too (issue 8 item 1): commands again find it at 0 V until recover
+    time.sleep(0.2)
+    rig.run(0.3, 6.0)
+    status = rig.backend.status()
+    assert status.health == Health.ERROR and 'stalled' in status.fault, status.message
+    assert rig.emulator.applied_voltage == 0.0
+    rig.wait(lambda: rig.backend.recover()[0])
+    rig.run(0.3, 6.0)  # the VESC follows again
     assert rig.emulator.mode == 'duty'
 
 
