@@ -201,3 +201,21 @@ class Settings:
     def to_dict(self) -> dict:
         return {field.name: (list(v) if isinstance(v := getattr(self, field.name), tuple) else v)
                 for field in dataclasses.fields(self)}
+
+
+def _yaml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return 'true' if value else 'false'
+    if isinstance(value, tuple):
+        return '[' + ', '.join(map(repr, value)) + ']'
+    if isinstance(value, str):
+        return value if value else '""'
+    return repr(value)
+
+
+def markdown_row(spec: Spec) -> str:
+    """The setting as a row of the parameter tables in docs/interface.md (a test holds the
+    docs to these rows): name, default, unit, allowed, description."""
+    bounds = allowed(spec.kind, {**spec.meta, 'unit': ''})
+    return (f'| `{spec.name}` | `{_yaml_value(spec.default)}` | {spec.unit} | {bounds} | '
+            f'{spec.description} |')

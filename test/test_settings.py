@@ -133,3 +133,52 @@ def test_a_refused_change_never_reaches_apply_and_an_accepted_one_arrives_checke
         node.destroy_node()
     finally:
         rclpy.shutdown(context=context)
+
+
+def interface_doc_sections() -> dict[str, list[config.Spec]]:
+    """docs/interface.md's parameter sections -> the settings each must list."""
+    from conveyor_ros.drive.cia402 import Cia402Config
+    from conveyor_ros.drive.protocol import DriveConfig
+    from conveyor_ros.drive.vesc import VescConfig
+    from conveyor_ros.plant.backend import SensorModel
+    from conveyor_ros.plant.simulation import SimulationSettings
+
+    common = {spec.name for spec in config.specs(DriveConfig, 'drive.')}
+    simulation = config.specs(SimulationSettings)
+    return {
+        'Plant (Table 1)': config.specs(PlantParameters),
+        'Simulation': [s for s in simulation if not s.name.startswith('initial_')],
+        'Initial state': [s for s in simulation if s.name.startswith('initial_')],
+        'Sensor realism': config.specs(SensorModel),
+        'Shared interface': config.specs(InterfaceSettings),
+        'Simulated time': config.specs(SimulatedTimeSettings),
+        'Driver': config.specs(DriverSettings),
+        'Driver: `bus.*`': config.specs(BusConfig, 'bus.'),
+        'Driver: `drive.*`, both protocols': config.specs(DriveConfig, 'drive.'),
+        'Driver: `drive.*`, CiA 402 (`protocol: cia402`)':
+            [s for s in config.specs(Cia402Config, 'drive.') if s.name not in common],
+        'Driver: `drive.*`, VESC (`protocol: vesc`)':
+            [s for s in config.specs(VescConfig, 'drive.') if s.name not in common],
+        'PID controller': config.specs(PidSettings),
+    }
+
+
+def test_docs_parameter_tables_are_the_settings_as_the_code_declares_them():
+    """Every parameter section of docs/interface.md lists exactly its group's settings, each
+    row as `config.markdown_row` writes it (default, unit, range, description): the docs
+    cannot drift from the dataclasses."""
+    rows: dict[str, list[str]] = {}
+    section = None
+    for line in (ROOT / 'docs' / 'interface.md').read_text().splitlines():
+        if line.startswith('### '):
+            section = line[4:].strip()
+        elif line.startswith('| `') and section is not None:
+            rows.setdefault(section, []).append(line)
+    expected = interface_doc_sections()
+    assert set(expected) <= set(rows), f'missing sections: {set(expected) - set(rows)}'
+    for title, group in expected.items():
+        want = {spec.name: config.markdown_row(spec) for spec in group}
+        have = {row.split('`')[1]: row for row in rows[title]}
+        assert set(have) == set(want), f'{title}: {set(have) ^ set(want)}'
+        for name, row in want.items():
+            assert have[name] == row, f'{title}: {name}\n docs: {have[name]}\n code: {row}'
