@@ -86,8 +86,10 @@ def kind_of(field: dataclasses.Field) -> type:
     return kind
 
 
-def _number(value: float) -> str:
-    return 'inf' if value == INF else '-inf' if value == -INF else f'{value:g}'
+def _number(value: float, kind: type = float) -> str:
+    if value in (INF, -INF):
+        return 'inf' if value > 0 else '-inf'
+    return str(int(value)) if kind is int else f'{value:g}'
 
 
 def allowed(kind: type, meta: Mapping[str, Any]) -> str:
@@ -105,7 +107,7 @@ def allowed(kind: type, meta: Mapping[str, Any]) -> str:
     left = '[' if meta.get('min_inclusive', True) and low != -INF else '('
     right = ']' if meta.get('max_inclusive', True) and high != INF else ')'
     prefix = 'integer in ' if kind is int else ''
-    return f'{prefix}{left}{_number(low)}, {_number(high)}{right}{unit}'
+    return f'{prefix}{left}{_number(low, kind)}, {_number(high, kind)}{right}{unit}'
 
 
 def check(name: str, value: Any, kind: type, meta: Mapping[str, Any]) -> Any:
