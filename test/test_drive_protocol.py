@@ -56,9 +56,10 @@ def test_out_of_range_names_parameter_and_range():
         VescConfig(angle_source='hall').validate()
     with pytest.raises(ValueError, match=r"'max_duty' = 0.99 is invalid: allowed \["):
         VescConfig(max_duty=0.99).validate()
-    with pytest.raises(ValueError, match=r'unknown parameter\(s\) bus\.speed'):
+    with pytest.raises(ValueError, match=r"'bus\.speed' = 1 is invalid: allowed a known setting"):
         config_from_dict(BusConfig, {'speed': 1}, prefix='bus.')
-    with pytest.raises(ValueError, match='master_node_id=1 must differ'):
+    with pytest.raises(ValueError, match="'master_node_id' = 1 is invalid: allowed a node id "
+                                         "other than node_id"):
         Cia402Config(node_id=1, master_node_id=1).validate()
     with pytest.raises(ValueError, match="'tpdo_period' = 'fast' is invalid: allowed"):
         Cia402Config(tpdo_period='fast').validate()
@@ -184,7 +185,7 @@ def test_vesc_load_sensor_frame():
                                         data=b'\0\0\0'))
     with pytest.raises(ValueError, match='load_extended_id'):
         VescConfig(load_can_id=0x800).validate()
-    with pytest.raises(ValueError, match='load_byte_offset=6'):
+    with pytest.raises(ValueError, match="'load_byte_offset' = 6 is invalid"):
         VescConfig(load_can_id=0x10, load_byte_offset=6, load_data_type='int32').validate()
 
 

@@ -151,10 +151,10 @@ def test_stale_limit_has_a_floor_in_time(protocol):
     backend._period = 0.001
     assert backend.protocol.config.stale_min_time == 0.1
     assert backend._stale_limit() == pytest.approx(0.1)  # 3 periods would be 15 / 30 ms
-    backend.protocol.config.stale_min_time = 0.0
+    backend.protocol.config = backend.protocol.config.replace(stale_min_time=0.0)
     assert backend._stale_limit() == pytest.approx(3 * list(fast.values())[0])
     backend._period = 0.2  # a slow control loop still counts its own periods
-    backend.protocol.config.stale_min_time = 0.1
+    backend.protocol.config = backend.protocol.config.replace(stale_min_time=0.1)
     assert backend._stale_limit() == pytest.approx(0.6)
 
 
@@ -244,7 +244,8 @@ def test_applied_voltage_reports_what_the_duty_limit_leaves(request):
 
 
 def test_bus_voltage_window_and_rate_are_checked_parameters():
-    with pytest.raises(ValueError, match='max_bus_voltage=12.0 must exceed'):
+    with pytest.raises(ValueError, match="'max_bus_voltage' = 12.0 is invalid: allowed more "
+                                         "than min_bus_voltage"):
         VescConfig(min_bus_voltage=18.0, max_bus_voltage=12.0).validate()
     with pytest.raises(ValueError, match="'max_bus_voltage_rate' = -1.0 is invalid: allowed"):
         VescConfig(max_bus_voltage_rate=-1.0).validate()

@@ -36,6 +36,7 @@ import typing
 
 import can
 
+from conveyor_ros.config import ParameterError
 from conveyor_ros.drive.protocol import ConfigBase, param
 from conveyor_ros.hardware import BackendError
 
@@ -239,7 +240,7 @@ def matches(filters: typing.Sequence[dict], msg: can.Message) -> bool:
     return False
 
 
-@dataclasses.dataclass
+@dataclasses.dataclass(frozen=True)
 class BusConfig(ConfigBase):
     """Which CAN interface to open and how hard to try."""
 
@@ -261,13 +262,12 @@ class BusConfig(ConfigBase):
     reopen_delay_max: float = param(2.0, 'Longest back-off between reopen attempts', unit='s',
                                     min=0.001, max=60.0)
 
-    def validate(self, prefix: str = '') -> None:
-        super().validate(prefix)
+    def check_fields(self) -> None:
         if not self.interface:
-            raise ValueError(f'parameter {prefix}interface must name a python-can interface')
+            raise ParameterError('interface', self.interface, 'the name of a python-can interface')
         if self.reopen_delay_max < self.reopen_delay_min:
-            raise ValueError(f'parameter {prefix}reopen_delay_max={self.reopen_delay_max} must be '
-                             f'>= {prefix}reopen_delay_min={self.reopen_delay_min}')
+            raise ParameterError('reopen_delay_max', self.reopen_delay_max,
+                                 f'at least reopen_delay_min ({self.reopen_delay_min})')
 
 
 BusFactory = typing.Callable[..., can.BusABC]

@@ -19,7 +19,7 @@ import typing
 
 import can
 
-from conveyor_ros.config import setting, specs
+from conveyor_ros.config import ParameterError, Settings, setting, specs
 from conveyor_ros.hardware import BackendError
 
 __all__ = [
@@ -43,33 +43,24 @@ def parameters(config_cls_or_obj) -> list[dict]:
 
 
 def config_from_dict(cls, values: typing.Mapping | None, *, prefix: str = ''):
-    """Build ``cls`` from a mapping, rejecting unknown keys by name, coercing ints to floats."""
-    values = dict(values or {})
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(values) - names)
-    if unknown:
-        raise ValueError(f'unknown parameter(s) {", ".join(prefix + u for u in unknown)}; '
-                         f'known: {", ".join(sorted(names))}')
-    config = cls(**values)
-    config.validate(prefix=prefix)
-    return config
+    """Build ``cls`` from a mapping, rejecting unknown keys; errors carry ``prefix + name``."""
+    return cls.from_mapping(values, prefix=prefix)
 
 
-@dataclasses.dataclass
-class ConfigBase:
-    """Validation by `config.check` (one validator, one message); subclasses add cross-field
-    checks in ``validate``."""
+@dataclasses.dataclass(frozen=True)
+class ConfigBase(Settings):
+    """A bus or drive config: a frozen `config.Settings` (checked when built), which can say
+    its errors under the names the driver node gives its fields (``bus.``, ``drive.``)."""
 
     def validate(self, prefix: str = '') -> None:
-        """Raise ParameterError (a ValueError) naming the parameter and what is allowed."""
-        for spec in specs(self):
-            setattr(self, spec.name, spec.check(getattr(self, spec.name), prefix + spec.name))
+        """Check again (e.g. after ``replace``); ParameterError names ``prefix + field``."""
+        try:
+            dataclasses.replace(self)
+        except ParameterError as error:
+            raise error.renamed(prefix + error.name) from None
 
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
 
-
-@dataclasses.dataclass
+@dataclasses.dataclass(frozen=True)
 class DriveConfig(ConfigBase):
     """Fields every drive protocol has; protocol configs extend it (flat names)."""
 

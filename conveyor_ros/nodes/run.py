@@ -29,13 +29,14 @@ import rclpy
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
 
+from ..config import ParameterError
 from ..hardware import BackendError
-from ..plant.parameters import ParameterError
 from .params import command_line_overrides
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 #: what a node's construction or start raises for bad configuration: one line, exit status 2
-STARTUP_ERRORS = (ParameterError, ValueError, BackendError)
+#: (any other exception is a bug and keeps its traceback)
+STARTUP_ERRORS = (ParameterError, BackendError)
 
 
 class StartupError(Exception):

@@ -10,7 +10,7 @@ import math
 
 import numpy as np
 
-from ..config import INF, Settings, setting
+from ..config import INF, ParameterError, Settings, setting
 from ..hardware import ConveyorBackend, Feedback, Health, Status
 from .parameters import PlantParameters
 from .simulation import InitialState, Plant, steps_in
@@ -45,11 +45,11 @@ class SimulatedConveyor(ConveyorBackend):
         try:
             self.steps_per_period = steps_in(period, step)
         except ValueError:
-            raise ValueError(f"parameter 'integration_step' = {step!r} is invalid: allowed a "
-                             f"whole fraction of the period 1/rate_hz = {period!r} s") from None
+            raise ParameterError('integration_step', step, f'a whole fraction of the period '
+                                 f'1/rate_hz = {period!r} s') from None
         if self.steps_per_period < 1:
-            raise ValueError(f"parameter 'integration_step' = {step!r} is invalid: allowed "
-                             f"(0, {period!r}] s (at most one period)")
+            raise ParameterError('integration_step', step,
+                                 f'(0, {period!r}] s (at most one period)')
         self.period = period
         self.sensors = sensors
         self._delay_periods = int(round(sensors.measurement_delay / period))

@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from ..config import Settings, setting
+from ..config import ParameterError, Settings, setting
 from .models import MODEL_NAMES, StateLayout, make_model
 from .parameters import PlantParameters
 
@@ -61,9 +61,8 @@ class InitialState:
         z = np.zeros(n_states)
         if self.section_positions:
             if len(self.section_positions) != sections:
-                raise ValueError(f'parameter \'initial_section_positions\' has '
-                                 f'{len(self.section_positions)} values: allowed 0 or {sections} '
-                                 f'(one per section)')
+                raise ParameterError('initial_section_positions', list(self.section_positions),
+                                     f'0 or {sections} values (one per section)')
             z[1:layout.bodies] = self.section_positions
         z[layout.load_position] = self.load_position
         z[layout.motor_angle] = self.motor_angle
@@ -71,7 +70,7 @@ class InitialState:
         z[layout.motor_velocity] = self.motor_velocity
         z[layout.armature_current] = self.armature_current
         if not np.all(np.isfinite(z)):
-            raise ValueError('initial state must be finite')
+            raise ParameterError('initial state', z.tolist(), 'finite values')
         return z
 
 

@@ -147,7 +147,6 @@ def _interval(estimate: float, low: float, high: float) -> tuple[str, str]:
 
 # ---------------------------------------------------------------------------- fit
 def cmd_fit(args) -> int:
-    from ..plant.parameters import parameter_metadata
     from . import fit, paramfile, validate
     values, base_source = paramfile.base_values(args.params)
     base = _plant(values, args.sections)
@@ -159,7 +158,7 @@ def cmd_fit(args) -> int:
     options = fit.Options(model=model, step=args.step, segment=args.segment,
                           max_nfev=args.max_evaluations)
     result = fit.run(records, base, free, options)
-    units = {name: meta['unit'] for name, meta in parameter_metadata().items()}
+    units = {name: meta['unit'] for name, meta in fit.plant_metadata().items()}
 
     fitted = dict(values)
     fitted['model'] = model

@@ -54,8 +54,9 @@ import time as _time
 
 import numpy as np
 
+from ..config import specs
 from ..plant.models import StateLayout
-from ..plant.parameters import PlantParameters, parameter_metadata
+from ..plant.parameters import PlantParameters
 from . import record_format as rf
 from .data import SIGNALS, Record
 from .simulator import Plan, Simulator, cut, make_plan, whole_records
@@ -73,6 +74,11 @@ Z95 = 1.959963984540054
 # curvature is (1e-4 / 0.5)^2 = 4e-8. It is left out of the covariance.
 PRIOR = 1e-4
 CORRELATION_LIMIT = 0.99
+
+
+def plant_metadata() -> dict:
+    """Each Table 1 setting's metadata (unit, bounds) by name."""
+    return {spec.name: spec.meta for spec in specs(PlantParameters)}
 
 
 class FitError(ValueError):
@@ -214,7 +220,7 @@ class Problem:
 
     # ----------------------------------------------------------------- unknowns
     def _unknowns(self, free: list[str]) -> list[Unknown]:
-        meta = parameter_metadata()
+        meta = plant_metadata()
         out = []
         for name in free:
             if name in PARAMETER_NAMES:
@@ -291,7 +297,7 @@ class Problem:
         return [i for i, u in enumerate(self.unknowns) if u.plant_name]
 
     def params_of(self, x: np.ndarray) -> PlantParameters:
-        meta = parameter_metadata()
+        meta = plant_metadata()
         changes = {}
         for u, value in zip(self.unknowns, x):
             if u.plant_name:

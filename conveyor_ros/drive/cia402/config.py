@@ -8,6 +8,7 @@ import sys
 
 from canopen import objectdictionary as od
 
+from conveyor_ros.config import ParameterError
 from conveyor_ros.drive.protocol import DriveConfig, param
 from conveyor_ros.hardware import BackendError
 
@@ -66,7 +67,7 @@ def _type(description: str, default: str):
     return param(default, description, choices=list(DATA_TYPES))
 
 
-@dataclasses.dataclass
+@dataclasses.dataclass(frozen=True)
 class Cia402Config(DriveConfig):
     """A CiA 402 drive: node ids, heartbeat timing, PDO objects and their scaling."""
 
@@ -123,22 +124,21 @@ class Cia402Config(DriveConfig):
     load_metres_per_count: float = param(1e-6, 'Load position per count', unit='m', min=1e-15,
                                          max=1e6)
 
-    def validate(self, prefix: str = '') -> None:
-        super().validate(prefix)
+    def check_fields(self) -> None:
         if self.master_node_id == self.node_id:
-            raise ValueError(f'parameter {prefix}master_node_id={self.master_node_id} must differ '
-                             f'from {prefix}node_id')
+            raise ParameterError('master_node_id', self.master_node_id,
+                                 f'a node id other than node_id ({self.node_id})')
         if self.drive_heartbeat_timeout <= self.drive_heartbeat_period:
-            raise ValueError(f'parameter {prefix}drive_heartbeat_timeout='
-                             f'{self.drive_heartbeat_timeout} must exceed '
-                             f'{prefix}drive_heartbeat_period={self.drive_heartbeat_period}')
+            raise ParameterError('drive_heartbeat_timeout', self.drive_heartbeat_timeout,
+                                 f'more than drive_heartbeat_period '
+                                 f'({self.drive_heartbeat_period})')
         if self.master_heartbeat_timeout <= self.master_heartbeat_period:
-            raise ValueError(f'parameter {prefix}master_heartbeat_timeout='
-                             f'{self.master_heartbeat_timeout} must exceed '
-                             f'{prefix}master_heartbeat_period={self.master_heartbeat_period}')
+            raise ParameterError('master_heartbeat_timeout', self.master_heartbeat_timeout,
+                                 f'more than master_heartbeat_period '
+                                 f'({self.master_heartbeat_period})')
         for name in ('voltage', 'position', 'velocity', 'current'):
             if getattr(self, f'{name}_index') == 0:
-                raise ValueError(f'parameter {prefix}{name}_index must name an object (1..0xFFFF)')
+                raise ParameterError(f'{name}_index', 0, 'an object index in [1, 0xFFFF]')
 
     @property
     def eds(self) -> str:

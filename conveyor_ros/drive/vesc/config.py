@@ -7,11 +7,12 @@ import math
 
 import can
 
+from conveyor_ros.config import ParameterError
 from conveyor_ros.drive.protocol import DriveConfig, param
 from conveyor_ros.drive.vesc.frames import SCALAR_TYPES, scalar_size
 
 
-@dataclasses.dataclass
+@dataclasses.dataclass(frozen=True)
 class VescConfig(DriveConfig):
     """A VESC: controller id, motor scaling, duty limit, status timing, optional load sensor."""
 
@@ -57,18 +58,17 @@ class VescConfig(DriveConfig):
     load_metres_per_count: float = param(1e-6, 'Load position per count', unit='m', min=1e-15,
                                          max=1e6)
 
-    def validate(self, prefix: str = '') -> None:
-        super().validate(prefix)
+    def check_fields(self) -> None:
         if self.max_bus_voltage <= self.min_bus_voltage:
-            raise ValueError(f'parameter {prefix}max_bus_voltage={self.max_bus_voltage} must '
-                             f'exceed {prefix}min_bus_voltage={self.min_bus_voltage}')
+            raise ParameterError('max_bus_voltage', self.max_bus_voltage,
+                                 f'more than min_bus_voltage ({self.min_bus_voltage})')
         if self.load_can_id:
             if not self.load_extended_id and self.load_can_id > 0x7FF:
-                raise ValueError(f'parameter {prefix}load_can_id=0x{self.load_can_id:X} needs '
-                                 f'{prefix}load_extended_id=true (above 0x7FF)')
+                raise ParameterError('load_can_id', self.load_can_id,
+                                     'at most 0x7FF, or load_extended_id true')
             if self.load_byte_offset + scalar_size(self.load_data_type) > 8:
-                raise ValueError(f'parameter {prefix}load_byte_offset={self.load_byte_offset} '
-                                 f'leaves no room for a {self.load_data_type} in 8 bytes')
+                raise ParameterError('load_byte_offset', self.load_byte_offset,
+                                     f'room for a {self.load_data_type} in 8 bytes')
 
     # scaling shared by the protocol and the emulator
     def erpm_to_motor_velocity(self, erpm: float) -> float:
