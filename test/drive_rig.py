@@ -23,10 +23,10 @@ from std_msgs.msg import Float64  # noqa: E402
 from conveyor_ros.drive.bus import BusConfig  # noqa: E402
 from conveyor_ros.drive.emulation import make_emulator, make_plant  # noqa: E402
 from conveyor_ros.drive.testing import FaultInjector  # noqa: E402
-from conveyor_ros.nodes import conveyor_interface, driver  # noqa: E402
+from conveyor_ros.nodes import driver  # noqa: E402
 
 INJECTOR = FaultInjector()
-ARMED = {'explode': False, 'stall': 0.0}
+ARMED = {'explode': False}
 
 
 class RigDriver(driver.DriverNode):
@@ -40,18 +40,6 @@ class RigDriver(driver.DriverNode):
     def _maybe_explode(self, message):
         if ARMED['explode']:
             raise RuntimeError('injected failure in the voltage_cmd callback')
-
-
-def _arm_callbacks():
-    cycle = conveyor_interface.ConveyorNodeCore.cycle
-
-    def stalling_cycle(self, now):
-        if ARMED['stall']:  # this one control cycle takes that long, as in a machine stall
-            time.sleep(ARMED['stall'])
-            ARMED['stall'] = 0.0
-            print(f'STALL_END={time.monotonic()}', flush=True)
-        return cycle(self, now)
-    conveyor_interface.ConveyorNodeCore.cycle = stalling_cycle
 
 
 def report(emulator):
@@ -70,7 +58,10 @@ def commands(emulator):
         'tx_full': lambda: setattr(INJECTOR, 'tx_full', True),
         'tx_ok': lambda: setattr(INJECTOR, 'tx_full', False),
         'explode': lambda: ARMED.__setitem__('explode', True),
-        'stall': lambda: ARMED.__setitem__('stall', 0.5),
+        # the next command frame's send blocks: that control cycle takes 0.5 s
+        'stall': lambda: INJECTOR.stall_next_send(
+            0.5, then=lambda: print(f'STALL_END={time.monotonic()}', flush=True),
+            thread_name='conveyor-loop'),
         'count': lambda: print(f'COMMANDS_RECEIVED={emulator.commands_received} '
                                f'AT={time.monotonic()}', flush=True),
     }
@@ -92,7 +83,6 @@ def commands(emulator):
 def main():
     protocol, channel, ros_args = sys.argv[1], sys.argv[2], sys.argv[3:]
     bus = BusConfig(interface='virtual', channel=channel)
-    _arm_callbacks()
     emulator = make_emulator(protocol, make_plant(), bus)
     emulator.open()
     emulator.start(1000.0)

@@ -85,7 +85,24 @@ class FaultInjector:
         self.fail_sends = 0
         self.vanished = False
         self.opened = 0
+        self._stall: tuple[float, typing.Callable[[], None] | None, str | None] | None = None
         self._lock = threading.Lock()
+
+    def stall_next_send(self, seconds: float, then: typing.Callable[[], None] | None = None,
+                        thread_name: str | None = None) -> None:
+        """The next send (from the thread called ``thread_name``, if given: e.g. the control
+        loop's, not a heartbeat's) blocks for ``seconds``, then ``then()`` runs: a stalled
+        control cycle whose frame goes out late."""
+        with self._lock:
+            self._stall = (seconds, then, thread_name)
+
+    def _take_stall(self):
+        with self._lock:
+            stall = self._stall
+            if stall is None or stall[2] not in (None, threading.current_thread().name):
+                return None
+            self._stall = None
+        return stall[:2]
 
     def __call__(self, **kwargs) -> 'InjectableBus':
         if self.vanished:
@@ -126,6 +143,12 @@ class InjectableBus:
         return self._bus.recv(timeout)
 
     def send(self, msg, timeout=None):
+        stall = self._injector._take_stall()
+        if stall is not None:
+            seconds, then = stall
+            time.sleep(seconds)
+            if then is not None:
+                then()
         error = self._injector._send_error()
         if error is not None:
             raise error

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 import re
-from typing import Any, Callable, Iterable, Mapping
+from typing import Any, Callable, Iterable
 
 import yaml
 from rcl_interfaces.msg import (
@@ -111,11 +111,6 @@ def bind(node, settings: Iterable[Spec], apply: Callable[[dict], None],
 
     node.add_on_set_parameters_callback(on_set)
     node.add_post_set_parameters_callback(post_set)
-
-
-def values_of(settings_obj, prefix: str = '') -> Mapping[str, Any]:
-    """``{prefix + field: value}`` of a Settings instance (as the node's parameters)."""
-    return {prefix + name: value for name, value in settings_obj.to_dict().items()}
 
 
 # ------------------------------------------------------------------ command-line -p values

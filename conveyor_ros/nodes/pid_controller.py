@@ -10,9 +10,9 @@ outputs of the last ``APPLIED_WINDOW`` s (the plant's report lags by its feedbac
 faulted, disabled or limited drive applies something else (0 V), and integrating the error
 then would only wind the integrator up.
 
-Default gains (kp 2 V/m, ki 1 V/(m s), kd 0) were chosen on the nonlinear plant; see the
-README for their margins on the linearized model and why the frictionless linear model's
-+-63.48j belt mode cannot be damped by any feedback of x_m.
+Default gains (kp 2 V/m, ki 1 V/(m s), kd 0) were chosen on the nonlinear plant; see
+docs/interface.md for their margins on the linearized model and why the frictionless linear
+model's +-63.48j belt mode cannot be damped by any feedback of x_m.
 """
 from __future__ import annotations
 

@@ -207,7 +207,7 @@ class Cia402Protocol(DriveProtocol):
             node.nmt.send_command(NMT_PRE_OPERATIONAL)
             step = 'drive heartbeat 0x1017'
             self._sdo_write(0x1017, 0, '<H', max(1, round(cfg.drive_heartbeat_period * 1000)))
-            self._start_master_heartbeat()
+            self.start_master_heartbeat()
             step = 'drive heartbeat consumer 0x1016:01'
             try:
                 self._sdo_write(0x1016, 1, '<I', (cfg.master_node_id << 16)
@@ -283,7 +283,8 @@ class Cia402Protocol(DriveProtocol):
                 return check
         return None
 
-    def _start_master_heartbeat(self) -> None:
+    def start_master_heartbeat(self) -> None:
+        """Produce the master heartbeat (again, after `stop_master_heartbeat`)."""
         if self._heartbeat is None or not self._heartbeat.running:
             msg = can.Message(arbitration_id=0x700 + self.config.master_node_id,
                               is_extended_id=False, data=bytes([0x05]))  # OPERATIONAL
@@ -294,9 +295,6 @@ class Cia402Protocol(DriveProtocol):
         """Stop producing the master heartbeat (what a dead master looks like to the drive)."""
         if self._heartbeat is not None:
             self._heartbeat.stop()
-
-    def start_master_heartbeat(self) -> None:
-        self._start_master_heartbeat()
 
     # state machine ---------------------------------------------------------------------------
     @property
