@@ -80,10 +80,15 @@ def commands(emulator):
             print(f'INJECTED {line.strip()}', flush=True)
 
 
-def main():
-    protocol, channel, ros_args = sys.argv[1], sys.argv[2], sys.argv[3:]
+def main(argv=None, on_emulator=None, on_exit=None):
+    """``on_emulator(emulator)`` before the driver starts, ``on_exit(emulator)`` after the
+    report at exit: what test/signal_rig.py adds to this rig."""
+    argv = sys.argv if argv is None else argv
+    protocol, channel, ros_args = argv[1], argv[2], argv[3:]
     bus = BusConfig(interface='virtual', channel=channel)
     emulator = make_emulator(protocol, make_plant(), bus)
+    if on_emulator is not None:
+        on_emulator(emulator)
     emulator.open()
     emulator.start(1000.0)
     threading.Thread(target=commands, args=(emulator,), daemon=True).start()
@@ -111,6 +116,8 @@ def main():
         code = driver.main(args, node_class=RigDriver, bus_factory=INJECTOR)
     finally:
         report(emulator)  # what the drive was told last, after the node is gone
+        if on_exit is not None:
+            on_exit(emulator)
         emulator.close()
     sys.exit(code)
 

@@ -125,12 +125,7 @@ def stall(protocol: str) -> int:
     emulator = make_emulator(protocol, make_plant(),
                              BusConfig(interface='udp_multicast', channel=GROUP), **extra)
     commands: list[tuple[float, float]] = []  # (receive time, volts the drive applies)
-    record = emulator._record_command
-
-    def recorded(volts):
-        commands.append((time.monotonic(), volts))
-        record(volts)
-    emulator._record_command = recorded
+    emulator.command_listeners.append(lambda volts: commands.append((time.monotonic(), volts)))
     emulator.open()
     emulator.start(500.0)
 

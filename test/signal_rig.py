@@ -25,28 +25,20 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import can  # noqa: E402
 import drive_rig  # noqa: E402
 
-from conveyor_ros.drive.emulation import DriveEmulator  # noqa: E402
 from conveyor_ros.nodes import driver  # noqa: E402
 
 LAST_NONZERO = {'at': None}
 
 
 def hold() -> None:
-    record = DriveEmulator._record_command
-
-    def recording(self, volts):
+    def recording(volts):
         if volts != 0.0:
             LAST_NONZERO['at'] = time.monotonic()
-        return record(self, volts)
-    DriveEmulator._record_command = recording
-    report = drive_rig.report
 
-    def reporting(emulator):
-        report(emulator)
-        print(f'LAST_NONZERO_AT={LAST_NONZERO["at"]}', flush=True)
-    drive_rig.report = reporting
-    sys.argv = [sys.argv[0]] + sys.argv[2:]
-    drive_rig.main()
+    drive_rig.main([sys.argv[0]] + sys.argv[2:],
+                   on_emulator=lambda emulator: emulator.command_listeners.append(recording),
+                   on_exit=lambda emulator: print(f'LAST_NONZERO_AT={LAST_NONZERO["at"]}',
+                                                  flush=True))
 
 
 def configure() -> None:

@@ -42,12 +42,7 @@ def active_rig(protocol, request, **kwargs):
 def record_commands(emulator):
     """Every command the emulated drive receives: (receive time, volts it applies)."""
     seen = []
-    original = emulator._record_command
-
-    def record(volts):
-        seen.append((time.monotonic(), volts))
-        original(volts)
-    emulator._record_command = record
+    emulator.command_listeners.append(lambda volts: seen.append((time.monotonic(), volts)))
     return seen
 
 

@@ -19,6 +19,7 @@ import collections
 import logging
 import threading
 import time
+import typing
 
 import can
 
@@ -47,6 +48,8 @@ class DriveEmulator(abc.ABC):
 
     def __init__(self, plant, bus_config: BusConfig, filters: list[dict], name: str):
         self.plant = plant
+        #: called with the volts of every command the drive receives (tests and tools watch)
+        self.command_listeners: list[typing.Callable[[float], None]] = []
         self.bus = DriveBus(bus_config, filters, self._handle, name=f'{name}-emulator')
         self._lock = threading.RLock()
         self._thread: threading.Thread | None = None
@@ -127,6 +130,8 @@ class DriveEmulator(abc.ABC):
         self.last_command_volts = volts
         self.last_command_time = time.monotonic()
         self.commands_received += 1
+        for listener in self.command_listeners:
+            listener(volts)
 
     def _send(self, msg: can.Message) -> bool:
         return self.bus.send(msg)
