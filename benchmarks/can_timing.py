@@ -22,7 +22,7 @@ Printed per protocol (no floors, no asserts; the figures are this machine's, whi
    for the emulator's next 1 kHz plant step and for the next due feedback frame (TPDO event
    timer / VESC status period): a real drive has the same waits.
 2. CPU of the ROS driver node at rate_hz 1000, from /proc/<pid>/stat (utime + stime) over wall
-   time, CPU_SECONDS (default 10) s after the loop is running: test/drive_rig.py (driver node +
+   time, CPU_SECONDS (default 10) s after the loop is running: test/scenarios/drive_rig.py (driver node +
    emulator in ONE process, ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST, private ROS_DOMAIN_ID) at
    the protocols' default feedback rates, minus an emulator-only process for the same time: the
    emulator stepped at 1 kHz, brought up by a backend that is then closed, fed the same command
@@ -62,7 +62,8 @@ import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
-sys.path.insert(0, os.path.join(ROOT, 'test'))
+sys.path.insert(0, os.path.join(ROOT, 'test', 'helpers'))
+sys.path.insert(0, os.path.join(ROOT, 'test', 'scenarios'))
 
 from ros_helpers import new_domain_id, ros_env  # noqa: E402
 
@@ -366,7 +367,7 @@ def rig_cpu(protocol: str, seconds: float) -> dict:
         rates = ['-p', f'drive.tpdo_period:={c.tpdo_period}']
     else:
         rates = ['-p', f'drive.status_period:={VescConfig().status_period}']
-    args = [sys.executable, os.path.join(ROOT, 'test', 'drive_rig.py'), protocol, channel,
+    args = [sys.executable, os.path.join(ROOT, 'test', 'scenarios', 'drive_rig.py'), protocol, channel,
             '-p', f'rate_hz:={RATE_HZ}'] + rates
     process = subprocess.Popen(args, env=ros_env(new_domain_id()), cwd=ROOT,
                                stdin=subprocess.PIPE, stdout=subprocess.PIPE,

@@ -24,7 +24,8 @@ import sys
 import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, os.path.join(ROOT, 'test'))
+sys.path.insert(0, os.path.join(ROOT, 'test', 'helpers'))
+sys.path.insert(0, os.path.join(ROOT, 'test', 'scenarios'))
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 
 from ros_helpers import NodeProcess, new_domain_id, ros_env  # noqa: E402

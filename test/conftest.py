@@ -1,12 +1,18 @@
 import os
+import signal
 import sys
+import time
 
 import pytest
 
 # Before rclpy is imported anywhere: this process keeps to loopback as well.
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 os.environ.pop('ROS_LOCALHOST_ONLY', None)
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+HERE = os.path.dirname(os.path.abspath(__file__))
+# once for every test: the shared helpers (one Probe, one ros_env, ...) and the scenario scripts
+for _path in (os.path.join(HERE, 'helpers'), os.path.join(HERE, 'scenarios')):
+    if _path not in sys.path:
+        sys.path.insert(0, _path)
 
 from ros_helpers import NodeProcess, Probe, new_domain_id  # noqa: E402
 
@@ -38,3 +44,55 @@ def launch(domain_id):
             process.stop()
         except AssertionError:
             pass
+
+
+def _live_children() -> dict[int, str]:
+    """This process's direct children that still run (zombies excluded): pid -> command."""
+    me = os.getpid()
+    found = {}
+    for entry in os.listdir('/proc'):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f'/proc/{entry}/stat') as stream:
+                stat = stream.read()
+            # pid (comm) state ppid ...: comm may hold spaces and parentheses
+            state, ppid = stat[stat.rindex(')') + 2:].split()[:2]
+            if int(ppid) != me or state == 'Z':
+                continue
+            with open(f'/proc/{entry}/cmdline', 'rb') as stream:
+                command = stream.read().replace(b'\0', b' ').decode(errors='replace').strip()
+        except (OSError, ValueError):
+            continue
+        found[int(entry)] = command
+    return found
+
+
+def _virtual_channels() -> set:
+    from can.interfaces import virtual
+    with virtual.channels_lock:
+        return {name for name, queues in virtual.channels.items() if queues}
+
+
+@pytest.fixture(autouse=True)
+def no_leaks():
+    """Fail a test that leaves a child process running or a python-can virtual channel open
+    (a leaked rig would hold the CPU, a bus or a port for every later test). Runs outside every
+    other function fixture, so their own clean-up has happened first."""
+    children, channels = set(_live_children()), _virtual_channels()
+    yield
+    deadline = time.monotonic() + 5.0  # a process told to stop may take a moment to go
+    leaked = {pid: cmd for pid, cmd in _live_children().items() if pid not in children}
+    while leaked and time.monotonic() < deadline:
+        time.sleep(0.05)
+        leaked = {pid: cmd for pid, cmd in _live_children().items() if pid not in children}
+    open_channels = _virtual_channels() - channels
+    for pid in leaked:
+        try:
+            os.kill(pid, signal.SIGKILL)  # the next test starts clean either way
+        except OSError:
+            pass
+    problems = [f'child process {pid} still running: {cmd[:200]}' for pid, cmd in leaked.items()]
+    problems += [f'python-can virtual channel {name!r} still open' for name in open_channels]
+    if problems:
+        pytest.fail('the test leaked:\n' + '\n'.join(problems), pytrace=False)

@@ -1,6 +1,6 @@
 """``conveyorctl`` as an operator runs it: every subcommand its own process, against the
 simulator node (one per module, in its own domain) and against the driver + emulated drive
-(test/drive_rig.py: driver and emulator in one process on python-can's virtual bus)."""
+(test/scenarios/drive_rig.py: driver and emulator in one process on python-can's virtual bus)."""
 import json
 import math
 import os

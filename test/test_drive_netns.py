@@ -12,7 +12,7 @@ import pytest
 from ros_helpers import new_domain_id, ros_env
 
 pytestmark = pytest.mark.timeout(240)
-SCENARIOS = pathlib.Path(__file__).resolve().parent / 'netns_drive_scenarios.py'
+SCENARIOS = pathlib.Path(__file__).resolve().parent / 'scenarios' / 'netns_drive_scenarios.py'
 
 
 def run_in_netns(*args: str) -> str:
@@ -25,7 +25,7 @@ def run_in_netns(*args: str) -> str:
     # own process group, so a hung scenario is killed together with its children
     process = subprocess.Popen(['unshare', '-n', 'sh', '-c', shell], stdout=subprocess.PIPE,
                                stderr=subprocess.PIPE, text=True,
-                               env=ros_env(new_domain_id()), cwd=str(SCENARIOS.parents[1]),
+                               env=ros_env(new_domain_id()), cwd=str(SCENARIOS.parents[2]),
                                start_new_session=True)
     try:
         stdout, stderr = process.communicate(timeout=180)

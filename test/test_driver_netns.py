@@ -16,7 +16,7 @@ from ros_helpers import new_domain_id, ros_env
 
 pytestmark = pytest.mark.timeout(240)
 HERE = pathlib.Path(__file__).resolve().parent
-SCENARIO = HERE / 'netns_driver_scenario.py'
+SCENARIO = HERE / 'scenarios' / 'netns_driver_scenario.py'
 
 
 def _require(tool: str) -> None:

@@ -19,12 +19,12 @@ PROTOCOLS = ['cia402', 'vesc']
 
 
 class DriverRig:
-    """test/drive_rig.py as a process: driver node + emulated drive on a private virtual bus."""
+    """test/scenarios/drive_rig.py as a process: driver node + emulated drive on a private virtual bus."""
 
     def __init__(self, protocol, domain_id, *ros_args):
         channel = f'rig-{protocol}-{domain_id}-{time.monotonic_ns()}'
         self.process = subprocess.Popen(
-            [sys.executable, 'test/drive_rig.py', protocol, channel, *ros_args], cwd=ROOT,
+            [sys.executable, 'test/scenarios/drive_rig.py', protocol, channel, *ros_args], cwd=ROOT,
             env=ros_env(domain_id), stdin=subprocess.PIPE, stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT, text=True)
         self.output = []

@@ -95,12 +95,12 @@ def diagnostics(probe):
 
 
 class HoldRig:
-    """test/signal_rig.py hold: driver + emulated drive in one process (see drive_rig.py)."""
+    """test/scenarios/signal_rig.py hold: driver + emulated drive in one process (see drive_rig.py)."""
 
     def __init__(self, protocol, domain_id, *ros_args):
         channel = f'signal-{protocol}-{domain_id}-{time.monotonic_ns()}'
         self.process = subprocess.Popen(
-            [sys.executable, 'test/signal_rig.py', 'hold', protocol, channel, *ros_args],
+            [sys.executable, 'test/scenarios/signal_rig.py', 'hold', protocol, channel, *ros_args],
             cwd=ROOT, env=ros_env(domain_id), stdin=subprocess.PIPE, stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT, text=True)
         self.output = []
@@ -193,7 +193,7 @@ def test_deactivated_driver_stops_on_signal(probe, domain_id, sig):
 def test_signal_during_configure_ends_the_driver(domain_id):
     """SIGTERM at the first SDO request of configure: not a configure failure, the end."""
     channel = f'configure-{domain_id}-{time.monotonic_ns()}'
-    process = subprocess.Popen([sys.executable, 'test/signal_rig.py', 'configure', channel],
+    process = subprocess.Popen([sys.executable, 'test/scenarios/signal_rig.py', 'configure', channel],
                                cwd=ROOT, env=ros_env(domain_id), stdout=subprocess.PIPE,
                                stderr=subprocess.STDOUT, text=True)
     output = []
@@ -224,7 +224,7 @@ def test_signal_during_configure_ends_the_driver(domain_id):
 def test_a_signal_that_lands_inside_rclpy_is_still_a_clean_stop(domain_id):
     """Seen in CI: SIGINT while the executor took a message; pybind11 turned the handler's
     KeyboardInterrupt into RuntimeError and the driver died with a traceback, status 1."""
-    result = subprocess.run([sys.executable, 'test/signal_rig.py', 'inside-rclpy'], cwd=ROOT,
+    result = subprocess.run([sys.executable, 'test/scenarios/signal_rig.py', 'inside-rclpy'], cwd=ROOT,
                             env=ros_env(domain_id), stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True, timeout=60)
     assert result.returncode == 0, result.stdout

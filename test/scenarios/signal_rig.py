@@ -1,14 +1,14 @@
 """Signal tests of the driver node, in one process with python-can's virtual bus.
 
-    python test/signal_rig.py hold PROTOCOL CHANNEL [ros args...]
-        test/drive_rig.py (driver + emulated drive, same stdin commands), and at exit also
+    python test/scenarios/signal_rig.py hold PROTOCOL CHANNEL [ros args...]
+        test/scenarios/drive_rig.py (driver + emulated drive, same stdin commands), and at exit also
         ``LAST_NONZERO_AT=<monotonic>``: when the drive last received a command frame that was
         not 0 V (CLOCK_MONOTONIC is system-wide: the test compares it with its signal's time).
-    python test/signal_rig.py configure CHANNEL [ros args...]
+    python test/scenarios/signal_rig.py configure CHANNEL [ros args...]
         a CiA 402 driver and no drive: at the master's first SDO request (configure looking for
         the drive) this process sends itself SIGTERM (``SIGNALLED_AT=<monotonic>``); prints
         ``DRIVER_EXIT=<status>`` when the driver's main() returns.
-    python test/signal_rig.py inside-rclpy [ros args...]
+    python test/scenarios/signal_rig.py inside-rclpy [ros args...]
         a node whose timer sends this process SIGINT the way it lands inside rclpy's C++ (a
         message being taken): pybind11 turns the handler's KeyboardInterrupt into a
         RuntimeError. Prints ``ON_EXIT`` from on_exit and ``RUN_EXIT=<status>`` after run().
@@ -19,9 +19,7 @@ import sys
 import threading
 import time
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
+import _paths  # noqa: E402, F401  (sys.path: the repository, test/helpers)
 import can  # noqa: E402
 import drive_rig  # noqa: E402
 

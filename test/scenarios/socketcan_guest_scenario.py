@@ -2,7 +2,7 @@
 
 Run INSIDE the vcan_guest QEMU guest only (``test/test_socketcan_guest.py`` does)::
 
-    tools/vcan_guest/run_in_guest.sh -- python test/socketcan_guest_scenario.py [cia402 vesc]
+    tools/vcan_guest/run_in_guest.sh -- python test/scenarios/socketcan_guest_scenario.py [cia402 vesc]
         [--cases busoff,enobufs,linkdown,recreate]
 
 All protocols at once, on one bus, as a rig with two drives would run (every Python start in the
@@ -38,13 +38,11 @@ import tempfile
 import threading
 import time
 
+import _paths  # noqa: E402, F401  (sys.path: the repository, test/helpers)
+
 # here, before the fork servers: they inherit it, and the first fault case does not spend ~10 s
 # of guest CPU importing it in the middle of the timing
 import can
-
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, os.path.join(ROOT, 'test'))
-
 from scenario_children import ForkServer, child_ros_env, ros_node  # noqa: E402
 
 CHANNEL = 'vcan0'

@@ -28,7 +28,7 @@ import threading
 import time
 import traceback
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from _paths import ROOT  # noqa: E402  (sys.path: the repository, test/helpers)
 
 
 def _die_with_parent() -> None:

@@ -1,6 +1,6 @@
 """The driver node and a drive emulator in ONE process on python-can's virtual bus.
 
-    python test/drive_rig.py PROTOCOL CHANNEL [ros args...]
+    python test/scenarios/drive_rig.py PROTOCOL CHANNEL [ros args...]
 
 The emulator runs the simulated plant in real time. Lines on stdin inject faults:
 `stop_status`, `resume_status`, `garbage`, `bus_off`, `bus_restarted`, `tx_full`, `tx_ok`
@@ -11,13 +11,11 @@ and for CiA 402 `stop_heartbeat`, `resume_heartbeat`, `emcy`, `clear_emcy`, `dri
 `clear_drive_fault`. `last` and the exit print `LAST_COMMAND_VOLTS=<volts>` so tests can see
 what the drive was told last.
 """
-import os
 import sys
 import threading
 import time
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
+import _paths  # noqa: E402, F401  (sys.path: the repository, test/helpers)
 from std_msgs.msg import Float64  # noqa: E402
 
 from conveyor_ros.drive.bus import BusConfig  # noqa: E402
@@ -82,7 +80,7 @@ def commands(emulator):
 
 def main(argv=None, on_emulator=None, on_exit=None):
     """``on_emulator(emulator)`` before the driver starts, ``on_exit(emulator)`` after the
-    report at exit: what test/signal_rig.py adds to this rig."""
+    report at exit: what test/scenarios/signal_rig.py adds to this rig."""
     argv = sys.argv if argv is None else argv
     protocol, channel, ros_args = argv[1], argv[2], argv[3:]
     bus = BusConfig(interface='virtual', channel=channel)

@@ -1,7 +1,7 @@
 """Drive-layer scenarios over udp_multicast, for a private network namespace only.
 
     unshare -n sh -c 'ip link set lo up && ip route add 224.0.0.0/4 dev lo && \\
-        exec python test/netns_drive_scenarios.py SCENARIO [PROTOCOL]'
+        exec python test/scenarios/netns_drive_scenarios.py SCENARIO [PROTOCOL]'
 
 (``test/test_drive_netns.py`` runs them.) Each prints one ``RESULT ok ...`` or
 ``RESULT fail: ...`` line and exits 0 only on success.
@@ -24,9 +24,7 @@ import sys
 import threading
 import time
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, ROOT)
-sys.path.insert(0, os.path.join(ROOT, 'test'))
+import _paths  # noqa: E402, F401  (sys.path: the repository, test/helpers)
 
 GROUP = '239.74.163.4'  # multicast group on the namespace's loopback only
 PORT = 43113  # python-can's udp_multicast default

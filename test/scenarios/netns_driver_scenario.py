@@ -3,7 +3,7 @@
 Run INSIDE a private network namespace only (``test/test_driver_netns.py`` does)::
 
     unshare -n sh -c 'ip link set lo up && ip route add 224.0.0.0/4 dev lo && \\
-        exec python test/netns_driver_scenario.py cia402'
+        exec python test/scenarios/netns_driver_scenario.py cia402'
 
 The environment must carry ROS_DOMAIN_ID. Prints one ``RESULT ok ...`` or ``RESULT fail: ...``
 line and exits 0 only on success. Every child is killed on any failure.
@@ -16,9 +16,7 @@ import sys
 import threading
 import time
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, os.path.join(ROOT, 'test'))
-
+import _paths  # noqa: E402, F401  (sys.path: the repository, test/helpers)
 from scenario_children import Child, child_ros_env, ros_node  # noqa: E402
 
 GROUP = '239.74.163.3'  # multicast group on the namespace's loopback only
