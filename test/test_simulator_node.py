@@ -355,3 +355,64 @@ def test_pid_does_not_wind_up_while_the_plant_applies_something_else(launch, pro
     assert abs(last - 1.0) < 0.1, last
     held = [line for line in controller.output if 'integrator held' in line]
     assert len(held) == 1 and 'applies 0.001 V' in held[0], controller.text
+
+
+def topic_based_system_command(effort: float) -> JointState:
+    """Exactly what topic_based_ros2_control's TopicBasedSystem publishes for a URDF whose
+    motor joint has an effort command interface and whose load joint has none: every joint by
+    name, empty position and velocity, one effort per joint that has an effort interface."""
+    message = JointState()
+    message.name = ['motor', 'load']
+    message.effort = [float(effort)]
+    return message
+
+
+def test_joint_commands_from_topic_based_system_drive_it_like_voltage_cmd(launch, probe):
+    """Issue 11: the motor joint's effort on joint_commands is the voltage command, under the
+    same limit, watchdog and counters; the later of the two topics wins; diagnostics say
+    which one is in use."""
+    import threading
+
+    sim, _, _ = start_sim(launch, probe, voltage_limit=10.0)
+    commands = probe.publisher(JointState, '/joint_commands')
+    volts = probe.publisher(Float64, '/voltage_cmd')
+    sending = {'topic': 'joint_commands', 'value': 4.0}
+    done = threading.Event()
+
+    def keep_sending():  # as a controller does: every 5 ms, whatever the test waits for
+        while not done.is_set():
+            if sending['topic'] == 'joint_commands':
+                commands.publish(topic_based_system_command(sending['value']))
+            elif sending['topic'] == 'voltage_cmd':
+                volts.publish(Float64(data=sending['value']))
+            elif sending['topic'] == 'wrong joint':  # no effort for the motor joint: ignored
+                commands.publish(JointState(name=['load'], effort=[5.0]))
+            time.sleep(0.005)
+    sender = threading.Thread(target=keep_sending, daemon=True)
+    sender.start()
+
+    def source():
+        return (diagnostics_now(probe) or {}).get('command_source')
+    try:
+        eventually(probe, lambda: applied_now(probe), 4.0)
+        eventually(probe, source, 'joint_commands', timeout=5.0)
+        sending['value'] = 50.0  # beyond voltage_limit: clamped and counted
+        eventually(probe, lambda: applied_now(probe), 10.0)
+        # rejected and counted; it does not feed the watchdog either: 0 V after command_timeout
+        sending['value'] = math.nan
+        eventually(probe, lambda: applied_now(probe), 0.0)
+        sending.update(topic='voltage_cmd', value=-3.0)  # the later command wins
+        eventually(probe, lambda: applied_now(probe), -3.0)
+        eventually(probe, source, 'voltage_cmd', timeout=5.0)
+        sending.update(topic='joint_commands', value=2.0)
+        eventually(probe, lambda: applied_now(probe), 2.0)
+        sending['topic'] = 'wrong joint'  # nothing valid comes: the watchdog ends the command
+        eventually(probe, lambda: applied_now(probe), 0.0)
+        probe.wait_for(lambda: int(diagnostics_now(probe)['joint_commands_ignored']) >= 20, 5.0,
+                       'the ignored joint commands counted')
+    finally:
+        done.set()
+        sender.join(2.0)
+    values = diagnostics_now(probe)
+    assert int(values['commands_clamped']) >= 1 and int(values['commands_rejected']) >= 10
+    assert 'joint_commands without an effort' in sim.text

@@ -1,6 +1,7 @@
 """The one ROS interface of the conveyor, shared by the simulator and the CAN driver.
 
-It owns everything a controller sees: the ``voltage_cmd`` subscription, the published
+It owns everything a controller sees: the ``voltage_cmd`` and ``joint_commands`` (the motor
+joint's effort, as topic_based_ros2_control publishes it) subscriptions, the published
 ``joint_states``, ``motor_angle``, ``load_position``, ``voltage_applied``, ``/diagnostics``
 (and ``/clock`` in simulation), the ``~/reset`` and ``~/pause`` services, voltage limits, the
 command watchdog and real-time pacing. The plant behind it is a ``ConveyorBackend``
@@ -98,6 +99,8 @@ class CommandState:
     count: int = 0
     clamped: int = 0
     rejected: int = 0
+    source: str = 'none'  # the topic of the latest command: voltage_cmd or joint_commands
+    ignored: int = 0  # joint_commands without an effort for the motor joint
 
 
 class ConveyorNodeCore:
@@ -151,6 +154,10 @@ class ConveyorNodeCore:
         command_qos = QoSProfile(depth=10, history=HistoryPolicy.KEEP_LAST,
                                  reliability=ReliabilityPolicy.BEST_EFFORT)
         node.create_subscription(Float64, 'voltage_cmd', self._on_command, command_qos)
+        # what topic_based_ros2_control's TopicBasedSystem publishes: the motor joint's effort
+        # is the voltage command (same limits, watchdog and counters; the later command wins)
+        node.create_subscription(JointState, 'joint_commands', self._on_joint_command,
+                                 command_qos)
         self._joint_pub = node.create_publisher(JointState, 'joint_states', SENSOR_QOS)
         self._angle_pub = node.create_publisher(Float64, 'motor_angle', SENSOR_QOS)
         self._load_pub = node.create_publisher(Float64, 'load_position', SENSOR_QOS)
@@ -187,7 +194,34 @@ class ConveyorNodeCore:
             self.node.get_logger().warning(message)
 
     def _on_command(self, message: Float64) -> None:
-        value = message.data
+        self._accept(message.data, 'voltage_cmd')
+
+    def _on_joint_command(self, message: JointState) -> None:
+        """The effort of the motor joint (by ``motor_joint_name``) as the voltage command;
+        positions and velocities (TopicBasedSystem sends them empty) are not commands here."""
+        joint = self.settings.motor_joint_name
+        names, efforts = list(message.name), list(message.effort)
+        effort = None
+        if joint in names:
+            if len(efforts) == len(names):
+                effort = efforts[names.index(joint)]
+            elif len(efforts) == 1:
+                # TopicBasedSystem sends efforts only for the joints with an effort command
+                # interface: one value, when the motor joint is the only one
+                effort = efforts[0]
+        if effort is None:
+            with self._lock:
+                self.command.ignored += 1
+                ignored = self.command.ignored
+            self._throttled('ignored', f'joint_commands without an effort for joint {joint!r} '
+                                       f'(names {names}, {len(efforts)} efforts): ignored '
+                                       f'({ignored} so far)')
+            return
+        self._accept(float(effort), 'joint_commands')
+
+    def _accept(self, requested: float, source: str) -> None:
+        """One voltage command from either topic: recorded as received, then limited."""
+        value = requested
         recorder = self._recorder
         if recorder is not None:  # as received, before any limit; at its arrival
             recorder.command(self._now_ns(), value)
@@ -204,13 +238,15 @@ class ConveyorNodeCore:
                 command.requested = value
                 command.received_at = time.monotonic()
                 command.count += 1
+                command.source = source
                 rejected = None
         if rejected is not None:
-            self._throttled('rejected', f'rejected non-finite voltage command {message.data!r} '
-                                        f'({rejected} so far); holding the previous command')
-        elif value != message.data:
-            self._throttled('clamped', f'voltage command {message.data:g} V clamped to {value:g} V '
-                                       f'(voltage_limit)')
+            self._throttled('rejected', f'rejected non-finite voltage command {requested!r} on '
+                                        f'{source} ({rejected} so far); holding the previous '
+                                        f'command')
+        elif value != requested:
+            self._throttled('clamped', f'voltage command {requested:g} V on {source} clamped to '
+                                       f'{value:g} V (voltage_limit)')
 
     def _voltage_to_apply(self, now: float) -> float:
         with self._lock:
@@ -477,6 +513,8 @@ class ConveyorNodeCore:
             'commands_received': command.count,
             'commands_rejected': command.rejected,
             'commands_clamped': command.clamped,
+            'command_source': command.source,
+            'joint_commands_ignored': command.ignored,
             'watchdog': 'tripped' if tripped else 'disabled' if timeout == 0 else 'ok',
             'lateness_p50': float(np.percentile(lateness, 50)),
             'lateness_p99': float(np.percentile(lateness, 99)),
