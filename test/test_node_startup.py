@@ -106,6 +106,25 @@ def test_command_line_values_typed_as_rcl_types_them():
                      'i': (Parameter.Type.DOUBLE, float('inf'))}
 
 
+def test_command_line_integers_of_several_digits_are_decimal_unless_they_start_with_0():
+    """Regression: every integer of two or more digits was read as octal, so
+    ``-p realtime_priority:=10`` gave 8 and ``-p drive.load_index:=8193`` failed."""
+    found = overrides('--ros-args', '-p', 'a:=10', '-p', 'b:=1000', '-p', 'c:=8193',
+                      '-p', 'd:=010', '-p', 'e:=-25', '-p', 'f:=0')
+    assert found == {'a': (Parameter.Type.INTEGER, 10), 'b': (Parameter.Type.INTEGER, 1000),
+                     'c': (Parameter.Type.INTEGER, 8193), 'd': (Parameter.Type.INTEGER, 8),
+                     'e': (Parameter.Type.INTEGER, -25), 'f': (Parameter.Type.INTEGER, 0)}
+
+
+def test_an_integer_rate_on_the_command_line_is_that_rate(launch, probe):
+    """``-p rate_hz:=500`` (no decimal point) runs at 500 Hz, not at 320 (octal 500)."""
+    diagnostics = probe.record(DiagnosticArray, '/diagnostics')
+    sim = launch(SIM, params={'rate_hz': '500'})
+    probe.wait_for(lambda: len(diagnostics) > 0, STARTUP, 'diagnostics', sim)
+    values = diagnostic_values(probe.latest('/diagnostics'))
+    assert float(values['period']) == pytest.approx(1.0 / 500.0)
+
+
 def test_command_line_values_order_sections_and_node_prefixes():
     # the last -p counts; outside --ros-args ... -- nothing does; other nodes' rules neither
     assert overrides('-p', 'x:=1', '--ros-args', '-p', 'a:=1', '-p', 'a:=2.5', '--',

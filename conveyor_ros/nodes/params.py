@@ -146,7 +146,9 @@ def _scalar(text: str, quoted: bool):
     match = _INT.fullmatch(text)
     if match:
         sign, digits = match.groups()
-        base = 16 if digits[:2] in ('0x', '0X') else 8 if len(digits) > 1 else 10
+        # strtol with base 0: 0x.. hexadecimal, 0.. octal, any other digits decimal
+        base = 16 if digits[:2] in ('0x', '0X') else 8 if digits[0] == '0' and len(digits) > 1 \
+            else 10
         value = int(digits, base) * (-1 if sign == '-' else 1)
         if -2**63 <= value < 2**63:
             return value
