@@ -29,6 +29,7 @@ setup(
             'conveyor-model = conveyor_ros.plant.cli:main',
             'simulator = conveyor_ros.nodes.simulator:main',
             'pid_controller = conveyor_ros.nodes.pid_controller:main',
+            'state_feedback_controller = conveyor_ros.nodes.state_feedback_controller:main',
             'drive_emulator = conveyor_ros.drive.emulator_cli:main',
             'driver = conveyor_ros.nodes.driver:main',
             'play = conveyor_ros.nodes.play:main',

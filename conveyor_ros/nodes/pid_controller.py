@@ -20,13 +20,14 @@ import collections
 import math
 import sys
 
-from rclpy.duration import Duration
 from rclpy.node import Node
-from rclpy.qos import QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64
 
+from ..control.law import PidLaw
+from .controller_io import SetpointInput, Staleness, VoltageOutput, run_controller
 from .params import declare, runtime_guard
-from .run import run
+
+__all__ = ['PidController', 'PidLaw', 'main']
 
 
 def _gain(default, unit, description, low=0.0, high=1e6):
@@ -42,6 +43,8 @@ PID_PARAMETERS = {
     'kd': _gain(0.0, 'V s/m', 'derivative gain (on the measurement, filtered)'),
     'derivative_filter': _gain(0.02, 's', 'time constant of the derivative filter', 0.0, 10.0),
     'output_limit': _gain(24.0, 'V', 'output clamp; the integrator stops while clamped', 0.0, 1000.0),
+    'measurement_timeout': (0.5, {'unit': 's', 'description': 'no finite load_position for '
+                                  'this long: 0 V and a warning', 'min': 0.0, 'max': 60.0}),
     'rate_hz': (100.0, {'unit': 'Hz', 'description': 'control rate', 'min': 0.0, 'max': 10000.0}),
     'best_effort': (False, {'description': 'publish voltage_cmd best effort instead of reliable',
                             'type_of': bool}),
@@ -53,34 +56,6 @@ APPLIED_WINDOW = 1.0  # s: outputs this recent may be what voltage_applied repor
 APPLIED_STALE = 1.0  # s: no voltage_applied for this long: the plant is not known to apply
 HOLD_LOG_AFTER = 1.0  # s: a hold this long is logged (a step or a fast approach holds briefly)
 HOLD_LOG_EVERY = 10.0  # s: at most one such line this often
-STOP_ACK_TIMEOUT = 0.2  # s: the last 0 V is waited for this long at most
-
-
-class PidLaw:
-    """Discrete PID with clamped output and conditional-integration anti-windup."""
-
-    def __init__(self, kp: float, ki: float, kd: float, limit: float, tau: float):
-        self.kp, self.ki, self.kd, self.limit, self.tau = kp, ki, kd, limit, tau
-        self.integral = 0.0
-        self.derivative = 0.0
-        self._previous = None
-
-    def update(self, setpoint: float, measurement: float, dt: float,
-               integrate: bool = True) -> float:
-        """The output for this period; ``integrate`` False holds the integrator (the plant
-        does not apply what we ask)."""
-        error = setpoint - measurement
-        if self._previous is not None and dt > 0.0:
-            # derivative of the measurement (no kick on setpoint steps), first-order filtered
-            raw = -(measurement - self._previous) / dt
-            self.derivative += dt / (self.tau + dt) * (raw - self.derivative)
-        self._previous = measurement
-        unclamped = self.kp * error + self.ki * self.integral + self.kd * self.derivative
-        output = max(-self.limit, min(self.limit, unclamped))
-        # integrate only when that does not push further into the clamp
-        if integrate and (output == unclamped or (unclamped > self.limit) != (error > 0.0)):
-            self.integral += error * dt
-        return output
 
 
 class PidController(Node):
@@ -91,7 +66,9 @@ class PidController(Node):
         self.settings = declare(self, PID_PARAMETERS, read_only=('rate_hz', 'best_effort'))
         self.add_on_set_parameters_callback(runtime_guard(PID_PARAMETERS, self._retune))
         self.law = self._make_law(self.settings)
-        self.setpoint = self.settings['setpoint']
+        self.setpoint = SetpointInput(self, self.settings['setpoint'])
+        self.staleness = Staleness(self, self.settings['measurement_timeout'],
+                                   'finite load_position')
         self.measurement = None
         self._last_time = None
         self._applied = None  # (volts, time s) of the latest voltage_applied
@@ -99,14 +76,11 @@ class PidController(Node):
         self._held_since = None  # time the integrator was first held in this episode
         self._hold_logged = False
         self._hold_logged_at = -math.inf
-        qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT
-                         if self.settings['best_effort'] else ReliabilityPolicy.RELIABLE)
-        self.publisher = self.create_publisher(Float64, 'voltage_cmd', qos)
+        self.output = VoltageOutput(self, self.settings['best_effort'])
         self.create_subscription(Float64, 'load_position', self._on_measurement, 10)
-        self.create_subscription(Float64, 'load_position_setpoint', self._on_setpoint, 10)
         self.create_subscription(Float64, 'voltage_applied', self._on_applied, 10)
         self.create_timer(1.0 / self.settings['rate_hz'], self._tick)
-        self.get_logger().info(f'PID on load_position: setpoint {self.setpoint:g} m, kp '
+        self.get_logger().info(f'PID on load_position: setpoint {self.setpoint.value:g} m, kp '
                                f'{self.law.kp:g}, ki {self.law.ki:g}, kd {self.law.kd:g}')
 
     @staticmethod
@@ -116,7 +90,9 @@ class PidController(Node):
     def _retune(self, changes: dict) -> None:
         self.settings.update(changes)
         if 'setpoint' in changes:
-            self.setpoint = changes['setpoint']
+            self.setpoint.value = changes['setpoint']
+        if 'measurement_timeout' in changes:
+            self.staleness.timeout = changes['measurement_timeout']
         for name in ('kp', 'ki', 'kd', 'output_limit', 'derivative_filter'):
             if name in changes:
                 setattr(self.law, {'output_limit': 'limit', 'derivative_filter': 'tau'}.get(name, name),
@@ -125,10 +101,7 @@ class PidController(Node):
     def _on_measurement(self, message: Float64) -> None:
         if math.isfinite(message.data):
             self.measurement = message.data
-
-    def _on_setpoint(self, message: Float64) -> None:
-        if math.isfinite(message.data):
-            self.setpoint = message.data
+            self.staleness.fresh()
 
     def _on_applied(self, message: Float64) -> None:
         self._applied = (message.data, self._now())
@@ -171,24 +144,22 @@ class PidController(Node):
     def _tick(self) -> None:
         if self.measurement is None:
             return
+        if self.staleness.check():
+            self.output.publish(0.0)  # the integrator holds: nothing to integrate
+            self._last_time = None
+            return
         now = self._now()
         dt = 0.0 if self._last_time is None else now - self._last_time
         self._last_time = now
         why = self._why_not_applied(now)
         self._note_hold(why, now)
-        output = self.law.update(self.setpoint, self.measurement, dt, integrate=not why)
+        output = self.law.update(self.setpoint.value, self.measurement, dt, integrate=not why)
         self._outputs.append((now, output))
-        self.publisher.publish(Float64(data=output))
-
-    def stop_output(self) -> None:
-        """The last command: 0 V, delivered (acknowledged by reliable subscribers, within
-        STOP_ACK_TIMEOUT) before the node goes away."""
-        self.publisher.publish(Float64(data=0.0))
-        self.publisher.wait_for_all_acked(Duration(seconds=STOP_ACK_TIMEOUT))
+        self.output.publish(output)
 
 
 def main(args=None) -> int:
-    return run(PidController, args, on_exit=lambda node: node.stop_output())
+    return run_controller(PidController, args)
 
 
 if __name__ == '__main__':

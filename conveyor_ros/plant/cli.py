@@ -302,6 +302,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     from ..twin.cli import add_subcommands  # excite, fit, validate: the digital twin
     add_subcommands(sub)
+    from ..control.cli import add_subcommands as add_design  # design: a controller
+    add_design(sub)
     return parser
 
 

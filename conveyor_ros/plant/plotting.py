@@ -138,3 +138,39 @@ def recorded_run_figure(time, x_m, theta, voltage_applied, current=None, torque=
             ax.legend(handles, labels, loc='upper left', bbox_to_anchor=(1.01, 1.0),
                       borderaxespad=0.0)
     return figure
+
+
+# ------------------------------------------------------------------ controlled steps
+def step_responses_figure(cases, setpoint: float, band: float = 0.01, title: str = '',
+                          columns: int = 4):
+    """Closed-loop steps: for each case (title, runs) the load position (with the setpoint and
+    its +-band) over the voltage; each run (label, time s, load position m, voltage V, colour,
+    linestyle). Cases side by side, ``columns`` to a row."""
+    plt = _pyplot()
+    columns = max(1, min(columns, len(cases)))
+    rows = -(-len(cases) // columns)
+    figure = plt.figure(figsize=(3.6 * columns + 1.8, 4.6 * rows + 0.6))
+    grid = figure.add_gridspec(2 * rows, columns, height_ratios=[1.6, 1.0] * rows)
+    first = None
+    for index, (case_title, runs) in enumerate(cases):
+        row, column = divmod(index, columns)
+        top = figure.add_subplot(grid[2 * row, column])
+        bottom = figure.add_subplot(grid[2 * row + 1, column], sharex=top)
+        top.axhspan(setpoint - band, setpoint + band, color='0.85', label=f'setpoint +-{band:g} m')
+        for label, time, load, volts, colour, style in runs:
+            top.plot(time, load, color=colour, linestyle=style, label=label)
+            bottom.step(time, volts, where='post', color=colour, linestyle=style, label=label)
+        top.set_title(case_title, fontsize=10)
+        if column == 0:
+            top.set_ylabel(LABELS['x_m'])
+            bottom.set_ylabel(LABELS['voltage'])
+        bottom.set_xlabel('time [s]')
+        for ax in (top, bottom):
+            ax.grid(True, alpha=0.3)
+        first = first or top
+    if title:
+        figure.suptitle(title)
+    figure.tight_layout(rect=(0.0, 0.0, 1.0 - 1.6 / (3.6 * columns + 1.8), 1.0))
+    handles, labels = first.get_legend_handles_labels()
+    figure.legend(handles, labels, loc='upper right', borderaxespad=0.3, fontsize=9)
+    return figure

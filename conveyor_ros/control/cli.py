@@ -1,0 +1,228 @@
+"""``conveyor-model design``: a state-feedback controller from the model, as a params file.
+
+    conveyor-model design --model linear [--sections N] [--params P.yaml] --rate-hz 1000 \\
+        [--method lqr|poles] [--weights x_m=3e3,integral=5e4] [--voltage-limit 24] \\
+        --out controller.yaml [--json] [--plot step.png]
+
+It prints (or with --json writes as JSON) the gains, the observer gain, the closed-loop poles
+of the controller and of the observer, the margins at the plant input and the step response
+predicted on the design model next to the one simulated on the nonlinear plant. ``add_subcommands``
+registers it on ``conveyor-model``'s parser (``plant/cli.py``).
+"""
+from __future__ import annotations
+
+import datetime
+import json
+import math
+import os
+import sys
+
+import numpy as np
+
+from ..plant.argtypes import positive_float, positive_int
+
+SETPOINT = 0.5  # m: the step of the predictions, and the node's setpoint in the file
+
+
+def _assignments(items: list[str], what: str) -> dict:
+    """``NAME=NUMBER[,NAME=NUMBER...]``, repeatable."""
+    values = {}
+    for item in items:
+        for part in filter(None, (p.strip() for p in item.split(','))):
+            name, separator, text = part.partition('=')
+            try:
+                if not separator:
+                    raise ValueError
+                values[name.strip()] = float(text)
+            except ValueError:
+                raise ValueError(f'{what} {part!r}: expected NAME=NUMBER') from None
+    return values
+
+
+def _poles(items: list[str]) -> tuple:
+    poles = []
+    for item in items:
+        for part in filter(None, (p.strip() for p in item.split(','))):
+            try:
+                poles.append(complex(part.replace(' ', '').replace('i', 'j')))
+            except ValueError:
+                raise ValueError(f'--poles {part!r}: expected a number like -5 or -4+3j '
+                                 f'(rad/s)') from None
+    for pole in poles:  # a real gain needs each complex pole's conjugate
+        if pole.imag and not any(abs(q - pole.conjugate()) < 1e-9 for q in poles):
+            raise ValueError(f'--poles {pole}: its conjugate {pole.conjugate()} is missing')
+    return tuple(poles)
+
+
+def add_subcommands(subparsers) -> None:
+    from .design import DESIGN_MODELS, METHODS
+    from .law import MEASUREMENTS
+    p = subparsers.add_parser(
+        'design', help='a state-feedback controller (LQR or poles, Kalman filter) as a params '
+        'file', description='Discrete design at the controller rate on the linear or '
+        'linearized model (its controllable part): state feedback plus an integral of the '
+        'load position error, reference feedforward, a steady-state Kalman filter on the '
+        'measurements; the params file runs in state_feedback_controller as it is.')
+    p.add_argument('--model', choices=DESIGN_MODELS, required=True)
+    p.add_argument('--sections', '-N', type=positive_int, default=None,
+                   help='belt sections N (default from the parameters: 1)')
+    p.add_argument('--params', help='a ROS 2 params YAML of the plant (e.g. config/conveyor.yaml '
+                   'or a fitted.yaml)')
+    p.add_argument('--alpha', type=float, default=0.0, help='linearized: equilibrium, m')
+    p.add_argument('--q', type=float, default=0.5, help='linearized: generalized-Jacobian weight')
+    p.add_argument('--rate-hz', type=positive_float, default=1000.0,
+                   help='controller rate = the interface\'s rate_hz (default 1000)')
+    p.add_argument('--method', choices=METHODS, default='lqr')
+    p.add_argument('--weights', action='append', default=[], metavar='NAME=W[,NAME=W]',
+                   help='LQR: Q weights by design state (x_m, v_m, theta, omega, i_a, x_1, ...), '
+                   '"integral" for the integrator, "voltage" for R (defaults in '
+                   'conveyor_ros/control/design.py)')
+    p.add_argument('--poles', action='append', default=[], metavar='S[,S...]',
+                   help='poles: the continuous-time closed-loop poles, rad/s, one per design '
+                   'state and one for the integrator (default: from --bandwidth)')
+    p.add_argument('--bandwidth', type=positive_float, default=6.0,
+                   help='poles without --poles: slower open-loop poles move out to this, rad/s')
+    p.add_argument('--measure', default=','.join(MEASUREMENTS),
+                   help=f'what the observer uses, from {",".join(MEASUREMENTS)} (default all; '
+                   f'leave out load_position where the drive has no load sensor)')
+    p.add_argument('--noise', action='append', default=[], metavar='NAME=STD',
+                   help='measurement noise std. dev. by measurement name, SI (Kalman R)')
+    p.add_argument('--process-noise', action='append', default=[], metavar='NAME=STD',
+                   help='voltage=V (at the input) and force=N (on the load), Kalman Q')
+    p.add_argument('--voltage-limit', type=positive_float, default=24.0,
+                   help='the output clamp, V (the node\'s output_limit)')
+    p.add_argument('--integral-limit', type=positive_float, default=None,
+                   help='the integrator contributes at most this, V (default: the tuned one)')
+    p.add_argument('--setpoint-rate', type=float, default=None,
+                   help='the reference ramps to a new setpoint this fast, m/s (0: a step; '
+                   'default: the tuned one)')
+    p.add_argument('--setpoint', type=float, default=SETPOINT,
+                   help=f'the step of the predictions, m, and the node\'s setpoint (default '
+                   f'{SETPOINT:g})')
+    p.add_argument('--duration', type=positive_float, default=6.0,
+                   help='length of the predicted steps, s')
+    p.add_argument('--out', required=True, help='the controller params YAML to write')
+    p.add_argument('--json', action='store_true', help='the result as JSON on standard output')
+    p.add_argument('--plot', help='PNG: the step on the design model and on the nonlinear plant')
+    p.set_defaults(func=cmd_design)
+
+
+def _complex(values) -> list:
+    return [[float(v.real), float(v.imag)] for v in values]
+
+
+def _fmt_complex(v: complex) -> str:
+    if abs(v.imag) < 1e-12:
+        return f'{v.real:.6g}'
+    return f'{v.real:.6g}{"+" if v.imag >= 0 else "-"}{abs(v.imag):.6g}j'
+
+
+def _s_plane(z: np.ndarray, period: float) -> np.ndarray:
+    return np.log(z.astype(complex)) / period
+
+
+def _sorted(z: np.ndarray) -> np.ndarray:
+    return np.array(sorted(z, key=lambda v: (-abs(v), v.imag)))
+
+
+def cmd_design(args) -> int:
+    from ..plant.cli import _parameters
+    from . import design as dz
+    params = _parameters(args)
+    measurements = tuple(name.strip() for name in args.measure.split(',') if name.strip())
+    options = dz.DesignOptions(
+        model=args.model, rate_hz=args.rate_hz, method=args.method,
+        weights=_assignments(args.weights, '--weights'), poles=_poles(args.poles),
+        bandwidth=args.bandwidth, measurements=measurements,
+        noise=_assignments(args.noise, '--noise'),
+        process_noise=_assignments(args.process_noise, '--process-noise'),
+        voltage_limit=args.voltage_limit, alpha=args.alpha, q=args.q)
+    result = dz.design(params, options)
+    changes = {'setpoint': args.setpoint}
+    if args.integral_limit is not None:
+        changes['integral_limit'] = args.integral_limit
+    if args.setpoint_rate is not None:
+        if not (math.isfinite(args.setpoint_rate) and args.setpoint_rate >= 0.0):
+            raise ValueError(f'--setpoint-rate {args.setpoint_rate!r} is invalid: allowed >= 0')
+        changes['setpoint_rate'] = args.setpoint_rate
+    result.settings = result.settings.replace(**changes)
+    margins = dz.margins(result.settings)
+    model_step = dz.step_on_model(result, args.setpoint, args.duration)
+    plant_step = dz.step_on_plant(result, setpoint=args.setpoint, duration=args.duration)
+    predicted, simulated = dz.metrics(model_step), dz.metrics(plant_step)
+    period = result.period
+    s = result.settings
+    stamp = datetime.datetime.now().astimezone().isoformat(timespec='seconds')
+    comments = [
+        f'State-feedback controller from `conveyor-model design` on {stamp}.',
+        f'Run with: ros2 run conveyor_ros state_feedback_controller --ros-args --params-file '
+        f'{os.path.basename(args.out)}', '',
+        f'{s.design}; design states {s.state_names}; measured {s.measurements}',
+        *[f'left out: {line}' for line in result.model.left_out],
+        f'margins at the plant input: gain +{margins.gain_margin_db:.3g} / '
+        f'{margins.gain_reduction_db:.3g} dB, phase {margins.phase_margin_deg:.3g} deg at '
+        f'{margins.crossover:.3g} rad/s, delay {margins.delay_margin * 1e3:.3g} ms',
+        f'{args.setpoint:g} m step, predicted on the model / simulated on the nonlinear plant: '
+        f'settling to 1 cm {predicted["settling_time"]:.3g} / {simulated["settling_time"]:.3g} '
+        f's, overshoot {predicted["overshoot"] * 100:.3g} / {simulated["overshoot"] * 100:.3g} '
+        f'cm', 'The interface must run at rate_hz (one step per joint state).']
+    try:
+        from .law import write_params_file
+        write_params_file(args.out, result.settings, comments)
+    except OSError as error:
+        raise ValueError(f'cannot write {args.out!r}: {error.strerror}') from None
+    if args.plot:
+        from ..plant.plotting import save, step_responses_figure
+        runs = [('design model', model_step.time, model_step.load_position,
+                 model_step.voltage, 'C2', '--'),
+                ('nonlinear plant', plant_step.time, plant_step.load_position,
+                 plant_step.voltage, 'C0', '-')]
+        try:
+            save(step_responses_figure([(f'{s.design}', runs)], args.setpoint,
+                                       title=f'{args.setpoint:g} m step'), args.plot)
+        except OSError as error:
+            raise ValueError(f'cannot write the plot {args.plot!r}: {error.strerror}') from None
+    report = {
+        'design': s.design, 'model': args.model, 'sections': params.sections,
+        'rate_hz': args.rate_hz, 'method': args.method, 'states': s.state_names.split(','),
+        'left_out': result.model.left_out, 'measurements': list(result.settings.measured),
+        'feedback_gain': list(s.feedback_gain), 'integral_gain': s.integral_gain,
+        'reference_state': list(s.reference_state), 'reference_voltage': s.reference_voltage,
+        'observer_gain': result.M.tolist(),
+        'controller_poles': _complex(_sorted(result.controller_poles)),
+        'observer_poles': _complex(_sorted(result.observer_poles)),
+        'margins': margins.as_dict(),
+        'step': {'setpoint': args.setpoint, 'voltage_limit': args.voltage_limit,
+                 'predicted': predicted, 'nonlinear_plant': simulated},
+        'out': args.out,
+    }
+    if args.json:
+        print(json.dumps(report, default=lambda v: None if v is None else float(v)))
+        return 0
+    print(f'{s.design}: design states {s.state_names}; measured {s.measurements}')
+    for line in result.model.left_out:
+        print(f'  left out: {line}')
+    with np.printoptions(precision=5, suppress=False, linewidth=150):
+        print(f'feedback gain K [V per state unit] = {np.array(s.feedback_gain)}')
+        print(f'integral gain K_i = {s.integral_gain:.6g} V/(m s); feedforward N_u = '
+              f'{s.reference_voltage:.6g} V/m, N_z = {np.array(s.reference_state)}')
+        print(f'observer gain M ({len(result.M)} x {result.M.shape[1]}, columns '
+              f'{s.measurements}) =\n{result.M}')
+    for label, poles in (('controller', result.controller_poles),
+                         ('observer', result.observer_poles)):
+        ordered = _sorted(poles)
+        print(f'{label} poles (z; s = ln z / T in 1/s):')
+        for z, s_value in zip(ordered, _s_plane(ordered, period)):
+            print(f'  {_fmt_complex(z):>28}   {_fmt_complex(s_value)}')
+    print(f'margins at the plant input: gain +{margins.gain_margin_db:.3g} dB / '
+          f'{margins.gain_reduction_db:.3g} dB, phase {margins.phase_margin_deg:.3g} deg at '
+          f'{margins.crossover:.3g} rad/s, delay margin {margins.delay_margin * 1e3:.3g} ms')
+    print(f'{args.setpoint:g} m step at {args.voltage_limit:g} V: {"":22}design model   '
+          f'nonlinear plant')
+    rows = (('settling to 1 cm [s]', 'settling_time', 1.0), ('overshoot [cm]', 'overshoot', 100),
+            (f'error after {dz.FINAL_AFTER:g} s [mm]', 'final_error', 1e3),
+            ('peak voltage [V]', 'peak_voltage', 1.0))
+    for label, key, scale in rows:
+        print(f'  {label:<42}{predicted[key] * scale:>12.4g}   {simulated[key] * scale:>12.4g}')
+    print(f'wrote {args.out}' + (f' and {args.plot}' if args.plot else ''), file=sys.stderr)
+    return 0

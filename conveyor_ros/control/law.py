@@ -1,0 +1,286 @@
+"""The discrete control laws as a node runs them, one call per control period (no ROS here).
+
+``StateFeedbackLaw``: a steady-state Kalman filter (current estimator) on the design model,
+state feedback on the estimate, an integrator on the load position error and reference
+feedforward; output clamped at ``output_limit`` with conditional-integration anti-windup, and the
+filter fed the clamped output (what the plant gets). ``PidLaw``: the example PID.
+``StateFeedbackSettings`` is the state-feedback node's whole configuration: ``conveyor-model
+design`` writes it, the node declares it field by field (ROS parameters), the offline
+simulations here run the same law from it.
+
+Period k, with the prior estimate x-_k of the design state and the integrator xi_k::
+
+    x_k     = x-_k + M (y_k - C x-_k)                        (measurement update)
+    u_k     = clamp(N_u r - K (x_k - N_z r) - K_i xi_k)      (V)
+    xi_k+1  = xi_k + T (r - C_x x_k)                         (held while clamped further)
+    x-_k+1  = A_d x_k + B_d u_k                               (prediction)
+
+y_k is measured at the start of period k and u_k held over it (the simulator and the driver
+publish the state after each period; the controller answers before the next).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import yaml
+
+from ..plant.parameters import INF, ParameterError, check_value
+
+NODE_NAME = 'state_feedback_controller'
+#: what the interface measures, in the order of the measurement vector y (joint_states of the
+#: motor joint: position, velocity, effort = K_m i_a; of the load joint: position)
+MEASUREMENTS = ('motor_position', 'motor_velocity', 'load_position', 'motor_effort')
+MEASUREMENT_UNITS = {'motor_position': 'rad', 'motor_velocity': 'rad/s', 'load_position': 'm',
+                     'motor_effort': 'N m'}
+
+
+def _field(default, unit, description, low=-INF, high=INF, low_inclusive=True, integer=False):
+    return dataclasses.field(default=default, metadata={
+        'unit': unit, 'description': description, 'min': low, 'max': high,
+        'min_inclusive': low_inclusive, 'integer': integer})
+
+
+def _text(default, description):
+    return dataclasses.field(default=default, metadata={'description': description,
+                                                        'type_of': str})
+
+
+def _flag(default, description):
+    return dataclasses.field(default=default, metadata={'description': description,
+                                                        'type_of': bool})
+
+
+def _numbers(unit, description):
+    return dataclasses.field(default=(), metadata={'unit': unit, 'description': description,
+                                                   'finite_list': True})
+
+
+@dataclasses.dataclass(frozen=True)
+class StateFeedbackSettings:
+    """The state-feedback controller node's parameters (SI). The matrices are row-major."""
+
+    setpoint: float = _field(0.0, 'm', 'load position setpoint (also: load_position_setpoint '
+                             'topic)', -1e6, 1e6)
+    output_limit: float = _field(24.0, 'V', 'output clamp; the integrator stops while clamped',
+                                 0.0, 1000.0)
+    integral_limit: float = _field(3.0, 'V', 'the integrator contributes at most this much '
+                                   '(|K_i xi|), against windup on long moves', 0.0, 1000.0,
+                                   low_inclusive=False)
+    setpoint_rate: float = _field(0.7, 'm/s', 'the reference follows a setpoint change at '
+                                  'most this fast (0: at once, a step)', 0.0, 1e6)
+    measurement_timeout: float = _field(0.1, 's', 'no new joint state for this long: 0 V and '
+                                        'a warning', 0.0, 60.0, low_inclusive=False)
+    best_effort: bool = _flag(False, 'publish voltage_cmd best effort instead of reliable')
+    motor_joint_name: str = _text('motor', 'JointState name of the motor joint (as the '
+                                  'interface\'s motor_joint_name)')
+    load_joint_name: str = _text('load', 'JointState name of the load joint (as the '
+                                 'interface\'s load_joint_name)')
+    # --- the design (conveyor-model design writes these) ---
+    rate_hz: float = _field(1000.0, 'Hz', 'the design\'s control rate: one step per joint '
+                            'state, so equal to the interface\'s rate_hz', 0.0, 10000.0,
+                            low_inclusive=False)
+    design: str = _text('', 'what the design is (model, N, method); informational')
+    state_names: str = _text('', 'the design state, comma-separated; informational')
+    measurements: str = _text(','.join(MEASUREMENTS), 'the measurement vector y, '
+                              'comma-separated, from ' + ', '.join(MEASUREMENTS))
+    plant_a: tuple = _numbers('', 'A_d, n x n: the design model, zero-order hold at rate_hz')
+    plant_b: tuple = _numbers('', 'B_d, n: input column of A_d (per V)')
+    output_c: tuple = _numbers('', 'C, len(measurements) x n: y = C x')
+    observer_gain: tuple = _numbers('', 'M, n x len(measurements): Kalman current-estimator '
+                                    'gain')
+    feedback_gain: tuple = _numbers('V per state unit', 'K, n: u = -K x ...')
+    integral_gain: float = _field(0.0, 'V/(m s)', 'K_i: ... - K_i xi, xi the integral of '
+                                  'the load position error', -1e9, 1e9)
+    load_row: tuple = _numbers('', 'C_x, n: load position x_m = C_x x')
+    reference_state: tuple = _numbers('per m', 'N_z, n: the rest state at setpoint r is N_z r')
+    reference_voltage: float = _field(0.0, 'V/m', 'N_u: the voltage holding it is N_u r',
+                                      -1e9, 1e9)
+
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if 'min' in f.metadata:
+                value = check_value(f.name, value, f.metadata)
+            elif f.metadata.get('finite_list'):
+                try:
+                    value = tuple(float(v) for v in value)
+                except (TypeError, ValueError):
+                    raise ParameterError(f.name, value, 'a list of finite numbers') from None
+                if not all(math.isfinite(v) for v in value):
+                    raise ParameterError(f.name, list(value), 'a list of finite numbers')
+            object.__setattr__(self, f.name, value)
+
+    @property
+    def measured(self) -> list[str]:
+        return [name.strip() for name in self.measurements.split(',') if name.strip()]
+
+    def check(self) -> None:
+        """A complete, consistent design; ParameterError (one line) otherwise."""
+        names = self.measured
+        for name in names:
+            if name not in MEASUREMENTS:
+                raise ParameterError('measurements', self.measurements,
+                                     'comma-separated names from ' + ', '.join(MEASUREMENTS))
+        if not names or len(set(names)) != len(names):
+            raise ParameterError('measurements', self.measurements,
+                                 'one or more distinct names from ' + ', '.join(MEASUREMENTS))
+        n, m = len(self.feedback_gain), len(names)
+        if n == 0:
+            raise ParameterError('feedback_gain', [], 'a design: write one with `conveyor-model '
+                                 'design ... --out controller.yaml` and load it with '
+                                 '--params-file controller.yaml')
+        for name, size in (('plant_a', n * n), ('plant_b', n), ('output_c', m * n),
+                           ('observer_gain', n * m), ('load_row', n), ('reference_state', n)):
+            if len(getattr(self, name)) != size:
+                raise ParameterError(name, f'{len(getattr(self, name))} values',
+                                     f'{size} values (n = {n} states from feedback_gain, '
+                                     f'{m} measurements)')
+
+    def replace(self, **changes) -> 'StateFeedbackSettings':
+        return dataclasses.replace(self, **changes)
+
+    @classmethod
+    def from_mapping(cls, values) -> 'StateFeedbackSettings':
+        names = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: v for k, v in values.items() if k in names})
+
+    def to_parameters(self) -> dict:
+        """The ROS parameter values (lists for the matrices)."""
+        return {f.name: list(getattr(self, f.name)) if isinstance(getattr(self, f.name), tuple)
+                else getattr(self, f.name) for f in dataclasses.fields(self)}
+
+
+def write_params_file(path: str, settings: StateFeedbackSettings, comments: list[str]) -> None:
+    """A ROS 2 params file the node loads as it is (``--params-file``)."""
+    class _Flow(yaml.SafeDumper):
+        pass
+    # matrices on one line each: a file a person can still scroll through
+    _Flow.add_representer(list, lambda dumper, data: dumper.represent_sequence(
+        'tag:yaml.org,2002:seq', data, flow_style=True))
+    # every number of a matrix as a float (a list of mixed int/float is no ROS array)
+    _Flow.add_representer(float, lambda dumper, data: dumper.represent_scalar(
+        'tag:yaml.org,2002:float', repr(float(data)) if math.isfinite(data) else '.nan'))
+    body = yaml.dump({NODE_NAME: {'ros__parameters': settings.to_parameters()}}, Dumper=_Flow,
+                     sort_keys=False, width=1 << 20)
+    header = ''.join(f'# {line}\n' if line else '#\n' for line in comments)
+    with open(path, 'w', encoding='utf-8') as stream:
+        stream.write(header + body)
+
+
+def measurement_vector(names, motor_angle, motor_velocity, load_position, motor_effort):
+    values = {'motor_position': motor_angle, 'motor_velocity': motor_velocity,
+              'load_position': load_position, 'motor_effort': motor_effort}
+    return np.array([values[name] for name in names], dtype=float)
+
+
+class StateFeedbackLaw:
+    """The observer-based state feedback of ``StateFeedbackSettings`` (see the module doc)."""
+
+    def __init__(self, settings: StateFeedbackSettings):
+        settings.check()
+        self.settings = settings
+        n, m = len(settings.feedback_gain), len(settings.measured)
+        self.n, self.m = n, m
+        self.period = 1.0 / settings.rate_hz
+        self.Ad = np.array(settings.plant_a).reshape(n, n)
+        self.Bd = np.array(settings.plant_b)
+        self.C = np.array(settings.output_c).reshape(m, n)
+        self.M = np.array(settings.observer_gain).reshape(n, m)
+        self.K = np.array(settings.feedback_gain)
+        self.Ki = settings.integral_gain
+        self.Cx = np.array(settings.load_row)
+        self.Nz = np.array(settings.reference_state)
+        self.Nu = settings.reference_voltage
+        self.limit = settings.output_limit
+        self.integral_limit = settings.integral_limit
+        self._pinv_c = np.linalg.pinv(self.C)
+        self.prior = None  # x-_k; None until the first measurement
+        self.estimate = np.zeros(n)  # x_k of the last step
+        self.integral = 0.0  # xi, m s
+        self.clamped = False
+        self.reference = None  # the reference of the last step (m)
+
+    def initialize(self, y: np.ndarray) -> None:
+        """Start the estimate at rest at the measured position, corrected (least norm) to the
+        measurement: the unmeasured states (the belt sections' positions) start where rest
+        puts them, not at zero."""
+        names = self.settings.measured
+        if 'load_position' in names:
+            position = y[names.index('load_position')]
+        elif 'motor_position' in names:
+            # the position the motor angle puts the load at, at rest
+            theta_per_m = self.C[names.index('motor_position')] @ self.Nz
+            position = y[names.index('motor_position')] / theta_per_m if theta_per_m else 0.0
+        else:
+            position = 0.0
+        rest = self.Nz * position
+        self.prior = rest + self._pinv_c @ (y - self.C @ rest)
+
+    def step(self, y: np.ndarray | None, setpoint: float, integrate: bool = True) -> float:
+        """One period: the voltage to hold over it. ``y`` None: no new measurement this period
+        (the prediction stands in); ``integrate`` False holds the integrator."""
+        if self.prior is None:
+            if y is None:
+                return 0.0
+            self.initialize(y)
+        x = self.prior if y is None else self.prior + self.M @ (y - self.C @ self.prior)
+        setpoint = self._follow(setpoint, x)
+        unclamped = self.Nu * setpoint - self.K @ (x - self.Nz * setpoint) - self.Ki * self.integral
+        u = min(self.limit, max(-self.limit, float(unclamped)))
+        self.clamped = u != unclamped
+        error = setpoint - float(self.Cx @ x)
+        push = -self.Ki * error  # the sign the integrator moves u in
+        if integrate and not ((unclamped > self.limit and push > 0.0)
+                              or (unclamped < -self.limit and push < 0.0)):
+            self.integral += self.period * error
+            if self.Ki and abs(self.Ki * self.integral) > self.integral_limit:
+                self.integral = math.copysign(self.integral_limit / abs(self.Ki), self.integral)
+        self.estimate = x
+        self.prior = self.Ad @ x + self.Bd * u
+        return u
+
+    def _follow(self, target: float, x: np.ndarray) -> float:
+        """The reference this period: the target, or (setpoint_rate > 0) a ramp from where
+        the load was towards it."""
+        rate = self.settings.setpoint_rate
+        if rate <= 0.0:
+            self.reference = target
+            return target
+        if self.reference is None:
+            self.reference = float(self.Cx @ x)
+        largest = rate * self.period
+        self.reference += max(-largest, min(largest, target - self.reference))
+        return self.reference
+
+    def restart(self) -> None:
+        """Forget the estimate (the next measurement starts it again); keep the integrator."""
+        self.prior = None
+
+
+class PidLaw:
+    """Discrete PID with clamped output and conditional-integration anti-windup."""
+
+    def __init__(self, kp: float, ki: float, kd: float, limit: float, tau: float):
+        self.kp, self.ki, self.kd, self.limit, self.tau = kp, ki, kd, limit, tau
+        self.integral = 0.0
+        self.derivative = 0.0
+        self._previous = None
+
+    def update(self, setpoint: float, measurement: float, dt: float,
+               integrate: bool = True) -> float:
+        """The output for this period; ``integrate`` False holds the integrator (the plant
+        does not apply what we ask)."""
+        error = setpoint - measurement
+        if self._previous is not None and dt > 0.0:
+            # derivative of the measurement (no kick on setpoint steps), first-order filtered
+            raw = -(measurement - self._previous) / dt
+            self.derivative += dt / (self.tau + dt) * (raw - self.derivative)
+        self._previous = measurement
+        unclamped = self.kp * error + self.ki * self.integral + self.kd * self.derivative
+        output = max(-self.limit, min(self.limit, unclamped))
+        # integrate only when that does not push further into the clamp
+        if integrate and (output == unclamped or (unclamped > self.limit) != (error > 0.0)):
+            self.integral += error * dt
+        return output

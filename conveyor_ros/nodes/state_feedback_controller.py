@@ -1,0 +1,147 @@
+"""``ros2 run conveyor_ros state_feedback_controller --ros-args --params-file controller.yaml``
+
+Observer-based state feedback designed from the model (``conveyor-model design``; the law is
+``conveyor_ros.control.law.StateFeedbackLaw``). It talks to the conveyor only through the
+interface's topics, so it runs unchanged on the simulator and through the driver:
+``joint_states`` in (the joints by ``motor_joint_name``/``load_joint_name``), ``voltage_cmd``
+out, setpoint from ``setpoint`` or the ``load_position_setpoint`` topic.
+
+One control step per joint state: the interface publishes one per period, so the design's
+``rate_hz`` must be the interface's (a warning says when the joint states come at another
+rate). A joint state with the stamp of the previous one (a drive whose feedback is slower than
+the loop) is no new measurement: the estimator's prediction stands in for it.
+
+Safety: a NaN/inf measurement publishes 0 V (and warns) and the estimate starts again from the
+next finite one; no new joint state for ``measurement_timeout`` publishes 0 V (and warns);
+SIGINT/SIGTERM publish 0 V at once and last.
+"""
+from __future__ import annotations
+
+import collections
+import dataclasses
+import sys
+import time
+
+import numpy as np
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+
+from ..control.law import NODE_NAME, StateFeedbackLaw, StateFeedbackSettings
+from .controller_io import (
+    SetpointInput,
+    Staleness,
+    Throttle,
+    VoltageOutput,
+    parse_joint_state,
+    run_controller,
+)
+from .params import declare, runtime_guard, specs_from_dataclass
+
+#: may change while running (everything else is the design, or wiring: read-only)
+RUNTIME = ('setpoint', 'output_limit', 'measurement_timeout', 'integral_limit', 'setpoint_rate')
+RATE_CHECK_AFTER = 500  # joint states before their rate is compared with rate_hz (once)
+RATE_TOLERANCE = 0.25  # relative
+
+
+class StateFeedbackController(Node):
+    NODE_NAME = NODE_NAME
+
+    def __init__(self, **node_options):
+        super().__init__(self.NODE_NAME, **node_options)
+        self.specs = specs_from_dataclass(StateFeedbackSettings)
+        values = declare(self, self.specs,
+                         read_only=[name for name in self.specs if name not in RUNTIME])
+        self.settings = StateFeedbackSettings.from_mapping(values)
+        for name in ('motor_joint_name', 'load_joint_name'):
+            if not getattr(self.settings, name).strip():
+                raise ValueError(f"parameter {name!r} = '' is invalid: allowed a non-empty name")
+        self.law = StateFeedbackLaw(self.settings)  # ParameterError on an incomplete design
+        self.measured = self.settings.measured
+        self.add_on_set_parameters_callback(runtime_guard(self.specs, self._retune))
+        self.output = VoltageOutput(self, self.settings.best_effort)
+        self.setpoint = SetpointInput(self, self.settings.setpoint)
+        self.staleness = Staleness(self, self.settings.measurement_timeout, 'new joint state')
+        self.throttle = Throttle(self)
+        self._last_stamp = None
+        self._bad = False  # the last joint state was not usable (0 V published)
+        self._arrivals = collections.deque(maxlen=RATE_CHECK_AFTER)
+        self._rate_checked = False
+        # best effort matches the interface's reliable publisher too, and never queues old states
+        self.create_subscription(JointState, 'joint_states', self._on_joint_state,
+                                 QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT))
+        self.create_timer(min(0.05, self.settings.measurement_timeout / 4), self._watch)
+        self.get_logger().info(
+            f'state feedback ({self.settings.design or "design"}; states '
+            f'{self.settings.state_names}) on {", ".join(self.measured)}: setpoint '
+            f'{self.setpoint.value:g} m, limit {self.settings.output_limit:g} V')
+
+    def _retune(self, changes: dict) -> None:
+        settings = dataclasses.replace(self.settings, **changes)
+        if 'setpoint' in changes:
+            self.setpoint.value = changes['setpoint']
+        if 'measurement_timeout' in changes:
+            self.staleness.timeout = changes['measurement_timeout']
+        self.settings = settings
+        self.law.settings = settings
+        self.law.limit = settings.output_limit
+        self.law.integral_limit = settings.integral_limit
+
+    def _unusable(self, why: str) -> None:
+        """0 V, a (throttled) warning; the estimate restarts from the next good state."""
+        self.throttle.warn(why.split(':')[0], f'{why}: publishing 0 V')
+        self._bad = True
+        self.law.restart()
+        self.output.publish(0.0)
+
+    def _on_joint_state(self, message: JointState) -> None:
+        self._note_arrival()
+        sample = parse_joint_state(message, self.settings.motor_joint_name,
+                                   self.settings.load_joint_name)
+        if sample is None:
+            self._unusable(f'joint state without the joints {self.settings.motor_joint_name!r} '
+                           f'and {self.settings.load_joint_name!r} (names: {list(message.name)})')
+            return
+        if not sample.finite(self.measured):
+            values = {name: getattr(sample, name) for name in self.measured}
+            self._unusable(f'non-finite measurement: {values}')
+            return
+        new = sample.stamp_ns != self._last_stamp
+        self._last_stamp = sample.stamp_ns
+        if new:
+            if self.staleness.fresh():
+                self.law.restart()
+            if self._bad:
+                self._bad = False
+                self.get_logger().info('measurements finite again: controlling')
+        elif self.staleness.stale or self.law.prior is None:
+            return  # nothing new to start from: the watchdog keeps publishing 0 V
+        y = np.array([getattr(sample, name) for name in self.measured]) if new else None
+        self.output.publish(self.law.step(y, self.setpoint.value))
+
+    def _note_arrival(self) -> None:
+        if self._rate_checked:
+            return
+        self._arrivals.append(time.monotonic())
+        if len(self._arrivals) == RATE_CHECK_AFTER:
+            self._rate_checked = True
+            interval = float(np.median(np.diff(self._arrivals)))
+            period = 1.0 / self.settings.rate_hz
+            if abs(interval - period) > RATE_TOLERANCE * period:
+                self.get_logger().warning(
+                    f'joint states arrive every {interval * 1e3:.3g} ms, the design is for '
+                    f'{period * 1e3:.3g} ms (rate_hz {self.settings.rate_hz:g}): design again '
+                    f'with --rate-hz equal to the interface\'s rate_hz')
+
+    def _watch(self) -> None:
+        if self.staleness.check():
+            self.law.restart()
+            self.output.publish(0.0)
+
+
+def main(args=None) -> int:
+    return run_controller(StateFeedbackController, args)
+
+
+if __name__ == '__main__':
+    sys.exit(main())
