@@ -307,7 +307,9 @@ def design(params: PlantParameters, options: DesignOptions = DesignOptions()) ->
         output_limit=options.voltage_limit, rate_hz=options.rate_hz, design=description,
         state_names=','.join(dm.states), measurements=','.join(measurements),
         plant_a=tuple(ad.ravel()), plant_b=tuple(bd), output_c=tuple(c.ravel()),
-        observer_gain=tuple(m_gain.ravel()), feedback_gain=tuple(k), integral_gain=ki,
+        observer_gain=tuple(m_gain.ravel()), process_covariance=tuple(qd.ravel()),
+        noise_variance=tuple(np.diag(rv)), prior_covariance=tuple(pp.ravel()),
+        feedback_gain=tuple(k), integral_gain=ki,
         load_row=tuple(cx), reference_state=tuple(nz), reference_voltage=nu)
     return Design(options, dm, settings, ad, bd, c, m_gain, k, ki, cx, nz, nu,
                   controller_poles, observer_poles)

@@ -90,6 +90,13 @@ class StateFeedbackSettings:
     output_c: tuple = _numbers('', 'C, len(measurements) x n: y = C x')
     observer_gain: tuple = _numbers('', 'M, n x len(measurements): Kalman current-estimator '
                                     'gain')
+    process_covariance: tuple = _numbers('', 'Q_d, n x n: the noise a period adds to the '
+                                         'state (with the next two: periods without a new '
+                                         'measurement grow the covariance, and the next gain '
+                                         'is larger; empty: M always)')
+    noise_variance: tuple = _numbers('', 'R, len(measurements): measurement noise variances')
+    prior_covariance: tuple = _numbers('', 'P, n x n: the steady-state prior covariance '
+                                       '(every period measured)')
     feedback_gain: tuple = _numbers('V per state unit', 'K, n: u = -K x ...')
     integral_gain: float = _field(0.0, 'V/(m s)', 'K_i: ... - K_i xi, xi the integral of '
                                   'the load position error', -1e9, 1e9)
@@ -131,8 +138,12 @@ class StateFeedbackSettings:
             raise ParameterError('feedback_gain', [], 'a design: write one with `conveyor-model '
                                  'design ... --out controller.yaml` and load it with '
                                  '--params-file controller.yaml')
-        for name, size in (('plant_a', n * n), ('plant_b', n), ('output_c', m * n),
-                           ('observer_gain', n * m), ('load_row', n), ('reference_state', n)):
+        sizes = [('plant_a', n * n), ('plant_b', n), ('output_c', m * n),
+                 ('observer_gain', n * m), ('load_row', n), ('reference_state', n)]
+        if self.process_covariance or self.noise_variance or self.prior_covariance:
+            sizes += [('process_covariance', n * n), ('noise_variance', m),
+                      ('prior_covariance', n * n)]
+        for name, size in sizes:
             if len(getattr(self, name)) != size:
                 raise ParameterError(name, f'{len(getattr(self, name))} values',
                                      f'{size} values (n = {n} states from feedback_gain, '
@@ -161,12 +172,20 @@ def write_params_file(path: str, settings: StateFeedbackSettings, comments: list
         'tag:yaml.org,2002:seq', data, flow_style=True))
     # every number of a matrix as a float (a list of mixed int/float is no ROS array)
     _Flow.add_representer(float, lambda dumper, data: dumper.represent_scalar(
-        'tag:yaml.org,2002:float', repr(float(data)) if math.isfinite(data) else '.nan'))
+        'tag:yaml.org,2002:float', _yaml_float(data)))
     body = yaml.dump({NODE_NAME: {'ros__parameters': settings.to_parameters()}}, Dumper=_Flow,
                      sort_keys=False, width=1 << 20)
     header = ''.join(f'# {line}\n' if line else '#\n' for line in comments)
     with open(path, 'w', encoding='utf-8') as stream:
         stream.write(header + body)
+
+
+def _yaml_float(value: float) -> str:
+    """A float as YAML 1.1 (and rcl) reads one back exactly: repr, with a '.' in its
+    mantissa ('1e-06' would be a string there)."""
+    text = repr(float(value))
+    mantissa, e, exponent = text.partition('e')
+    return (mantissa if '.' in mantissa else mantissa + '.0') + (e + exponent if e else '')
 
 
 def measurement_vector(names, motor_angle, motor_velocity, load_position, motor_effort):
@@ -196,11 +215,18 @@ class StateFeedbackLaw:
         self.limit = settings.output_limit
         self.integral_limit = settings.integral_limit
         self._pinv_c = np.linalg.pinv(self.C)
+        self.tracking = bool(settings.process_covariance)  # covariance kept per period
+        if self.tracking:
+            self.Qd = np.array(settings.process_covariance).reshape(n, n)
+            self.R = np.diag(settings.noise_variance)
+            self.P_steady = np.array(settings.prior_covariance).reshape(n, n)
+        self.P = None
         self.prior = None  # x-_k; None until the first measurement
         self.estimate = np.zeros(n)  # x_k of the last step
         self.integral = 0.0  # xi, m s
         self.clamped = False
         self.reference = None  # the reference of the last step (m)
+        self.output = 0.0  # V, of the last step
 
     def initialize(self, y: np.ndarray) -> None:
         """Start the estimate at rest at the measured position, corrected (least norm) to the
@@ -217,29 +243,61 @@ class StateFeedbackLaw:
             position = 0.0
         rest = self.Nz * position
         self.prior = rest + self._pinv_c @ (y - self.C @ rest)
+        if self.tracking:
+            self.P = self.P_steady.copy()
 
-    def step(self, y: np.ndarray | None, setpoint: float, integrate: bool = True) -> float:
+    def step(self, y: np.ndarray | None, setpoint: float, integrate: bool = True,
+             periods: int = 1) -> float:
         """One period: the voltage to hold over it. ``y`` None: no new measurement this period
-        (the prediction stands in); ``integrate`` False holds the integrator."""
+        (the prediction stands in); ``integrate`` False holds the integrator. ``periods`` > 1:
+        y comes that many periods after the prior (states missed in between): the prior is
+        first carried over the missed ones with the last voltage held."""
         if self.prior is None:
             if y is None:
                 return 0.0
             self.initialize(y)
-        x = self.prior if y is None else self.prior + self.M @ (y - self.C @ self.prior)
+            periods = 1
+        if self.tracking and self.P is None:
+            self.P = self.P_steady.copy()  # a prior set from outside
+        for _ in range(max(0, int(periods) - 1)):
+            self.prior = self.Ad @ self.prior + self.Bd * self.output
+            self._predict_covariance()
+        if y is None:
+            x = self.prior
+        else:
+            gain = self.M
+            if self.tracking:
+                # after periods without a measurement P has grown: this one counts for more
+                pc = self.P @ self.C.T
+                gain = np.linalg.solve(self.C @ pc + self.R, pc.T).T
+                keep = np.eye(self.n) - gain @ self.C  # Joseph form: P stays symmetric, >= 0
+                self.P = keep @ self.P @ keep.T + gain @ self.R @ gain.T
+            x = self.prior + gain @ (y - self.C @ self.prior)
         setpoint = self._follow(setpoint, x)
         unclamped = self.Nu * setpoint - self.K @ (x - self.Nz * setpoint) - self.Ki * self.integral
+        if not math.isfinite(unclamped):  # the estimate ran away (the model is badly off)
+            self.restart()
+            self.output = 0.0
+            return 0.0
         u = min(self.limit, max(-self.limit, float(unclamped)))
         self.clamped = u != unclamped
         error = setpoint - float(self.Cx @ x)
         push = -self.Ki * error  # the sign the integrator moves u in
         if integrate and not ((unclamped > self.limit and push > 0.0)
                               or (unclamped < -self.limit and push < 0.0)):
-            self.integral += self.period * error
+            self.integral += self.period * max(1, int(periods)) * error
             if self.Ki and abs(self.Ki * self.integral) > self.integral_limit:
                 self.integral = math.copysign(self.integral_limit / abs(self.Ki), self.integral)
         self.estimate = x
+        self.output = u
         self.prior = self.Ad @ x + self.Bd * u
+        self._predict_covariance()
         return u
+
+    def _predict_covariance(self) -> None:
+        if self.tracking:
+            p = self.Ad @ self.P @ self.Ad.T + self.Qd
+            self.P = 0.5 * (p + p.T)
 
     def _follow(self, target: float, x: np.ndarray) -> float:
         """The reference this period: the target, or (setpoint_rate > 0) a ramp from where

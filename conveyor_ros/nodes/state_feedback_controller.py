@@ -8,8 +8,10 @@ out, setpoint from ``setpoint`` or the ``load_position_setpoint`` topic.
 
 One control step per joint state: the interface publishes one per period, so the design's
 ``rate_hz`` must be the interface's (a warning says when the joint states come at another
-rate). A joint state with the stamp of the previous one (a drive whose feedback is slower than
-the loop) is no new measurement: the estimator's prediction stands in for it.
+rate). The stamps keep the estimator on time: a joint state whose stamp is several periods
+after the estimate's (states dropped, a loaded machine) first carries the estimate over the
+missed periods; one with the stamp of the previous one (a drive whose feedback is slower than
+the loop) is no new measurement, and the estimator's prediction stands in for it.
 
 Safety: a NaN/inf measurement publishes 0 V (and warns) and the estimate starts again from the
 next finite one; no new joint state for ``measurement_timeout`` publishes 0 V (and warns);
@@ -42,6 +44,7 @@ from .params import declare, runtime_guard, specs_from_dataclass
 RUNTIME = ('setpoint', 'output_limit', 'measurement_timeout', 'integral_limit', 'setpoint_rate')
 RATE_CHECK_AFTER = 500  # joint states before their rate is compared with rate_hz (once)
 RATE_TOLERANCE = 0.25  # relative
+RESTART_GAP = 1.0  # s: a fresh state this long after the estimate's time starts it again
 
 
 class StateFeedbackController(Node):
@@ -64,6 +67,8 @@ class StateFeedbackController(Node):
         self.staleness = Staleness(self, self.settings.measurement_timeout, 'new joint state')
         self.throttle = Throttle(self)
         self._last_stamp = None
+        self._period_ns = int(round(1e9 / self.settings.rate_hz))
+        self._prior_stamp = None  # ns: the time the estimator's prior is for
         self._bad = False  # the last joint state was not usable (0 V published)
         self._arrivals = collections.deque(maxlen=RATE_CHECK_AFTER)
         self._rate_checked = False
@@ -116,8 +121,16 @@ class StateFeedbackController(Node):
                 self.get_logger().info('measurements finite again: controlling')
         elif self.staleness.stale or self.law.prior is None:
             return  # nothing new to start from: the watchdog keeps publishing 0 V
+        periods = 1
+        if new and self.law.prior is not None and self._prior_stamp is not None:
+            periods = round((sample.stamp_ns - self._prior_stamp) / self._period_ns) + 1
+            if periods * self._period_ns > RESTART_GAP * 1e9:
+                self.law.restart()
+                periods = 1
         y = np.array([getattr(sample, name) for name in self.measured]) if new else None
-        self.output.publish(self.law.step(y, self.setpoint.value))
+        volts = self.law.step(y, self.setpoint.value, periods=max(1, periods))
+        self._prior_stamp = (sample.stamp_ns if new else self._prior_stamp) + self._period_ns
+        self.output.publish(volts)
 
     def _note_arrival(self) -> None:
         if self._rate_checked:

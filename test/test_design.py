@@ -1,0 +1,141 @@
+"""conveyor-model design: what it prints is the discrete closed loop, its observer converges on
+the nonlinear plant, its params file is the node's configuration, bad input is one line."""
+import json
+import os
+
+import numpy as np
+import pytest
+
+from conveyor_ros.control.design import (
+    DesignOptions,
+    design,
+    run_on_plant,
+    state_feedback_controller,
+)
+from conveyor_ros.control.law import StateFeedbackLaw, StateFeedbackSettings
+from conveyor_ros.plant.cli import main
+from conveyor_ros.plant.parameters import PlantParameters, load_ros_parameters
+
+
+def run_design(capsys, tmp_path, *args):
+    out = tmp_path / 'controller.yaml'
+    code = main(['design', *args, '--rate-hz', '1000', '--out', str(out), '--json'])
+    captured = capsys.readouterr()
+    assert code == 0, captured.err
+    return json.loads(captured.out), out
+
+
+def stepped_closed_loop(settings: StateFeedbackSettings) -> np.ndarray:
+    """The closed loop's matrix from the law itself: each column is one period of (design
+    model, StateFeedbackLaw.step) from a unit state [plant x, prior estimate, integrator], with
+    the setpoint 0 and nothing clamped. Nothing of the design's formulas is used."""
+    law = StateFeedbackLaw(settings.replace(setpoint_rate=0.0, integral_limit=1000.0,
+                                            output_limit=1000.0))
+    n = law.n
+    columns = []
+    for j in range(2 * n + 1):
+        start = np.zeros(2 * n + 1)
+        start[j] = 1e-6  # small: nothing clamps
+        x = start[:n]
+        law.prior, law.integral = start[n:2 * n].copy(), start[2 * n]
+        u = law.step(law.C @ x, 0.0)
+        columns.append(np.concatenate([law.Ad @ x + law.Bd * u, law.prior, [law.integral]]) / 1e-6)
+    return np.array(columns).T
+
+
+def as_complex(pairs):
+    return np.array([complex(re, im) for re, im in pairs])
+
+
+@pytest.mark.parametrize('model, method', [('linear', 'lqr'), ('linearized', 'lqr'),
+                                           ('linear', 'poles')])
+def test_printed_poles_are_those_of_the_discrete_closed_loop(capsys, tmp_path, model, method):
+    report, out = run_design(capsys, tmp_path, '--model', model, '--method', method)
+    settings = StateFeedbackSettings.from_mapping(load_ros_parameters(str(out)))
+    printed = np.concatenate([as_complex(report['controller_poles']),
+                              as_complex(report['observer_poles'])])
+    actual = np.linalg.eigvals(stepped_closed_loop(settings))
+    assert len(printed) == len(actual)
+    for pole in actual:  # each eigenvalue of the loop is one that was printed
+        assert np.min(np.abs(printed - pole)) < 1e-5, (pole, printed)
+    assert np.all(np.abs(actual) < 1.0)  # and the loop is stable
+    margins = report['margins']
+    assert margins['phase_margin_deg'] > 30.0 and margins['delay_margin'] > 0.002
+    plant_step = report['step']['nonlinear_plant']
+    assert plant_step['peak_voltage'] <= 24.0 + 1e-9
+    if model == 'linear':  # the linearized one holds only within the bristles' 5 cm (docs)
+        assert plant_step['settling_time'] < 6.0
+
+
+def test_linearized_design_leaves_out_the_bristle_states(capsys, tmp_path):
+    report, _ = run_design(capsys, tmp_path, '--model', 'linearized', '--sections', '2')
+    assert report['states'] == ['x_m', 'x_1', 'x_2', 'v_m', 'v_1', 'v_2', 'theta', 'omega', 'i_a']
+    assert [line.split(':')[0] for line in report['left_out']] == ['p_m', 'p_1', 'p_2']
+    assert all('uncontrollable' in line for line in report['left_out'])
+
+
+def test_observer_converges_from_a_wrong_initial_state_on_the_nonlinear_plant():
+    params = PlantParameters()
+    d = design(params, DesignOptions(model='linear'))
+    law = d.law()
+    names = d.model.states
+    wrong = np.zeros(len(names))
+    wrong[names.index('x_1')] = 0.05  # m: the unmeasured belt section 5 cm off
+    wrong[names.index('v_m')] = 0.3  # m/s: the unmeasured load velocity, though it is at rest
+    wrong[names.index('x_m')] = -0.02
+    law.prior = wrong
+    index = {name: names.index(name) for name in ('x_m', 'x_1', 'v_m')}
+    errors = []
+
+    def truth(plant):
+        errors.append([law.estimate[index['x_m']] - plant.load_position,
+                       law.estimate[index['x_1']] - plant.state[1],
+                       law.estimate[index['v_m']] - plant.load_velocity])
+        return 0.0
+    run_on_plant(state_feedback_controller(law, 0.0), params, 1000.0, 3.0, truth=truth)
+    errors = np.abs(np.array(errors))
+    assert errors[1, 1] > 0.04 and errors[1, 2] > 0.2  # it did start wrong
+    late = errors[-1000:]  # the last second: a tenth of the start's error at most
+    assert late[:, 0].max() < 1e-3 and late[:, 1].max() < 5e-3 and late[:, 2].max() < 2e-2
+
+
+def test_params_file_round_trips_into_the_node_settings(capsys, tmp_path):
+    report, out = run_design(capsys, tmp_path, '--model', 'linear', '--setpoint', '0.3',
+                             '--voltage-limit', '12')
+    text = out.read_text()
+    assert text.splitlines()[0].startswith('# State-feedback controller')
+    values = load_ros_parameters(str(out))
+    settings = StateFeedbackSettings.from_mapping(values)
+    settings.check()
+    assert settings.setpoint == 0.3 and settings.output_limit == 12.0
+    assert list(settings.feedback_gain) == report['feedback_gain']  # exactly: floats round-trip
+    assert settings.integral_gain == report['integral_gain']
+    # every value is one the node declares, and every number list is all floats (a ROS array)
+    fields = set(StateFeedbackSettings.__dataclass_fields__)
+    assert set(values) == fields
+    for name in ('plant_a', 'output_c', 'observer_gain', 'reference_state'):
+        assert values[name] and all(isinstance(v, float) for v in values[name])
+
+
+@pytest.mark.parametrize('args, words', [
+    (['--weights', 'p_m=1'], "weight 'p_m' is invalid"),
+    (['--weights', 'x_m'], 'expected NAME=NUMBER'),
+    (['--method', 'poles', '--poles=-1,-2'], '2 poles given: allowed 8'),
+    (['--poles=-1+2j', '--method', 'poles'], 'conjugate'),
+    (['--measure', 'load_force'], 'measurements'),
+    (['--noise', 'motor_position=-1'], 'allowed a number >= 0'),
+])
+def test_bad_design_input_is_one_line_and_writes_nothing(capsys, tmp_path, args, words):
+    out = tmp_path / 'controller.yaml'
+    code = main(['design', '--model', 'linear', '--out', str(out), *args])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert len(err.strip().splitlines()) == 1 and words in err, err
+    assert not os.path.exists(out)
+
+
+def test_nonlinear_model_is_refused_with_the_choices(capsys, tmp_path):
+    with pytest.raises(SystemExit) as exit_info:
+        main(['design', '--model', 'nonlinear', '--out', str(tmp_path / 'c.yaml')])
+    assert exit_info.value.code == 2
+    assert "invalid choice: 'nonlinear'" in capsys.readouterr().err
