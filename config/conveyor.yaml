@@ -59,6 +59,7 @@ pid_controller:
     kd: 0.0                   # V s/m
     derivative_filter: 0.02   # s
     output_limit: 24.0        # V
+    measurement_timeout: 0.5  # s: no finite load_position for this long: 0 V and a warning
     applied_tolerance: 0.05   # V: integrate only while voltage_applied matches the output
     rate_hz: 100.0            # Hz
     best_effort: false

@@ -23,6 +23,7 @@ INF = math.inf
 
 #: the value types a setting can have (its dataclass annotation, as a string or a type)
 KINDS = {'float': float, 'int': int, 'bool': bool, 'str': str, 'tuple[float, ...]': tuple,
+         'tuple': tuple,
          float: float, int: int, bool: bool, str: str, tuple: tuple}
 
 

@@ -9,6 +9,7 @@ import pytest
 import yaml
 
 from conveyor_ros import config
+from conveyor_ros.control.law import StateFeedbackSettings
 from conveyor_ros.drive.backend import PROTOCOLS
 from conveyor_ros.drive.bus import BusConfig
 from conveyor_ros.nodes.conveyor_interface import InterfaceSettings, SimulatedTimeSettings
@@ -19,7 +20,7 @@ from conveyor_ros.plant.parameters import PlantParameters
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 SIMULATOR = (InterfaceSettings, SimulatedTimeSettings, *SIMULATOR_SETTINGS)
-GROUPS = [*SIMULATOR, DriverSettings, PidSettings, BusConfig,
+GROUPS = [*SIMULATOR, DriverSettings, PidSettings, StateFeedbackSettings, BusConfig,
           *(config_cls for _, config_cls in PROTOCOLS.values())]
 
 
