@@ -20,7 +20,7 @@ from rcl_interfaces.msg import (
     ParameterType,
     SetParametersResult,
 )
-from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
+from rclpy.exceptions import InvalidParameterTypeException
 from rclpy.parameter import Parameter
 
 from ..config import ParameterError, Spec, specs
@@ -55,23 +55,38 @@ def _descriptor(spec: Spec) -> ParameterDescriptor:
 def declare(node, settings: Iterable[Spec]) -> dict[str, Any]:
     """Declare each setting; return ``{name: value}`` checked by `config.check`.
 
-    Raises ParameterError (one line: name, value, allowed range) on the first bad value.
+    Raises ParameterError (one line: name, value as given, allowed range) on the first bad
+    value. Each parameter is declared with a permissive descriptor first, so that whatever a
+    params file or the command line gives reaches `config.check` as it is (rclpy's own range
+    and type checks would refuse it with their own message), then gets its real descriptor
+    (range, type, read-only).
     """
     values = {}
     for spec in settings:
-        # an empty list has no type of its own: declare the type, read [] for "not set"
         default = list(spec.default) if spec.kind is tuple else spec.default
-        initial = Parameter.Type.DOUBLE_ARRAY if spec.kind is tuple and not default else default
-        try:
-            value = node.declare_parameter(spec.name, initial, _descriptor(spec)).value
-        except (InvalidParameterValueException, InvalidParameterTypeException) as error:
-            found = re.search(r"value \((.*?)\) for|to '(.*?)' of type", str(error))
-            shown = next((g for g in (found.groups() if found else ()) if g), '?')
-            raise ParameterError(spec.name, shown, spec.allowed) from None
-        if value is None and spec.kind is tuple:
-            value = ()
-        values[spec.name] = spec.check(value)
+        if spec.kind is tuple and not default:
+            # an empty list has no type of its own: declare the type with the real descriptor
+            # (rclpy then checks the type itself), read None as "not set"
+            try:
+                value = node.declare_parameter(spec.name, Parameter.Type.DOUBLE_ARRAY,
+                                               _descriptor(spec)).value
+            except InvalidParameterTypeException:
+                raise ParameterError(spec.name, 'a value of another type', spec.allowed) \
+                    from None
+            values[spec.name] = spec.check(() if value is None else value)
+            continue
+        value = spec.check(node.declare_parameter(
+            spec.name, default, ParameterDescriptor(dynamic_typing=True)).value)
+        descriptor = _descriptor(spec)
+        if not descriptor.dynamic_typing:
+            descriptor.type = Parameter(spec.name, value=_ros_value(spec, value)).type_.value
+        node.set_descriptor(spec.name, descriptor)
+        values[spec.name] = value
     return values
+
+
+def _ros_value(spec: Spec, value: Any) -> Any:
+    return list(value) if spec.kind is tuple else value
 
 
 def declare_settings(node, cls, prefix: str = ''):
