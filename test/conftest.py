@@ -75,17 +75,23 @@ def _virtual_channels() -> set:
 
 
 @pytest.fixture(autouse=True)
-def no_leaks():
+def no_leaks(request):
     """Fail a test that leaves a child process running or a python-can virtual channel open
     (a leaked rig would hold the CPU, a bus or a port for every later test). Runs outside every
     other function fixture, so their own clean-up has happened first."""
     children, channels = set(_live_children()), _virtual_channels()
     yield
+    if request.node.get_closest_marker('hands_over_children') is not None:
+        children = None  # the test's new processes belong to a module fixture now
     deadline = time.monotonic() + 5.0  # a process told to stop may take a moment to go
-    leaked = {pid: cmd for pid, cmd in _live_children().items() if pid not in children}
+    def still_running():
+        if children is None:
+            return {}
+        return {pid: cmd for pid, cmd in _live_children().items() if pid not in children}
+    leaked = still_running()
     while leaked and time.monotonic() < deadline:
         time.sleep(0.05)
-        leaked = {pid: cmd for pid, cmd in _live_children().items() if pid not in children}
+        leaked = still_running()
     open_channels = _virtual_channels() - channels
     for pid in leaked:
         try:

@@ -372,6 +372,7 @@ def test_killing_the_browser_changes_nothing_on_the_node(rig):
                 pass
 
 
+@pytest.mark.hands_over_children  # the new scope it starts is the rig's from then on
 def test_killing_the_scope_changes_nothing_on_the_node(rig):
     page = rig.page
     commanding = Commanding(rig, 1.5)
