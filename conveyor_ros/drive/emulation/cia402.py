@@ -1,6 +1,12 @@
 """An emulated CiA 402 brushed-DC drive on a CAN bus, driving a simulated plant: a canopen
 ``LocalNode`` with the shared EDS. It uses the CiA 402 config, object-dictionary, network and
 state modules, never the master. No ROS imports.
+
+One object dictionary is behind SDO and PDO access, as in a real drive: the live objects
+(statusword, controlword, error code and register, the voltage command and the actual values)
+are read through the LocalNode's SDO read callback, which the TPDOs use too, and every write,
+by SDO or by RPDO, goes through its write callback. What the drive does on NMT transitions is
+described in docs/drive-setup.md ("The emulated drive's object dictionary").
 """
 from __future__ import annotations
 
@@ -12,6 +18,7 @@ import time
 
 import can
 import canopen
+from canopen.sdo.exceptions import SdoAbortedError
 
 from conveyor_ros.drive.bus import BusConfig
 from conveyor_ros.drive.cia402.config import Cia402Config
@@ -81,14 +88,23 @@ EMCY_CURRENT = 0x2310  # continuous over-current
 EMCY_HEARTBEAT = 0x8130  # life guard / heartbeat error
 EMCY_RPDO_TIMEOUT = 0x8250
 ERR_GENERIC, ERR_CURRENT, ERR_COMMUNICATION = 0x01, 0x02, 0x10
+#: SDO abort: "data cannot be transferred or stored to the application because of the present
+#: device state" (CiA 301)
+ABORT_DEVICE_STATE = 0x08000022
+#: CiA 301 communication profile area: what an NMT reset communication restores
+COMMUNICATION_AREA = range(0x1000, 0x2000)
+#: states a controlword may not command outside NMT OPERATIONAL (the power stage is off there)
+_SWITCHED_ON_STATES = ('READY TO SWITCH ON', 'SWITCHED ON', 'OPERATION ENABLED',
+                       'QUICK STOP ACTIVE')
 
 
 class Cia402DriveEmulator(DriveEmulator):
     """A CiA 402 brushed-DC drive: canopen LocalNode with the shared EDS.
 
-    Real state machine; heartbeat producer (0x1017); heartbeat consumer of the master (0x1016:01)
-    that faults and stops the motor on loss; RPDO deadline (0x1400:05) likewise; EMCY on every
-    fault; TPDOs as mapped by the master; voltage from the mapped RPDO object.
+    Real state machine, commanded by the controlword over SDO or RPDO; heartbeat producer
+    (0x1017); heartbeat consumer of the master (0x1016:01) that faults and stops the motor on
+    loss; RPDO deadline (0x1400:05) likewise; EMCY on every fault; TPDOs as mapped by the master;
+    the voltage command object written by SDO or RPDO; one object dictionary behind both.
     """
 
     def __init__(self, plant, bus_config: BusConfig, config: Cia402Config | None = None):
@@ -98,11 +114,12 @@ class Cia402DriveEmulator(DriveEmulator):
                    for cob in (0x000, 0x600 + nid, 0x200 + nid, 0x300 + nid, 0x400 + nid,
                                0x500 + nid, 0x700 + config.master_node_id)]
         super().__init__(plant, bus_config, filters, 'cia402')
-        dictionary, self._vars = load_dictionary(config)  # EdsError: one line
+        dictionary, _objects = load_dictionary(config)  # EdsError: one line
         self._keys = {(index, sub): name for name, (index, sub, _) in config.objects().items()}
         self.network = BusNetwork(self.bus)
         self.node = canopen.LocalNode(nid, dictionary)
         self.network.add_node(self.node)
+        self.node.add_read_callback(self._on_read)
         self.node.add_write_callback(self._on_write)
         self.network.subscribe(0x000, self._on_nmt)  # after the NMT slave's own handler
         self.network.subscribe(0x700 + config.master_node_id, self._on_master_heartbeat)
@@ -122,22 +139,41 @@ class Cia402DriveEmulator(DriveEmulator):
         self._heartbeat_time_ms = 0
         self.last_controlword: int | None = None
 
-    # object dictionary helpers
-    def _store(self, index: int, subindex: int, value) -> None:
-        obj = self.node.object_dictionary[index]
-        if not isinstance(obj, canopen.objectdictionary.ODVariable):
-            obj = obj[subindex]
-        self.node.data_store.setdefault(index, {})[subindex] = obj.encode_raw(value)
-
+    # the object dictionary: live objects
     def _statusword(self) -> int:
         return STATUSWORDS[self.state] | SW_REMOTE
+
+    def _counts(self, name: str) -> float:
+        """The value of a configured object, in its counts: the command or an actual value."""
+        cfg, plant = self.config, self.plant
+        if name == 'voltage':
+            return self._command_volts * cfg.voltage_counts_per_volt
+        if name == 'position':
+            return plant.motor_angle / (2 * math.pi) * cfg.position_counts_per_rev
+        if name == 'velocity':
+            return (plant.motor_velocity / (2 * math.pi) * cfg.velocity_counts_per_rev
+                    * cfg.velocity_time_unit)
+        if name == 'current':
+            return plant.armature_current / cfg.current_amps_per_count
+        return plant.load_position / cfg.load_metres_per_count  # 'load'
+
+    def _on_read(self, index, subindex, od):
+        """SDO read callback (SDO uploads and the TPDOs): the live objects, None for the rest
+        (canopen then answers from its data store or the EDS default)."""
+        with self._lock:
+            if subindex == 0 and index in (0x6041, 0x6040, 0x603F, 0x1001):
+                return {0x6041: self._statusword(), 0x6040: self._controlword,
+                        0x603F: self._fault_code, 0x1001: self._error_register}[index]
+            name = self._keys.get((index, subindex))
+            if name is None:
+                return None
+            return encode_count(od, self._counts(name))
 
     # boot / NMT
     def _boot(self) -> None:
         with self._lock:
-            self.state = 'SWITCH ON DISABLED'  # transition 1 happens by itself
-            self._store(0x1001, 0, 0)
-            self._store(0x6041, 0, self._statusword())
+            if self.state == 'NOT READY TO SWITCH ON':
+                self.state = 'SWITCH ON DISABLED'  # transition 1 happens by itself
             self._command_volts = 0.0
         self.node.nmt.send_command(0x81)  # INITIALISING: sends the boot-up message
         self.node.nmt.send_command(0x80)  # PRE-OPERATIONAL: starts the 0x1017 heartbeat
@@ -150,35 +186,60 @@ class Cia402DriveEmulator(DriveEmulator):
         if len(data) < 2 or data[1] not in (0, self.config.node_id):
             return
         command = data[0]
+        refault = None
         with self._lock:
-            if command in (0x81, 0x82):  # reset node / communication: reboot
-                self._consumer, self._master_seen = None, None
-                if command == 0x81:
-                    self.node.data_store.clear()
-                self._pdo_dirty = True
-                self.state = 'NOT READY TO SWITCH ON'
-            elif self.node.nmt.state == 'OPERATIONAL':
+            if self.node.nmt.state == 'OPERATIONAL':
                 self._apply_pdo_config()
             else:
-                # PDOs stop outside OPERATIONAL: the drive can no longer be commanded
-                if self.state in ('OPERATION ENABLED', 'QUICK STOP ACTIVE', 'SWITCHED ON',
-                                  'READY TO SWITCH ON'):
-                    self.state = 'SWITCH ON DISABLED'
-                self._tpdos = []
+                # PDOs stop outside OPERATIONAL: the drive can no longer be commanded, so it
+                # disables its power stage (transitions 7, 9, 10, 12: as abort connection
+                # option code 0x6007 = 2, "disable voltage"); a fault stays
+                self._leave_operational()
+            if command in (0x81, 0x82):  # reset node / communication: reboot
+                self._consumer, self._master_seen = None, None
+                self._heartbeat_time_ms = 0
+                self._pdo_dirty = True
+                if command == 0x81:  # every object back to its EDS value, the fault cleared
+                    self.node.data_store.clear()
+                    if self.state in FAULT_STATES and self._fault_persistent:
+                        refault = (self._fault_code, self._error_register)  # cause persists
+                    self._fault_code = self._error_register = 0
+                    self.state = 'NOT READY TO SWITCH ON'
+                else:  # the communication objects back to their EDS values
+                    for index in [i for i in self.node.data_store if i in COMMUNICATION_AREA]:
+                        del self.node.data_store[index]
         if command in (0x81, 0x82):
             self._boot()
+        if refault is not None:
+            with self._lock:
+                self._enter_fault(*refault)
+
+    def _leave_operational(self) -> None:
+        if self.state in _SWITCHED_ON_STATES:
+            self._set_state('SWITCH ON DISABLED')
+        self._command_volts = 0.0
+        self._tpdos = []
 
     def _on_write(self, index, subindex, od, data) -> None:
-        if index == 0x1016 and subindex == 1:
-            value = struct.unpack('<I', bytes(data).ljust(4, b'\0'))[0]
-            node, ms = (value >> 16) & 0x7F, value & 0xFFFF
-            with self._lock:
+        """SDO write callback, for SDO downloads and RPDOs alike. An SdoAbortedError refuses
+        the write (canopen answers an SDO with the abort; nothing is stored)."""
+        with self._lock:
+            name = self._keys.get((index, subindex))
+            if index == 0x6040 and subindex == 0:
+                self._on_controlword(od.decode_raw(data))
+            elif name == 'voltage':
+                volts = od.decode_raw(data) / self.config.voltage_counts_per_volt
+                self._command_volts = volts
+                self._record_command(volts)
+            elif index == 0x1016 and subindex == 1:
+                value = struct.unpack('<I', bytes(data).ljust(4, b'\0'))[0]
+                node, ms = (value >> 16) & 0x7F, value & 0xFFFF
                 self._consumer = (node, ms / 1000.0) if ms and node else None
                 self._master_seen = None  # armed by the next heartbeat (CiA 301)
-        elif index == 0x1017:
-            self._heartbeat_time_ms = struct.unpack('<H', bytes(data)[:2])[0]
-        elif 0x1400 <= index <= 0x1BFF:
-            self._pdo_dirty = True
+            elif index == 0x1017:
+                self._heartbeat_time_ms = struct.unpack('<H', bytes(data)[:2])[0]
+            elif 0x1400 <= index <= 0x1BFF:
+                self._pdo_dirty = True
 
     def _on_master_heartbeat(self, can_id, data, timestamp) -> None:
         with self._lock:
@@ -228,9 +289,13 @@ class Cia402DriveEmulator(DriveEmulator):
         if cob_id == 0x000 and len(msg.data) != 2:
             self._note_malformed('NMT length', f'NMT command with {len(msg.data)} bytes, not 2')
             return False
-        if cob_id == 0x600 + self.config.node_id and len(msg.data) != 8:
-            self._note_malformed('SDO length', f'SDO request with {len(msg.data)} bytes, not 8')
-            return False
+        if cob_id == 0x600 + self.config.node_id:
+            if len(msg.data) != 8:
+                self._note_malformed('SDO length', f'SDO request with {len(msg.data)} bytes, '
+                                     f'not 8')
+                return False
+            if self.node.nmt.state == 'STOPPED':
+                return True  # CiA 301: a stopped node serves NMT and heartbeat only
         if cob_id == 0x700 + self.config.master_node_id and len(msg.data) != 1:
             self._note_malformed('heartbeat length', f'master heartbeat with {len(msg.data)} '
                                  f'bytes, not 1')
@@ -246,25 +311,25 @@ class Cia402DriveEmulator(DriveEmulator):
         return True
 
     def _on_rpdo(self, pdo_map) -> None:
+        """An RPDO writes its objects into the object dictionary as SDO downloads would, the
+        controlword last: a frame that disables the drive leaves the command at 0."""
         with self._lock:
             if self.node.nmt.state != 'OPERATIONAL':
                 return
-            volts = None
-            controlword = None
-            for var in pdo_map:
-                name = self._keys.get((var.index, var.subindex))
-                if var.index == 0x6040:
-                    controlword = int(var.raw)
-                elif name == 'voltage':
-                    volts = var.raw / self.config.voltage_counts_per_volt
-            if controlword is not None:
-                self._on_controlword(controlword)
-            if volts is not None:
-                self._command_volts = volts
-                self._record_command(volts)
+            variables = sorted(pdo_map, key=lambda var: (var.index, var.subindex) == (0x6040, 0))
+            for var in variables:
+                try:
+                    self.node.set_data(var.index, var.subindex, bytes(var.get_data()))
+                except SdoAbortedError:
+                    pass  # refused (no answer to a PDO); the other objects still count
             self._last_rpdo = time.monotonic()
 
     def _on_controlword(self, controlword: int) -> None:
+        if self.state not in FAULT_STATES and self.node.nmt.state != 'OPERATIONAL':
+            # no switching on where no PDO can command or stop the drive
+            target = TRANSITIONS.get((self.state, controlword_command(controlword)))
+            if target in _SWITCHED_ON_STATES:
+                raise SdoAbortedError(ABORT_DEVICE_STATE)
         previous, self._controlword = self._controlword, controlword
         self.last_controlword = controlword
         if self.state in FAULT_STATES:
@@ -274,13 +339,19 @@ class Cia402DriveEmulator(DriveEmulator):
             return
         target = TRANSITIONS.get((self.state, controlword_command(controlword)))
         if target == 'QUICK STOP ACTIVE':
-            self._command_volts = 0.0
             option = self.node.sdo[0x605A].raw if 0x605A in self.node.object_dictionary else 6
             if 1 <= option <= 4:  # stop, then switch on disabled
                 target = 'SWITCH ON DISABLED'
         if target is not None:
-            self.state = target
-            self._store(0x6041, 0, self._statusword())
+            self._set_state(target)
+
+    def _set_state(self, state: str) -> None:
+        """Every exit from OPERATION ENABLED sets the command to 0: enabling again starts at
+        0 V unless the master writes a new command."""
+        if state != 'OPERATION ENABLED':
+            if self.state == 'OPERATION ENABLED' or state in FAULT_STATES:
+                self._command_volts = 0.0
+        self.state = state
 
     # faults
     def inject_fault(self, code: int = EMCY_CURRENT, register: int = ERR_CURRENT,
@@ -297,13 +368,10 @@ class Cia402DriveEmulator(DriveEmulator):
 
     def _enter_fault(self, code: int, register: int) -> None:
         if self.state not in FAULT_STATES:
-            self.state = 'FAULT REACTION ACTIVE'
+            self._set_state('FAULT REACTION ACTIVE')
         self._command_volts = 0.0
         self._fault_code = code
         self._error_register |= register | ERR_GENERIC
-        self._store(0x603F, 0, code)
-        self._store(0x1001, 0, self._error_register)
-        self._store(0x6041, 0, self._statusword())
         try:
             self.node.emcy.send(code, self._error_register)
         except can.CanError:
@@ -313,9 +381,6 @@ class Cia402DriveEmulator(DriveEmulator):
         self.state = 'SWITCH ON DISABLED'  # transition 15
         self._fault_code = 0
         self._error_register = 0
-        self._store(0x603F, 0, 0)
-        self._store(0x1001, 0, 0)
-        self._store(0x6041, 0, self._statusword())
         try:
             self.node.emcy.reset()  # EMCY 0x0000: error reset / no error
         except can.CanError:
@@ -325,7 +390,6 @@ class Cia402DriveEmulator(DriveEmulator):
         """An EMCY (and error register bits) without a state change."""
         with self._lock:
             self._error_register |= register
-            self._store(0x1001, 0, self._error_register)
         self.node.emcy.send(code, register)
 
     def clear_emcy(self) -> None:
@@ -333,7 +397,6 @@ class Cia402DriveEmulator(DriveEmulator):
         with self._lock:
             if self.state not in FAULT_STATES:
                 self._error_register = 0
-                self._store(0x1001, 0, 0)
         self.node.emcy.reset()
 
     def stop_heartbeat(self) -> None:
@@ -358,7 +421,6 @@ class Cia402DriveEmulator(DriveEmulator):
             self._apply_pdo_config()
         if self.state == 'FAULT REACTION ACTIVE':
             self.state = 'FAULT'  # transition 14: the reaction (0 V) is immediate here
-            self._store(0x6041, 0, self._statusword())
         if self.state in FAULT_STATES:
             return
         if self._consumer is not None and self._master_seen is not None \
@@ -375,25 +437,15 @@ class Cia402DriveEmulator(DriveEmulator):
     def _send_status(self, sim_time: float) -> None:
         if self.node.nmt.state != 'OPERATIONAL' or not self._tpdos:
             return
-        cfg, plant = self.config, self.plant
-        values = {
-            'position': plant.motor_angle / (2 * math.pi) * cfg.position_counts_per_rev,
-            'velocity': plant.motor_velocity / (2 * math.pi) * cfg.velocity_counts_per_rev
-            * cfg.velocity_time_unit,
-            'current': plant.armature_current / cfg.current_amps_per_count,
-            'load': plant.load_position / cfg.load_metres_per_count,
-        }
         for pdo_map, period in self._tpdos:
             last = self._tpdo_sent.get(pdo_map.cob_id)
             if last is not None and sim_time - last < period - 1e-9:
                 continue
-            for var in pdo_map:
-                if var.index == 0x6041:
-                    var.raw = self._statusword()
-                    continue
-                name = self._keys.get((var.index, var.subindex))
-                if name in values:
-                    var.raw = encode_count(self._vars[name], values[name])
+            for var in pdo_map:  # what an SDO upload of each object would return now
+                try:
+                    var.set_data(self.node.get_data(var.index, var.subindex))
+                except SdoAbortedError:
+                    pass  # nothing to read there (no value, no default): the field stays
             self._tpdo_sent[pdo_map.cob_id] = sim_time
             try:
                 pdo_map.transmit()
