@@ -340,7 +340,7 @@ class Cia402DriveEmulator(DriveEmulator):
         target = TRANSITIONS.get((self.state, controlword_command(controlword)))
         if target == 'QUICK STOP ACTIVE':
             option = self.node.sdo[0x605A].raw if 0x605A in self.node.object_dictionary else 6
-            if 1 <= option <= 4:  # stop, then switch on disabled
+            if 0 <= option <= 4:  # (disable or) stop, then switch on disabled
                 target = 'SWITCH ON DISABLED'
         if target is not None:
             self._set_state(target)
