@@ -59,9 +59,13 @@ $(CHROMIUM):
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 
+# Two phases: the tests side by side on two workers (each file on one worker, so its shared
+# set-up is made once), then the few marked solo, alone. Exit status 5 is "nothing selected"
+# (e.g. PYTEST_ARGS='-k recording' selects no solo test): not a failure.
 test: $(STAMP) $(CHROMIUM)
 	$(VENV)/bin/ruff check .
-	$(PY) -m pytest test $(PYTEST_ARGS)
+	$(PY) -m pytest test -n 2 --dist loadfile -m "not solo" $(PYTEST_ARGS) || [ $$? -eq 5 ]
+	$(PY) -m pytest test -m solo $(PYTEST_ARGS) || [ $$? -eq 5 ]
 
 benchmark: $(STAMP)
 	$(PY) benchmarks/plant_speed.py

@@ -22,7 +22,7 @@ ROOT = HERE.parent
 sys.path.insert(0, str(ROOT / 'tools' / 'vcan_guest'))
 from guest import guest_available, run_in_guest  # noqa: E402
 
-pytestmark = pytest.mark.timeout(300)
+pytestmark = [pytest.mark.timeout(300), pytest.mark.solo]
 SCENARIO = 'test/scenarios/socketcan_guest_scenario.py'
 # Both protocols side by side on vcan0, all four fault cases (see the scenario's docstring).
 PLAN = ['cia402', 'vesc']

@@ -24,7 +24,7 @@ from twin_helpers import SIX, TRUE_FACTORS
 from conveyor_ros.plant.parameters import PlantParameters
 from conveyor_ros.twin import data
 
-pytestmark = pytest.mark.timeout(600)
+pytestmark = [pytest.mark.timeout(600), pytest.mark.solo]
 GROUP = '239.74.163.9'
 
 SCRIPT = r'''
