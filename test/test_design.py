@@ -9,6 +9,7 @@ import pytest
 from conveyor_ros.control.design import (
     DesignOptions,
     design,
+    metrics,
     run_on_plant,
     state_feedback_controller,
 )
@@ -142,3 +143,28 @@ def test_nonlinear_model_is_refused_with_the_choices(capsys, tmp_path):
         main(['design', '--model', 'nonlinear', '--out', str(tmp_path / 'c.yaml')])
     assert exit_info.value.code == 2
     assert "invalid choice: 'nonlinear'" in capsys.readouterr().err
+
+
+def test_the_estimator_predicts_with_the_voltage_really_applied():
+    """A drive's loop: a new measurement every 5 periods (no load sensor) and each command
+    applied 3 periods late (as a late interface applies an older command). Told the voltage
+    really applied (voltage_applied), the estimator stays right and the step settles as
+    designed; predicting with its own output it chatters at the limit."""
+    d = design(PlantParameters(), DesignOptions(
+        model='linear', measurements=('motor_position', 'motor_velocity', 'motor_effort')))
+
+    def run(told):
+        law = d.law()
+        sent, applied = [0.0] * 4, [0.0]
+
+        def controller(feedback):
+            y = np.array([feedback.motor_angle, feedback.motor_velocity, feedback.motor_torque])
+            measured = len(sent) % 5 == 0
+            sent.append(law.step(y if measured else None, 0.5,
+                                 applied=applied[-1:] if told else ()))
+            applied.append(sent[-4])  # the plant gets the command of 3 periods before
+            return applied[-1]
+        return metrics(run_on_plant(controller, PlantParameters(), 1000.0, 6.0))
+    told, untold = run(True), run(False)
+    assert told['settling_time'] < 1.5 and told['peak_voltage'] < 5.0, told
+    assert untold['peak_voltage'] > 20.0, untold  # the defect this guards against

@@ -16,7 +16,11 @@ Period k, with the prior estimate x-_k of the design state and the integrator xi
     x-_k+1  = A_d x_k + B_d u_k                               (prediction)
 
 y_k is measured at the start of period k and u_k held over it (the simulator and the driver
-publish the state after each period; the controller answers before the next).
+publish the state after each period; the controller answers before the next). The plant does
+not always get u_k (a late interface catches up periods back to back with an older command;
+the watchdog; the interface's own limit): given the voltage u'_k really applied over period k
+(the interface's ``voltage_applied``), the next step corrects the prior by B_d (u'_k - u_k)
+before its measurement update.
 """
 from __future__ import annotations
 
@@ -232,20 +236,34 @@ class StateFeedbackLaw:
             self.P = self.P_steady.copy()
 
     def step(self, y: np.ndarray | None, setpoint: float, integrate: bool = True,
-             periods: int = 1) -> float:
+             periods: int = 1, applied=()) -> float:
         """One period: the voltage to hold over it. ``y`` None: no new measurement this period
         (the prediction stands in); ``integrate`` False holds the integrator. ``periods`` > 1:
         y comes that many periods after the prior (states missed in between): the prior is
-        first carried over the missed ones with the last voltage held."""
+        first carried over the missed ones. ``applied``: the voltages the plant really got
+        over the periods since the last step, oldest first (the last one the period that ends
+        at y; fewer than ``periods``: the latest ones); where a value is missing (or not
+        finite) the prediction keeps this law's own last output."""
         if self.prior is None:
             if y is None:
                 return 0.0
             self.initialize(y)
             periods = 1
+            applied = ()
         if self.tracking and self.P is None:
             self.P = self.P_steady.copy()  # a prior set from outside
-        for _ in range(max(0, int(periods) - 1)):
-            self.prior = self.Ad @ self.prior + self.Bd * self.output
+        periods = max(1, int(periods))
+        # the voltage of each period, oldest first: the really applied, or the own output
+        volts = [self.output] * periods
+        applied = list(applied)[-periods:]
+        for i, value in enumerate(applied, start=periods - len(applied)):
+            if value is not None and math.isfinite(value):
+                volts[i] = float(value)
+        # the prior was predicted with the own output over the first period: correct it by
+        # the difference (linear), then carry it over the missed ones
+        self.prior = self.prior + self.Bd * (volts[0] - self.output)
+        for u_j in volts[1:]:
+            self.prior = self.Ad @ self.prior + self.Bd * u_j
             self._predict_covariance()
         if y is None:
             x = self.prior
@@ -270,7 +288,7 @@ class StateFeedbackLaw:
         push = -self.Ki * error  # the sign the integrator moves u in
         if integrate and not ((unclamped > self.limit and push > 0.0)
                               or (unclamped < -self.limit and push < 0.0)):
-            self.integral += self.period * max(1, int(periods)) * error
+            self.integral += self.period * periods * error
             if self.Ki and abs(self.Ki * self.integral) > self.integral_limit:
                 self.integral = math.copysign(self.integral_limit / abs(self.Ki), self.integral)
         self.estimate = x

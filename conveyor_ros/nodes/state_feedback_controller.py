@@ -13,6 +13,13 @@ after the estimate's (states dropped, a loaded machine) first carries the estima
 missed periods; one with the stamp of the previous one (a drive whose feedback is slower than
 the loop) is no new measurement, and the estimator's prediction stands in for it.
 
+The estimator predicts with the voltage the plant really got, not with its own output: the
+interface publishes ``voltage_applied`` in the same period as ``joint_states`` (a late
+interface catches up periods back to back with the command it had, older than the
+controller's latest). The values that arrived since the last joint state are those of the
+periods up to it (the interface publishes voltage_applied first; the subscription is served
+first); where one is missing (dropped, or later than its joint state) the own output stands in.
+
 Safety: a NaN/inf measurement publishes 0 V (and warns) and the estimate starts again from the
 next finite one; no new joint state for ``measurement_timeout`` publishes 0 V (and warns);
 SIGINT/SIGTERM publish 0 V at once and last.
@@ -28,6 +35,7 @@ import numpy as np
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64
 
 from ..config import specs
 from ..control.law import NODE_NAME, StateFeedbackLaw, StateFeedbackSettings
@@ -43,6 +51,7 @@ from .params import bind, declare_settings
 
 RATE_CHECK_AFTER = 500  # joint states before their rate is compared with rate_hz (once)
 RATE_TOLERANCE = 0.25  # relative
+QUEUE_DEPTH = 10  # joint_states and voltage_applied
 RESTART_GAP = 1.0  # s: a fresh state this long after the estimate's time starts it again
 
 
@@ -62,12 +71,18 @@ class StateFeedbackController(Node):
         self._last_stamp = None
         self._period_ns = int(round(1e9 / self.settings.rate_hz))
         self._prior_stamp = None  # ns: the time the estimator's prior is for
+        self._fresh = None  # (stamp, monotonic ns it arrived at) of the last new joint state
         self._bad = False  # the last joint state was not usable (0 V published)
         self._arrivals = collections.deque(maxlen=RATE_CHECK_AFTER)
         self._rate_checked = False
+        # V: voltage_applied since the last joint state, oldest first (as deep as the joint
+        # states' queue: a stall drops the same periods of both)
+        self._applied = collections.deque(maxlen=QUEUE_DEPTH)
+        sensor_qos = QoSProfile(depth=QUEUE_DEPTH, reliability=ReliabilityPolicy.BEST_EFFORT)
+        # created before joint_states: when both are waiting, the executor serves this first
+        self.create_subscription(Float64, 'voltage_applied', self._on_applied, sensor_qos)
         # best effort matches the interface's reliable publisher too, and never queues old states
-        self.create_subscription(JointState, 'joint_states', self._on_joint_state,
-                                 QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT))
+        self.create_subscription(JointState, 'joint_states', self._on_joint_state, sensor_qos)
         self.create_timer(min(0.05, self.settings.measurement_timeout / 4), self._watch)
         self.get_logger().info(
             f'state feedback ({self.settings.design or "design"}; states '
@@ -84,6 +99,15 @@ class StateFeedbackController(Node):
         self.law.settings = settings
         self.law.limit = settings.output_limit
         self.law.integral_limit = settings.integral_limit
+
+    def _on_applied(self, message: Float64) -> None:
+        self._applied.append(message.data)
+
+    def _take_applied(self) -> list:
+        """The voltages applied over the periods up to this joint state, oldest first."""
+        values = list(self._applied)
+        self._applied.clear()
+        return values
 
     def _unusable(self, why: str) -> None:
         """0 V, a (throttled) warning; the estimate restarts from the next good state."""
@@ -113,16 +137,36 @@ class StateFeedbackController(Node):
                 self._bad = False
                 self.get_logger().info('measurements finite again: controlling')
         elif self.staleness.stale or self.law.prior is None:
+            self._applied.clear()
             return  # nothing new to start from: the watchdog keeps publishing 0 V
+        arrival = time.monotonic_ns()
+        if new:
+            self._fresh = (sample.stamp_ns, arrival)
         periods = 1
-        if new and self.law.prior is not None and self._prior_stamp is not None:
-            periods = round((sample.stamp_ns - self._prior_stamp) / self._period_ns) + 1
+        if self.law.prior is not None and self._prior_stamp is not None:
+            if new:
+                target = sample.stamp_ns
+            else:
+                # the same state again (a drive's feedback slower than the interface's loop):
+                # predict up to the time now, as far as this clock says since that state came
+                # (never past it: the next state will not be earlier than that)
+                target = self._fresh[0] + arrival - self._fresh[1]
+            periods = round((target - self._prior_stamp) / self._period_ns) + 1
+            if not new and periods < 1:
+                self.output.publish(self.law.output)  # still within the period predicted
+                return
             if periods * self._period_ns > RESTART_GAP * 1e9:
                 self.law.restart()
                 periods = 1
         y = np.array([getattr(sample, name) for name in self.measured]) if new else None
-        volts = self.law.step(y, self.setpoint.value, periods=max(1, periods))
-        self._prior_stamp = (sample.stamp_ns if new else self._prior_stamp) + self._period_ns
+        applied = self._take_applied()  # taken in any case: none of it is for a later state
+        if self.law.prior is None:
+            applied = []  # the estimate starts from this measurement
+        volts = self.law.step(y, self.setpoint.value, periods=max(1, periods), applied=applied)
+        if new or self._prior_stamp is None:
+            self._prior_stamp = sample.stamp_ns + self._period_ns
+        else:
+            self._prior_stamp += max(1, periods) * self._period_ns
         self.output.publish(volts)
 
     def _note_arrival(self) -> None:
