@@ -133,7 +133,8 @@ class Bridge:
 
     def stop(self) -> None:
         self.running.clear()
-        self.thread.join(timeout=5.0)
+        if self.thread.ident is not None:  # started
+            self.thread.join(timeout=5.0)
 
     def _main(self) -> None:
         try:
@@ -616,7 +617,6 @@ def run_scope(ns: str, host: str, port: int, node_name: str | None = None,
     hub = Hub(host, port)
     bridge = Bridge(ns, node_name, hub, say)
     hub.bridge = bridge
-    bridge.start()
 
     async def main():
         ready = asyncio.Event()
@@ -634,6 +634,8 @@ def run_scope(ns: str, host: str, port: int, node_name: str | None = None,
                  f'on {host}: ANY machine that reaches it can command the motor')
         say(f'scope: {url_of(host, hub.port)} ({where}; --host/--port to change) for the '
             f'conveyor in {bridge.ns}; Ctrl-C stops it', flush=True)
+        # only now: the URL is the first line, whatever the bridge finds and says first
+        await asyncio.to_thread(bridge.start)
         await task
 
     try:
