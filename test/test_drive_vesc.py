@@ -2,6 +2,7 @@
 import math
 import time
 
+import can
 import pytest
 
 from conveyor_ros.drive.backend import make_backend
@@ -13,15 +14,23 @@ from conveyor_ros.drive.testing import (
     vesc_test_config,
     wait_until,
 )
-from conveyor_ros.drive.vesc import Packet
+from conveyor_ros.drive.vesc import Packet, VescConfig, VescProtocol, can_id, encode_status_5
 from conveyor_ros.hardware import BackendError, Health
 
 pytestmark = pytest.mark.timeout(120)
 
 
+# status period (s) -> the rig at it: the VESC's CAN status rate at 100 Hz and at 1 kHz (issue 12;
+# the emulator then steps at 1 kHz so it can send a status set every millisecond)
+STATUS_PERIODS = pytest.mark.parametrize('rig', [0.01, 0.001], indirect=True,
+                                         ids=['status-10ms', 'status-1ms'])
+
+
 @pytest.fixture
 def rig(request):
-    rig = make_rig('vesc', name=request.node.name)
+    status_period = getattr(request, 'param', 0.01)
+    rig = make_rig('vesc', vesc_test_config(status_period=status_period),
+                   name=request.node.name, rate_hz=max(200.0, 1.0 / status_period))
     yield rig
     rig.close()
 
@@ -68,6 +77,7 @@ def test_no_vesc_gives_a_clear_error():
     assert "interface 'virtual'" in message and 'STATUS / STATUS_5' in message
 
 
+@STATUS_PERIODS
 def test_enable_command_and_the_plant_moves_the_right_way(rig):
     backend, emulator = rig.backend, rig.emulator
     backend.activate()
@@ -170,6 +180,7 @@ def test_deactivate_and_cleanup_leave_0_V_as_the_last_command(active):
     assert rig.emulator.mode == 'released'
 
 
+@STATUS_PERIODS
 def test_status_frames_stop(active):
     rig = active
     rig.emulator.stop_status()
@@ -271,3 +282,27 @@ def test_emulator_cli_rejects_bad_arguments(capsys):
     assert main(['--protocol', 'vesc', '--interface', 'virtual', '--channel', 'x',
                  '--node-id', '999']) == 2
     assert "parameter 'drive.controller_id' = 999 is invalid" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize('status_period, jump', [(0.01, 3.0), (0.001, 0.5)])
+def test_bus_voltage_rate_check_at_the_status_period(status_period, jump):
+    """A supply sagging at 150 V/s (under max_bus_voltage_rate 200 V/s), read in 0.1 V counts
+    that dither by one count, stays plausible at 100 Hz and at 1 kHz status; a 1 V jump between
+    two frames (3 V in 10 ms, 0.5 V in 1 ms) does not (frames stamped by hand: no timing noise)."""
+    protocol = VescProtocol(VescConfig(status_period=status_period))
+
+    def status_5(v_in, stamp):
+        assert protocol.handle(can.Message(arbitration_id=can_id(Packet.STATUS_5, 1),
+                                           is_extended_id=True, data=encode_status_5(0, v_in)),
+                               stamp=stamp)
+
+    stamp, v_in = 100.0, 29.0
+    for k in range(round(0.05 / status_period)):
+        reading = round(v_in * 10.0) / 10.0 + (0.1 if k % 2 else 0.0)  # one count of dither
+        status_5(reading, stamp)
+        stamp += status_period
+        v_in -= 150.0 * status_period
+    assert protocol.faults() == [] and protocol.bus_voltage == pytest.approx(reading)
+    status_5(reading - jump, stamp)
+    assert any('jumped' in fault for fault in protocol.faults())
+    assert protocol.bus_voltage == pytest.approx(reading)  # the implausible reading is not used
