@@ -19,9 +19,10 @@ from conveyor_ros.hardware import BackendError, Health
 pytestmark = pytest.mark.timeout(120)
 
 
-@pytest.fixture
+@pytest.fixture(params=['sync', 'event'])
 def rig(request):
-    rig = make_rig('cia402', name=request.node.name)
+    rig = make_rig('cia402', cia402_test_config(feedback_mode=request.param),
+                   name=request.node.name)
     yield rig
     rig.close()
 
@@ -94,11 +95,20 @@ def test_configure_sets_up_the_drive_over_sdo(rig):
     assert node.sdo[0x1017].raw == 50
     assert node.sdo[0x1016][1].raw == (127 << 16) | 600
     rpdo, tpdo1, tpdo2 = node.rpdo.map[1], node.tpdo.map[1], node.tpdo.map[2]
-    assert rpdo.enabled and rpdo.cob_id == 0x201 and rpdo.event_timer == 800
+    assert rpdo.enabled and rpdo.cob_id == 0x201 and rpdo.com_record[5].raw == 800
     assert [(v.index, v.subindex) for v in rpdo] == [(0x6040, 0), (0x2000, 0)]
-    assert [(v.index, v.subindex) for v in tpdo1] == [(0x6041, 0), (0x6064, 0)]
-    assert [(v.index, v.subindex) for v in tpdo2] == [(0x606C, 0), (0x6078, 0)]
-    assert tpdo1.event_timer == 10 and tpdo1.cob_id == 0x181
+    if rig.backend.protocol.config.feedback_mode == 'sync':
+        # synchronous: RPDO applied at the next SYNC, TPDO1 after every SYNC, TPDO2 every 2nd
+        assert node.sdo[0x1005].raw == 0x080
+        assert (rpdo.trans_type, tpdo1.trans_type, tpdo2.trans_type) == (1, 1, 2)
+        assert [(v.index, v.subindex) for v in tpdo1] == [(0x6064, 0), (0x606C, 0)]
+        assert [(v.index, v.subindex) for v in tpdo2] == [(0x6041, 0), (0x6078, 0)]
+    else:
+        assert (rpdo.trans_type, tpdo1.trans_type, tpdo2.trans_type) == (255, 255, 255)
+        assert [(v.index, v.subindex) for v in tpdo1] == [(0x6041, 0), (0x6064, 0)]
+        assert [(v.index, v.subindex) for v in tpdo2] == [(0x606C, 0), (0x6078, 0)]
+        assert tpdo1.event_timer == 10
+    assert tpdo1.cob_id == 0x181
     assert not node.tpdo.map[3].enabled and not node.tpdo.map[4].enabled
     assert emulator.state == 'SWITCH ON DISABLED'
     assert rig.backend.protocol.consumer_heartbeat_supported is True
@@ -127,7 +137,10 @@ def test_enable_command_and_the_plant_moves_the_right_way(rig):
 
 
 def test_feedback_scaling_is_exact_in_manual_stepping(request):
-    config = cia402_test_config(position_counts_per_rev=4000.0, velocity_counts_per_rev=400.0,
+    # event mode: the drive sends feedback with no update (no SYNC) at all; sync mode's
+    # sampling at SYNC is in test_drive_sync.py
+    config = cia402_test_config(feedback_mode='event', position_counts_per_rev=4000.0,
+                                velocity_counts_per_rev=400.0,
                                 velocity_time_unit=60.0, current_amps_per_count=0.001,
                                 voltage_counts_per_volt=100.0, load_index=0x2001,
                                 load_metres_per_count=1e-5)
@@ -230,12 +243,14 @@ def test_fault_state_needs_a_fault_reset_once_the_cause_is_gone(active):
 
 
 def test_drive_command_deadline(active):
-    """The node stops calling update: the drive's RPDO deadline stops the motor by itself."""
+    """The node stops calling update: the drive stops the motor by itself, in event mode by its
+    RPDO deadline (0.8 s here), in sync mode sooner by sync loss (SYNC silent 0.6 s)."""
     rig = active
     rig.run(0.3, 6.0)
     wait_until(lambda: rig.emulator.state == 'FAULT', timeout=10.0)  # no update() meanwhile
     assert rig.emulator.applied_voltage == 0.0
-    assert_fault_reaction(rig, 'EMCY 0x8250')
+    sync = rig.backend.protocol.config.feedback_mode == 'sync'
+    assert_fault_reaction(rig, 'EMCY 0x8100' if sync else 'EMCY 0x8250')
     recover(rig)
     assert_drives_again(rig)
 

@@ -73,8 +73,11 @@ def test_a_stalled_driver_faults_whatever_its_backlog_says(request, protocol):
     """What SIGSTOP does to the driver: no update and no decoding for 1 s while the drive keeps
     sending. Once resumed, the backlog holds fresh-looking frames; the driver must still
     fault (0 V, disabled) and stay faulted until recover."""
-    # the emulated CiA 402 drive's own command deadline must not be what faults here
-    config = cia402_test_config(command_timeout=5.0) if protocol == 'cia402' else None
+    # the emulated CiA 402 drive's own command deadline must not be what faults here; event
+    # mode, where the drive keeps sending without SYNC (in sync mode nothing comes while the
+    # driver is stopped, and the drive's sync loss faults it: test_drive_sync.py)
+    config = cia402_test_config(command_timeout=5.0, feedback_mode='event') \
+        if protocol == 'cia402' else None
     rig = active_rig(protocol, request, drive_config=config)
     try:
         rig.run(0.5, 6.0)
@@ -116,7 +119,9 @@ def test_a_stalled_control_loop_faults_before_its_next_frame_even_with_fresh_fee
     """Issue 8 item 1, the other order: after SIGCONT the receive thread may drain the backlog
     (or only fresh frames may be waiting) before the control loop runs again, so no frame looks
     old or late. The loop's own gap still says the drive went unsupervised: 0 V first."""
-    config = cia402_test_config(command_timeout=5.0) if protocol == 'cia402' else None
+    # event mode: feedback stays fresh without SYNC (see the test above)
+    config = cia402_test_config(command_timeout=5.0, feedback_mode='event') \
+        if protocol == 'cia402' else None
     rig = active_rig(protocol, request, drive_config=config)
     try:
         rig.run(0.5, 6.0)

@@ -180,7 +180,11 @@ class CanDriveBackend(ConveyorBackend):
 
     def _stale_limit(self) -> float:
         config = self.protocol.config
-        return max(config.stale_periods * max(self._period, self.protocol.feedback_period),
+        feedback_period = self.protocol.feedback_period
+        sync_periods = getattr(self.protocol, 'sync_periods', None)
+        if sync_periods:  # CiA 402 sync mode: feedback comes after every N-th SYNC (update)
+            feedback_period = max(feedback_period, sync_periods * self._period)
+        return max(config.stale_periods * max(self._period, feedback_period),
                    config.stale_min_time)
 
     def _late(self) -> str:

@@ -58,7 +58,7 @@ def cia402_test_config(**changes) -> Cia402Config:
     values = dict(drive_heartbeat_period=0.05, drive_heartbeat_timeout=0.6,
                   master_heartbeat_period=0.05, master_heartbeat_timeout=0.6,
                   tpdo_period=0.01, command_timeout=0.8, state_timeout=3.0, connect_timeout=3.0,
-                  stale_min_time=0.5)
+                  stale_min_time=0.5, sync_timeout=0.6)
     values.update(changes)
     return Cia402Config(**values)
 

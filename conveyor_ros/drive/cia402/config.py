@@ -87,8 +87,23 @@ class Cia402Config(DriveConfig):
                                             unit='s', min=0.01, max=60.0)
     sdo_timeout: float = param(0.3, 'Wait for each SDO reply (up to 3 attempts) while configuring',
                                unit='s', min=0.01, max=10.0)
-    tpdo_period: float = param(0.005, 'Event timer of the feedback TPDOs', unit='s', min=0.001,
-                               max=1.0)
+    feedback_mode: str = param('sync', 'How the drive sends feedback: sync = the command RPDO '
+                               'and the feedback TPDOs are synchronous, the master sends SYNC '
+                               'once per control period right after the command; event = the '
+                               'TPDOs go on the event timer tpdo_period (drives without SYNC)',
+                               choices=['sync', 'event'])
+    sync_cob_id: int = param(0x080, 'COB-ID of the SYNC frame (set in the drive, 0x1005)',
+                             min=1, max=0x7FF)
+    tpdo1_sync_every: int = param(1, 'Sync mode: TPDO1 (position + velocity) is sent after '
+                                  'every N-th SYNC (transmission type N)', min=1, max=240)
+    tpdo2_sync_every: int = param(2, 'Sync mode: TPDO2 (statusword + current) is sent after '
+                                  'every N-th SYNC (transmission type N)', min=1, max=240)
+    sync_timeout: float = param(0.05, 'Sync mode: the emulated drive faults (sync loss, 0 V, '
+                                'EMCY) when SYNC is silent this long while enabled; a real '
+                                "drive's own setting is in its manual; 0 = off", unit='s',
+                                min=0.0, max=60.0)
+    tpdo_period: float = param(0.005, 'Event mode: event timer of the feedback TPDOs', unit='s',
+                               min=0.001, max=1.0)
     command_timeout: float = param(0.1, 'RPDO deadline set in the drive (0x1400:05): it faults '
                                    'when no command arrives this long while enabled; 0 = off',
                                    unit='s', min=0.0, max=60.0)

@@ -8,12 +8,21 @@ What the master does at connect (nothing is left to the drive's defaults):
    the master dies; skipped with a warning if the drive refuses), and all PDOs:
 
    * RPDO1 (0x200 + id): controlword 0x6040 + the voltage command object (configurable index,
-     subindex, type, counts per volt), event-driven, with the RPDO event timer 0x1400:05 as the
-     drive's command deadline (CiA 301 v4.2 deadline monitoring);
-   * TPDO1 (0x180 + id): statusword 0x6041 + position; TPDO2 (0x280 + id): velocity + current;
-     TPDO3 (0x380 + id): the load position object when the rig has one; all event-timer driven;
+     subindex, type, counts per volt), with the RPDO event timer 0x1400:05 as the drive's
+     command deadline (CiA 301 v4.2 deadline monitoring);
+   * ``drive.feedback_mode: sync`` (the default): the SYNC COB-ID 0x1005; RPDO1 synchronous
+     (transmission type 1: the drive applies it at the next SYNC); TPDO1 (0x180 + id):
+     position + velocity, type ``tpdo1_sync_every``; TPDO2 (0x280 + id): statusword + current,
+     type ``tpdo2_sync_every`` (where position + velocity do not fit in 8 bytes, the event
+     layout below with these synchronous types);
+   * ``event``: RPDO1 event-driven; TPDO1: statusword 0x6041 + position; TPDO2: velocity +
+     current; all on the event timer ``tpdo_period``;
+   * TPDO3 (0x380 + id): the load position object when the rig has one (same trigger as TPDO1);
    * every other PDO disabled;
-3. start the master's heartbeat, NMT operational, wait for the first TPDO.
+3. start the master's heartbeat, NMT operational, wait for the first statusword.
+
+In sync mode every command frame is followed by one SYNC (`command_voltage`: RPDO, then SYNC),
+so the SYNC rate is the control rate and the feedback of each period is sampled at its SYNC.
 
 The CiA 402 state machine (controlword / statusword, transition tables from
 ``canopen.profiles.p402.State402``) is driven through RPDO1, so every command frame also carries
@@ -74,6 +83,8 @@ class Cia402Protocol(DriveProtocol):
 
     name = 'cia402'
     config: Cia402Config
+    #: SYNC period while waiting for a state change outside the control loop (s)
+    STATE_SYNC_PERIOD = 0.002
 
     def __init__(self, config: Cia402Config):
         super().__init__(config)
@@ -96,6 +107,11 @@ class Cia402Protocol(DriveProtocol):
         self._emcy_faults: list[str] = []
         self._connected = False
         self.consumer_heartbeat_supported: bool | None = None
+        self._sync = config.feedback_mode == 'sync'
+        self._sync_msg = can.Message(arbitration_id=config.sync_cob_id, is_extended_id=False,
+                                     data=b'')
+        #: SYNC periods between two position feedbacks in sync mode (None: event mode)
+        self.sync_periods: int | None = None
 
     # frames ----------------------------------------------------------------------------------
     def filters(self) -> list[dict]:
@@ -225,35 +241,53 @@ class Cia402Protocol(DriveProtocol):
         except (SdoAbortedError, SdoCommunicationError, can.CanError) as exc:
             raise BackendError(f'configuring node {nid} on {self._where()} failed at {step}: '
                                f'{exc}') from exc
-        deadline = time.monotonic() + timeout
         with self._lock:
             seq = self._status_seq
-            while self._status_seq == seq:
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    raise BackendError(
-                        f'node {nid} on {self._where()} was configured but sent no TPDO1 '
-                        f'(statusword, COB-ID 0x{0x180 + nid:X}) within {timeout:g} s')
-                self._status_update.wait(remaining)
+        self._wait_status(seq, timeout)
+        with self._lock:
+            if self._status_seq == seq:
+                raise BackendError(
+                    f'node {nid} on {self._where()} was configured but sent no statusword '
+                    f'(TPDO 0x{self._status_cob_id:X}) within {timeout:g} s')
         # the drive starts disabled; command frames now carry the controlword
         self._controlword = State402.CW_DISABLE_VOLTAGE
         self.command_voltage(0.0)
 
-    def _configure_pdos(self) -> None:
-        cfg, node = self.config, self.node
-        v = self._vars
+    def pdo_layout(self) -> tuple[dict, dict]:
+        """(RPDO number -> [(index, subindex)], TPDO number -> [(index, subindex)]) of the
+        mode: in sync mode position + velocity share TPDO1 where they fit in 8 bytes."""
+        cfg, v = self.config, self._vars
         rpdos = {1: [(0x6040, 0), (cfg.voltage_index, cfg.voltage_subindex)]}
-        tpdos = {1: [(0x6041, 0), (cfg.position_index, cfg.position_subindex)],
-                 2: [(cfg.velocity_index, cfg.velocity_subindex),
-                     (cfg.current_index, cfg.current_subindex)]}
+        position = (cfg.position_index, cfg.position_subindex)
+        velocity = (cfg.velocity_index, cfg.velocity_subindex)
+        current = (cfg.current_index, cfg.current_subindex)
+        packed = self._sync and (len(v['position']) + len(v['velocity'])) <= 64
+        if packed:
+            tpdos = {1: [position, velocity], 2: [(0x6041, 0), current]}
+        else:
+            tpdos = {1: [(0x6041, 0), position], 2: [velocity, current]}
         if 'load' in v:
             tpdos[3] = [(cfg.load_index, cfg.load_subindex)]
+        return rpdos, tpdos
+
+    def _configure_pdos(self) -> None:
+        cfg, node = self.config, self.node
+        rpdos, tpdos = self.pdo_layout()
+        if self._sync:
+            # SYNC consumer (bit 30 clear: the drive does not produce SYNC itself)
+            self._sdo_write(0x1005, 0, '<I', cfg.sync_cob_id)
+        every = {1: cfg.tpdo1_sync_every, 2: cfg.tpdo2_sync_every, 3: cfg.tpdo1_sync_every}
         for maps, wanted, timer in ((node.rpdo, rpdos, cfg.command_timeout),
                                     (node.tpdo, tpdos, cfg.tpdo_period)):
             for number, pdo_map in maps.map.items():
                 pdo_map.clear()
                 pdo_map.cob_id = pdo_map.predefined_cob_id or (pdo_map.com_record.od.index & 0x7FF)
-                pdo_map.trans_type = 255  # event-driven (manufacturer specific): on change/timer
+                if not self._sync:
+                    pdo_map.trans_type = 255  # event-driven (manufacturer specific): on timer
+                elif maps is node.rpdo:
+                    pdo_map.trans_type = 1  # synchronous: applied at the next SYNC
+                else:
+                    pdo_map.trans_type = every.get(number, 1)  # after every N-th SYNC
                 pdo_map.enabled = number in wanted
                 pdo_map.event_timer = None
                 if number in wanted:
@@ -261,7 +295,8 @@ class Cia402Protocol(DriveProtocol):
                         if pdo_map.add_variable(index, subindex) is None:
                             raise BackendError(f'object 0x{index:04X}:{subindex:02X} is not in '
                                                f'the EDS {cfg.eds!r}')
-                    if 5 in pdo_map.com_record.od:
+                    # the RPDO deadline in both modes; the TPDO event timer in event mode only
+                    if 5 in pdo_map.com_record.od and (maps is node.rpdo or not self._sync):
                         pdo_map.event_timer = round(timer * 1000)
                 pdo_map.save()
         self._expected.update({tpdo.cob_id: _Expected(len(tpdo.data), self._tpdo_check(tpdo))
@@ -269,6 +304,9 @@ class Cia402Protocol(DriveProtocol):
         for number in tpdos:
             node.tpdo.map[number].add_callback(self._on_tpdo)
         self._rpdo = node.rpdo.map[1]
+        self._status_cob_id = next(node.tpdo.map[n].cob_id for n, m in tpdos.items()
+                                   if (0x6041, 0) in m)
+        self.sync_periods = cfg.tpdo1_sync_every if self._sync else None
 
     @staticmethod
     def _tpdo_check(tpdo):
@@ -317,6 +355,9 @@ class Cia402Protocol(DriveProtocol):
             data = bytes(self._rpdo.data)
         ok = self.bus.send(can.Message(arbitration_id=self._rpdo.cob_id, is_extended_id=False,
                                        data=data))
+        if self._sync and ok:
+            # right after the command: the drive applies it and samples its feedback now
+            ok = self.bus.send(self._sync_msg)
         return counts / self.config.voltage_counts_per_volt if ok else None
 
     def command_voltage(self, volts: float) -> float | None:
@@ -325,16 +366,28 @@ class Cia402Protocol(DriveProtocol):
         return self._send_command(volts)
 
     def _wait_status(self, seq: int, timeout: float) -> None:
+        """Wait for a statusword newer than ``seq``. In sync mode the drive sends one only
+        after SYNC: while the control loop is not running (configure, enable, recover) this
+        produces SYNC itself, every `STATE_SYNC_PERIOD`."""
         deadline = time.monotonic() + timeout
-        with self._lock:
-            while self._status_seq == seq and time.monotonic() < deadline:
-                self._status_update.wait(max(0.0, deadline - time.monotonic()))
+        while True:
+            with self._lock:
+                remaining = deadline - time.monotonic()
+                if self._status_seq != seq or remaining <= 0:
+                    return
+                self._status_update.wait(min(remaining, self.STATE_SYNC_PERIOD)
+                                         if self._sync else remaining)
+                if self._status_seq != seq:
+                    return
+            if self._sync and self.bus is not None:
+                self.bus.send(self._sync_msg)
 
     def _drive_to(self, done: typing.Callable[[str], bool], controlword_for, timeout: float):
         """Send controlwords until a statusword received after one of them shows ``done``;
         returns the last state seen. Never trusts a statusword older than the last command."""
         deadline = time.monotonic() + timeout
-        resend = max(3 * self.config.tpdo_period, 0.005)
+        resend = max(3 * (self.config.tpdo_period if not self._sync else
+                          self.STATE_SYNC_PERIOD * self.config.tpdo2_sync_every), 0.005)
         state = self.state
         while True:
             cw = controlword_for(state)
@@ -488,6 +541,10 @@ class Cia402Protocol(DriveProtocol):
 
     @property
     def feedback_period(self) -> float:
+        """Event mode: the TPDO event timer. Sync mode: the backend multiplies its control
+        period by `sync_periods`; this is only the shortest it can be (one SYNC per 1 ms)."""
+        if self.sync_periods:
+            return 0.001 * self.sync_periods
         return self.config.tpdo_period
 
     def diagnostics(self) -> dict:

@@ -9,6 +9,7 @@ from conveyor_ros.drive.emulation.cia402 import (
     EMCY_CURRENT,
     EMCY_HEARTBEAT,
     EMCY_RPDO_TIMEOUT,
+    EMCY_SYNC_LOSS,
     ERR_COMMUNICATION,
     ERR_CURRENT,
     ERR_GENERIC,
@@ -17,7 +18,8 @@ from conveyor_ros.drive.emulation.cia402 import (
 from conveyor_ros.drive.emulation.vesc import VescEmulator
 
 __all__ = [
-    'EMCY_CURRENT', 'EMCY_HEARTBEAT', 'EMCY_RPDO_TIMEOUT', 'ERR_COMMUNICATION', 'ERR_CURRENT',
+    'EMCY_CURRENT', 'EMCY_HEARTBEAT', 'EMCY_RPDO_TIMEOUT', 'EMCY_SYNC_LOSS', 'ERR_COMMUNICATION',
+    'ERR_CURRENT',
     'ERR_GENERIC', 'Cia402DriveEmulator', 'DriveEmulator', 'VescEmulator', 'make_emulator',
     'make_plant',
 ]

@@ -10,6 +10,7 @@ described in docs/drive-setup.md ("The emulated drive's object dictionary").
 """
 from __future__ import annotations
 
+import collections
 import logging
 import math
 import struct
@@ -87,6 +88,9 @@ class _Catching:
 EMCY_CURRENT = 0x2310  # continuous over-current
 EMCY_HEARTBEAT = 0x8130  # life guard / heartbeat error
 EMCY_RPDO_TIMEOUT = 0x8250
+EMCY_SYNC_LOSS = 0x8100  # communication, generic: SYNC silent longer than sync_timeout
+#: transmission types of synchronous PDOs (CiA 301): 0 acyclic, 1..240 every N-th SYNC
+SYNC_TYPES = range(0, 241)
 ERR_GENERIC, ERR_CURRENT, ERR_COMMUNICATION = 0x01, 0x02, 0x10
 #: SDO abort: "data cannot be transferred or stored to the application because of the present
 #: device state" (CiA 301)
@@ -105,6 +109,11 @@ class Cia402DriveEmulator(DriveEmulator):
     (0x1017); heartbeat consumer of the master (0x1016:01) that faults and stops the motor on
     loss; RPDO deadline (0x1400:05) likewise; EMCY on every fault; TPDOs as mapped by the master;
     the voltage command object written by SDO or RPDO; one object dictionary behind both.
+
+    Synchronous PDOs (transmission type 0..240) as CiA 301 has them: a synchronous RPDO is held
+    and applied at the next SYNC (COB-ID 0x1005), a TPDO of type N is sampled and sent right
+    after every N-th SYNC. While such PDOs are in use and the drive is enabled, SYNC silent
+    longer than ``config.sync_timeout`` is a sync loss: 0 V, FAULT, EMCY 0x8100.
     """
 
     def __init__(self, plant, bus_config: BusConfig, config: Cia402Config | None = None):
@@ -112,7 +121,8 @@ class Cia402DriveEmulator(DriveEmulator):
         nid = config.node_id
         filters = [{'can_id': cob, 'can_mask': 0x7FF, 'extended': False}
                    for cob in (0x000, 0x600 + nid, 0x200 + nid, 0x300 + nid, 0x400 + nid,
-                               0x500 + nid, 0x700 + config.master_node_id)]
+                               0x500 + nid, 0x700 + config.master_node_id,
+                               config.sync_cob_id)]
         super().__init__(plant, bus_config, filters, 'cia402')
         dictionary, _objects = load_dictionary(config)  # EdsError: one line
         self._keys = {(index, sub): name for name, (index, sub, _) in config.objects().items()}
@@ -123,6 +133,7 @@ class Cia402DriveEmulator(DriveEmulator):
         self.node.add_write_callback(self._on_write)
         self.network.subscribe(0x000, self._on_nmt)  # after the NMT slave's own handler
         self.network.subscribe(0x700 + config.master_node_id, self._on_master_heartbeat)
+        self.network.subscribe(config.sync_cob_id, self._on_sync)
         self.state = 'NOT READY TO SWITCH ON'
         self._controlword = 0
         self._command_volts = 0.0
@@ -138,6 +149,14 @@ class Cia402DriveEmulator(DriveEmulator):
         self._pdo_dirty = True
         self._heartbeat_time_ms = 0
         self.last_controlword: int | None = None
+        self._sync_rpdo: list[tuple[int, int, bytes]] | None = None  # held until the next SYNC
+        self._sync_tpdos: list = []  # (pdo map, every N-th SYNC)
+        self._sync_used = False
+        self._sync_count = 0
+        self._last_sync: float | None = None
+        #: one record per SYNC received (tests and tools watch): its receive time, whether a
+        #: command was applied at it (and the volts), the actual values sampled right after it
+        self.sync_log: collections.deque = collections.deque(maxlen=10000)
 
     # the object dictionary: live objects
     def _statusword(self) -> int:
@@ -219,6 +238,8 @@ class Cia402DriveEmulator(DriveEmulator):
             self._set_state('SWITCH ON DISABLED')
         self._command_volts = 0.0
         self._tpdos = []
+        self._sync_tpdos = []
+        self._sync_rpdo, self._last_sync = None, None
 
     def _on_write(self, index, subindex, od, data) -> None:
         """SDO write callback, for SDO downloads and RPDOs alike. An SdoAbortedError refuses
@@ -259,13 +280,25 @@ class Cia402DriveEmulator(DriveEmulator):
             if pdo_map.enabled:
                 if self._on_rpdo not in pdo_map.callbacks:
                     pdo_map.add_callback(self._on_rpdo)
-                if pdo_map.event_timer:  # CiA 301 v4.2: RPDO deadline monitoring
-                    self._rpdo_deadline = pdo_map.event_timer / 1000.0
-        self._tpdos = []
+                # CiA 301 v4.2: RPDO deadline monitoring, whatever the transmission type
+                # (canopen's read() takes 0x14xx:05 for types 254 and 255 only)
+                timer = pdo_map.event_timer
+                if pdo_map.trans_type in SYNC_TYPES and 5 in pdo_map.com_record.od:
+                    timer = pdo_map.com_record[5].raw
+                if timer:
+                    self._rpdo_deadline = timer / 1000.0
+        self._tpdos, self._sync_tpdos = [], []
         for pdo_map in self.node.tpdo.map.values():
-            if pdo_map.enabled:
+            if not pdo_map.enabled:
+                continue
+            if pdo_map.trans_type in SYNC_TYPES:
+                self._sync_tpdos.append((pdo_map, max(1, pdo_map.trans_type)))
+            else:
                 period = (pdo_map.event_timer or 10) / 1000.0
                 self._tpdos.append((pdo_map, period))
+        self._sync_used = bool(self._sync_tpdos) or any(
+            m.enabled and m.trans_type in SYNC_TYPES for m in self.node.rpdo.map.values())
+        self._sync_rpdo, self._last_sync, self._sync_count = None, None, 0
         self._tpdo_sent.clear()
         self._pdo_dirty = False
 
@@ -317,12 +350,55 @@ class Cia402DriveEmulator(DriveEmulator):
             if self.node.nmt.state != 'OPERATIONAL':
                 return
             variables = sorted(pdo_map, key=lambda var: (var.index, var.subindex) == (0x6040, 0))
-            for var in variables:
-                try:
-                    self.node.set_data(var.index, var.subindex, bytes(var.get_data()))
-                except SdoAbortedError:
-                    pass  # refused (no answer to a PDO); the other objects still count
+            writes = [(var.index, var.subindex, bytes(var.get_data())) for var in variables]
             self._last_rpdo = time.monotonic()
+            if pdo_map.trans_type in SYNC_TYPES:
+                self._sync_rpdo = writes  # a later one before the SYNC replaces it
+                return
+            self._write_objects(writes)
+
+    def _write_objects(self, writes) -> None:
+        for index, subindex, data in writes:
+            try:
+                self.node.set_data(index, subindex, data)
+            except SdoAbortedError:
+                pass  # refused (no answer to a PDO); the other objects still count
+
+    def _on_sync(self, can_id, data, timestamp) -> None:
+        """SYNC: apply the held synchronous RPDO, then sample and send the synchronous TPDOs
+        due at this SYNC, all under the plant's lock (one consistent sample)."""
+        with self._lock:
+            if self.node.nmt.state != 'OPERATIONAL':
+                return
+            self._last_sync = timestamp
+            self._sync_count += 1
+            writes, self._sync_rpdo = self._sync_rpdo, None
+            if writes is not None:
+                self._write_objects(writes)
+            plant = self.plant
+            self.sync_log.append({
+                'time': timestamp, 'count': self._sync_count,
+                'applied_volts': None if writes is None else self._command_volts,
+                'motor_angle': plant.motor_angle, 'motor_velocity': plant.motor_velocity,
+                'armature_current': plant.armature_current})
+            if not self._status_enabled:
+                return
+            due = [pdo_map for pdo_map, every in self._sync_tpdos
+                   if self._sync_count % every == 0]
+            for pdo_map in due:
+                self._sample(pdo_map)
+        for pdo_map in due:
+            try:
+                pdo_map.transmit()
+            except can.CanError:
+                pass  # counted by the bus
+
+    def _sample(self, pdo_map) -> None:
+        for var in pdo_map:  # what an SDO upload of each object would return now
+            try:
+                var.set_data(self.node.get_data(var.index, var.subindex))
+            except SdoAbortedError:
+                pass  # nothing to read there (no value, no default): the field stays
 
     def _on_controlword(self, controlword: int) -> None:
         if self.state not in FAULT_STATES and self.node.nmt.state != 'OPERATIONAL':
@@ -433,6 +509,13 @@ class Cia402DriveEmulator(DriveEmulator):
             logger.warning('emulated drive: no command for %.3f s, faulting',
                            now - self._last_rpdo)
             self._enter_fault(EMCY_RPDO_TIMEOUT, ERR_COMMUNICATION)
+        elif self.state == 'OPERATION ENABLED' and self._sync_used and self.config.sync_timeout \
+                and self._last_sync is not None \
+                and now - self._last_sync > self.config.sync_timeout:
+            logger.warning('emulated drive: no SYNC for %.3f s (sync loss), faulting',
+                           now - self._last_sync)
+            self._last_sync = None
+            self._enter_fault(EMCY_SYNC_LOSS, ERR_COMMUNICATION)
 
     def _send_status(self, sim_time: float) -> None:
         if self.node.nmt.state != 'OPERATIONAL' or not self._tpdos:
@@ -441,11 +524,7 @@ class Cia402DriveEmulator(DriveEmulator):
             last = self._tpdo_sent.get(pdo_map.cob_id)
             if last is not None and sim_time - last < period - 1e-9:
                 continue
-            for var in pdo_map:  # what an SDO upload of each object would return now
-                try:
-                    var.set_data(self.node.get_data(var.index, var.subindex))
-                except SdoAbortedError:
-                    pass  # nothing to read there (no value, no default): the field stays
+            self._sample(pdo_map)
             self._tpdo_sent[pdo_map.cob_id] = sim_time
             try:
                 pdo_map.transmit()
