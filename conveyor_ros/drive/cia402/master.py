@@ -146,6 +146,7 @@ class Cia402Protocol(DriveProtocol):
                 elif name is not None:
                     self._raw[name] = var.raw
                     self._raw_time[name] = now
+            self._status_update.notify_all()
 
     def _on_emcy(self, error: EmcyError) -> None:
         with self._lock:
@@ -249,6 +250,8 @@ class Cia402Protocol(DriveProtocol):
                 raise BackendError(
                     f'node {nid} on {self._where()} was configured but sent no statusword '
                     f'(TPDO 0x{self._status_cob_id:X}) within {timeout:g} s')
+        if self._sync:  # and the first position, which may come only every N-th SYNC
+            self._wait_for(lambda: 'position' in self._raw, timeout)
         # the drive starts disabled; command frames now carry the controlword
         self._controlword = State402.CW_DISABLE_VOLTAGE
         self.command_voltage(0.0)
@@ -366,18 +369,22 @@ class Cia402Protocol(DriveProtocol):
         return self._send_command(volts)
 
     def _wait_status(self, seq: int, timeout: float) -> None:
-        """Wait for a statusword newer than ``seq``. In sync mode the drive sends one only
-        after SYNC: while the control loop is not running (configure, enable, recover) this
-        produces SYNC itself, every `STATE_SYNC_PERIOD`."""
+        """Wait for a statusword newer than ``seq``."""
+        self._wait_for(lambda: self._status_seq != seq, timeout)
+
+    def _wait_for(self, done: typing.Callable[[], bool], timeout: float) -> None:
+        """Wait until ``done()`` (checked under the lock, at every TPDO). In sync mode the drive
+        sends only after SYNC: while the control loop is not running (configure, enable,
+        recover) this produces SYNC itself, every `STATE_SYNC_PERIOD`."""
         deadline = time.monotonic() + timeout
         while True:
             with self._lock:
                 remaining = deadline - time.monotonic()
-                if self._status_seq != seq or remaining <= 0:
+                if done() or remaining <= 0:
                     return
                 self._status_update.wait(min(remaining, self.STATE_SYNC_PERIOD)
                                          if self._sync else remaining)
-                if self._status_seq != seq:
+                if done():
                     return
             if self._sync and self.bus is not None:
                 self.bus.send(self._sync_msg)

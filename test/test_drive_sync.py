@@ -1,0 +1,153 @@
+"""CiA 402 sync mode (the default): one SYNC per control period right after the command RPDO,
+the drive applies the command at that SYNC and samples its feedback right after it. The
+emulated drive is on a private virtual bus; a second python-can bus on the same channel records
+the frames as any bus analyser would. Sync loss (the driver stops calling update) is
+test_drive_cia402.py::test_drive_command_deadline[sync]; the SDO configuration of sync mode is
+test_drive_cia402.py::test_configure_sets_up_the_drive_over_sdo[sync]."""
+import math
+import struct
+import threading
+import time
+
+import can
+import pytest
+
+from conveyor_ros.drive.testing import PERIOD, cia402_test_config, make_rig, wait_until
+from conveyor_ros.hardware import Health
+
+pytestmark = pytest.mark.timeout(120)
+SYNC, RPDO1 = 0x080, 0x201
+COUNT = 2 * math.pi / 16384  # rad, one position count
+
+
+class Recorder(can.Listener):
+    """Every frame on the channel: (monotonic receive time, COB-ID, data)."""
+
+    def __init__(self):
+        self.frames: list[tuple[float, int, bytes]] = []
+        self._lock = threading.Lock()
+
+    def on_message_received(self, msg: can.Message) -> None:
+        with self._lock:
+            self.frames.append((time.monotonic(), msg.arbitration_id, bytes(msg.data)))
+
+    def take(self, *cob_ids):
+        with self._lock:
+            return [f for f in self.frames if f[1] in cob_ids]
+
+
+@pytest.fixture
+def rig(request):
+    rig = make_rig('cia402', cia402_test_config(), name=request.node.name)
+    bus = can.Bus(interface='virtual', channel=rig.backend.bus_config.channel)
+    recorder = Recorder()
+    notifier = can.Notifier(bus, [recorder], timeout=0.01)
+    rig.recorder = recorder
+    rig.backend.activate()
+    rig.run(0.2, 0.0)
+    assert rig.backend.status().health == Health.OK, rig.backend.status().message
+    yield rig
+    notifier.stop()
+    bus.shutdown()
+    rig.close()
+
+
+def test_one_sync_per_control_period_right_after_the_command(rig):
+    start = len(rig.recorder.take(SYNC, RPDO1))
+    for _ in range(40):
+        rig.tick(2.0)
+        time.sleep(0.01)
+    wait_until(lambda: len(rig.recorder.take(SYNC, RPDO1)) >= start + 80)
+    time.sleep(0.05)
+    frames = rig.recorder.take(SYNC, RPDO1)[start:]
+    assert [cob for _, cob, _ in frames] == [RPDO1, SYNC] * 40  # never a burst, never two SYNCs
+    assert all(len(data) == 0 for _, cob, data in frames if cob == SYNC)
+
+
+def test_a_command_is_applied_at_the_sync_after_it_not_on_arrival(rig):
+    # the command RPDO alone, as a master would send it before its SYNC: the drive holds it
+    # (enable operation, 3 V = 3000 counts at 1000 counts per volt)
+    applied = []
+    rig.emulator.command_listeners.append(lambda volts: applied.append((time.monotonic(), volts)))
+    sender = can.Bus(interface='virtual', channel=rig.backend.bus_config.channel)
+    try:
+        sender.send(can.Message(arbitration_id=RPDO1, is_extended_id=False,
+                                data=struct.pack('<Hh', 0x000F, 3000)))
+        time.sleep(0.2)  # well below the sync loss timeout (0.6 s)
+        assert applied == [] and rig.emulator.applied_voltage == 0.0
+        sender.send(can.Message(arbitration_id=SYNC, is_extended_id=False, data=b''))
+        wait_until(lambda: applied)
+        assert applied[0][1] == pytest.approx(3.0)
+        syncs = [t for t, _, _ in rig.recorder.take(SYNC)]
+        assert syncs and applied[0][0] >= syncs[-1] - 0.002  # applied at that SYNC, not before
+        wait_until(lambda: rig.emulator.applied_voltage == pytest.approx(3.0))
+    finally:
+        sender.shutdown()
+    # and through the driver: each command is applied at the SYNC right after it
+    rig.recorder.frames.clear()
+    applied.clear()
+    volts = [1.0 + 0.5 * k for k in range(10)]
+    for value in volts:
+        rig.tick(value)
+        time.sleep(0.03)
+    wait_until(lambda: len(applied) >= len(volts))
+    syncs = [t for t, _, _ in rig.recorder.take(SYNC)]
+    assert len(syncs) == len(volts)
+    assert [v for _, v in applied] == pytest.approx(volts)
+    for k, (when, _) in enumerate(applied):
+        # after SYNC k (a small allowance for the two receive threads' clock reads), and
+        # before SYNC k + 1
+        assert when >= syncs[k] - 0.002
+        if k + 1 < len(syncs):
+            assert when < syncs[k + 1]
+    # the emulator's own record of those SYNCs says the same
+    log = [entry for entry in rig.emulator.sync_log if entry['applied_volts'] is not None]
+    assert [entry['applied_volts'] for entry in log[-len(volts):]] == pytest.approx(volts)
+
+
+def step_then_sync(rig):
+    """Step the plant with no SYNC (the feedback must not change), then one period: the
+    feedback is what the drive sampled at that SYNC."""
+    time.sleep(0.05)  # the feedback of the last SYNC has arrived
+    for _ in range(20):
+        rig.emulator.step(0.01)
+    before = rig.backend.read().motor_angle
+    time.sleep(0.05)
+    assert rig.backend.read().motor_angle == before
+    assert rig.plant.motor_angle > before + 1e-3
+    count = len(rig.emulator.sync_log)
+    rig.tick(10.0)  # RPDO + SYNC: the drive samples now
+    wait_until(lambda: len(rig.emulator.sync_log) > count)
+    sample = rig.emulator.sync_log[-1]
+    assert sample['motor_angle'] == rig.plant.motor_angle  # the plant did not move since
+    wait_until(lambda: abs(rig.backend.read().motor_angle - sample['motor_angle']) <= COUNT)
+    feedback = rig.backend.read()
+    assert feedback.motor_velocity == pytest.approx(sample['motor_velocity'], abs=2 * COUNT)
+    assert sample['motor_velocity'] > 0.1
+
+
+def test_feedback_is_the_state_sampled_at_the_sync(rig):
+    rig.emulator.stop()  # from here the test steps the plant itself, at 10 V
+    rig.tick(10.0)
+    wait_until(lambda: rig.emulator.last_command_volts == 10.0)
+    for _ in range(3):
+        step_then_sync(rig)
+
+
+def test_stale_supervision_counts_sync_periods(request):
+    """Position every 6th SYNC at 10 Hz: feedback every 0.6 s, longer than the 0.5 s floor, is
+    still fresh (limit 3 x 6 periods = 1.8 s); it goes stale when the drive stops sending."""
+    rig = make_rig('cia402', cia402_test_config(tpdo1_sync_every=6), name=request.node.name)
+    try:
+        rig.backend.activate()
+        end = time.monotonic() + 2.5
+        while time.monotonic() < end:
+            rig.tick(2.0, PERIOD)
+            time.sleep(PERIOD)
+            assert rig.backend.status().health == Health.OK, rig.backend.status().message
+        rig.emulator.stop_status()
+        wait_until(lambda: 'stale' in rig.backend.status().fault, timeout=5.0,
+                   interval=PERIOD, on_tick=lambda: rig.tick(2.0, PERIOD))
+        assert rig.backend.applied_voltage() == 0.0
+    finally:
+        rig.close()
