@@ -75,6 +75,8 @@ from conveyor_ros.drive.emulation import make_emulator, make_plant  # noqa: E402
 from conveyor_ros.drive.vesc import Packet, VescConfig  # noqa: E402
 
 PROTOCOLS = ('cia402', 'vesc')
+#: round trip and bus load: CiA 402 in sync mode (the default) beside event mode, and the VESC
+VARIANTS = (('cia402', 'sync'), ('cia402', 'event'), ('vesc', None))
 RATE_HZ = 1000.0
 PERIOD = 1.0 / RATE_HZ
 BITRATE = 1_000_000
@@ -94,8 +96,20 @@ def frame_bits(n: int, extended: bool) -> int:
     return 47 + 8 * n + (34 + 8 * n - 1) // 4
 
 
-def configured_frames(protocol: str) -> list[tuple[str, int, bool, float, str]]:
+def configured_frames(protocol: str, mode: str | None = None
+                      ) -> list[tuple[str, int, bool, float, str]]:
     """(frame, data bytes, extended id, frames per second at 1 kHz, sender) at default rates."""
+    if protocol == 'cia402' and mode == 'sync':
+        c = Cia402Config()
+        # RPDO1 = controlword (2) + voltage INTEGER16 (2); SYNC, no data; TPDO1 = position
+        # INTEGER32 (4) + velocity INTEGER32 (4) every tpdo1_sync_every-th SYNC; TPDO2 =
+        # statusword (2) + current INTEGER16 (2) every tpdo2_sync_every-th (cia402/master.py)
+        return [('RPDO1 cmd 0x201', 4, False, RATE_HZ, 'driver'),
+                ('SYNC 0x080', 0, False, RATE_HZ, 'driver'),
+                ('master heartbeat 0x77F', 1, False, 1 / c.master_heartbeat_period, 'driver'),
+                ('TPDO1 0x181', 8, False, RATE_HZ / c.tpdo1_sync_every, 'drive'),
+                ('TPDO2 0x281', 4, False, RATE_HZ / c.tpdo2_sync_every, 'drive'),
+                ('drive heartbeat 0x701', 1, False, 1 / c.drive_heartbeat_period, 'drive')]
     if protocol == 'cia402':
         c = Cia402Config()
         # RPDO1 = controlword (2) + voltage INTEGER16 (2); TPDO1 = statusword (2) + position
@@ -120,7 +134,8 @@ def frame_name(protocol: str, msg: can.Message) -> str:
             return Packet(cid >> 8).name
         except ValueError:
             return f'packet {cid >> 8}'
-    names = {0x201: 'RPDO1 cmd 0x201', 0x77F: 'master heartbeat 0x77F', 0x181: 'TPDO1 0x181',
+    names = {0x080: 'SYNC 0x080', 0x201: 'RPDO1 cmd 0x201', 0x77F: 'master heartbeat 0x77F',
+             0x181: 'TPDO1 0x181',
              0x281: 'TPDO2 0x281', 0x701: 'drive heartbeat 0x701'}
     return names.get(cid, f'0x{cid:X}')
 
@@ -130,25 +145,26 @@ def load_percent(fps: float, n: int, extended: bool) -> float:
 
 
 # in-process rig ------------------------------------------------------------------------------
-def drive_config(protocol: str):
+def drive_config(protocol: str, mode: str | None = None):
     """Default feedback rates; only the supervision timeouts get room for this shared
     machine's stalls (as conveyor_ros/drive/testing.py does), so a stall does not fault: a
     stall longer than 3 feedback periods (15 ms / 30 ms) would latch a stale-feedback fault
     (0 V, release) and end the measurement, so 50 periods here."""
     if protocol == 'cia402':
         return Cia402Config(drive_heartbeat_timeout=0.6, master_heartbeat_timeout=0.6,
-                            command_timeout=0.8, connect_timeout=3.0, stale_periods=50.0)
+                            command_timeout=0.8, connect_timeout=3.0, stale_periods=50.0,
+                            sync_timeout=0.6, feedback_mode=mode or 'sync')
     return VescConfig(connect_timeout=3.0, stale_periods=50.0)
 
 
 class Loop:
     """Backend + emulator in this process with the hooks the round trip needs."""
 
-    def __init__(self, protocol: str):
+    def __init__(self, protocol: str, mode: str | None = None):
         self.protocol = protocol
-        self.channel = f'can-timing-{protocol}-{os.getpid()}'
+        self.channel = f'can-timing-{protocol}-{mode}-{os.getpid()}'
         bus_config = BusConfig(interface='virtual', channel=self.channel)
-        config = drive_config(protocol)
+        config = drive_config(protocol, mode)
         self.emulator = make_emulator(protocol, make_plant(), bus_config, config)
         self.backend = make_backend(protocol, bus_config, config)
         self.recoveries = 0
@@ -320,8 +336,9 @@ sent = []
 raw_send = backend.bus.send
 backend.bus.send = lambda msg, *a, **k: (sent.append(msg), raw_send(msg, *a, **k))[1]
 backend.write(1.0)
+before = len(sent)
 backend.update(period)
-command = sent[-1]
+commands = sent[before:]  # the command frame (cia402 sync mode: RPDO1, then SYNC)
 if protocol == 'cia402':
     backend.protocol.stop_master_heartbeat()
 backend.bus.close()
@@ -333,7 +350,8 @@ def feed():  # what the driver puts on the bus: one command frame per period (+ 
     tid.append(threading.get_native_id())
     next_time, n = time.monotonic(), 0
     while not stop.is_set():
-        feeder_bus.send(command)
+        for command in commands:
+            feeder_bus.send(command)
         if protocol == 'cia402' and n % 50 == 0:
             feeder_bus.send(heartbeat)
         n += 1
@@ -425,29 +443,32 @@ def ms(values, q) -> str:
 
 
 def main() -> int:
-    results = {}
-    for protocol in PROTOCOLS:
-        print(f'[{protocol}] round trip and frame count in process ...', flush=True)
-        with Loop(protocol) as loop:
+    results, cpus = {}, {}
+    for protocol, mode in VARIANTS:
+        label = protocol if mode is None else f'{protocol} {mode}'
+        print(f'[{label}] round trip and frame count in process ...', flush=True)
+        with Loop(protocol, mode) as loop:
             trips = loop.round_trips(ROUND_TRIPS)
             frames, cycle_rate = loop.count_frames(COUNT_SECONDS)
+        results[label] = protocol, mode, trips, frames, cycle_rate
+    for protocol in PROTOCOLS:  # the driver node at its defaults (cia402: sync mode)
         print(f'[{protocol}] driver node rig CPU for {CPU_SECONDS:g} s ...', flush=True)
         rig = rig_cpu(protocol, CPU_SECONDS)
         print(f'[{protocol}] emulator-only CPU for {CPU_SECONDS:g} s ...', flush=True)
         emu = emulator_cpu(protocol, CPU_SECONDS)
-        results[protocol] = trips, frames, cycle_rate, rig, emu
+        cpus[protocol] = rig, emu
 
     print()
     print('1. Command-to-feedback round trip (backend update -> first feedback frame the drive '
           'sent after applying the command), backend at 1 kHz')
-    print(f'{"protocol":9} {"n":>4} {"lost":>4} | {"round trip ms":^17} | '
+    print(f'{"protocol":12} {"n":>4} {"lost":>4} | {"round trip ms":^17} | '
           f'{"send->applied ms":^17} | {"applied->rx ms":^17} | echo')
-    print(f'{"":9} {"":>4} {"":>4} | {"median":>8} {"p99":>8} | {"median":>8} {"p99":>8} | '
+    print(f'{"":12} {"":>4} {"":>4} | {"median":>8} {"p99":>8} | {"median":>8} {"p99":>8} | '
           f'{"median":>8} {"p99":>8} |')
-    for protocol, (trips, *_rest) in results.items():
+    for label, (protocol, _mode, trips, *_rest) in results.items():
         echo = (f'{trips["echoes"]}/{len(trips["total"])} STATUS duty echo' if protocol == 'vesc'
                 else 'TPDO (no voltage echo)')
-        print(f'{protocol:9} {len(trips["total"]):4d} {trips["lost"]:4d} | '
+        print(f'{label:12} {len(trips["total"]):4d} {trips["lost"]:4d} | '
               f'{ms(trips["total"], 50)} {ms(trips["total"], 99)} | '
               f'{ms(trips["applied"], 50)} {ms(trips["applied"], 99)} | '
               f'{ms(trips["received"], 50)} {ms(trips["received"], 99)} | {echo}'
@@ -456,7 +477,7 @@ def main() -> int:
     print()
     print(f'2. CPU at rate_hz {RATE_HZ:g}, {CPU_SECONDS:g} s (utime+stime / wall, 1.0 = one core)')
     print(f'{"protocol":9} {"rig (node+emu)":>15} {"emulator only":>14} {"driver ~":>9}  notes')
-    for protocol, (*_rest, rig, emu) in results.items():
+    for protocol, (rig, emu) in cpus.items():
         print(f'{protocol:9} {rig["cpu"] * 100:14.1f}% {emu["cpu"] * 100:13.1f}% '
               f'{(rig["cpu"] - emu["cpu"]) * 100:8.1f}%  '
               f'emulator-only excludes its 1 kHz feeder thread ({emu["feeder"] * 100:.1f}%); '
@@ -465,15 +486,15 @@ def main() -> int:
     print()
     print('3. Bus load at 1 kHz, % of 1 Mbit/s, worst-case stuffed classical frames '
           '(std: 47+8n+floor((34+8n-1)/4), ext: 67+8n+floor((54+8n-1)/4) bits)')
-    for protocol, (_trips, frames, cycle_rate, *_rest) in results.items():
-        print(f'{protocol}  (measured over {COUNT_SECONDS:g} s; backend loop achieved '
+    for label, (protocol, mode, _trips, frames, cycle_rate) in results.items():
+        print(f'{label}  (measured over {COUNT_SECONDS:g} s; backend loop achieved '
               f'{cycle_rate:.0f} cycles/s)')
         print(f'  {"frame":24} {"from":6} {"n":>2} {"id":>3} {"bits":>4} | '
               f'{"cfg /s":>7} {"/cycle":>6} {"load %":>7} | {"meas /s":>7} {"/cycle":>6} '
               f'{"load %":>7}')
         cfg_total = meas_total = cfg_fpc = meas_fpc = 0.0
         seen = set()
-        for name, n, extended, fps, sender in configured_frames(protocol):
+        for name, n, extended, fps, sender in configured_frames(protocol, mode):
             seen.add(name)
             meas = frames.get(name, (0.0, n, extended))[0]
             cfg_load, meas_load = load_percent(fps, n, extended), load_percent(meas, n, extended)
