@@ -98,7 +98,7 @@ class Cia402Config(DriveConfig):
                                   'every N-th SYNC (transmission type N)', min=1, max=240)
     tpdo2_sync_every: int = param(2, 'Sync mode: TPDO2 (statusword + current) is sent after '
                                   'every N-th SYNC (transmission type N)', min=1, max=240)
-    sync_timeout: float = param(0.05, 'Sync mode: the emulated drive faults (sync loss, 0 V, '
+    sync_timeout: float = param(0.1, 'Sync mode: the emulated drive faults (sync loss, 0 V, '
                                 'EMCY) when SYNC is silent this long while enabled; a real '
                                 "drive's own setting is in its manual; 0 = off", unit='s',
                                 min=0.0, max=60.0)
