@@ -1,5 +1,6 @@
-"""CiA 402 sync mode (the default): one SYNC per control period right after the command RPDO,
-the drive applies the command at that SYNC and samples its feedback right after it. The
+"""CiA 402 sync mode (`drive.feedback_mode: sync`): one SYNC per control period right after the
+command RPDO, the drive applies the command at that SYNC and samples its feedback right after
+it. The
 emulated drive is on a private virtual bus; a second python-can bus on the same channel records
 the frames as any bus analyser would. Sync loss (the driver stops calling update) is
 test_drive_cia402.py::test_drive_command_deadline[sync]; the SDO configuration of sync mode is
@@ -38,7 +39,7 @@ class Recorder(can.Listener):
 
 @pytest.fixture
 def rig(request):
-    rig = make_rig('cia402', cia402_test_config(), name=request.node.name)
+    rig = make_rig('cia402', cia402_test_config(feedback_mode='sync'), name=request.node.name)
     bus = can.Bus(interface='virtual', channel=rig.backend.bus_config.channel)
     recorder = Recorder()
     notifier = can.Notifier(bus, [recorder], timeout=0.01)
@@ -137,7 +138,8 @@ def test_feedback_is_the_state_sampled_at_the_sync(rig):
 def test_stale_supervision_counts_sync_periods(request):
     """Position every 6th SYNC at 10 Hz: feedback every 0.6 s, longer than the 0.5 s floor, is
     still fresh (limit 3 x 6 periods = 1.8 s); it goes stale when the drive stops sending."""
-    rig = make_rig('cia402', cia402_test_config(tpdo1_sync_every=6), name=request.node.name)
+    rig = make_rig('cia402', cia402_test_config(feedback_mode='sync', tpdo1_sync_every=6),
+                   name=request.node.name)
     try:
         rig.backend.activate()
         end = time.monotonic() + 2.5
