@@ -252,7 +252,9 @@ def test_param_get_set_and_a_refused_value(sim):
 
 
 def test_setpoint_reaches_its_subscribers_and_fails_without_one(sim):
-    one_line_error(ctl(sim.domain, 'setpoint', '0.1', '--timeout', '3'), 1,
+    # 10 s: finding the simulator by DDS discovery first takes seconds on a loaded machine (3 s
+    # was seen to be too short with two test workers)
+    one_line_error(ctl(sim.domain, 'setpoint', '0.1', '--timeout', '10'), 1,
                    'nobody subscribes /load_position_setpoint (no controller running?)')
     setpoints = sim.probe.record(Float64, '/load_position_setpoint')  # as the PID subscribes
     result = ctl(sim.domain, 'setpoint', '0.2')
