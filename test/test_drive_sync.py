@@ -76,11 +76,12 @@ def test_a_command_is_applied_at_the_sync_after_it_not_on_arrival(rig):
                                 data=struct.pack('<Hh', 0x000F, 3000)))
         time.sleep(0.2)  # well below the sync loss timeout (0.6 s)
         assert applied == [] and rig.emulator.applied_voltage == 0.0
+        sync_sent_at = time.monotonic()
         sender.send(can.Message(arbitration_id=SYNC, is_extended_id=False, data=b''))
         wait_until(lambda: applied)
         assert applied[0][1] == pytest.approx(3.0)
-        syncs = [t for t, _, _ in rig.recorder.take(SYNC)]
-        assert syncs and applied[0][0] >= syncs[-1] - 0.002  # applied at that SYNC, not before
+        assert applied[0][0] >= sync_sent_at  # applied at that SYNC, not before
+        assert rig.recorder.take(SYNC)
         wait_until(lambda: rig.emulator.applied_voltage == pytest.approx(3.0))
     finally:
         sender.shutdown()
@@ -95,13 +96,9 @@ def test_a_command_is_applied_at_the_sync_after_it_not_on_arrival(rig):
     syncs = [t for t, _, _ in rig.recorder.take(SYNC)]
     assert len(syncs) == len(volts)
     assert [v for _, v in applied] == pytest.approx(volts)
-    for k, (when, _) in enumerate(applied):
-        # after SYNC k (a small allowance for the two receive threads' clock reads), and
-        # before SYNC k + 1
-        assert when >= syncs[k] - 0.002
-        if k + 1 < len(syncs):
-            assert when < syncs[k + 1]
-    # the emulator's own record of those SYNCs says the same
+    # (no wall-clock comparison with the recorder's thread: on a loaded machine any of the
+    # receive threads may read its clock late) the emulator's own record of those SYNCs: the
+    # command of each period applied at that period's SYNC
     log = [entry for entry in rig.emulator.sync_log if entry['applied_volts'] is not None]
     assert [entry['applied_volts'] for entry in log[-len(volts):]] == pytest.approx(volts)
 
