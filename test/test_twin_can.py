@@ -35,12 +35,14 @@ PY="$PYTHON"
 until_recording() {  # the node records from the start of its loop: the drive is active then
   for i in $(seq 900); do [ -s "$1" ] && return 0; sleep 0.1; done; echo "no $1"; return 1
 }
+# stale_min_time 1 s: a stall of the driver's loop beyond the stale limit latches a fault (0 V
+# for the rest of the run), which a shared machine's stalls must not cause in a fidelity test
 rig() {  # profile, record file: a fresh emulated drive, the driver recording, play
   "$PY" -m conveyor_ros.drive.emulator_cli --protocol vesc --interface udp_multicast \
       --channel $GROUP --params-file "$DIR/hidden.yaml" & EMU=$!
   "$PY" -m conveyor_ros.nodes.driver --ros-args -p protocol:=vesc \
       -p bus.interface:=udp_multicast -p bus.channel:=$GROUP -p drive.angle_source:=pid_pos \
-      -p drive.connect_timeout:=60.0 -p drive.stale_min_time:=0.5 -p realtime_priority:=0 \
+      -p drive.connect_timeout:=60.0 -p drive.stale_min_time:=1.0 -p realtime_priority:=0 \
       -p record_file:="$2" & DRV=$!
   until_recording "$2"
   "$PY" -m conveyor_ros.nodes.play "$1" --wait 90
