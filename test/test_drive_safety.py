@@ -39,6 +39,16 @@ def active_rig(protocol, request, **kwargs):
     return rig
 
 
+def stall_rig(protocol, request):
+    """An active rig for the stall tests. The emulated CiA 402 drive's own command deadline
+    must not be what faults there, and it runs in event mode, where the drive keeps sending
+    without SYNC (in sync mode nothing comes while the driver is stopped, and the drive's sync
+    loss faults it: test_drive_sync.py)."""
+    config = cia402_test_config(command_timeout=5.0, feedback_mode='event') \
+        if protocol == 'cia402' else None
+    return active_rig(protocol, request, drive_config=config)
+
+
 def record_commands(emulator):
     """Every command the emulated drive receives: (receive time, volts it applies)."""
     seen = []
@@ -73,12 +83,7 @@ def test_a_stalled_driver_faults_whatever_its_backlog_says(request, protocol):
     """What SIGSTOP does to the driver: no update and no decoding for 1 s while the drive keeps
     sending. Once resumed, the backlog holds fresh-looking frames; the driver must still
     fault (0 V, disabled) and stay faulted until recover."""
-    # the emulated CiA 402 drive's own command deadline must not be what faults here; event
-    # mode, where the drive keeps sending without SYNC (in sync mode nothing comes while the
-    # driver is stopped, and the drive's sync loss faults it: test_drive_sync.py)
-    config = cia402_test_config(command_timeout=5.0, feedback_mode='event') \
-        if protocol == 'cia402' else None
-    rig = active_rig(protocol, request, drive_config=config)
+    rig = stall_rig(protocol, request)
     try:
         rig.run(0.5, 6.0)
         assert rig.backend.applied_voltage() == pytest.approx(6.0, abs=1e-3)
@@ -119,10 +124,7 @@ def test_a_stalled_control_loop_faults_before_its_next_frame_even_with_fresh_fee
     """Issue 8 item 1, the other order: after SIGCONT the receive thread may drain the backlog
     (or only fresh frames may be waiting) before the control loop runs again, so no frame looks
     old or late. The loop's own gap still says the drive went unsupervised: 0 V first."""
-    # event mode: feedback stays fresh without SYNC (see the test above)
-    config = cia402_test_config(command_timeout=5.0, feedback_mode='event') \
-        if protocol == 'cia402' else None
-    rig = active_rig(protocol, request, drive_config=config)
+    rig = stall_rig(protocol, request)
     try:
         rig.run(0.5, 6.0)
         assert rig.backend.applied_voltage() == pytest.approx(6.0, abs=1e-3)
