@@ -90,12 +90,15 @@ def garbage() -> int:
 
 # the drive's own watchdogs (heartbeat consumer, command deadline, VESC timeout) get 5 s: the
 # driver alone must notice its 1 s stall. Feedback and loop timing are relaxed for this shared
-# machine (stale after 0.3 s / 0.6 s), still well below the stall.
+# machine (stale after 0.6 s in both protocols), still well below the stall. The emulated drive
+# shares this process with the probe node, so on a loaded machine its feedback can still pause
+# long enough to fault the driver before the stall: such start-up faults are recovered and
+# counted, since what is tested is the stall.
 STALL = 1.0
 DRIVER = {'rate_hz': 200.0, 'command_timeout': 0.0, 'realtime_priority': 0,
           'drive.connect_timeout': 20.0}
 DRIVE = {
-    'cia402': {'drive.tpdo_period': 0.1, 'drive.command_timeout': 5.0,
+    'cia402': {'drive.tpdo_period': 0.1, 'drive.stale_periods': 6, 'drive.command_timeout': 5.0,
                'drive.master_heartbeat_timeout': 5.0, 'drive.drive_heartbeat_timeout': 5.0},
     'vesc': {'drive.status_period': 0.2},
 }
@@ -160,17 +163,31 @@ def stall(protocol: str) -> int:
     driver = Child('driver', ros_node('conveyor_ros.nodes.driver', {
         'protocol': protocol, 'bus.interface': 'udp_multicast', 'bus.channel': GROUP,
         **DRIVER, **DRIVE[protocol]}), env)
+    start_up_recoveries = 0
+
+    def steady_6v(timeout):
+        """6 V for a whole second, recovering start-up faults on the way (see DRIVE)."""
+        nonlocal start_up_recoveries
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if wait(lambda: emulator.last_command_volts == 6.0, 3.0):
+                before = time.monotonic()
+                time.sleep(1.0)
+                steady = volts_since(before)
+                if steady and all(v == 6.0 for v in steady):
+                    return True
+            if recover.service_is_ready():
+                future = recover.call_async(Trigger.Request())
+                if wait(future.done, 5.0) and future.result().success:
+                    start_up_recoveries += 1
+        return False
+
     why = None
     summary = ''
     try:
-        if not wait(lambda: emulator.last_command_volts == 6.0, 60.0):
-            why = f'the driver never commanded 6 V (last {emulator.last_command_volts})'
-        else:
-            before = time.monotonic()
-            time.sleep(1.0)
-            steady = volts_since(before)
-            if not steady or any(v != 6.0 for v in steady):
-                why = f'not a steady 6 V before the stall: {sorted(set(steady))}'
+        if not steady_6v(90.0):
+            why = f'no steady 6 V from the driver (last {emulator.last_command_volts} V, ' \
+                  f'{start_up_recoveries} start-up faults recovered)'
         if why is None:
             driver.send_signal(signal.SIGSTOP)
             stopped = time.monotonic()
@@ -179,7 +196,8 @@ def stall(protocol: str) -> int:
             time.sleep(1.0)
             # whatever arrived after the stall's midpoint was sent after SIGCONT
             after = volts_since(stopped + STALL / 2)
-            summary = f'commands after SIGCONT: {len(after)}, volts {sorted(set(after))}'
+            summary = f'commands after SIGCONT: {len(after)}, volts {sorted(set(after))}, ' \
+                      f'start-up faults recovered: {start_up_recoveries}'
             if not after:
                 why = 'no command frames after SIGCONT'
             elif any(v != 0.0 for v in after):
