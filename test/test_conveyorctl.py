@@ -458,6 +458,21 @@ def test_status_voltage_and_recover_on_the_driver(rig_factory, probe, domain_id)
     assert _driver_status(domain_id)['health'] != 'ERROR'
     result = ctl(domain_id, 'voltage', '1.5', '--for', '1')
     assert result.returncode == 0, result.stdout + result.stderr
+
+    # the driver's lifecycle from the terminal: disabled, a voltage is not applied; enabled again,
+    # it is. `reset` is the simulator's: the driver says no, and conveyorctl exits 1 with it
+    disabled = ctl(domain_id, 'disable')
+    assert disabled.returncode == 0 and disabled.stdout.startswith('disable: '), \
+        disabled.stdout + disabled.stderr
+    refused = ctl(domain_id, 'voltage', '2', '--for', '0.5')
+    assert refused.returncode == 1, refused.stdout + refused.stderr
+    assert abs(probe.latest('/voltage_applied').data) < 0.01
+    enabled = ctl(domain_id, 'enable')
+    assert enabled.returncode == 0 and enabled.stdout.startswith('enable: '), \
+        enabled.stdout + enabled.stderr
+    result = ctl(domain_id, 'voltage', '1.5', '--for', '1')
+    assert result.returncode == 0, result.stdout + result.stderr
+    one_line_error(ctl(domain_id, 'reset'), 1, 'reset refused by /conveyor_driver: ')
     assert rig.process.poll() is None
 
 
@@ -469,6 +484,35 @@ def test_status_once_on_the_vesc_driver(rig_factory, probe, domain_id):  # noqa:
     snap = _driver_status(domain_id)
     assert snap['backend'] == 'vesc' and snap['kind'] == 'driver', snap
     assert isinstance(snap['motor_angle'], float)
+
+
+def test_ns_finds_the_node_in_that_namespace_and_only_there(probe, domain_id, tmp_path):
+    """Two rigs side by side run their simulators in namespaces: --ns picks one."""
+    applied = probe.record(Float64, '/line1/voltage_applied', reliable=False)
+    node = NodeProcess(SIM, domain_id, extra_args=['-r', '__ns:=/line1'])
+    try:
+        probe.wait_for(lambda: len(applied) > 10, STARTUP, '/line1/voltage_applied', node)
+        status, root = ctl_many(domain_id, ('--ns', 'line1', 'status', '--json'), ('status', '--once'))
+        assert status.returncode == 0, status.stderr
+        assert json.loads(status.stdout)['node'] == '/line1/conveyor_simulator'
+        one_line_error(root, 2)  # nothing behind the interface in the root namespace
+        held = ctl(domain_id, '--ns', 'line1', 'voltage', '1', '--for', '1')
+        assert held.returncode == 0, held.stdout + held.stderr
+        with probe.lock:
+            assert any(abs(m.data - 1.0) < 1e-9 for _, m in applied)
+        reset = ctl(domain_id, '--ns', 'line1', 'reset')
+        assert reset.returncode == 0 and reset.stdout.startswith('reset: '), reset.stderr
+        # a recording of a chosen subset has just those topics
+        from mcap.reader import make_reader
+        out = tmp_path / 'subset.mcap'
+        recorded = ctl(domain_id, '--ns', 'line1', 'record', '--duration', '1', '--out', out,
+                       '--topics', 'joint_states', 'voltage_applied')
+        assert recorded.returncode == 0, recorded.stdout + recorded.stderr
+        with open(out, 'rb') as stream:
+            topics = {c.topic for c in make_reader(stream).get_summary().channels.values()}
+        assert topics == {'/line1/joint_states', '/line1/voltage_applied'}, topics
+    finally:
+        node.stop()
 
 
 # ---------------------------------------------------------------------- pieces, no processes
