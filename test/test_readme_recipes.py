@@ -81,3 +81,77 @@ def test_the_udp_multicast_recipe_brings_the_driver_up_and_keeps_it_healthy():
         except subprocess.TimeoutExpired:
             os.killpg(process.pid, signal.SIGKILL)
             process.wait()
+
+
+TWIN_MARKER = '<!-- recipe: digital twin -->'
+
+
+def twin_recipe() -> list[str]:
+    """The README's digital-twin block, one command per entry (continuations joined)."""
+    text = open(os.path.join(ROOT, 'README.md'), encoding='utf-8').read()
+    assert text.count(TWIN_MARKER) == 1, f'expected one {TWIN_MARKER} block in README.md'
+    block = text.split(TWIN_MARKER, 1)[1].split('```', 2)[1]
+    return [line.strip() for line in block.replace('\\\n', ' ').strip().splitlines()
+            if line.strip()]
+
+
+@pytest.mark.timeout(400)
+def test_the_digital_twin_recipe_runs_as_written_against_the_simulator(tmp_path):
+    """Every line of the README's twin recipe, as written, with the simulator as the node behind
+    the interface (the recipe is the same for the driver): the records, the fit, the validation
+    and the simulator on fitted.yaml. Run in a scratch folder that sees the repository's .venv
+    and config/ under their names, so the recipe's relative paths hold and its files land there."""
+    lines = twin_recipe()
+    assert lines[-1].startswith('.venv/bin/simulator --ros-args --params-file fitted.yaml'), lines
+    for name in ('.venv', 'config'):
+        (tmp_path / name).symlink_to(os.path.join(ROOT, name))
+    domain = new_domain_id()
+    env = ros_env(domain)
+
+    def start(command):
+        return subprocess.Popen(shlex.split(command, comments=True), cwd=tmp_path, env=env,
+                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+    def stop(process):
+        if process.poll() is None:
+            process.send_signal(signal.SIGINT)
+            try:
+                process.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                process.kill()
+                process.wait()
+        return process.stdout.read()
+
+    # the node behind the interface while the recipe records: the simulator on the defaults
+    node = start('.venv/bin/simulator --ros-args --params-file config/conveyor.yaml')
+    try:
+        for command in lines[:-1]:
+            result = subprocess.run(shlex.split(command, comments=True), cwd=tmp_path, env=env,
+                                    capture_output=True, text=True, timeout=240)
+            assert result.returncode == 0, \
+                f'{command}\nexit {result.returncode}\n{result.stdout}\n{result.stderr}'
+            if 'validate' in command:
+                validation = result.stdout
+    finally:
+        node_output = stop(node)
+    for name in ('prbs.mcap', 'chirp.mcap', 'fitted.yaml', 'fit.png', 'validate.png'):
+        assert (tmp_path / name).stat().st_size > 0, f'{name} missing\n{node_output}'
+    # the simulator recorded with its own Table 1: the fit must reproduce the chirp closely
+    fits = {m.group(1): float(m.group(2))
+            for m in re.finditer(r'\b(theta|x_m)\b\D*?(-?\d+(?:\.\d+)?) ?%', validation)}
+    assert fits.get('theta', 0.0) >= 90.0, validation
+    twin = start(lines[-1])
+    try:
+        deadline = time.monotonic() + 60
+        text = ''
+        while time.monotonic() < deadline and twin.poll() is None:
+            time.sleep(0.5)
+            probe = subprocess.run([os.path.join(ROOT, '.venv', 'bin', 'conveyorctl'), 'status',
+                                    '--json'], cwd=tmp_path, env=env, capture_output=True,
+                                   text=True, timeout=60)
+            if probe.returncode == 0:
+                text = probe.stdout
+                break
+        assert text, f'the simulator on fitted.yaml did not come up\n{stop(twin)}'
+    finally:
+        stop(twin)

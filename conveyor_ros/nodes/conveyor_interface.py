@@ -147,7 +147,9 @@ class ConveyorNodeCore:
         self._origin_ns = 0 if self.time_settings.publish_clock else time.time_ns()
         self._log_every = {}
         self._recorder: LoopRecorder | None = None
-        self._recorded_files = 0  # files made so far: the next one is numbered after them
+        # files made so far per record_file name: the next one is numbered after them (a new
+        # name starts from the name itself)
+        self._recorded_files: dict[str, int] = {}
         self._last_stamp_ns = self._origin_ns
 
         # Best effort matches both reliable and best-effort publishers.
@@ -309,15 +311,17 @@ class ConveyorNodeCore:
                         namespace=node.get_namespace(),
                         # a drive without a load sensor publishes r * theta as load_position
                         load_position_is_estimate=bool(self.backend.read().load_is_estimate))
-        self._recorder = LoopRecorder(numbered(path, self._recorded_files), metadata,
-                                      node.get_namespace(), node.get_logger())
+        self._recorder = LoopRecorder(numbered(path, self._recorded_files.get(path, 0)),
+                                      metadata, node.get_namespace(), node.get_logger())
+        self._recording_name = path
         node.get_logger().info(f'recording every period to {self._recorder.path}')
 
     def _stop_recording(self) -> None:
         recorder, self._recorder = self._recorder, None
         if recorder is not None:
             recorder.close()
-            self._recorded_files += len(recorder.files)
+            name = self._recording_name
+            self._recorded_files[name] = self._recorded_files.get(name, 0) + len(recorder.files)
             self.node.get_logger().info(
                 f'recorded {recorder.periods} periods to {", ".join(recorder.files)}'
                 f'{f" ({recorder.dropped} records dropped)" if recorder.dropped else ""}')
