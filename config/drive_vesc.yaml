@@ -2,8 +2,9 @@
 #   ros2 run conveyor_ros driver --ros-args --params-file config/drive_vesc.yaml
 # and by ROS-free tools (conveyor_ros.drive.backend.load_drive_config). One ROS parameter per
 # field: bus.<name> (BusConfig) and drive.<name> (VescConfig). Units SI; ranges are checked.
-# The VESC must send CAN status 1, 4 and 5 (App settings > General > CAN status message mode)
-# at 1 / status_period; its app timeout stops the motor when commands stop.
+# The VESC must send STATUS, STATUS_4 and STATUS_5 each at 1 / its period (VESC Tool: App
+# Settings > General > CAN Status Rate 1 / 2 and CAN Messages Rate 1 / 2; docs/drive-setup.md);
+# its app timeout stops the motor when commands stop.
 /**:
   ros__parameters:
     protocol: 'vesc'
@@ -32,8 +33,10 @@
       max_duty: 0.95  # Largest duty cycle commanded; duty = voltage / bus voltage (0.0..0.95)
       min_bus_voltage: 18.0  # Fault below this VESC input voltage: the lower end of the plausible supply (24 V supply: 18 V); a reading outside [min_bus_voltage, max_bus_voltage] is a fault and is never used for the duty [V] (0.0..200.0)
       max_bus_voltage: 30.0  # Fault above this VESC input voltage: the upper end of the plausible supply (24 V supply: 30 V) [V] (0.0..200.0)
-      max_bus_voltage_rate: 200.0  # Largest plausible change of the input voltage between two STATUS_5 frames, per second of their spacing (at least status_period; plus 0.1 V, one count): a faster jump is a fault. 200 V/s allows 2 V per 10 ms frame; raise it for a supply that sags harder under load [V/s] (0.0..1000000.0)
-      status_period: 0.01  # Expected period of the VESC status frames (VESC: CAN status rate) [s] (0.001..1.0)
+      max_bus_voltage_rate: 200.0  # Largest plausible change of the input voltage between two STATUS_5 frames, per second of their spacing (at least status5_period; plus 0.1 V, one count): a faster jump is a fault. 200 V/s allows 2 V per 10 ms frame; raise it for a supply that sags harder under load [V/s] (0.0..1000000.0)
+      status_period: 0.01  # Period of the VESC STATUS frame (ERPM, motor current, duty: velocity and current feedback), the fast status rate (VESC: CAN Status Rate 1) [s] (0.001..1.0)
+      status4_period: 0.01  # Period of the VESC STATUS_4 frame (temperatures, input current, PID position: motor_angle with angle_source pid_pos); equal to status_period or the second VESC status rate; 0: the VESC does not send it (tachometer only) [s] (0.0..1.0)
+      status5_period: 0.01  # Period of the VESC STATUS_5 frame (tachometer: motor_angle with angle_source tachometer; input voltage: the duty); equal to status_period or the second VESC status rate [s] (0.001..1.0)
       quick_stop_brake_current: 5.0  # Brake current of a quick stop [A] (0.0..500.0)
       load_can_id: 0  # CAN id of a load position sensor frame; 0 = no sensor, load position is estimated as motor_radius * motor_angle (0..536870911)
       load_extended_id: false  # The load sensor frame uses a 29-bit id

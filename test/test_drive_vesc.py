@@ -14,23 +14,40 @@ from conveyor_ros.drive.testing import (
     vesc_test_config,
     wait_until,
 )
-from conveyor_ros.drive.vesc import Packet, VescConfig, VescProtocol, can_id, encode_status_5
+from conveyor_ros.drive.vesc import (
+    Packet,
+    VescConfig,
+    VescProtocol,
+    can_id,
+    encode_status,
+    encode_status_4,
+    encode_status_5,
+)
 from conveyor_ros.hardware import BackendError, Health
 
 pytestmark = pytest.mark.timeout(120)
 
 
-# status period (s) -> the rig at it: the VESC's CAN status rate at 100 Hz and at 1 kHz (issue 12;
-# the emulator then steps at 1 kHz so it can send a status set every millisecond)
-STATUS_PERIODS = pytest.mark.parametrize('rig', [0.01, 0.001], indirect=True,
-                                         ids=['status-10ms', 'status-1ms'])
+# the rig's status periods (s), each frame at its own as the VESC's two CAN status rates set
+# them (issue 12): all at 100 Hz; STATUS at 1 kHz with STATUS_4 / STATUS_5 at their 100 Hz
+# defaults; STATUS at 1 kHz with STATUS_4 and STATUS_5 at 250 Hz. The emulator then steps at
+# 1 kHz so it can send STATUS every millisecond.
+STATUS_RATES = {
+    'status-10ms': {'status_period': 0.01},
+    'status-1ms': {'status_period': 0.001},
+    'status-1ms-4ms': {'status_period': 0.001, 'status4_period': 0.004,
+                       'status5_period': 0.004},
+}
+STATUS_PERIODS = pytest.mark.parametrize('rig', list(STATUS_RATES.values()), indirect=True,
+                                         ids=list(STATUS_RATES))
 
 
 @pytest.fixture
 def rig(request):
-    status_period = getattr(request, 'param', 0.01)
-    rig = make_rig('vesc', vesc_test_config(status_period=status_period),
-                   name=request.node.name, rate_hz=max(200.0, 1.0 / status_period))
+    periods = getattr(request, 'param', STATUS_RATES['status-10ms'])
+    config = vesc_test_config(**periods)
+    rig = make_rig('vesc', config, name=request.node.name,
+                   rate_hz=max(200.0, 1.0 / min(config.status_periods().values())))
     yield rig
     rig.close()
 
@@ -74,7 +91,115 @@ def test_no_vesc_gives_a_clear_error():
         backend.configure()
     message = str(error.value)
     assert 'controller id 77' in message and repr(channel) in message
-    assert "interface 'virtual'" in message and 'STATUS / STATUS_5' in message
+    assert "interface 'virtual'" in message and 'STATUS / STATUS_4 / STATUS_5' in message
+
+
+def test_no_status_4_expected_when_its_period_is_0(request):
+    """status4_period 0: the VESC is set not to send STATUS_4 (tachometer angle): configure
+    neither waits for it nor names it, the emulated VESC does not send it, and the drive runs
+    healthy without it."""
+    backend = make_backend('vesc', BusConfig(interface='virtual', channel=unique_channel('no4')),
+                           vesc_test_config(connect_timeout=0.3, status4_period=0.0))
+    with pytest.raises(BackendError, match='sent no STATUS / STATUS_5 frame'):
+        backend.configure()
+    rig = make_rig('vesc', vesc_test_config(status4_period=0.0), name=request.node.name)
+    try:
+        assert Packet.STATUS_4 not in rig.emulator.status_periods
+        rig.backend.activate()
+        rig.run(0.8, 6.0)
+        status = rig.backend.status()
+        assert status.health == Health.OK, status.message
+        assert rig.backend.read().motor_velocity > 1.0 and 'drive.temp_fet' not in status.values
+    finally:
+        rig.close()
+
+
+@pytest.mark.parametrize('periods, sent', [
+    ({'status_period': 0.001}, {'STATUS': 1000, 'STATUS_4': 100, 'STATUS_5': 100}),
+    ({'status_period': 0.001, 'status4_period': 0.0, 'status5_period': 0.002},
+     {'STATUS': 1000, 'STATUS_5': 500}),
+    ({'status_period': 0.002, 'status4_period': 0.1, 'status5_period': 0.002},
+     {'STATUS': 500, 'STATUS_4': 10, 'STATUS_5': 500}),
+], ids=['status-1ms-defaults', 'status4-off-status5-2ms', 'status4-100ms'])
+def test_emulator_sends_each_status_frame_at_its_own_period(request, periods, sent):
+    """One simulated second stepped by hand at 1 kHz: each frame as often as its period says
+    (the VESC's two status rates), and only the frames it is set to send."""
+    rig = make_rig('vesc', vesc_test_config(**periods), real_time=False, configure=False,
+                   name=request.node.name)
+    listener = can.Bus(interface='virtual', channel=rig.emulator.bus.config.channel)
+    try:
+        for _ in range(1000):
+            rig.emulator.step(0.001)
+        counts = {}
+        while (msg := listener.recv(0.2)) is not None:
+            name = Packet(msg.arbitration_id >> 8).name
+            counts[name] = counts.get(name, 0) + 1
+        assert counts == sent
+    finally:
+        listener.shutdown()
+        rig.close()
+
+
+@pytest.mark.parametrize('angle_source, silent, period_setting', [
+    ('pid_pos', Packet.STATUS_5, 'status5_period'),  # the bus voltage the duty is made with
+    ('tachometer', Packet.STATUS_4, 'status4_period'),  # temperatures, input current
+])
+def test_a_slow_status_frame_is_stale_after_its_own_period(angle_source, silent,
+                                                            period_setting):
+    """STATUS and the angle frame every 1 ms, the other frame every 0.2 s (the VESC's second
+    status rate): it is stale after 3 of its own periods (0.6 s), not after 3 of STATUS's or
+    the 0.1 s floor (frames stamped by hand: no timing noise)."""
+    config = VescConfig(status_period=0.001, angle_source=angle_source,
+                        **{'status4_period': 0.001, 'status5_period': 0.001,
+                           period_setting: 0.2})
+    protocol = VescProtocol(config)
+    angle_packet = config.angle_packet
+
+    def receive(packet, age):
+        data = {Packet.STATUS: encode_status(0, 0.0, 0.0),
+                Packet.STATUS_4: encode_status_4(30.0, 30.0, 0.0, 0.0),
+                Packet.STATUS_5: encode_status_5(0, 24.0)}[packet]
+        assert protocol.handle(can.Message(arbitration_id=can_id(packet, 1), is_extended_id=True,
+                                           data=data), stamp=time.monotonic() - age)
+
+    def fast_frames_now():
+        receive(Packet.STATUS, 0.0)
+        receive(angle_packet, 0.0)
+
+    receive(silent, 0.5)  # 2.5 of its periods ago: due soon, not stale
+    fast_frames_now()
+    assert protocol.faults() == []
+    receive(silent, 0.65)  # older than 3 x 0.2 s: stale, the fast frames notwithstanding
+    fast_frames_now()
+    faults = protocol.faults()
+    assert len(faults) == 1, faults
+    assert f'feedback stale: no {silent.name}' in faults[0] and 'limit 600 ms' in faults[0], faults[0]
+    assert period_setting in faults[0]
+    receive(silent, 0.0)
+    assert protocol.faults() == []
+
+
+def test_bus_voltage_stopped_faults_the_drive_and_recovers(request):
+    """The emulated VESC stops only STATUS_5 (angle from STATUS_4, so the feedback the backend
+    sees stays fresh): the drive faults with 0 V on STATUS_5's own stale limit, recover fails
+    until it comes back, then the motor follows again."""
+    config = vesc_test_config(status_period=0.01, status4_period=0.01, status5_period=0.1,
+                              angle_source='pid_pos')
+    rig = make_rig('vesc', config, name=request.node.name)
+    try:
+        rig.backend.activate()
+        rig.run(0.2, 0.0)
+        assert rig.backend.status().health == Health.OK, rig.backend.status().message
+        rig.emulator.muted.add(Packet.STATUS_5)
+        # stale_min_time 0.5 s (vesc_test_config) outweighs 3 x 0.1 s
+        assert_fault_reaction(rig, 'feedback stale: no STATUS_5')
+        assert 'limit 500 ms' in rig.backend.status().fault
+        assert not rig.backend.recover()[0]
+        rig.emulator.muted.clear()
+        recover(rig)
+        assert_drives_again(rig)
+    finally:
+        rig.close()
 
 
 @STATUS_PERIODS
@@ -285,11 +410,13 @@ def test_emulator_cli_rejects_bad_arguments(capsys):
 
 
 @pytest.mark.parametrize('status_period, jump', [(0.01, 3.0), (0.001, 0.5)])
-def test_bus_voltage_rate_check_at_the_status_period(status_period, jump):
+def test_bus_voltage_rate_check_at_the_status5_period(status_period, jump):
     """A supply sagging at 150 V/s (under max_bus_voltage_rate 200 V/s), read in 0.1 V counts
-    that dither by one count, stays plausible at 100 Hz and at 1 kHz status; a 1 V jump between
-    two frames (3 V in 10 ms, 0.5 V in 1 ms) does not (frames stamped by hand: no timing noise)."""
-    protocol = VescProtocol(VescConfig(status_period=status_period))
+    that dither by one count, stays plausible with STATUS_5 at 100 Hz and at 1 kHz; a 1 V jump
+    between two frames (3 V in 10 ms, 0.5 V in 1 ms) does not (frames stamped by hand: no
+    timing noise). STATUS comes at 1 kHz either way: the spacing allowed is STATUS_5's."""
+    protocol = VescProtocol(VescConfig(status_period=0.001, status4_period=status_period,
+                                       status5_period=status_period))
 
     def status_5(v_in, stamp):
         assert protocol.handle(can.Message(arbitration_id=can_id(Packet.STATUS_5, 1),

@@ -28,7 +28,10 @@ logger = logging.getLogger(__name__)
 
 class VescEmulator(DriveEmulator):
     """A VESC: SET_DUTY / SET_CURRENT / SET_CURRENT_BRAKE in, STATUS / STATUS_4 / STATUS_5 out,
-    and its own command timeout (app config ``timeout_msec``) that drops the duty to 0."""
+    each at its own period as the config sets them (the firmware's two CAN status rates), and
+    its own command timeout (app config ``timeout_msec``) that drops the duty to 0.
+
+    ``status_period``, if given, sends every status frame at that period instead."""
 
     def __init__(self, plant, bus_config: BusConfig, config: VescConfig | None = None,
                  bus_voltage: float = 24.0, command_timeout: float = 0.5,
@@ -39,11 +42,15 @@ class VescEmulator(DriveEmulator):
                          'vesc')
         self.bus_voltage = bus_voltage  # V, input voltage reported in STATUS_5
         self.command_timeout = command_timeout  # s
-        self.status_period = status_period or config.status_period  # s
+        #: status packet -> its period (s); a packet missing here is not sent
+        self.status_periods: dict[int, float] = {
+            packet: status_period or period for packet, period in config.status_periods().items()}
+        #: status packets held back (fault injection: one frame falls silent, the others go on)
+        self.muted: set[int] = set()
         self.mode = 'released'  # 'duty', 'released', 'brake', 'timeout'
         self.duty = 0.0
         self._last_command = None
-        self._last_status = None
+        self._last_status: dict[int, float] = {}  # packet -> plant time it was last sent
         self.last_command_packet: Packet | None = None
 
     def _handle(self, msg: can.Message, stamp: float | None = None) -> bool:
@@ -83,27 +90,41 @@ class VescEmulator(DriveEmulator):
                            now - self._last_command)
             self.mode, self.duty = 'timeout', 0.0
 
+    def _due(self, sim_time: float) -> list[int]:
+        """The status packets whose period has passed since they were last sent (each on its
+        own schedule, as the firmware's two status threads)."""
+        due = []
+        for packet, period in self.status_periods.items():
+            last = self._last_status.get(packet)
+            if last is None or sim_time - last >= period - 1e-9:
+                due.append(packet)
+        return due
+
     def _send_status(self, sim_time: float) -> None:
-        if self._last_status is not None and sim_time - self._last_status < \
-                self.status_period - 1e-9:
+        due = self._due(sim_time)
+        if not due:
             return
-        self._last_status = sim_time
         cfg, plant = self.config, self.plant
         cid = cfg.controller_id
-        current = plant.armature_current
-        erpm = cfg.motor_velocity_to_erpm(plant.motor_velocity)
-        rotor_deg = math.degrees(plant.motor_angle * cfg.gear_ratio) % 360.0
-        frames = [
-            (Packet.STATUS, encode_status(erpm, current, self._voltage() / self.bus_voltage)),
-            (Packet.STATUS_4, encode_status_4(30.0, 30.0, current * abs(self.duty),
-                                              rotor_deg)),
-            (Packet.STATUS_5, encode_status_5(cfg.motor_angle_to_tacho(plant.motor_angle),
-                                              self.bus_voltage)),
-        ]
-        for packet, payload in frames:
+        for packet in due:
+            self._last_status[packet] = sim_time
+            if packet in self.muted:
+                continue
+            if packet == Packet.STATUS:
+                payload = encode_status(cfg.motor_velocity_to_erpm(plant.motor_velocity),
+                                        plant.armature_current,
+                                        self._voltage() / self.bus_voltage)
+            elif packet == Packet.STATUS_4:
+                rotor_deg = math.degrees(plant.motor_angle * cfg.gear_ratio) % 360.0
+                payload = encode_status_4(30.0, 30.0, plant.armature_current * abs(self.duty),
+                                          rotor_deg)
+            else:
+                payload = encode_status_5(cfg.motor_angle_to_tacho(plant.motor_angle),
+                                          self.bus_voltage)
             self._send(can.Message(arbitration_id=can_id(packet, cid), is_extended_id=True,
                                    data=payload))
-        if cfg.load_can_id:
+        # the load sensor is another device; it sends with the fast status frames here
+        if cfg.load_can_id and Packet.STATUS in due:
             payload = bytearray(8)
             value = encode_scalar(plant.load_position / cfg.load_metres_per_count,
                                   cfg.load_data_type, cfg.load_byte_order)

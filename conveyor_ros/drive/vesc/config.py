@@ -1,5 +1,5 @@
-"""VESC settings: controller id, motor scaling, duty limit, status timing, optional load sensor.
-Shared by the master and the emulated VESC. No ROS imports."""
+"""VESC settings: controller id, motor scaling, duty limit, status timing per frame, optional
+load sensor. Shared by the master and the emulated VESC. No ROS imports."""
 from __future__ import annotations
 
 import dataclasses
@@ -9,7 +9,7 @@ import can
 
 from conveyor_ros.config import ParameterError
 from conveyor_ros.drive.protocol import DriveConfig, param
-from conveyor_ros.drive.vesc.frames import SCALAR_TYPES, scalar_size
+from conveyor_ros.drive.vesc.frames import SCALAR_TYPES, Packet, scalar_size
 
 
 @dataclasses.dataclass(frozen=True)
@@ -37,12 +37,25 @@ class VescConfig(DriveConfig):
                                    min=0.0, max=200.0)
     max_bus_voltage_rate: float = param(200.0, 'Largest plausible change of the input voltage '
                                         'between two STATUS_5 frames, per second of their '
-                                        'spacing (at least status_period; plus 0.1 V, one count): '
-                                        'a faster jump is a fault. 200 V/s allows 2 V per 10 ms '
-                                        'frame; raise it for a supply that sags harder under '
-                                        'load', unit='V/s', min=0.0, max=1e6)
-    status_period: float = param(0.01, 'Expected period of the VESC status frames (VESC: CAN '
-                                 'status rate)', unit='s', min=0.001, max=1.0)
+                                        'spacing (at least status5_period; plus 0.1 V, one '
+                                        'count): a faster jump is a fault. 200 V/s allows 2 V '
+                                        'per 10 ms frame; raise it for a supply that sags harder '
+                                        'under load', unit='V/s', min=0.0, max=1e6)
+    # The VESC sends each status message at one of two rates (VESC Tool: CAN Status Rate 1 and
+    # 2, each with its ticked messages; vedderb/bldc comm_can.c, can_status_rate_1/_2 and
+    # can_status_msgs_r1/_r2): one period per frame, at most two different ones.
+    status_period: float = param(0.01, 'Period of the VESC STATUS frame (ERPM, motor current, '
+                                 'duty: velocity and current feedback), the fast status rate '
+                                 '(VESC: CAN Status Rate 1)', unit='s', min=0.001, max=1.0)
+    status4_period: float = param(0.01, 'Period of the VESC STATUS_4 frame (temperatures, input '
+                                  'current, PID position: motor_angle with angle_source '
+                                  'pid_pos); equal to status_period or the second VESC status '
+                                  'rate; 0: the VESC does not send it (tachometer only)',
+                                  unit='s', min=0.0, max=1.0)
+    status5_period: float = param(0.01, 'Period of the VESC STATUS_5 frame (tachometer: '
+                                  'motor_angle with angle_source tachometer; input voltage: '
+                                  'the duty); equal to status_period or the second VESC status '
+                                  'rate', unit='s', min=0.001, max=1.0)
     quick_stop_brake_current: float = param(5.0, 'Brake current of a quick stop', unit='A',
                                             min=0.0, max=500.0)
     load_can_id: int = param(0, 'CAN id of a load position sensor frame; 0 = no sensor, load '
@@ -59,6 +72,21 @@ class VescConfig(DriveConfig):
                                          max=1e6)
 
     def check_fields(self) -> None:
+        if 0.0 < self.status4_period < 0.001:
+            raise ParameterError('status4_period', self.status4_period,
+                                 '0 (not sent) or in [0.001, 1] s')
+        if not self.status4_period and self.angle_source == 'pid_pos':
+            raise ParameterError('status4_period', self.status4_period,
+                                 'more than 0: angle_source pid_pos reads STATUS_4')
+        rates = {self.status_period}
+        for name in ('status4_period', 'status5_period'):
+            period = getattr(self, name)
+            if period and period not in rates:
+                if len(rates) == 2:
+                    raise ParameterError(name, period, 'one of the two VESC status rates ('
+                                         + ', '.join(f'{p:g} s' for p in sorted(rates))
+                                         + '): the VESC has CAN Status Rate 1 and 2 only')
+                rates.add(period)
         if self.max_bus_voltage <= self.min_bus_voltage:
             raise ParameterError('max_bus_voltage', self.max_bus_voltage,
                                  f'more than min_bus_voltage ({self.min_bus_voltage})')
@@ -84,6 +112,17 @@ class VescConfig(DriveConfig):
     def motor_angle_to_tacho(self, motor_angle: float) -> int:
         return round(motor_angle * self.gear_ratio / (2.0 * math.pi) * self.pole_pairs
                      * self.tacho_counts_per_erev)
+
+    def status_periods(self) -> dict[int, float]:
+        """STATUS packet -> its period (s), for the frames the VESC is set to send."""
+        periods = {Packet.STATUS: self.status_period, Packet.STATUS_4: self.status4_period,
+                   Packet.STATUS_5: self.status5_period}
+        return {packet: period for packet, period in periods.items() if period}
+
+    @property
+    def angle_packet(self) -> int:
+        """The status frame carrying motor_angle."""
+        return Packet.STATUS_4 if self.angle_source == 'pid_pos' else Packet.STATUS_5
 
     def load_frame_matches(self, msg: can.Message) -> bool:
         return bool(self.load_can_id) and msg.arbitration_id == self.load_can_id \

@@ -13,6 +13,12 @@ else is a fault (0 V, motor released, before the reading can reach a duty frame)
 until `recover` sees plausible readings again. The voltage reported as applied is duty times the
 plausible bus voltage.
 
+Status frames come each at its own period (`VescConfig.status_periods`; the VESC has two
+status rates): `feedback` is as old as the older of STATUS and the angle frame, which the backend
+supervises; any other frame the VESC is set to send (STATUS_5 with the bus voltage when the angle
+comes from STATUS_4, STATUS_4 otherwise) is overdue after max(stale_periods of its own periods,
+stale_min_time), a fault in `faults`.
+
 Scaling to the paper's motor_angle / motor_velocity: ERPM = rotor RPM * pole pairs;
 rotor turns = motor turns * gear_ratio; the tachometer counts ``tacho_counts_per_erev`` steps per
 electrical revolution (6 on a stock VESC). No ROS imports.
@@ -42,6 +48,10 @@ from conveyor_ros.drive.vesc.frames import (
 from conveyor_ros.hardware import BackendError
 
 logger = logging.getLogger(__name__)
+
+#: status packet -> the VescConfig field with its period
+_PERIOD_SETTING = {Packet.STATUS: 'status_period', Packet.STATUS_4: 'status4_period',
+                   Packet.STATUS_5: 'status5_period'}
 
 
 class VescProtocol(DriveProtocol):
@@ -129,7 +139,7 @@ class VescProtocol(DriveProtocol):
             status4 = decode_status_4(data)
             if not -360.0 <= status4[3] <= 360.0:
                 return False
-            with self._lock:
+            with self._got:
                 rotor = math.radians(status4[3])
                 if self._pid_angle is None:
                     self._pid_angle = rotor
@@ -138,6 +148,7 @@ class VescProtocol(DriveProtocol):
                     step = (rotor - self._pid_angle + math.pi) % (2.0 * math.pi) - math.pi
                     self._pid_angle += step
                 self._status4, self._status4_time = status4, now
+                self._got.notify_all()
             return True
         return False
 
@@ -161,7 +172,7 @@ class VescProtocol(DriveProtocol):
         if previous is None:
             return ''
         # frames bunched up in a queue do not make a normal change look fast
-        spacing = max(stamp - previous_time, cfg.status_period)
+        spacing = max(stamp - previous_time, cfg.status5_period)
         allowed = cfg.max_bus_voltage_rate * spacing + 0.1 + 1e-9  # + one count of STATUS_5
         if abs(v_in - previous) > allowed:
             return (f'VESC {cfg.controller_id} input voltage jumped from {previous:.1f} V to '
@@ -195,19 +206,22 @@ class VescProtocol(DriveProtocol):
             self._v_in = self._v_in_reported = self._v_in_reported_time = None
             self._v_in_problem, self._v_in_latest_ok = '', False
             self._mode = 'released'
-            while self._status_time is None or self._status5_time is None \
-                    or (cfg.angle_source == 'pid_pos' and self._status4_time is None):
+            # every frame the VESC is set to send (the slow ones too: one of them may carry
+            # the bus voltage, and all are supervised from now on)
+            while True:
+                times = self._receive_times()
+                missing = [packet for packet in cfg.status_periods() if times[packet] is None]
+                if not missing:
+                    break
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
-                    missing = [name for name, stamp in (
-                        ('STATUS', self._status_time), ('STATUS_5', self._status5_time),
-                        ('STATUS_4', self._status4_time if cfg.angle_source == 'pid_pos' else 0))
-                        if stamp is None]
+                    names = ' / '.join(Packet(packet).name for packet in missing)
                     raise BackendError(
-                        f'no VESC found: controller id {cfg.controller_id} sent no '
-                        f'{" / ".join(missing)} frame on {self._where()} within {timeout:g} s; '
-                        f'check power, wiring, bit rate, the controller id and that the VESC '
-                        f'sends CAN status 1, 4 and 5 (App settings > General > CAN status)')
+                        f'no VESC found: controller id {cfg.controller_id} sent no {names} '
+                        f'frame on {self._where()} within {timeout:g} s; check power, wiring, '
+                        f'bit rate, the controller id and that the VESC sends {names} '
+                        f'(VESC Tool: App Settings > General > CAN Messages Rate 1 / 2 and '
+                        f'CAN Status Rate 1 / 2)')
                 self._got.wait(remaining)
 
     def _send(self, packet: Packet, payload: bytes) -> bool:
@@ -275,7 +289,34 @@ class VescProtocol(DriveProtocol):
         return 0.0 if ok else None
 
     def faults(self) -> list[str]:
-        return self._bus_voltage_problems()
+        return self._bus_voltage_problems() + self._stale_frames()
+
+    def _receive_times(self) -> dict[int, float | None]:
+        """Status packet -> receive time of its last frame (None: none since connect)."""
+        return {Packet.STATUS: self._status_time, Packet.STATUS_4: self._status4_time,
+                Packet.STATUS_5: self._status5_time}
+
+    def _stale_frames(self) -> list[str]:
+        """The status frames outside `feedback` (the backend supervises those) that are
+        overdue, each by its own period: max(stale_periods periods, stale_min_time). STATUS_5
+        carries the bus voltage the duty is computed with; STATUS_4 temperatures."""
+        cfg = self.config
+        now = time.monotonic()
+        with self._lock:
+            times = self._receive_times()
+        out = []
+        for packet, period in cfg.status_periods().items():
+            if packet in (Packet.STATUS, cfg.angle_packet):
+                continue
+            name, setting = Packet(packet).name, _PERIOD_SETTING[packet]
+            limit = max(cfg.stale_periods * period, cfg.stale_min_time)
+            # None: not since connect, which waited for it (a protocol never connected)
+            if times[packet] is not None and now - times[packet] > limit:
+                out.append(f'feedback stale: no {name} from VESC {cfg.controller_id} for '
+                           f'{(now - times[packet]) * 1e3:.0f} ms (limit {limit * 1e3:.0f} ms, '
+                           f'{cfg.stale_periods:g} x {setting} {period * 1e3:g} ms, at least '
+                           f'stale_min_time)')
+        return out
 
     def feedback(self) -> DriveFeedback | None:
         cfg = self.config
@@ -300,7 +341,9 @@ class VescProtocol(DriveProtocol):
 
     @property
     def feedback_period(self) -> float:
-        return self.config.status_period
+        # feedback is as old as the older of its two frames: STATUS and the angle frame
+        cfg = self.config
+        return max(cfg.status_period, cfg.status_periods()[cfg.angle_packet])
 
     def diagnostics(self) -> dict:
         with self._lock:
