@@ -20,7 +20,9 @@ Printed per protocol (no floors, no asserts; the figures are this machine's, whi
    answer so the command falls at every phase of the drive's feedback timer (a command with no
    answer in 100 ms counts as lost). Includes the wait
    for the emulator's next 1 kHz plant step and for the next due feedback frame (TPDO event
-   timer / VESC status period): a real drive has the same waits.
+   timer / VESC status period): a real drive has the same waits. The VESC runs at its default
+   status periods (10 ms) and with STATUS every 1 ms (`VESC_VARIANTS`: STATUS_4 / STATUS_5 at
+   their 10 ms defaults, or at 4 ms), the round trip defined the same way.
 2. CPU of the ROS driver node at rate_hz 1000, from /proc/<pid>/stat (utime + stime) over wall
    time, CPU_SECONDS (default 10) s after the loop is running: test/scenarios/drive_rig.py (driver node +
    emulator in ONE process, ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST, private ROS_DOMAIN_ID) at
@@ -34,8 +36,9 @@ Printed per protocol (no floors, no asserts; the figures are this machine's, whi
    a stall never turns the drive off mid-measurement; the feedback rates stay the defaults.
 3. Bus load at 1 kHz as % of a 1 Mbit/s bus. Configured: command frames per control cycle +
    feedback frames per cycle at the default config rates (Cia402Config: tpdo_period 5 ms for
-   TPDO1 and TPDO2, drive and master heartbeats 50 ms; VescConfig: status_period 10 ms for
-   STATUS, STATUS_4, STATUS_5; the VESC sends no heartbeat) times bits per classical CAN frame
+   TPDO1 and TPDO2, drive and master heartbeats 50 ms; VescConfig: status_period,
+   status4_period, status5_period for STATUS, STATUS_4, STATUS_5, 10 ms each by default, and
+   the `VESC_VARIANTS`; the VESC sends no heartbeat) times bits per classical CAN frame
    with worst-case bit stuffing (Davis, Burns, Bril, Lukkien, "Controller Area Network (CAN)
    schedulability analysis: refuted, revisited and revised", Real-Time Systems 35, 2007, eq. 3;
    with the 3-bit interframe space):
@@ -75,8 +78,17 @@ from conveyor_ros.drive.emulation import make_emulator, make_plant  # noqa: E402
 from conveyor_ros.drive.vesc import Packet, VescConfig  # noqa: E402
 
 PROTOCOLS = ('cia402', 'vesc')
+#: VESC variants: status periods (s) per frame beside the defaults (all three every 10 ms):
+#: STATUS at 1 kHz with STATUS_4 / STATUS_5 at their defaults, and with both at 250 Hz (the
+#: VESC's CAN Status Rate 1 = 1000 Hz for STATUS, Rate 2 = 100 Hz resp. 250 Hz for 4 and 5)
+VESC_VARIANTS = {
+    '1ms': {'status_period': 0.001},
+    '1ms+4ms': {'status_period': 0.001, 'status4_period': 0.004, 'status5_period': 0.004},
+}
 #: round trip and bus load: CiA 402 in sync mode (the default) beside event mode, and the VESC
-VARIANTS = (('cia402', 'sync'), ('cia402', 'event'), ('vesc', None))
+#: at its defaults beside its 1 kHz status variants
+VARIANTS = (('cia402', 'sync'), ('cia402', 'event'), ('vesc', None),
+            *(('vesc', name) for name in VESC_VARIANTS))
 RATE_HZ = 1000.0
 PERIOD = 1.0 / RATE_HZ
 BITRATE = 1_000_000
@@ -119,12 +131,13 @@ def configured_frames(protocol: str, mode: str | None = None
                 ('TPDO1 0x181', 6, False, 1 / c.tpdo_period, 'drive'),
                 ('TPDO2 0x281', 6, False, 1 / c.tpdo_period, 'drive'),
                 ('drive heartbeat 0x701', 1, False, 1 / c.drive_heartbeat_period, 'drive')]
-    c = VescConfig()
-    return [('SET_DUTY', len(vesc.encode_duty(0.0)), True, RATE_HZ, 'driver'),
-            ('STATUS', len(vesc.encode_status(0, 0, 0)), True, 1 / c.status_period, 'drive'),
-            ('STATUS_4', len(vesc.encode_status_4(0, 0, 0, 0)), True, 1 / c.status_period,
-             'drive'),
-            ('STATUS_5', len(vesc.encode_status_5(0, 0)), True, 1 / c.status_period, 'drive')]
+    periods = VescConfig(**VESC_VARIANTS.get(mode, {})).status_periods()
+    sizes = {Packet.STATUS: len(vesc.encode_status(0, 0, 0)),
+             Packet.STATUS_4: len(vesc.encode_status_4(0, 0, 0, 0)),
+             Packet.STATUS_5: len(vesc.encode_status_5(0, 0))}
+    return [('SET_DUTY', len(vesc.encode_duty(0.0)), True, RATE_HZ, 'driver')] + [
+        (Packet(packet).name, sizes[packet], True, 1 / period, 'drive')
+        for packet, period in periods.items()]
 
 
 def frame_name(protocol: str, msg: can.Message) -> str:
@@ -154,7 +167,7 @@ def drive_config(protocol: str, mode: str | None = None):
         return Cia402Config(drive_heartbeat_timeout=0.6, master_heartbeat_timeout=0.6,
                             command_timeout=0.8, connect_timeout=3.0, stale_periods=50.0,
                             sync_timeout=0.6, feedback_mode=mode or 'sync')
-    return VescConfig(connect_timeout=3.0, stale_periods=50.0)
+    return VescConfig(connect_timeout=3.0, stale_periods=50.0, **VESC_VARIANTS.get(mode, {}))
 
 
 class Loop:
@@ -181,10 +194,11 @@ class Loop:
         send_status = self.emulator._send_status
 
         def stamped(sim_time):
-            target = self.target
-            if target is not None and self.applied_wall is None \
-                    and abs(self.emulator.applied_voltage - target) < 0.01:
-                self.applied_mono, self.applied_wall = time.monotonic(), time.time()
+            with self.lock:
+                target = self.target
+                if target is not None and self.applied_wall is None \
+                        and abs(self.emulator.applied_voltage - target) < 0.01:
+                    self.applied_mono, self.applied_wall = time.monotonic(), time.time()
             send_status(sim_time)
         self.emulator._send_status = stamped
         # master side: the first feedback frame sent after that stamp
@@ -193,16 +207,20 @@ class Loop:
         def observed(msg):
             accepted = handle(msg)
             now = time.monotonic()
-            if accepted and self.answer is None and self.applied_wall is not None \
-                    and msg.arbitration_id in self.feedback_ids \
-                    and msg.timestamp >= self.applied_wall:
-                echo = True
-                if msg.arbitration_id == self.status_id:
-                    echo = abs(vesc.decode_status(bytes(msg.data))[2] * VESC_BUS_VOLTAGE
-                               - self.target) < 0.05
-                elif self.status_id is not None:
-                    echo = False  # a VESC frame other than STATUS came first
-                self.answer = (now, echo)
+            # under the lock: the measuring thread starts the next command under it (frames
+            # come every millisecond at 1 kHz status: no answer may pair with the wrong one)
+            with self.lock:
+                if accepted and self.answer is None and self.target is not None \
+                        and self.applied_wall is not None \
+                        and msg.arbitration_id in self.feedback_ids \
+                        and msg.timestamp >= self.applied_wall:
+                    echo = True
+                    if msg.arbitration_id == self.status_id:
+                        echo = abs(vesc.decode_status(bytes(msg.data))[2] * VESC_BUS_VOLTAGE
+                                   - self.target) < 0.05
+                    elif self.status_id is not None:
+                        echo = False  # a VESC frame other than STATUS came first
+                    self.answer = (now, echo, self.applied_mono)
             return accepted
         self.backend.protocol.handle = observed  # DriveBus takes it in configure()
 
@@ -246,8 +264,9 @@ class Loop:
             volts = VOLTS[i % 2]
             if self.backend.status().fault:  # should not happen; never measure a 0 V drive
                 self.recoveries += self.backend.recover()[0]
-            self.answer, self.applied_wall, self.applied_mono = None, None, None
-            self.target = volts
+            with self.lock:
+                self.answer, self.applied_wall, self.applied_mono = None, None, None
+                self.target = volts
             now = time.monotonic()
             if now < deadline[0]:
                 time.sleep(deadline[0] - now)
@@ -260,12 +279,13 @@ class Loop:
             if self.answer is None:
                 lost += 1
             else:
-                t1, echo = self.answer
+                t1, echo, applied_mono = self.answer
                 total.append(t1 - t0)
-                applied.append(self.applied_mono - t0)
-                received.append(t1 - self.applied_mono)
+                applied.append(applied_mono - t0)
+                received.append(t1 - applied_mono)
                 echoes += echo
-            self.target = None
+            with self.lock:
+                self.target = None
             hold_until = time.monotonic() + rng.randrange(10) * PERIOD
             self.run_cycles(volts, lambda hold_until=hold_until: time.monotonic() >= hold_until,
                             deadline)

@@ -103,7 +103,9 @@ def main(argv=None, on_emulator=None, on_exit=None):
     # 0.5 s state_timeout has no room left on a loaded machine.
     args += ['-p', 'drive.state_timeout:=3.0', '-p', 'drive.stale_min_time:=0.6']
     if protocol == 'vesc':
-        args += ['-p', 'drive.status_period:=0.2']
+        # every status frame expected at 0.2 s (each has its own period since issue 12)
+        args += ['-p', 'drive.status_period:=0.2', '-p', 'drive.status4_period:=0.2',
+                 '-p', 'drive.status5_period:=0.2']
     else:
         args += ['-p', 'drive.tpdo_period:=0.1', '-p', 'drive.command_timeout:=1.0',
                  '-p', 'drive.drive_heartbeat_timeout:=2.0',

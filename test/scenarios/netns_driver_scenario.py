@@ -40,7 +40,8 @@ RELAXED_DRIVE = {
                'drive.master_heartbeat_timeout': 2.0,
                'drive.drive_heartbeat_timeout': 2.0, 'drive.command_timeout': 1.0},
     # only what the driver expects (the emulator still sends every 10 ms): stale after 600 ms
-    'vesc': {'drive.status_period': 0.2},
+    'vesc': {'drive.status_period': 0.2, 'drive.status4_period': 0.2,
+             'drive.status5_period': 0.2},
 }
 
 

@@ -73,7 +73,8 @@ RELAXED_DRIVE = {
                'drive.drive_heartbeat_timeout': 5.0, 'drive.command_timeout': 2.0},
     # the emulator sends every 50 ms (drive file below); the driver expects 200 ms; stale (and
     # decoded too late: a driver stall) after 1 s, as the CiA 402's: TCG stalls passed 0.6 s
-    'vesc': {'drive.status_period': 0.2, 'drive.angle_source': 'pid_pos',
+    'vesc': {'drive.status_period': 0.2, 'drive.status4_period': 0.2,
+             'drive.status5_period': 0.2, 'drive.angle_source': 'pid_pos',
              'drive.stale_min_time': 1.0},
 }
 # The PID detuned from its defaults (kp 2, ki 1) for the guest's feedback delay (feedback every
@@ -83,7 +84,7 @@ PID_PARAMS = {'setpoint': SETPOINT, 'kp': 1.0, 'ki': 0.5, 'rate_hz': 20.0}
 VESC_EMULATOR_FILE = """\
 protocol: vesc
 bus: {interface: socketcan, channel: vcan0}
-drive: {status_period: 0.05}
+drive: {status_period: 0.05, status4_period: 0.05, status5_period: 0.05}
 """
 
 results: list[tuple[str, bool, str]] = []
