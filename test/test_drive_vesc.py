@@ -433,3 +433,16 @@ def test_bus_voltage_rate_check_at_the_status5_period(status_period, jump):
     status_5(reading - jump, stamp)
     assert any('jumped' in fault for fault in protocol.faults())
     assert protocol.bus_voltage == pytest.approx(reading)  # the implausible reading is not used
+
+
+def test_bunched_status_5_frames_are_spaced_by_their_own_period():
+    """STATUS every 1 ms, STATUS_5 every 10 ms: two STATUS_5 frames decoded 0.1 ms apart (a
+    queue let them bunch up) were sent 10 ms apart, so a 1.5 V change between them is within
+    200 V/s x 10 ms + 0.1 V; the spacing floor is status5_period, not status_period."""
+    protocol = VescProtocol(VescConfig(status_period=0.001, status4_period=0.01,
+                                       status5_period=0.01))
+    for v_in, stamp in ((24.0, 100.0), (22.5, 100.0001)):
+        assert protocol.handle(can.Message(arbitration_id=can_id(Packet.STATUS_5, 1),
+                                           is_extended_id=True, data=encode_status_5(0, v_in)),
+                               stamp=stamp)
+    assert protocol.faults() == [] and protocol.bus_voltage == pytest.approx(22.5)
