@@ -26,7 +26,8 @@ Printed per protocol (no floors, no asserts; the figures are this machine's, whi
 2. CPU of the ROS driver node at rate_hz 1000, from /proc/<pid>/stat (utime + stime) over wall
    time, CPU_SECONDS (default 10) s after the loop is running: test/scenarios/drive_rig.py (driver node +
    emulator in ONE process, ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST, private ROS_DOMAIN_ID) at
-   the protocols' default feedback rates, minus an emulator-only process for the same time: the
+   the protocols' default feedback rates (and the VESC at the `VESC_VARIANTS` status periods,
+   emulator and driver alike), minus an emulator-only process for the same time: the
    emulator stepped at 1 kHz, brought up by a backend that is then closed, fed the same command
    frame at 1 kHz (and the master heartbeat for cia402) by a bare python-can sender thread whose
    own CPU (/proc/self/task/<tid>/stat) is subtracted. driver ~= rig - emulator. The rig's node
@@ -52,6 +53,7 @@ Printed per protocol (no floors, no asserts; the figures are this machine's, whi
 from __future__ import annotations
 
 import collections
+import json
 import os
 import random
 import subprocess
@@ -331,13 +333,14 @@ def cpu_seconds(pid: int, tid: int | None = None) -> float:
 
 
 EMULATOR_ONLY = r'''
-import os, sys, threading, time
+import json, os, sys, threading, time
 import can
 from conveyor_ros.drive.backend import make_backend
 from conveyor_ros.drive.bus import BusConfig
 from conveyor_ros.drive.emulation import make_emulator, make_plant
 
 protocol, channel, seconds = sys.argv[1], sys.argv[2], float(sys.argv[3])
+drive = json.loads(sys.argv[4])  # drive settings beside the defaults (VESC status periods)
 period = 1e-3
 
 def cpu(path):
@@ -345,11 +348,13 @@ def cpu(path):
     return (int(f[11]) + int(f[12])) / os.sysconf('SC_CLK_TCK')
 
 bus_config = BusConfig(interface='virtual', channel=channel)
-emulator = make_emulator(protocol, make_plant(), bus_config)  # default config, as drive_rig.py
+# default config, as drive_rig.py, but for the status periods of a VESC variant
+emulator = make_emulator(protocol, make_plant(), bus_config,
+                         make_backend(protocol, bus_config, drive).protocol.config)
 emulator.open()
 emulator.start(1000.0)
 # a backend brings the drive up (PDOs mapped, operational, enabled), then goes away
-backend = make_backend(protocol, bus_config, {'connect_timeout': 5.0})
+backend = make_backend(protocol, bus_config, {'connect_timeout': 5.0, **drive})
 backend.configure()
 backend.activate()
 sent = []
@@ -397,16 +402,32 @@ feeder_bus.shutdown()
 '''
 
 
-def rig_cpu(protocol: str, seconds: float) -> dict:
-    """drive_rig.py (driver node + emulator) at 1 kHz, default feedback rates."""
+#: drive_rig.py with the emulated VESC's status periods set (argv[1], JSON) before the node starts
+RIG_WITH_PERIODS = r'''
+import json, os, sys
+sys.path[:0] = [os.getcwd(), os.path.join('test', 'scenarios'), os.path.join('test', 'helpers')]
+import drive_rig
+from conveyor_ros.drive.vesc import VescConfig
+periods = VescConfig(**json.loads(sys.argv[1])).status_periods()
+drive_rig.main(['drive_rig.py', *sys.argv[2:]],
+               on_emulator=lambda emulator: setattr(emulator, 'status_periods', periods))
+'''
+
+
+def rig_cpu(protocol: str, seconds: float, mode: str | None = None) -> dict:
+    """drive_rig.py (driver node + emulator) at 1 kHz, default feedback rates (or a VESC
+    variant's status periods, on both sides)."""
     channel = f'can-timing-rig-{protocol}-{os.getpid()}'
     if protocol == 'cia402':
         c = Cia402Config()
         rates = ['-p', f'drive.tpdo_period:={c.tpdo_period}']
-    else:
-        rates = ['-p', f'drive.status_period:={VescConfig().status_period}']
-    args = [sys.executable, os.path.join(ROOT, 'test', 'scenarios', 'drive_rig.py'), protocol, channel,
-            '-p', f'rate_hz:={RATE_HZ}'] + rates
+        script = [os.path.join(ROOT, 'test', 'scenarios', 'drive_rig.py')]
+    else:  # drive_rig.py sets 0.2 s for the driver: every period back to the emulator's
+        c = VescConfig(**VESC_VARIANTS.get(mode, {}))
+        rates = [arg for name in ('status_period', 'status4_period', 'status5_period')
+                 for arg in ('-p', f'drive.{name}:={getattr(c, name)}')]
+        script = ['-c', RIG_WITH_PERIODS, json.dumps(VESC_VARIANTS.get(mode, {}))]
+    args = [sys.executable, *script, protocol, channel, '-p', f'rate_hz:={RATE_HZ}'] + rates
     process = subprocess.Popen(args, env=ros_env(new_domain_id()), cwd=ROOT,
                                stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                stderr=subprocess.STDOUT, text=True)
@@ -439,13 +460,14 @@ def rig_cpu(protocol: str, seconds: float) -> dict:
     return dict(cpu=(c1 - c0) / (w1 - w0), faults=faults)
 
 
-def emulator_cpu(protocol: str, seconds: float) -> dict:
+def emulator_cpu(protocol: str, seconds: float, mode: str | None = None) -> dict:
     channel = f'can-timing-emu-{protocol}-{os.getpid()}'
     env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get('PYTHONPATH', ''))
     with tempfile.NamedTemporaryFile('w', suffix='.py', delete=False) as script:
         script.write(EMULATOR_ONLY)
     try:
-        out = subprocess.run([sys.executable, script.name, protocol, channel, str(seconds)],
+        drive = json.dumps(VESC_VARIANTS.get(mode, {}) if protocol == 'vesc' else {})
+        out = subprocess.run([sys.executable, script.name, protocol, channel, str(seconds), drive],
                              env=env, cwd=ROOT, capture_output=True, text=True,
                              timeout=seconds + 60)
     finally:
@@ -471,12 +493,15 @@ def main() -> int:
             trips = loop.round_trips(ROUND_TRIPS)
             frames, cycle_rate = loop.count_frames(COUNT_SECONDS)
         results[label] = protocol, mode, trips, frames, cycle_rate
-    for protocol in PROTOCOLS:  # the driver node at its defaults (cia402: sync mode)
-        print(f'[{protocol}] driver node rig CPU for {CPU_SECONDS:g} s ...', flush=True)
-        rig = rig_cpu(protocol, CPU_SECONDS)
-        print(f'[{protocol}] emulator-only CPU for {CPU_SECONDS:g} s ...', flush=True)
-        emu = emulator_cpu(protocol, CPU_SECONDS)
-        cpus[protocol] = rig, emu
+    # the driver node at its defaults (cia402: sync mode), and the VESC at 1 kHz status
+    for protocol, mode in (*((protocol, None) for protocol in PROTOCOLS),
+                           *(('vesc', name) for name in VESC_VARIANTS)):
+        label = protocol if mode is None else f'{protocol} {mode}'
+        print(f'[{label}] driver node rig CPU for {CPU_SECONDS:g} s ...', flush=True)
+        rig = rig_cpu(protocol, CPU_SECONDS, mode)
+        print(f'[{label}] emulator-only CPU for {CPU_SECONDS:g} s ...', flush=True)
+        emu = emulator_cpu(protocol, CPU_SECONDS, mode)
+        cpus[label] = rig, emu
 
     print()
     print('1. Command-to-feedback round trip (backend update -> first feedback frame the drive '
@@ -496,9 +521,9 @@ def main() -> int:
 
     print()
     print(f'2. CPU at rate_hz {RATE_HZ:g}, {CPU_SECONDS:g} s (utime+stime / wall, 1.0 = one core)')
-    print(f'{"protocol":9} {"rig (node+emu)":>15} {"emulator only":>14} {"driver ~":>9}  notes')
-    for protocol, (rig, emu) in cpus.items():
-        print(f'{protocol:9} {rig["cpu"] * 100:14.1f}% {emu["cpu"] * 100:13.1f}% '
+    print(f'{"protocol":12} {"rig (node+emu)":>15} {"emulator only":>14} {"driver ~":>9}  notes')
+    for label, (rig, emu) in cpus.items():
+        print(f'{label:12} {rig["cpu"] * 100:14.1f}% {emu["cpu"] * 100:13.1f}% '
               f'{(rig["cpu"] - emu["cpu"]) * 100:8.1f}%  '
               f'emulator-only excludes its 1 kHz feeder thread ({emu["feeder"] * 100:.1f}%); '
               f'rig logged {rig["faults"]} fault(s)')
