@@ -20,11 +20,14 @@ Printed per protocol (no floors, no asserts; the figures are this machine's, whi
    answer so the command falls at every phase of the drive's feedback timer (a command with no
    answer in 100 ms counts as lost). Includes the wait
    for the emulator's next 1 kHz plant step and for the next due feedback frame (TPDO event
-   timer / VESC status period): a real drive has the same waits.
+   timer / VESC status period): a real drive has the same waits. The VESC runs at its default
+   status periods (10 ms) and with STATUS every 1 ms (`VESC_VARIANTS`: STATUS_4 / STATUS_5 at
+   their 10 ms defaults, or at 4 ms), the round trip defined the same way.
 2. CPU of the ROS driver node at rate_hz 1000, from /proc/<pid>/stat (utime + stime) over wall
    time, CPU_SECONDS (default 10) s after the loop is running: test/scenarios/drive_rig.py (driver node +
    emulator in ONE process, ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST, private ROS_DOMAIN_ID) at
-   the protocols' default feedback rates, minus an emulator-only process for the same time: the
+   the protocols' default feedback rates (and the VESC at the `VESC_VARIANTS` status periods,
+   emulator and driver alike), minus an emulator-only process for the same time: the
    emulator stepped at 1 kHz, brought up by a backend that is then closed, fed the same command
    frame at 1 kHz (and the master heartbeat for cia402) by a bare python-can sender thread whose
    own CPU (/proc/self/task/<tid>/stat) is subtracted. driver ~= rig - emulator. The rig's node
@@ -34,8 +37,9 @@ Printed per protocol (no floors, no asserts; the figures are this machine's, whi
    a stall never turns the drive off mid-measurement; the feedback rates stay the defaults.
 3. Bus load at 1 kHz as % of a 1 Mbit/s bus. Configured: command frames per control cycle +
    feedback frames per cycle at the default config rates (Cia402Config: tpdo_period 5 ms for
-   TPDO1 and TPDO2, drive and master heartbeats 50 ms; VescConfig: status_period 10 ms for
-   STATUS, STATUS_4, STATUS_5; the VESC sends no heartbeat) times bits per classical CAN frame
+   TPDO1 and TPDO2, drive and master heartbeats 50 ms; VescConfig: status_period,
+   status4_period, status5_period for STATUS, STATUS_4, STATUS_5, 10 ms each by default, and
+   the `VESC_VARIANTS`; the VESC sends no heartbeat) times bits per classical CAN frame
    with worst-case bit stuffing (Davis, Burns, Bril, Lukkien, "Controller Area Network (CAN)
    schedulability analysis: refuted, revisited and revised", Real-Time Systems 35, 2007, eq. 3;
    with the 3-bit interframe space):
@@ -49,6 +53,7 @@ Printed per protocol (no floors, no asserts; the figures are this machine's, whi
 from __future__ import annotations
 
 import collections
+import json
 import os
 import random
 import subprocess
@@ -75,8 +80,17 @@ from conveyor_ros.drive.emulation import make_emulator, make_plant  # noqa: E402
 from conveyor_ros.drive.vesc import Packet, VescConfig  # noqa: E402
 
 PROTOCOLS = ('cia402', 'vesc')
+#: VESC variants: status periods (s) per frame beside the defaults (all three every 10 ms):
+#: STATUS at 1 kHz with STATUS_4 / STATUS_5 at their defaults, and with both at 250 Hz (the
+#: VESC's CAN Status Rate 1 = 1000 Hz for STATUS, Rate 2 = 100 Hz resp. 250 Hz for 4 and 5)
+VESC_VARIANTS = {
+    '1ms': {'status_period': 0.001},
+    '1ms+4ms': {'status_period': 0.001, 'status4_period': 0.004, 'status5_period': 0.004},
+}
 #: round trip and bus load: CiA 402 in sync mode (the default) beside event mode, and the VESC
-VARIANTS = (('cia402', 'sync'), ('cia402', 'event'), ('vesc', None))
+#: at its defaults beside its 1 kHz status variants
+VARIANTS = (('cia402', 'sync'), ('cia402', 'event'), ('vesc', None),
+            *(('vesc', name) for name in VESC_VARIANTS))
 RATE_HZ = 1000.0
 PERIOD = 1.0 / RATE_HZ
 BITRATE = 1_000_000
@@ -119,12 +133,13 @@ def configured_frames(protocol: str, mode: str | None = None
                 ('TPDO1 0x181', 6, False, 1 / c.tpdo_period, 'drive'),
                 ('TPDO2 0x281', 6, False, 1 / c.tpdo_period, 'drive'),
                 ('drive heartbeat 0x701', 1, False, 1 / c.drive_heartbeat_period, 'drive')]
-    c = VescConfig()
-    return [('SET_DUTY', len(vesc.encode_duty(0.0)), True, RATE_HZ, 'driver'),
-            ('STATUS', len(vesc.encode_status(0, 0, 0)), True, 1 / c.status_period, 'drive'),
-            ('STATUS_4', len(vesc.encode_status_4(0, 0, 0, 0)), True, 1 / c.status_period,
-             'drive'),
-            ('STATUS_5', len(vesc.encode_status_5(0, 0)), True, 1 / c.status_period, 'drive')]
+    periods = VescConfig(**VESC_VARIANTS.get(mode, {})).status_periods()
+    sizes = {Packet.STATUS: len(vesc.encode_status(0, 0, 0)),
+             Packet.STATUS_4: len(vesc.encode_status_4(0, 0, 0, 0)),
+             Packet.STATUS_5: len(vesc.encode_status_5(0, 0))}
+    return [('SET_DUTY', len(vesc.encode_duty(0.0)), True, RATE_HZ, 'driver')] + [
+        (Packet(packet).name, sizes[packet], True, 1 / period, 'drive')
+        for packet, period in periods.items()]
 
 
 def frame_name(protocol: str, msg: can.Message) -> str:
@@ -154,7 +169,7 @@ def drive_config(protocol: str, mode: str | None = None):
         return Cia402Config(drive_heartbeat_timeout=0.6, master_heartbeat_timeout=0.6,
                             command_timeout=0.8, connect_timeout=3.0, stale_periods=50.0,
                             sync_timeout=0.6, feedback_mode=mode or 'sync')
-    return VescConfig(connect_timeout=3.0, stale_periods=50.0)
+    return VescConfig(connect_timeout=3.0, stale_periods=50.0, **VESC_VARIANTS.get(mode, {}))
 
 
 class Loop:
@@ -181,10 +196,11 @@ class Loop:
         send_status = self.emulator._send_status
 
         def stamped(sim_time):
-            target = self.target
-            if target is not None and self.applied_wall is None \
-                    and abs(self.emulator.applied_voltage - target) < 0.01:
-                self.applied_mono, self.applied_wall = time.monotonic(), time.time()
+            with self.lock:
+                target = self.target
+                if target is not None and self.applied_wall is None \
+                        and abs(self.emulator.applied_voltage - target) < 0.01:
+                    self.applied_mono, self.applied_wall = time.monotonic(), time.time()
             send_status(sim_time)
         self.emulator._send_status = stamped
         # master side: the first feedback frame sent after that stamp
@@ -193,16 +209,20 @@ class Loop:
         def observed(msg):
             accepted = handle(msg)
             now = time.monotonic()
-            if accepted and self.answer is None and self.applied_wall is not None \
-                    and msg.arbitration_id in self.feedback_ids \
-                    and msg.timestamp >= self.applied_wall:
-                echo = True
-                if msg.arbitration_id == self.status_id:
-                    echo = abs(vesc.decode_status(bytes(msg.data))[2] * VESC_BUS_VOLTAGE
-                               - self.target) < 0.05
-                elif self.status_id is not None:
-                    echo = False  # a VESC frame other than STATUS came first
-                self.answer = (now, echo)
+            # under the lock: the measuring thread starts the next command under it (frames
+            # come every millisecond at 1 kHz status: no answer may pair with the wrong one)
+            with self.lock:
+                if accepted and self.answer is None and self.target is not None \
+                        and self.applied_wall is not None \
+                        and msg.arbitration_id in self.feedback_ids \
+                        and msg.timestamp >= self.applied_wall:
+                    echo = True
+                    if msg.arbitration_id == self.status_id:
+                        echo = abs(vesc.decode_status(bytes(msg.data))[2] * VESC_BUS_VOLTAGE
+                                   - self.target) < 0.05
+                    elif self.status_id is not None:
+                        echo = False  # a VESC frame other than STATUS came first
+                    self.answer = (now, echo, self.applied_mono)
             return accepted
         self.backend.protocol.handle = observed  # DriveBus takes it in configure()
 
@@ -246,8 +266,9 @@ class Loop:
             volts = VOLTS[i % 2]
             if self.backend.status().fault:  # should not happen; never measure a 0 V drive
                 self.recoveries += self.backend.recover()[0]
-            self.answer, self.applied_wall, self.applied_mono = None, None, None
-            self.target = volts
+            with self.lock:
+                self.answer, self.applied_wall, self.applied_mono = None, None, None
+                self.target = volts
             now = time.monotonic()
             if now < deadline[0]:
                 time.sleep(deadline[0] - now)
@@ -260,12 +281,13 @@ class Loop:
             if self.answer is None:
                 lost += 1
             else:
-                t1, echo = self.answer
+                t1, echo, applied_mono = self.answer
                 total.append(t1 - t0)
-                applied.append(self.applied_mono - t0)
-                received.append(t1 - self.applied_mono)
+                applied.append(applied_mono - t0)
+                received.append(t1 - applied_mono)
                 echoes += echo
-            self.target = None
+            with self.lock:
+                self.target = None
             hold_until = time.monotonic() + rng.randrange(10) * PERIOD
             self.run_cycles(volts, lambda hold_until=hold_until: time.monotonic() >= hold_until,
                             deadline)
@@ -311,13 +333,14 @@ def cpu_seconds(pid: int, tid: int | None = None) -> float:
 
 
 EMULATOR_ONLY = r'''
-import os, sys, threading, time
+import json, os, sys, threading, time
 import can
 from conveyor_ros.drive.backend import make_backend
 from conveyor_ros.drive.bus import BusConfig
 from conveyor_ros.drive.emulation import make_emulator, make_plant
 
 protocol, channel, seconds = sys.argv[1], sys.argv[2], float(sys.argv[3])
+drive = json.loads(sys.argv[4])  # drive settings beside the defaults (VESC status periods)
 period = 1e-3
 
 def cpu(path):
@@ -325,11 +348,13 @@ def cpu(path):
     return (int(f[11]) + int(f[12])) / os.sysconf('SC_CLK_TCK')
 
 bus_config = BusConfig(interface='virtual', channel=channel)
-emulator = make_emulator(protocol, make_plant(), bus_config)  # default config, as drive_rig.py
+# default config, as drive_rig.py, but for the status periods of a VESC variant
+emulator = make_emulator(protocol, make_plant(), bus_config,
+                         make_backend(protocol, bus_config, drive).protocol.config)
 emulator.open()
 emulator.start(1000.0)
 # a backend brings the drive up (PDOs mapped, operational, enabled), then goes away
-backend = make_backend(protocol, bus_config, {'connect_timeout': 5.0})
+backend = make_backend(protocol, bus_config, {'connect_timeout': 5.0, **drive})
 backend.configure()
 backend.activate()
 sent = []
@@ -377,16 +402,32 @@ feeder_bus.shutdown()
 '''
 
 
-def rig_cpu(protocol: str, seconds: float) -> dict:
-    """drive_rig.py (driver node + emulator) at 1 kHz, default feedback rates."""
+#: drive_rig.py with the emulated VESC's status periods set (argv[1], JSON) before the node starts
+RIG_WITH_PERIODS = r'''
+import json, os, sys
+sys.path[:0] = [os.getcwd(), os.path.join('test', 'scenarios'), os.path.join('test', 'helpers')]
+import drive_rig
+from conveyor_ros.drive.vesc import VescConfig
+periods = VescConfig(**json.loads(sys.argv[1])).status_periods()
+drive_rig.main(['drive_rig.py', *sys.argv[2:]],
+               on_emulator=lambda emulator: setattr(emulator, 'status_periods', periods))
+'''
+
+
+def rig_cpu(protocol: str, seconds: float, mode: str | None = None) -> dict:
+    """drive_rig.py (driver node + emulator) at 1 kHz, default feedback rates (or a VESC
+    variant's status periods, on both sides)."""
     channel = f'can-timing-rig-{protocol}-{os.getpid()}'
     if protocol == 'cia402':
         c = Cia402Config()
         rates = ['-p', f'drive.tpdo_period:={c.tpdo_period}']
-    else:
-        rates = ['-p', f'drive.status_period:={VescConfig().status_period}']
-    args = [sys.executable, os.path.join(ROOT, 'test', 'scenarios', 'drive_rig.py'), protocol, channel,
-            '-p', f'rate_hz:={RATE_HZ}'] + rates
+        script = [os.path.join(ROOT, 'test', 'scenarios', 'drive_rig.py')]
+    else:  # drive_rig.py sets 0.2 s for the driver: every period back to the emulator's
+        c = VescConfig(**VESC_VARIANTS.get(mode, {}))
+        rates = [arg for name in ('status_period', 'status4_period', 'status5_period')
+                 for arg in ('-p', f'drive.{name}:={getattr(c, name)}')]
+        script = ['-c', RIG_WITH_PERIODS, json.dumps(VESC_VARIANTS.get(mode, {}))]
+    args = [sys.executable, *script, protocol, channel, '-p', f'rate_hz:={RATE_HZ}'] + rates
     process = subprocess.Popen(args, env=ros_env(new_domain_id()), cwd=ROOT,
                                stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                stderr=subprocess.STDOUT, text=True)
@@ -419,13 +460,14 @@ def rig_cpu(protocol: str, seconds: float) -> dict:
     return dict(cpu=(c1 - c0) / (w1 - w0), faults=faults)
 
 
-def emulator_cpu(protocol: str, seconds: float) -> dict:
+def emulator_cpu(protocol: str, seconds: float, mode: str | None = None) -> dict:
     channel = f'can-timing-emu-{protocol}-{os.getpid()}'
     env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get('PYTHONPATH', ''))
     with tempfile.NamedTemporaryFile('w', suffix='.py', delete=False) as script:
         script.write(EMULATOR_ONLY)
     try:
-        out = subprocess.run([sys.executable, script.name, protocol, channel, str(seconds)],
+        drive = json.dumps(VESC_VARIANTS.get(mode, {}) if protocol == 'vesc' else {})
+        out = subprocess.run([sys.executable, script.name, protocol, channel, str(seconds), drive],
                              env=env, cwd=ROOT, capture_output=True, text=True,
                              timeout=seconds + 60)
     finally:
@@ -451,12 +493,15 @@ def main() -> int:
             trips = loop.round_trips(ROUND_TRIPS)
             frames, cycle_rate = loop.count_frames(COUNT_SECONDS)
         results[label] = protocol, mode, trips, frames, cycle_rate
-    for protocol in PROTOCOLS:  # the driver node at its defaults (cia402: sync mode)
-        print(f'[{protocol}] driver node rig CPU for {CPU_SECONDS:g} s ...', flush=True)
-        rig = rig_cpu(protocol, CPU_SECONDS)
-        print(f'[{protocol}] emulator-only CPU for {CPU_SECONDS:g} s ...', flush=True)
-        emu = emulator_cpu(protocol, CPU_SECONDS)
-        cpus[protocol] = rig, emu
+    # the driver node at its defaults (cia402: sync mode), and the VESC at 1 kHz status
+    for protocol, mode in (*((protocol, None) for protocol in PROTOCOLS),
+                           *(('vesc', name) for name in VESC_VARIANTS)):
+        label = protocol if mode is None else f'{protocol} {mode}'
+        print(f'[{label}] driver node rig CPU for {CPU_SECONDS:g} s ...', flush=True)
+        rig = rig_cpu(protocol, CPU_SECONDS, mode)
+        print(f'[{label}] emulator-only CPU for {CPU_SECONDS:g} s ...', flush=True)
+        emu = emulator_cpu(protocol, CPU_SECONDS, mode)
+        cpus[label] = rig, emu
 
     print()
     print('1. Command-to-feedback round trip (backend update -> first feedback frame the drive '
@@ -476,9 +521,9 @@ def main() -> int:
 
     print()
     print(f'2. CPU at rate_hz {RATE_HZ:g}, {CPU_SECONDS:g} s (utime+stime / wall, 1.0 = one core)')
-    print(f'{"protocol":9} {"rig (node+emu)":>15} {"emulator only":>14} {"driver ~":>9}  notes')
-    for protocol, (rig, emu) in cpus.items():
-        print(f'{protocol:9} {rig["cpu"] * 100:14.1f}% {emu["cpu"] * 100:13.1f}% '
+    print(f'{"protocol":12} {"rig (node+emu)":>15} {"emulator only":>14} {"driver ~":>9}  notes')
+    for label, (rig, emu) in cpus.items():
+        print(f'{label:12} {rig["cpu"] * 100:14.1f}% {emu["cpu"] * 100:13.1f}% '
               f'{(rig["cpu"] - emu["cpu"]) * 100:8.1f}%  '
               f'emulator-only excludes its 1 kHz feeder thread ({emu["feeder"] * 100:.1f}%); '
               f'rig logged {rig["faults"]} fault(s)')
