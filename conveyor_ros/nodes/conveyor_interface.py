@@ -24,8 +24,8 @@ import threading
 import time
 
 import numpy as np
-from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rclpy.event_handler import PublisherEventCallbacks, UnsupportedEventTypeError
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
@@ -103,6 +103,38 @@ class CommandState:
     ignored: int = 0  # joint_commands without an effort for the motor joint
 
 
+class Outlet:
+    """One published topic, and whether anyone listens to it: a period builds and sends no
+    message on a topic nobody subscribes to (sending was most of a period's cost).
+
+    DDS's matched event keeps ``listened`` current from the executor thread, so a subscriber
+    gets the period after it matched (what it would have got anyway: these topics are volatile,
+    a late joiner sees nothing older). A middleware without the event is asked every period.
+    """
+
+    def __init__(self, node, msg_type, topic: str, qos):
+        try:
+            self.publisher = node.create_publisher(
+                msg_type, topic, qos, event_callbacks=PublisherEventCallbacks(
+                    matched=self._on_matched))
+            self._ask = False
+        except UnsupportedEventTypeError:
+            self.publisher = node.create_publisher(msg_type, topic, qos)
+            self._ask = True
+        self._listened = self.publisher.get_subscription_count() > 0
+
+    def _on_matched(self, status) -> None:
+        self._listened = status.current_count > 0
+
+    def listened(self) -> bool:
+        if self._ask:
+            return self.publisher.get_subscription_count() > 0
+        return self._listened
+
+    def publish(self, message) -> None:
+        self.publisher.publish(message)
+
+
 class ConveyorNodeCore:
     """Wires one backend to the shared topics, services and parameters of ``node``."""
 
@@ -158,13 +190,22 @@ class ConveyorNodeCore:
         # is the voltage command (same limits, watchdog and counters; the later command wins)
         node.create_subscription(JointState, 'joint_commands', self._on_joint_command,
                                  command_qos)
-        self._joint_pub = node.create_publisher(JointState, 'joint_states', SENSOR_QOS)
-        self._angle_pub = node.create_publisher(Float64, 'motor_angle', SENSOR_QOS)
-        self._load_pub = node.create_publisher(Float64, 'load_position', SENSOR_QOS)
-        self._applied_pub = node.create_publisher(Float64, 'voltage_applied', SENSOR_QOS)
+        self._joint_pub = Outlet(node, JointState, 'joint_states', SENSOR_QOS)
+        self._angle_pub = Outlet(node, Float64, 'motor_angle', SENSOR_QOS)
+        self._load_pub = Outlet(node, Float64, 'load_position', SENSOR_QOS)
+        self._applied_pub = Outlet(node, Float64, 'voltage_applied', SENSOR_QOS)
         self._diag_pub = node.create_publisher(DiagnosticArray, '/diagnostics', 10)
-        self._clock_pub = (node.create_publisher(Clock, '/clock', 10)
+        self._clock_pub = (Outlet(node, Clock, '/clock', 10)
                            if self.time_settings.publish_clock else None)
+        # the period's messages, built once and refilled (rclpy copies a message when it
+        # publishes it, and only the loop thread touches these)
+        self._joints = JointState(position=[0.0, 0.0], velocity=[0.0, 0.0],
+                                  effort=[0.0, math.nan])  # no force sensor on the load
+        self._joint_names_of = None  # the settings the JointState names were taken from
+        self._angle = Float64()
+        self._load = Float64()
+        self._applied_msg = Float64()
+        self._clock = Clock()
         node.create_service(Trigger, '~/reset', self._on_reset)
         node.create_service(SetBool, '~/pause', self._on_pause)
 
@@ -470,19 +511,34 @@ class ConveyorNodeCore:
             recorder.period(nanoseconds, applied, feedback.motor_angle, feedback.motor_velocity,
                             feedback.motor_torque, feedback.load_position, feedback.load_velocity,
                             period_ns)
-        stamp = Time(sec=nanoseconds // 10**9, nanosec=nanoseconds % 10**9)
-        if self._clock_pub is not None:
-            self._clock_pub.publish(Clock(clock=stamp))
-        self._applied_pub.publish(Float64(data=applied))
-        joints = JointState()
-        joints.header.stamp = stamp
-        joints.name = [self.settings.motor_joint_name, self.settings.load_joint_name]
-        joints.position = [feedback.motor_angle, feedback.load_position]
-        joints.velocity = [feedback.motor_velocity, feedback.load_velocity]
-        joints.effort = [feedback.motor_torque, math.nan]  # no force sensor on the load
-        self._joint_pub.publish(joints)
-        self._angle_pub.publish(Float64(data=feedback.motor_angle))
-        self._load_pub.publish(Float64(data=feedback.load_position))
+        sec, nanosec = divmod(nanoseconds, 10**9)
+        clock = self._clock_pub
+        if clock is not None and clock.listened():
+            stamp = self._clock.clock
+            stamp.sec, stamp.nanosec = sec, nanosec
+            clock.publish(self._clock)
+        if self._applied_pub.listened():
+            self._applied_msg.data = applied
+            self._applied_pub.publish(self._applied_msg)
+        if self._joint_pub.listened():
+            joints = self._joints
+            settings = self.settings
+            if settings is not self._joint_names_of:  # a name changed (or first period)
+                joints.name = [settings.motor_joint_name, settings.load_joint_name]
+                self._joint_names_of = settings
+            stamp = joints.header.stamp
+            stamp.sec, stamp.nanosec = sec, nanosec
+            position, velocity = joints.position, joints.velocity
+            position[0], position[1] = feedback.motor_angle, feedback.load_position
+            velocity[0], velocity[1] = feedback.motor_velocity, feedback.load_velocity
+            joints.effort[0] = feedback.motor_torque
+            self._joint_pub.publish(joints)
+        if self._angle_pub.listened():
+            self._angle.data = feedback.motor_angle
+            self._angle_pub.publish(self._angle)
+        if self._load_pub.listened():
+            self._load.data = feedback.load_position
+            self._load_pub.publish(self._load)
 
     def publish_diagnostics(self) -> None:
         now = time.monotonic()
