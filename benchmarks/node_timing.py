@@ -15,9 +15,17 @@ process, commands it and listens. Printed:
   scheduling;
 - CPU use of the node process.
 Floors (issue 3): drift within two periods, lateness p99 within 1.5x the bare loop's,
-command-to-state latency median under 2 ms.
+command-to-state latency median under 2 ms. The bare loop runs at the node's SCHED_FIFO priority
+when the machine grants it (as the node's loop does), else with normal scheduling (printed).
+
+Then as fast as possible (issue 12): N = 1, ``real_time_factor: 0``, ``publish_clock: true``,
+normal scheduling (a loop that never sleeps must not hold a core at SCHED_FIFO): the simulated
+seconds the node advances per wall second, with nobody subscribed to its state topics and with
+a /clock listener (as a use_sim_time node is), beside the plant stepper alone (one
+``advance_steps`` per period, as the node calls it) in the same run. Target: >= 50x.
 
     .venv/bin/python benchmarks/node_timing.py [DURATION]
+    SECTIONS=1 AFAP=0 ...   (the 1 kHz part for N = 1 only; AFAP=only: the AFAP part only)
 """
 import os
 import subprocess
@@ -27,17 +35,28 @@ import time
 import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
 sys.path.insert(0, os.path.join(ROOT, 'test', 'helpers'))
 sys.path.insert(0, os.path.join(ROOT, 'test', 'scenarios'))
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
+from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
 from ros_helpers import NodeProcess, Probe, diagnostic_values, new_domain_id  # noqa: E402
+from rosgraph_msgs.msg import Clock  # noqa: E402
 from std_msgs.msg import Float64  # noqa: E402
+
+from conveyor_ros.plant.parameters import PlantParameters  # noqa: E402
+from conveyor_ros.plant.simulation import DEFAULT_STEP, Plant  # noqa: E402
 
 PRIORITY = int(os.environ.get('REALTIME_PRIORITY', '50'))  # the node's realtime_priority
 BARE_LOOP = '''
-import time, sys, numpy as np
+import os, time, sys, numpy as np
+try:
+    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(sys.argv[2])))
+    scheduling = 'SCHED_FIFO_' + sys.argv[2]
+except (PermissionError, OSError, ValueError):
+    scheduling = 'normal'
 period, end = 1e-3, time.monotonic() + float(sys.argv[1])
 deadline, late = time.monotonic(), []
 while time.monotonic() < end:
@@ -45,7 +64,7 @@ while time.monotonic() < end:
     if now < deadline:
         time.sleep(min(deadline - now, 0.05)); continue
     late.append(now - deadline); deadline += period
-print(np.percentile(late, 99), max(late))
+print(np.percentile(late, 99), max(late), scheduling)
 '''
 
 
@@ -65,7 +84,7 @@ def run(sections: int, duration: float) -> dict:
                               'diagnostics_period': 0.5, 'realtime_priority': PRIORITY})
     probe.wait_for(lambda: len(applied) > 100, 60.0, 'voltage_applied', sim)
     publisher = probe.publisher(Float64, '/voltage_cmd')
-    bare = subprocess.Popen([sys.executable, '-c', BARE_LOOP, str(duration)],
+    bare = subprocess.Popen([sys.executable, '-c', BARE_LOOP, str(duration), str(PRIORITY)],
                             stdout=subprocess.PIPE, text=True)
     cpu0, wall0 = cpu_seconds(sim.process.pid), time.monotonic()
     latencies = []
@@ -84,7 +103,8 @@ def run(sections: int, duration: float) -> dict:
             time.sleep(0.0002)
         time.sleep(0.05)
     cpu = (cpu_seconds(sim.process.pid) - cpu0) / (time.monotonic() - wall0)
-    bare_p99, bare_max = map(float, bare.communicate()[0].split())
+    bare_p99, bare_max, bare_scheduling = bare.communicate()[0].split()
+    bare_p99, bare_max = float(bare_p99), float(bare_max)
     diag = diagnostic_values(probe.latest('/diagnostics'))
     sim.stop()
     with probe.lock:
@@ -93,6 +113,7 @@ def run(sections: int, duration: float) -> dict:
     jitter = np.abs(np.diff(arrivals) - 1e-3)
     return dict(sections=sections, jitter=np.percentile(jitter, [50, 99]).tolist() + [jitter.max()],
                 lateness_p99=float(diag['lateness_p99']), bare_p99=bare_p99, bare_max=bare_max,
+                bare_scheduling=bare_scheduling.replace('_', ' '),
                 lateness_max=float(diag['lateness_max']),
                 drift=(float(diag['drift_min']), float(diag['drift_max'])), latency=(np.median(latencies),
                                                            np.percentile(latencies, 99)),
@@ -101,10 +122,61 @@ def run(sections: int, duration: float) -> dict:
                 cpu=cpu, overruns=int(diag['overruns']), samples=len(arrivals))
 
 
+def plant_alone(seconds: float) -> tuple[float, float]:
+    """Simulated s per wall s and per CPU s of the N = 1 plant stepped one 1 ms period per call
+    at 0 V (the node's default step, and its voltage without a command)."""
+    plant = Plant(PlantParameters(sections=1), 'nonlinear', DEFAULT_STEP)
+    steps, start, cpu = 0, time.perf_counter(), time.thread_time()
+    while time.perf_counter() - start < seconds:
+        for _ in range(1000):
+            plant.advance_steps(0.0)
+        steps += 1000
+    return (steps * DEFAULT_STEP / (time.perf_counter() - start),
+            steps * DEFAULT_STEP / (time.thread_time() - cpu))
+
+
+def afap(duration: float, clock_listener: bool) -> tuple[float, float, float]:
+    """Simulated s per wall s, per CPU s of the node process, and the node's CPU share of one
+    core, as fast as possible (on a loaded machine the node gets less than a core: the rate per
+    CPU s is what it would do on a core of its own)."""
+    domain = new_domain_id()
+    probe = Probe(domain)
+    probe.record(DiagnosticArray, '/diagnostics')
+    clocks = [0]
+    if clock_listener:  # counts only: a 50 kHz /clock must not make this process the bottleneck
+        probe.node.create_subscription(
+            Clock, '/clock', lambda _: clocks.__setitem__(0, clocks[0] + 1),
+            QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT))
+    sim = NodeProcess('conveyor_ros.nodes.simulator', domain,
+                      params={'sections': 1, 'real_time_factor': 0.0, 'publish_clock': True,
+                              'command_timeout': 0.0, 'diagnostics_period': 0.5,
+                              'realtime_priority': 0})
+    probe.wait_for(lambda: probe.count('/diagnostics') >= 3, 60.0, 'diagnostics', sim)
+    if clock_listener:
+        probe.wait_for(lambda: clocks[0] > 0, 30.0, '/clock', sim)
+
+    def sample():  # (arrival s, plant cycles) of the latest diagnostics
+        with probe.lock:
+            arrival, message = probe.messages['/diagnostics'][-1]
+        return arrival, int(diagnostic_values(message)['cycles'])
+    time.sleep(1.0)  # past the start-up
+    (t0, c0), cpu0 = sample(), cpu_seconds(sim.process.pid)
+    wall0 = time.monotonic()
+    time.sleep(duration)
+    (t1, c1), cpu1 = sample(), cpu_seconds(sim.process.pid)
+    wall = time.monotonic() - wall0
+    sim.stop()
+    probe.close()
+    simulated = (c1 - c0) * 1e-3
+    return simulated / (t1 - t0), simulated / (cpu1 - cpu0), (cpu1 - cpu0) / wall
+
+
 def main() -> int:
     duration = float(sys.argv[1]) if len(sys.argv) > 1 else 30.0
     ok = True
-    for sections in [int(n) for n in os.environ.get("SECTIONS", "1,20").split(",")]:
+    mode = os.environ.get('AFAP', '1')
+    sections_list = [] if mode == 'only' else os.environ.get("SECTIONS", "1,20").split(",")
+    for sections in [int(n) for n in sections_list]:
         r = run(sections, duration)
         period = 1e-3
         drift_ok = max(abs(r['drift'][0]), abs(r['drift'][1])) <= 2 * period
@@ -116,6 +188,7 @@ def main() -> int:
         print(f'  period jitter p50 / p99 / max: {r["jitter"][0] * ms:.3f} / {r["jitter"][1] * ms:.3f} '
               f'/ {r["jitter"][2] * ms:.3f} ms (at the receiver)')
         print(f'  lateness p99: node {r["lateness_p99"] * ms:.3f} ms, bare sleep loop '
+              f'({r["bare_scheduling"]}) '
               f'{r["bare_p99"] * ms:.3f} ms -> {"ok" if late_ok else "MISSED"} (<= 1.5x); '
               f'overruns {r["overruns"]}; max: node {r["lateness_max"] * ms:.3f} ms, bare loop '
               f'{r["bare_max"] * ms:.3f} ms')
@@ -126,6 +199,24 @@ def main() -> int:
               f'(median < 2 ms); in the node: p99 {r["path"][0] * ms:.3f} ms, max '
               f'{r["path"][1] * ms:.3f} ms')
         print(f'  node CPU: {r["cpu"] * 100:.0f} % of one core')
+    if mode != '0':
+        seconds = min(duration, 10.0)
+        before = plant_alone(3.0)
+        quiet = afap(seconds, clock_listener=False)
+        listened = afap(seconds, clock_listener=True)
+        after = plant_alone(3.0)
+        alone = (max(before[0], after[0]), max(before[1], after[1]))  # the better of the two
+        afap_ok = quiet[0] >= 50.0
+        ok &= afap_ok
+        print(f'as fast as possible, N = 1, publish_clock (normal scheduling, {seconds:g} s each; '
+              f'simulated s per wall s, per CPU s of the node):')
+        for label, (wall, cpu, share) in (('no state subscriber', quiet),
+                                          ('a /clock listener', listened)):
+            print(f'  node, {label}: {wall:.1f}x wall, {cpu:.1f}x CPU ({share * 100:.0f} % of '
+                  f'a core)' + (f' -> {"ok" if afap_ok else "MISSED"} (>= 50x wall)'
+                                if wall is quiet[0] else ''))
+        print(f'  plant stepper alone (this process, same run): {alone[0]:.1f}x wall, '
+              f'{alone[1]:.1f}x CPU')
     return 0 if ok else 1
 
 

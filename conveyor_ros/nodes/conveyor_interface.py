@@ -85,7 +85,13 @@ class SimulatedTimeSettings(Settings):
 
 
 JOINT_NAMES = ('motor_joint_name', 'load_joint_name')
-SPIN_MARGIN = 0.0002  # s
+SPIN_MARGIN = 0.0002  # s: the longest the loop spins before a deadline
+# The loop sleeps until deadline - margin, then spins to the deadline. The margin follows this
+# quantile of the kernel's oversleep (measured every period), so most wake-ups land just before
+# the deadline: lateness stays at the machine's noise, and the spin costs tens of us a period,
+# not a fixed 0.2 ms (a fifth of a core at 1 kHz).
+SPIN_QUANTILE = 0.95
+SPIN_STEP = 2e-6  # s: the margin's step towards that quantile (a stochastic-approximation step)
 LATENESS_WINDOW = 2000  # cycles kept for the lateness percentiles in diagnostics
 SENSOR_QOS = 10
 
@@ -169,6 +175,7 @@ class ConveyorNodeCore:
         self._max_lateness = 0.0
         self._drift = (0.0, 0.0)
         self._scheduling = 'not started'
+        self._spin_margin = SPIN_MARGIN  # s: the loop's, for diagnostics
         self._executor_thread = threading.get_native_id()  # the thread that spins the node
         # command received -> state published with it (s): at most one period by design
         self._command_path = collections.deque(maxlen=LATENESS_WINDOW)
@@ -418,14 +425,23 @@ class ConveyorNodeCore:
         self._raise_priority()
         deadline = time.monotonic()
         anchor = None  # (cycles, monotonic s) where the drift measurement starts again
+        margin = SPIN_MARGIN  # s before the deadline the sleep ends (adapts, see SPIN_QUANTILE)
         while self._running.is_set():
             rtf = self.time_settings.real_time_factor
             now = time.monotonic()
             if rtf > 0.0 and now < deadline:
-                # sleep to just short of the deadline (the kernel wakes us ~0.1 ms late), then
-                # spin the rest: lateness stays at the machine's noise, not the sleep's
-                if deadline - now > SPIN_MARGIN:
-                    time.sleep(min(deadline - now - SPIN_MARGIN, 0.05))
+                # sleep to just short of the deadline (the kernel wakes us late), then spin the
+                # rest: lateness stays at the machine's noise, not the sleep's
+                wake = deadline - margin
+                if now < wake:
+                    if wake - now > 0.05:  # a long wait: look at _running and rtf again soon
+                        time.sleep(0.05)
+                        continue
+                    time.sleep(wake - now)
+                    oversleep = time.monotonic() - wake
+                    margin += SPIN_STEP * (SPIN_QUANTILE - (oversleep <= margin))
+                    margin = min(max(margin, 0.0), SPIN_MARGIN)
+                    self._spin_margin = margin
                 continue
             lateness = max(0.0, now - deadline) if rtf > 0.0 else 0.0
             self._lateness.append(lateness)
@@ -579,6 +595,7 @@ class ConveyorNodeCore:
             'command_to_state_p99': float(np.percentile(path, 99)),
             'command_to_state_max': float(path.max()),
             'scheduling': self._scheduling,
+            'spin_margin': round(self._spin_margin, 6),
             'skipped_periods': self._skipped,
             'drift_min': self._drift[0],
             'drift_max': self._drift[1],
