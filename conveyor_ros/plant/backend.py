@@ -52,6 +52,10 @@ class SimulatedConveyor(ConveyorBackend):
                                  f'(0, {period!r}] s (at most one period)')
         self.period = period
         self.sensors = sensors
+        layout = self.plant.layout  # where the measured quantities sit in the state vector
+        self._measured_at = (layout.motor_angle, layout.motor_velocity, layout.armature_current,
+                             layout.load_position, layout.load_velocity)
+        self._torque_constant = params.torque_constant
         self._delay_periods = int(round(sensors.measurement_delay / period))
         self._voltage = 0.0
         self._active = False
@@ -122,17 +126,19 @@ class SimulatedConveyor(ConveyorBackend):
         return True, 'plant back to its initial state'
 
     def _measure(self) -> Feedback:
-        plant, sensors = self.plant, self.sensors
-        angle = plant.motor_angle
+        # every period: the state read by index (Plant's properties cost a call each)
+        sensors, item = self.sensors, self.plant.state.item
+        at = self._measured_at
+        angle, velocity, current = item(at[0]), item(at[1]), item(at[2])
+        load, load_velocity = item(at[3]), item(at[4])
         if sensors.encoder_resolution:
             count = 2.0 * math.pi / sensors.encoder_resolution
             angle = math.floor(angle / count) * count
-        load = plant.load_position
         if sensors.motor_angle_noise:
             angle += self._rng.normal(0.0, sensors.motor_angle_noise)
         if sensors.load_position_noise:
             load += self._rng.normal(0.0, sensors.load_position_noise)
         return Feedback(time=self.cycles * self.period, motor_angle=angle,
-                        motor_velocity=plant.motor_velocity, motor_current=plant.armature_current,
-                        motor_torque=plant.motor_torque, load_position=load,
-                        load_velocity=plant.load_velocity)
+                        motor_velocity=velocity, motor_current=current,
+                        motor_torque=self._torque_constant * current, load_position=load,
+                        load_velocity=load_velocity)
