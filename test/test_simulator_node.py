@@ -416,3 +416,53 @@ def test_joint_commands_from_topic_based_system_drive_it_like_voltage_cmd(launch
     values = diagnostics_now(probe)
     assert int(values['commands_clamped']) >= 1 and int(values['commands_rejected']) >= 10
     assert 'joint_commands without an effort' in sim.text
+
+
+def clock_seconds(message) -> float:
+    return message.clock.sec + message.clock.nanosec * 1e-9
+
+
+@pytest.mark.parametrize('real_time_factor', [1.0, 0.0], ids=['real_time', 'afap'])
+def test_state_topics_reach_subscribers_that_join_late_or_come_back(launch, domain_id, probe,
+                                                                   real_time_factor):
+    """Issue 12: the node sends nothing on a topic nobody subscribes to, so each one must start
+    again as soon as somebody does, and again after everybody left; /clock stays the stamps of
+    the published states (one per period, in step with joint_states)."""
+    from ros_helpers import Probe
+    probe.record(DiagnosticArray, '/diagnostics')
+    sim = launch(SIM, params={'publish_clock': True, 'real_time_factor': real_time_factor,
+                              'diagnostics_period': 0.2})
+    probe.wait_for(lambda: int((diagnostics_now(probe) or {}).get('cycles', 0)) > 500, STARTUP,
+                   'the loop running with nobody listening', sim)
+    topics = {'/joint_states': JointState, '/motor_angle': Float64, '/load_position': Float64,
+              '/voltage_applied': Float64, '/clock': Clock}
+    for visit in range(2):  # join late, leave (no subscriber at all), come back
+        listener = Probe(domain_id, name=f'late_listener_{visit}')
+        try:
+            # the stamps compared in full; the others only need to arrive
+            stores = {topic: listener.record(kind, topic, depth=100000 if kind is not Float64
+                                             else 10, reliable=kind is not Float64)
+                      for topic, kind in topics.items()}
+            listener.wait_for(lambda stores=stores: all(len(s) > 20 for s in stores.values()),
+                              20.0,
+                              f'every state topic (visit {visit}): '
+                              f'{ {t: len(s) for t, s in stores.items()} }', sim)
+            time.sleep(0.5)
+            with listener.lock:
+                joints = [stamp(m) for _, m in stores['/joint_states']]
+                clocks = [clock_seconds(m) for _, m in stores['/clock']]
+        finally:
+            listener.close()
+        assert all(b > a for a, b in zip(clocks, clocks[1:])), 'the clock goes forward'
+        # on the period grid (whole milliseconds of simulated time from 0)
+        for t in clocks + joints:
+            assert abs(t * 1e3 - round(t * 1e3)) < 1e-4, t
+        if real_time_factor == 1.0:
+            # every state published while both topics had a subscriber has its period's /clock
+            # (as fast as possible, the probe's reader may lose samples: not checked there)
+            both = [t for t in joints if clocks[0] + 0.05 <= t <= clocks[-1] - 0.05]
+            assert len(both) > 10, (len(joints), len(clocks))
+            missing = set(round(t, 6) for t in both) - set(round(t, 6) for t in clocks)
+            assert not missing, sorted(missing)[:5]
+        time.sleep(1.0)  # nobody listens now
+    assert 'Traceback' not in sim.text
