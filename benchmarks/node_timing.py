@@ -6,7 +6,9 @@ process, commands it and listens. Printed:
 - period jitter of the received voltage_applied (one per period, like joint_states)
   (p50 / p99 / max of |interval - 1 ms|);
 - the node's own lateness p99 (from /diagnostics) beside that of a bare Python sleep loop run at
-  the same time in another process (the machine's noise);
+  the same time in another process (the machine's noise); both as the diagnostics compute it,
+  p99 of the last 2000 periods, and of those the median over the run (one stall of this shared
+  machine would otherwise decide a single window's figure);
 - simulation-minus-wall drift, as the node measures it (from /diagnostics);
 - command-to-state path in the node (from /diagnostics): command received -> state published
   with it (p99, max);
@@ -64,7 +66,9 @@ while time.monotonic() < end:
     if now < deadline:
         time.sleep(min(deadline - now, 0.05)); continue
     late.append(now - deadline); deadline += period
-print(np.percentile(late, 99), max(late), scheduling)
+# as the node's diagnostics see it: p99 of the last 2000 periods, every 500 (their median)
+windows = [np.percentile(late[i - 2000:i], 99) for i in range(2000, len(late) + 1, 500)]
+print(np.median(windows), max(late), scheduling)
 '''
 
 
@@ -106,13 +110,16 @@ def run(sections: int, duration: float) -> dict:
     bare_p99, bare_max, bare_scheduling = bare.communicate()[0].split()
     bare_p99, bare_max = float(bare_p99), float(bare_max)
     diag = diagnostic_values(probe.latest('/diagnostics'))
+    with probe.lock:  # the node's lateness p99 (last 2000 periods) in each diagnostics of the run
+        windows = [float(diagnostic_values(m)['lateness_p99'])
+                   for t, m in probe.messages['/diagnostics'] if t >= wall0 + 2.0]
     sim.stop()
     with probe.lock:
         arrivals = np.array([t for t, _ in applied if t >= wall0])
     probe.close()
     jitter = np.abs(np.diff(arrivals) - 1e-3)
     return dict(sections=sections, jitter=np.percentile(jitter, [50, 99]).tolist() + [jitter.max()],
-                lateness_p99=float(diag['lateness_p99']), bare_p99=bare_p99, bare_max=bare_max,
+                lateness_p99=float(np.median(windows)), bare_p99=bare_p99, bare_max=bare_max,
                 bare_scheduling=bare_scheduling.replace('_', ' '),
                 lateness_max=float(diag['lateness_max']),
                 drift=(float(diag['drift_min']), float(diag['drift_max'])), latency=(np.median(latencies),
@@ -189,7 +196,8 @@ def main() -> int:
               f'/ {r["jitter"][2] * ms:.3f} ms (at the receiver)')
         print(f'  lateness p99: node {r["lateness_p99"] * ms:.3f} ms, bare sleep loop '
               f'({r["bare_scheduling"]}) '
-              f'{r["bare_p99"] * ms:.3f} ms -> {"ok" if late_ok else "MISSED"} (<= 1.5x); '
+              f'{r["bare_p99"] * ms:.3f} ms -> {"ok" if late_ok else "MISSED"} (<= 1.5x; '
+              f'{"at or below" if r["lateness_p99"] <= r["bare_p99"] else "ABOVE"} it); '
               f'overruns {r["overruns"]}; max: node {r["lateness_max"] * ms:.3f} ms, bare loop '
               f'{r["bare_max"] * ms:.3f} ms')
         print(f'  sim - wall drift: {r["drift"][0] * ms:+.3f} .. {r["drift"][1] * ms:+.3f} ms -> '
