@@ -430,8 +430,10 @@ def test_state_topics_reach_subscribers_that_join_late_or_come_back(launch, doma
     the published states (one per period, in step with joint_states)."""
     from ros_helpers import Probe
     probe.record(DiagnosticArray, '/diagnostics')
+    # as fast as possible the loop never sleeps: not at SCHED_FIFO on a shared machine
     sim = launch(SIM, params={'publish_clock': True, 'real_time_factor': real_time_factor,
-                              'diagnostics_period': 0.2})
+                              'diagnostics_period': 0.2,
+                              'realtime_priority': 50 if real_time_factor else 0})
     probe.wait_for(lambda: int((diagnostics_now(probe) or {}).get('cycles', 0)) > 500, STARTUP,
                    'the loop running with nobody listening', sim)
     topics = {'/joint_states': JointState, '/motor_angle': Float64, '/load_position': Float64,

@@ -90,7 +90,9 @@ SPIN_MARGIN = 0.0002  # s: the longest the loop spins before a deadline
 # quantile of the kernel's oversleep (measured every period), so most wake-ups land just before
 # the deadline: lateness stays at the machine's noise, and the spin costs tens of us a period,
 # not a fixed 0.2 ms (a fifth of a core at 1 kHz).
-SPIN_QUANTILE = 0.95
+# 0.98: on the shared 2-core VM this kept lateness p99 below a bare SCHED_FIFO sleep loop's
+# (0.95 did not always), for a few % of a core more than 0.95 (0.99: more again)
+SPIN_QUANTILE = 0.98
 SPIN_STEP = 2e-6  # s: the margin's step towards that quantile (a stochastic-approximation step)
 LATENESS_WINDOW = 2000  # cycles kept for the lateness percentiles in diagnostics
 SENSOR_QOS = 10
