@@ -246,6 +246,11 @@ def test_clock_mode_runs_faster_than_real_time(launch, probe):
     simulated = (last.clock.sec + last.clock.nanosec * 1e-9) - (first.clock.sec + first.clock.nanosec * 1e-9)
     assert simulated > 1.2 * (t1 - t0)  # faster than real time (as fast as this machine goes)
     assert first.clock.sec < 1000  # /clock starts at the simulation's zero
+    # a loop that never sleeps must not hold a core at real-time priority (realtime_priority is
+    # 50 by default): every thread of the node runs at normal scheduling
+    tasks = os.listdir(f'/proc/{sim.process.pid}/task')
+    fifo = [tid for tid in tasks if os.sched_getscheduler(int(tid)) != os.SCHED_OTHER]
+    assert not fifo, f'threads {fifo} of {len(tasks)} at real-time scheduling while as fast as possible'
 
 
 def test_sigterm_shuts_down_cleanly(launch, probe):

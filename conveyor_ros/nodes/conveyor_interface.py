@@ -179,6 +179,7 @@ class ConveyorNodeCore:
         self._scheduling = 'not started'
         self._spin_margin = SPIN_MARGIN  # s: the loop's, for diagnostics
         self._executor_thread = threading.get_native_id()  # the thread that spins the node
+        self._loop_thread = None  # native id, once the loop runs
         # command received -> state published with it (s): at most one period by design
         self._command_path = collections.deque(maxlen=LATENESS_WINDOW)
         self._last_count = 0
@@ -237,6 +238,8 @@ class ConveyorNodeCore:
     def _apply_time_settings(self, changes: dict) -> None:
         with self._lock:
             self.time_settings = self.time_settings.replace(**changes)
+        if 'real_time_factor' in changes and self._loop_thread is not None:
+            self._schedule()
 
     # ------------------------------------------------------------------ commands
     def _throttled(self, key: str, message: str, every: float = 1.0) -> None:
@@ -408,15 +411,28 @@ class ConveyorNodeCore:
         self._stop_recording()
 
     def _raise_priority(self) -> None:
+        self._loop_thread = threading.get_native_id()
+        self._schedule()
+
+    def _schedule(self) -> None:
+        """SCHED_FIFO for the loop (and the executor one below) unless realtime_priority is 0
+        or the plant runs as fast as possible: a loop that never sleeps would hold a core at
+        real-time priority and starve the machine, with no deadline to gain from it."""
         priority = self.settings.realtime_priority
-        if not priority:
-            self._scheduling = 'normal (realtime_priority 0)'
+        if not priority or self.time_settings.real_time_factor == 0:
+            for thread in {self._loop_thread, self._executor_thread}:
+                try:
+                    os.sched_setscheduler(thread, os.SCHED_OTHER, os.sched_param(0))
+                except OSError:
+                    pass  # a thread that is gone
+            self._scheduling = ('normal (realtime_priority 0)' if not priority else
+                                'normal (as fast as possible: real_time_factor 0)')
             return
         try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))  # this thread
+            os.sched_setscheduler(self._loop_thread, os.SCHED_FIFO, os.sched_param(priority))
             # the executor's thread too, one below: it holds the GIL the loop needs, and at
             # normal priority another process can preempt it while it does (priority inversion)
-            if self._executor_thread != threading.get_native_id():
+            if self._executor_thread != self._loop_thread:
                 os.sched_setscheduler(self._executor_thread, os.SCHED_FIFO,
                                       os.sched_param(max(1, priority - 1)))
             self._scheduling = f'SCHED_FIFO {priority}'
