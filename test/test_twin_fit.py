@@ -136,3 +136,28 @@ def test_fit_takes_several_records_mcap_and_csv_alike(tmp_path):
     assert {f'initial_motor_angle[{tmp_path / n}]' for n in ('a.mcap', 'b.csv')} <= set(
         report['parameters'])
     _check_recovery(report, true)
+
+
+@pytest.mark.parametrize('free', ['stiction_ratio,stribeck_velocity',
+                                  'hub_inertia,stiction_ratio,stribeck_velocity,'
+                                  'initial_motor_velocity'])
+def test_a_fit_the_record_cannot_explain_is_flagged_not_returned_as_confident(tmp_path, free):
+    """The truth differs from Table 1 in six other parameters; the Stribeck friction and the
+    hub inertia cannot explain that. Stick-slip makes the outputs jump with these parameters,
+    and the estimate lands where a small step makes the simulation fail: derivatives there
+    are no basis for an interval (they were taken for one: every interval about 1e-15 wide,
+    all marked identifiable, no warning)."""
+    record_run(truth(1), 'prbs', 5.0).write_csv(tmp_path / 'prbs.csv',
+                                                signals=('theta', 'omega', 'current', 'x_m'))
+    result = twin_cli('fit', '--data', tmp_path / 'prbs.csv', '--free', free,
+                      '--out', tmp_path / 'f.yaml', '--json', check=False)
+    report = json.loads(result.stdout)
+    names = [n for n in free.split(',') if not n.startswith('initial_')]
+    assert set(names) <= set(report['unidentifiable']), report['warnings']
+    for name in names:
+        entry = report['parameters'][name]
+        assert not entry['identifiable'], (name, entry)
+        low, high = entry['interval95']
+        assert high - low > 1e-6 * abs(entry['estimate']), (name, entry)
+        assert f'warning: {name} is not identifiable' in result.stderr, result.stderr
+        assert f'WARNING: {name} is not identifiable' in (tmp_path / 'f.yaml').read_text()

@@ -393,28 +393,80 @@ class _SingleShooting:
     def fun(self, x: np.ndarray) -> np.ndarray:
         return np.concatenate([self.outputs_residual(x), self.prior * (x - self.x_start)])
 
-    def jac(self, x: np.ndarray, central: bool = False, prior: bool = True) -> np.ndarray:
-        h = _fd_steps(self.p.unknowns, x)
+    def jac(self, x: np.ndarray) -> np.ndarray:
+        """The optimizer's Jacobian: forward differences of FD_STEP. A perturbed run that
+        becomes non-finite has no derivative to offer (its clipped residual divided by the
+        step is a number of 1e12, and was taken for one): that column is a backward
+        difference instead, or zero when both sides fail."""
+        h = fd_steps(self.p.unknowns, x, FD_STEP)
+        r0 = self.outputs_residual(x)
+        res, ok = self._perturbed(x, h, [1.0])
+        cols = [(r - r0) / h[i] for i, r in enumerate(res[0])]
+        failed = [i for i, good in enumerate(ok[0]) if not good]
+        if failed:
+            back, back_ok = self._perturbed(x, h, [-1.0], failed)
+            for i, r, good in zip(failed, back[0], back_ok[0]):
+                cols[i] = (r0 - r) / h[i] if good else np.zeros_like(r0)
+        return np.vstack([np.column_stack(cols), np.diag(self.prior)])
+
+    def _perturbed(self, x, h, signs, which=None):
+        """Residuals at x + sign h_i e_i, for each sign and each i in ``which`` (default
+        all), in one batch; and whether each run stayed finite."""
+        which = list(range(len(x))) if which is None else list(which)
         xs = []
-        for i in range(len(x)):
-            e = np.zeros(len(x))
-            e[i] = h[i]
-            xs.append(x + e)
-            if central:
-                xs.append(x - e)
+        for sign in signs:
+            for i in which:
+                e = np.zeros(len(x))
+                e[i] = sign * h[i]
+                xs.append(x + e)
         outputs = self.simulate(xs)
-        r = [self.residual_of(o) for o in outputs]
-        if central:
-            cols = [(r[2 * i] - r[2 * i + 1]) / (2 * h[i]) for i in range(len(x))]
-        else:
-            r0 = self.outputs_residual(x)
-            cols = [(r[i] - r0) / h[i] for i in range(len(x))]
-        J = np.column_stack(cols)
-        return np.vstack([J, np.diag(self.prior)]) if prior else J
+        measured = np.isfinite(self.p.plan.measured)
+        n = len(which)
+        res = [[self.residual_of(o) for o in outputs[k * n:(k + 1) * n]]
+               for k in range(len(signs))]
+        ok = [[bool(np.all(np.isfinite(o[measured]))) for o in outputs[k * n:(k + 1) * n]]
+              for k in range(len(signs))]
+        return res, ok
+
+    def checked_jacobian(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The covariance's Jacobian (outputs only): central differences at two steps,
+        CHECK_STEPS. Returns J at the larger step, each column's disagreement between the
+        two (relative), and whether all four runs of each column stayed finite.
+
+        With stick-slip the output is only piecewise smooth in the parameters (a load that
+        sticks a period later), and near the edge of what the model can simulate a step
+        may make the run blow up; a derivative that changes with its step, or does not
+        exist, is no basis for an interval."""
+        cols, finite = {}, {}
+        signs = [1.0, -1.0]
+        for step in CHECK_STEPS:
+            h = fd_steps(self.p.unknowns, x, step)
+            res, ok = self._perturbed(x, h, signs)
+            cols[step] = np.column_stack([(res[0][i] - res[1][i]) / (2 * h[i])
+                                          for i in range(len(x))])
+            finite[step] = np.array(ok[0]) & np.array(ok[1])
+        small, large = (cols[s] for s in CHECK_STEPS)
+        norm = np.maximum(np.linalg.norm(small, axis=0), np.linalg.norm(large, axis=0))
+        with np.errstate(divide='ignore', invalid='ignore'):
+            disagreement = np.where(norm > 0, np.linalg.norm(small - large, axis=0) / norm, 0.0)
+        return large, disagreement, finite[CHECK_STEPS[0]] & finite[CHECK_STEPS[1]]
 
 
-def _fd_steps(unknowns: list[Unknown], x: np.ndarray) -> np.ndarray:
-    return np.array([1e-6 if u.log else 1e-6 * max(abs(v), 1e-3)
+# Finite-difference steps, relative (log coordinates) or times max(|value|, 1e-3): the
+# optimizer's forward differences, and the covariance's two central ones. The covariance
+# steps are large enough that a piecewise-smooth output (stick-slip) gives a derivative that
+# means something at the scale of an interval, and the two are compared (DERIVATIVE_LIMIT).
+FD_STEP = 1e-6
+CHECK_STEPS = (1e-4, 1e-3)
+DERIVATIVE_LIMIT = 0.05
+# An interval narrower than this (relative half-width) is below the fit's numerical
+# resolution (least_squares stops at relative steps of about 1e-9; the simulated outputs
+# are smooth in the parameters only to about their rounding): reported, not believed.
+RESOLUTION = 1e-8
+
+
+def fd_steps(unknowns: list[Unknown], x: np.ndarray, step: float) -> np.ndarray:
+    return np.array([step if u.log else step * max(abs(v), 1e-3)
                      for u, v in zip(unknowns, x)])
 
 
@@ -447,7 +499,11 @@ def run(records: list[Record], base: PlantParameters, free: list[str],
                             method='trf', x_scale='jac', max_nfev=options.max_nfev,
                             ftol=1e-8, xtol=1e-8, gtol=1e-8)
         iterations['segment_wise'] = int(sol.nfev)
-        x_plant = sol.x
+        # The polish starts from the better of the two in its own cost: where the segment-
+        # wise estimate replays the record worse than the start, it is no step forward
+        # (least_squares then only goes downhill from the start).
+        if _cost(single.fun(sol.x)) < _cost(single.fun(x_plant0)):
+            x_plant = sol.x
 
     if options.verbose:
         print(f'single shooting polish: {len(unknowns)} unknowns', flush=True)
@@ -464,16 +520,25 @@ def run(records: list[Record], base: PlantParameters, free: list[str],
     if not np.all(np.isfinite(after[np.isfinite(problem.plan.measured)])):
         converged, reason = False, 'the simulation with the best estimate became non-finite'
 
-    J = single.jac(x, central=True, prior=False)
+    J, disagreement, finite = single.checked_jacobian(x)
     residual = single.outputs_residual(x)
     std_x, corr, null_groups = _covariance(J, residual, single.mask)
+    # a derivative that depends on its step, or does not exist, gives no interval
+    rough = ~finite | (disagreement > DERIVATIVE_LIMIT)
+    std_x[rough] = np.inf
     estimate = np.array([u.from_x(v) for u, v in zip(unknowns, x)])
     interval = np.empty((len(x), 2))
     for i, u in enumerate(unknowns):
         lo_x, hi_x = x[i] - Z95 * std_x[i], x[i] + Z95 * std_x[i]
         interval[i] = (u.from_x(lo_x), u.from_x(hi_x)) if np.isfinite(std_x[i]) else (
             -math.inf if not u.log else 0.0, math.inf)
-    warnings, identifiable = _identifiability(unknowns, estimate, interval, corr, null_groups)
+    resolution = fd_steps(unknowns, x, RESOLUTION)
+    warnings, identifiable = _identifiability(
+        unknowns, estimate, interval, corr, null_groups,
+        derivative=[(not finite[i], float(disagreement[i])) if rough[i] else None
+                    for i in range(len(x))],
+        too_narrow=[bool(Z95 * std_x[i] < resolution[i]) for i in range(len(x))])
+    warnings += _nrmse_warnings(nrmse_before, nrmse_after)
     if not converged:
         warnings.insert(0, f'the fit did not converge: {reason}')
     params = problem.params_of(x)
@@ -487,6 +552,25 @@ def run(records: list[Record], base: PlantParameters, free: list[str],
         evaluations=problem.sim.evaluations, iterations=iterations,
         wall_time=_time.perf_counter() - started,
         initial_states=[list(map(float, z)) for z in fitted_starts])
+
+
+def _cost(r: np.ndarray) -> float:
+    return 0.5 * float(r @ r)
+
+
+def _nrmse_warnings(before: dict, after: dict) -> list:
+    """A fit that leaves the record explained worse, or no better, than its start says so."""
+    worse = [n for n in after if after[n] > 1.01 * before[n]]
+    total_before = sum(v * v for v in before.values())
+    total_after = sum(v * v for v in after.values())
+    listed = ', '.join(f'{n} {before[n]:.4g} -> {after[n]:.4g}' for n in after)
+    if worse:
+        return [f'the fit made {", ".join(worse)} fit worse than the start (NRMSE {listed}): '
+                f'these free parameters do not explain this record; do not use this result']
+    if not total_after < 0.99 * total_before:
+        return [f'the fit did not improve the NRMSE ({listed}): these free parameters do not '
+                f'explain what the start leaves unexplained']
+    return []
 
 
 def _covariance(J: np.ndarray, residual: np.ndarray, mask: np.ndarray
@@ -561,13 +645,49 @@ def _newey_west(scores: np.ndarray, residual: np.ndarray) -> np.ndarray:
     return 0.5 * (meat + meat.T)
 
 
-def _identifiability(unknowns, estimate, interval, corr, null_groups) -> tuple[list, list]:
+def _identifiability(unknowns, estimate, interval, corr, null_groups, derivative=None,
+                     too_narrow=None) -> tuple[list, list]:
     """Warnings (one line each) and a flag per unknown. The interval test is for plant
     parameters only: an initial state may well be 0. Nuisance unknowns are only reported
-    through the plant parameters they are entangled with."""
+    through the plant parameters they are entangled with, or when their own derivative
+    fails (then no interval of the fit can be trusted). ``derivative[i]``: None, or
+    (the run failed, disagreement) of a derivative that failed the check; ``too_narrow[i]``:
+    the interval is narrower than the finite differences resolve."""
     warnings, ok = [], [True] * len(unknowns)
+    derivative = derivative or [None] * len(unknowns)
+    too_narrow = too_narrow or [False] * len(unknowns)
     null = set()
+    for i, u in enumerate(unknowns):
+        if derivative[i] is None:
+            continue
+        ok[i] = False
+        null.add(i)
+        failed, disagreement = derivative[i]
+        if failed:
+            warnings.append(f'{u.name} is not identifiable here: a step of at most '
+                            f'{CHECK_STEPS[1]:g} (relative) from the estimate '
+                            f'{estimate[i]:.6g} makes the simulation fail (non-finite), so '
+                            f'the estimate sits at the edge of what the model can simulate '
+                            f'and has no interval')
+        else:
+            warnings.append(f'{u.name} is not identifiable here: the outputs do not change '
+                            f'smoothly with it (derivatives at steps {CHECK_STEPS[0]:g} and '
+                            f'{CHECK_STEPS[1]:g} differ by {100 * disagreement:.0f} %, e.g. '
+                            f'stick-slip that starts a period earlier or later), so the '
+                            f'estimate {estimate[i]:.6g} has no interval')
+    for i, u in enumerate(unknowns):
+        if i not in null and too_narrow[i] and u.plant_name:
+            ok[i] = False
+            null.add(i)
+            warnings.append(f'{u.name}: its 95 % interval [{interval[i, 0]:.10g}, '
+                            f'{interval[i, 1]:.10g}] is narrower than the fit resolves '
+                            f'({RESOLUTION:g} relative): not a meaningful '
+                            f'interval, the estimate {estimate[i]:.6g} is not confirmed')
+    flagged = set(null)
     for members in null_groups:
+        members = [i for i in members if i not in flagged]
+        if not members:
+            continue
         null.update(members)
         for i in members:
             ok[i] = False
