@@ -532,12 +532,23 @@ def run(records: list[Record], base: PlantParameters, free: list[str],
         lo_x, hi_x = x[i] - Z95 * std_x[i], x[i] + Z95 * std_x[i]
         interval[i] = (u.from_x(lo_x), u.from_x(hi_x)) if np.isfinite(std_x[i]) else (
             -math.inf if not u.log else 0.0, math.inf)
+    # The encoder's resolution: a quantized angle is no noise around the truth but a
+    # deterministic error of up to half a count, which a weakly seen parameter follows.
+    shift = _quantization_shift(J, problem, single.mask)
+    weak = [bool(u.plant_name and np.isfinite(std_x[i]) and shift[i] > Z95 * std_x[i])
+            for i, u in enumerate(unknowns)]
+    for i, u in enumerate(unknowns):
+        if weak[i]:
+            lo_x, hi_x = x[i] - Z95 * std_x[i] - shift[i], x[i] + Z95 * std_x[i] + shift[i]
+            interval[i] = (u.from_x(lo_x), u.from_x(hi_x))
     resolution = fd_steps(unknowns, x, RESOLUTION)
     warnings, identifiable = _identifiability(
         unknowns, estimate, interval, corr, null_groups,
         derivative=[(not finite[i], float(disagreement[i])) if rough[i] else None
                     for i in range(len(x))],
-        too_narrow=[bool(Z95 * std_x[i] < resolution[i]) for i in range(len(x))])
+        too_narrow=[bool(Z95 * std_x[i] < resolution[i]) for i in range(len(x))],
+        weak=[(float(shift[i]), float(Z95 * std_x[i])) if weak[i] else None
+              for i in range(len(x))])
     warnings += _nrmse_warnings(nrmse_before, nrmse_after)
     if not converged:
         warnings.insert(0, f'the fit did not converge: {reason}')
@@ -552,6 +563,44 @@ def run(records: list[Record], base: PlantParameters, free: list[str],
         evaluations=problem.sim.evaluations, iterations=iterations,
         wall_time=_time.perf_counter() - started,
         initial_states=[list(map(float, z)) for z in fitted_starts])
+
+
+def theta_quantum(record: Record) -> float:
+    """The motor angle's count, rad: from the record's encoder_resolution, else found in the
+    data (every change of theta a whole number of one smallest step); 0 if not quantized."""
+    counts = record.metadata.get('encoder_resolution')
+    if isinstance(counts, (int, float)) and counts > 0:
+        return 2 * math.pi / counts
+    theta = record.signals.get('theta')
+    if theta is None or theta.size < 100:
+        return 0.0
+    steps = np.abs(np.diff(theta))
+    steps = steps[steps > 1e-12 * max(1.0, float(np.max(np.abs(theta))))]
+    if steps.size < 10:
+        return 0.0
+    q = float(np.min(steps))
+    ratio = steps / q
+    whole = np.abs(ratio - np.rint(ratio)) < 1e-4 * np.maximum(1.0, ratio)
+    return q if np.mean(whole) > 0.99 else 0.0
+
+
+def _quantization_shift(J: np.ndarray, problem: Problem, mask: np.ndarray) -> np.ndarray:
+    """How far (fitted coordinates) the estimate could move if every theta sample were off
+    by half a count in the worst direction: |pinv(J)| times the half counts (weighted as
+    the residuals are). On a PRBS record this is far inside the statistical interval; on a
+    slow record, whose angle creeps through few counts, it is not (section_mass from a
+    0.1 Hz sine: 1.6 % against a 0.2 % interval, and the estimate off by 0.5 %)."""
+    half = np.zeros(mask.shape)
+    for (lo, hi), record in zip(problem.plan.bounds, problem.records):
+        half[lo:hi, 0] = 0.5 * theta_quantum(record)
+    delta = (half * problem.weights)[mask]
+    if not np.any(delta):
+        return np.zeros(J.shape[1])
+    return np.abs(np.linalg.pinv(J)) @ delta
+
+
+def _relative(u: Unknown, width: float) -> str:
+    return f'+-{100 * width:.2g} %' if u.log else f'+-{width:.3g}'
 
 
 def _cost(r: np.ndarray) -> float:
@@ -595,12 +644,17 @@ def _covariance(J: np.ndarray, residual: np.ndarray, mask: np.ndarray
         null[members] = True
     w_inv = np.where(tiny, 0.0, 1.0 / np.where(tiny, 1.0, w))
     bread_inv = (v * w_inv) @ v.T
-    # the residual rows are ordered (sample, signal) row-major: split them per signal
-    row_signal = np.nonzero(mask)[1]
-    meat = np.zeros((p, p))
-    for o in np.unique(row_signal):
-        rows = row_signal == o
-        meat += _newey_west(Js[rows] * residual[rows, None], residual[rows])
+    # The residual rows are ordered (sample, signal) row-major. The scores of all signals at
+    # one sample are summed before the Newey-West sum over time: the signals' residuals are
+    # correlated with each other (one trajectory error moves theta and x_m alike), and a
+    # middle term per signal, which leaves those cross terms out, covered the truth in
+    # only 83 % of PRBS records (benchmarks/fit_coverage.py). The window is the longest
+    # any one signal's residual needs.
+    row_sample, row_signal = np.nonzero(mask)
+    scores = np.zeros((mask.shape[0], p))
+    np.add.at(scores, row_sample, Js * residual[:, None])
+    window = max(_window(residual[row_signal == o]) for o in np.unique(row_signal))
+    meat = _newey_west(scores, window)
     cov_s = bread_inv @ meat @ bread_inv
     cov = cov_s * np.outer(scale, scale)
     var = np.diag(cov).copy()
@@ -614,15 +668,13 @@ def _covariance(J: np.ndarray, residual: np.ndarray, mask: np.ndarray
     return std, corr, groups
 
 
-def _newey_west(scores: np.ndarray, residual: np.ndarray) -> np.ndarray:
-    """sum_t sum_u s_t s_u' w(t - u), Bartlett window w(l) = 1 - |l|/(L+1) for |l| <= L.
-
-    L from the residual's own correlation: four times its integrated autocorrelation time
-    (summed up to the first zero crossing), at least 1, at most a quarter of the samples. A
-    quantized angle that sits still for seconds has a small but long-lived correlation that
-    a first-drop rule misses, and it is what makes a slow record less informative than its
-    sample count. Computed in the frequency domain (Parseval)."""
-    m = scores.shape[0]
+def _window(residual: np.ndarray) -> int:
+    """Newey-West window L from a residual's own correlation: four times its integrated
+    autocorrelation time (summed up to the first zero crossing), at least 1, at most a
+    quarter of the samples. A quantized angle that sits still for seconds has a small but
+    long-lived correlation that a first-drop rule misses, and it is what makes a slow record
+    less informative than its sample count. (Computed in the frequency domain.)"""
+    m = residual.shape[0]
     size = 1 << int(math.ceil(math.log2(2 * m)))
     e = residual - residual.mean()
     spec = np.fft.rfft(e, size)
@@ -634,7 +686,15 @@ def _newey_west(scores: np.ndarray, residual: np.ndarray) -> np.ndarray:
         tau = 1.0 + 2.0 * float(np.sum(acf[1:window]))
     else:
         tau = 1.0
-    L = int(min(max(math.ceil(4 * tau), 1), max(1, m // 4)))
+    return int(min(max(math.ceil(4 * tau), 1), max(1, m // 4)))
+
+
+def _newey_west(scores: np.ndarray, window: int) -> np.ndarray:
+    """sum_t sum_u s_t s_u' w(t - u), Bartlett window w(l) = 1 - |l|/(L+1) for |l| <= L
+    (Parseval: in the frequency domain)."""
+    m = scores.shape[0]
+    size = 1 << int(math.ceil(math.log2(2 * m)))
+    L = int(window)
     weights = np.zeros(size)
     lags = np.arange(L + 1)
     weights[lags] = 1.0 - lags / (L + 1)
@@ -646,7 +706,7 @@ def _newey_west(scores: np.ndarray, residual: np.ndarray) -> np.ndarray:
 
 
 def _identifiability(unknowns, estimate, interval, corr, null_groups, derivative=None,
-                     too_narrow=None) -> tuple[list, list]:
+                     too_narrow=None, weak=None) -> tuple[list, list]:
     """Warnings (one line each) and a flag per unknown. The interval test is for plant
     parameters only: an initial state may well be 0. Nuisance unknowns are only reported
     through the plant parameters they are entangled with, or when their own derivative
@@ -683,6 +743,16 @@ def _identifiability(unknowns, estimate, interval, corr, null_groups, derivative
                             f'{interval[i, 1]:.10g}] is narrower than the fit resolves '
                             f'({RESOLUTION:g} relative): not a meaningful '
                             f'interval, the estimate {estimate[i]:.6g} is not confirmed')
+    for i, u in enumerate(unknowns):
+        if i not in null and weak and weak[i] is not None:
+            ok[i] = False
+            null.add(i)
+            shift, half = weak[i]
+            warnings.append(f'{u.name} is only weakly identified by this record: half an '
+                            f'encoder count on theta could move it by {_relative(u, shift)}, '
+                            f'more than its statistical 95 % interval {_relative(u, half)}; '
+                            f'the interval is widened to [{interval[i, 0]:.6g}, '
+                            f'{interval[i, 1]:.6g}]: record a livelier run to find it')
     flagged = set(null)
     for members in null_groups:
         members = [i for i in members if i not in flagged]

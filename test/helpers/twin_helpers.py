@@ -3,6 +3,8 @@ import os
 import subprocess
 import sys
 
+import numpy as np
+
 from conveyor_ros.plant.backend import SensorModel
 from conveyor_ros.plant.parameters import PlantParameters
 from conveyor_ros.twin import excitation, synthetic
@@ -15,6 +17,12 @@ TRUE_FACTORS = {'spring_k': 1.3, 'spring_b': 0.6, 'coulomb_per_kg': 1.5, 'lugre_
 SIX = list(TRUE_FACTORS)
 # a 4096-count encoder on the motor, 0.1 mm of noise on the load position
 SENSORS = dict(encoder_resolution=4096, load_position_noise=1e-4)
+# The simulated sensors report the motor speed and current exactly; a drive does not. Its
+# speed estimate from a 4096-count encoder read every 1 ms is off by about one count per
+# period / sqrt(6), 0.6 rad/s (of a 23 rad/s spread in the PRBS records); its current ADC
+# by some 20 mA (of 0.8 A). White noise of those sizes is put on both (`record_run`).
+OMEGA_NOISE = 0.6  # rad/s
+CURRENT_NOISE = 0.02  # A
 
 
 def truth(sections: int) -> PlantParameters:
@@ -26,8 +34,14 @@ def record_run(params: PlantParameters, kind: str, duration: float, seed: int = 
                amplitude: float = 4.0, noise_seed: int = 7) -> synthetic.Run:
     """The conveyor `params` driven by an excitation profile, sampled as the node does."""
     times, values = excitation.profile(kind, amplitude, duration, seed=seed)
-    return synthetic.run(params, times, values, duration,
-                         SensorModel(noise_seed=noise_seed, **SENSORS))
+    run = synthetic.run(params, times, values, duration,
+                        SensorModel(noise_seed=noise_seed, **SENSORS))
+    noise = np.random.default_rng([noise_seed, 10])
+    run.omega = run.omega + noise.normal(0.0, OMEGA_NOISE, run.omega.shape)
+    run.effort = run.effort + params.torque_constant * noise.normal(0.0, CURRENT_NOISE,
+                                                                    run.effort.shape)
+    run.metadata = dict(run.metadata, omega_noise=OMEGA_NOISE, current_noise=CURRENT_NOISE)
+    return run
 
 
 def twin_cli(*args, check=True, timeout=600):
