@@ -109,3 +109,44 @@ def run_with_resets(starts, rec_begin, rec_end, resets, measured, sample_step, s
                 steps = sample_step[k + 1] - sample_step[k]
                 ok = kernels.rodas4_advance(z, sample_volt[k], h, steps, mass[b], fc[b], fs[b],
                                             ks[b], bs[b], scal[b], coef_a, coef_c, coef_m)
+
+
+@_parallel
+def run_lti(starts, seg_begin, seg_end, seg_next, resets, measured, sample_step, sample_volt,
+            out_index, ad, bd, radius, sections, outputs, ends):
+    """``run_segments`` for a linear model, z <- Ad z + Bd V per step (the exact zero-order
+    hold; ad (B, n, n), bd (B, n) per parameter set), with the resets of
+    ``run_with_resets`` where ``resets[k]`` (a segment's own first sample never). Compiled:
+    the same loop in numpy spent its time in per-sample calls (a linear fit was 6-14x slower
+    than a nonlinear one)."""
+    n_batch, n_seg = starts.shape[0], starts.shape[1]
+    n_out = out_index.shape[0]
+    n = starts.shape[2]
+    for task in prange(n_batch * n_seg):
+        b = task // n_seg
+        s = task - b * n_seg
+        z = starts[b, s].copy()
+        new = z.copy()
+        ok = True
+        last = seg_end[s] if seg_next[s] >= 0 else seg_end[s] - 1
+        for k in range(seg_begin[s], seg_end[s]):
+            if resets[k] and k > seg_begin[s] and ok:
+                reset_to_measured(z, measured[k], radius[b], sections)
+            for o in range(n_out):
+                outputs[b, k, o] = z[out_index[o]] if ok else math.nan
+            if k < last and ok:
+                volt = sample_volt[k]
+                for _ in range(sample_step[k + 1] - sample_step[k]):
+                    for i in range(n):
+                        acc = bd[b, i] * volt
+                        for j in range(n):
+                            acc += ad[b, i, j] * z[j]
+                        new[i] = acc
+                    for i in range(n):
+                        z[i] = new[i]
+                for i in range(n):
+                    if not math.isfinite(z[i]):
+                        ok = False
+        if seg_next[s] >= 0:
+            for q in range(n):
+                ends[b, s, q] = z[q] if ok else math.nan

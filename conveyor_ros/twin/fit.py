@@ -103,7 +103,7 @@ class Unknown:
         return math.log(value) if self.log else float(value)
 
     def from_x(self, x: float) -> float:
-        return math.exp(x) if self.log else float(x)
+        return (math.exp(min(x, 700.0)) if x < 700.0 else math.inf) if self.log else float(x)
 
 
 def parse_free(items: list[str], sections: int) -> list[str]:

@@ -4,8 +4,8 @@ A ``Plan`` puts the samples of one or more records on the grid of integration st
 k of a record is at step round(t_k / h), the voltage of sample k is held until the next), and
 ``Segments`` cut it into runs that each start from their own state (one per record for a plain
 simulation, many for multiple shooting). ``Simulator.run`` simulates a batch of parameter sets
-over those segments: the nonlinear model with the plant's compiled RODAS4 in parallel
-(``_batch``), the linear and linearized ones with their exact zero-order-hold matrices.
+over those segments, compiled and in parallel (``_batch``): the nonlinear model with the
+plant's RODAS4, the linear and linearized ones with their exact zero-order-hold matrices.
 """
 from __future__ import annotations
 
@@ -160,41 +160,16 @@ class Simulator:
 
     def _run_lti(self, params, starts, plan, segments, outputs, ends, resets=None,
                  measured=None):
-        longest = int(np.max(segments.end - segments.begin))
-        for b, p in enumerate(params):
-            stepper = ExactStepper(make_model(self.model, p, alpha=self.alpha, q=self.q),
-                                   self.step)
-            powers = {1: (stepper.Ad, stepper.Bd)}
-            z = np.array(starts[b], dtype=float)  # (S, n): all segments in lockstep
-            for i in range(longest + 1):
-                k = segments.begin + i
-                inside = k < segments.end
-                if resets is not None:
-                    for row in np.nonzero(inside & (i > 0))[0]:
-                        if resets[k[row]]:
-                            _batch.reset_to_measured(z[row], measured[k[row]],
-                                                     p.motor_radius, p.sections)
-                outputs[b, k[inside]] = z[inside][:, self.out_index]
-                finished = (k == segments.end) & (segments.next >= 0)
-                ends[b, finished] = z[finished]
-                idx = np.nonzero(inside & ((k + 1 < segments.end) | (segments.next >= 0)))[0]
-                counts = plan.sample_step[k[idx] + 1] - plan.sample_step[k[idx]]
-                for count in np.unique(counts):
-                    if count not in powers:
-                        powers[count] = _power(stepper, int(count))
-                    ad, bd = powers[count]
-                    sel = idx[counts == count]
-                    z[sel] = z[sel] @ ad.T + np.outer(plan.sample_volt[k[sel]], bd)
-            bad = ~np.all(np.isfinite(outputs[b]), axis=1)
-            if bad.any():
-                outputs[b, np.argmax(bad):] = np.nan
+        steppers = [ExactStepper(make_model(self.model, p, alpha=self.alpha, q=self.q),
+                                 self.step) for p in params]
+        ad = np.ascontiguousarray(np.stack([s.Ad for s in steppers]))
+        bd = np.ascontiguousarray(np.stack([s.Bd for s in steppers]))
+        radius = np.array([p.motor_radius for p in params], dtype=float)
+        if resets is None:
+            resets = np.zeros(plan.samples, dtype=bool)
+            measured = np.full((plan.samples, len(SIGNALS) + 1), np.nan)
+        _batch.run_lti(np.ascontiguousarray(starts, dtype=float), segments.begin, segments.end,
+                       segments.next, resets, measured, plan.sample_step, plan.sample_volt,
+                       self.out_index, ad, bd, radius, self.base.sections, outputs, ends)
 
 
-def _power(stepper: ExactStepper, count: int) -> tuple[np.ndarray, np.ndarray]:
-    """(Ad^count, the input column of count steps with the input held)."""
-    n = stepper.Ad.shape[0]
-    phi = np.eye(n + 1)
-    phi[:n, :n] = stepper.Ad
-    phi[:n, n] = stepper.Bd
-    power = np.linalg.matrix_power(phi, count)
-    return power[:n, :n], power[:n, n]
