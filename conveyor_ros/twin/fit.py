@@ -24,27 +24,38 @@ quantized first sample is not the start, and a position error there never decays
 holds it and a spring stays stretched by it), so it would bend the parameters. So are the
 motor's start speed and current where the record does not measure them.
 
-Sensitivities: forward finite differences over the compiled stepper (central ones for the
-covariance), all runs of one Jacobian in one batch spread over the cores (``_batch``). Both
-stages cost (free values + 1) record simulations per Jacobian.
+Sensitivities: forward finite differences over the compiled stepper, all runs of one
+Jacobian in one batch spread over the cores (``_batch``); both stages cost (free values + 1)
+record simulations per Jacobian. A perturbed run that becomes non-finite gives no derivative
+(its clipped residual over a 1e-6 step was once taken for one, and steered the fit to the edge
+of what the model can simulate): that column is a backward difference, or zero.
+
+The covariance's Jacobian is checked: central differences at two steps (1e-4 and 1e-3,
+relative), which must agree within 5 % and whose runs must all stay finite. With stick-slip
+the outputs are only piecewise smooth in some parameters (a load that sticks a period
+earlier), and a derivative that changes with its step is no basis for an interval: such a
+parameter is flagged and gets none. So is an interval narrower than 1e-8 (relative), below
+what the fit resolves.
+
+The weak pull towards the start (``PRIOR``) biases a parameter the record barely shows; one
+Gauss-Newton step on the outputs alone takes it back where that matters.
 
 95 % intervals: from the Jacobian at the optimum, as a sandwich covariance whose middle term
-is estimated from the residuals themselves (Newey-West, Bartlett window), per signal: residuals
-of a quantized angle or of a stuck load are neither white nor equally large across signals,
-and the plain s^2 (J'J)^-1 would claim far too much. A parameter is flagged as not
-identifiable when its interval is wider than its estimate, when it correlates beyond 0.99 with
-another, or when the record does not move the outputs with it, alone or together with others
-(a null direction of the Jacobian, e.g. torque_constant, resistance and inductance scaled
-together when the current is not recorded).
+is estimated from the residuals themselves (Newey-West, Bartlett window, the window from the
+residuals' autocorrelation), over the scores of all signals at each sample summed: residuals
+of a quantized angle or of a stuck load are neither white nor independent across signals
+(one trajectory error moves theta and x_m alike), and the plain s^2 (J'J)^-1 would claim far
+too much. Over 20 PRBS records (``benchmarks/fit_coverage.py``) they covered the truth in
+about 95 % of cases; with a middle term per signal, the cross terms left out, in 83 %.
 
-How far the intervals can be trusted (synthetic PRBS records, 4096-count encoder, 0.1 mm load
-noise): with white noise they equal the exact linear covariance, and over one trajectory with
-the encoder phase and noise drawn anew they covered the truth as often as they should (rms
-z 1.04). Over different trajectories they covered it in 83-88 % of cases per parameter, a
-little short of 95 %. On slow records whose motor stands still for seconds they are too
-narrow: a quantized angle that sits still is one error for the whole standstill, and a few
-such errors carry less information than the samples suggest (a 0.1 Hz sine: section_mass off
-by 0.75 % with a 0.2 % interval).
+Flags: a parameter is not identifiable when its interval is wider than its estimate, when it
+correlates beyond 0.99 with another, when the record does not move the outputs with it, alone
+or together with others (a null direction of the Jacobian, e.g. torque_constant, resistance
+and inductance scaled together when the current is not recorded), or when its derivative
+fails the check above; weakly identified when a 10 % change of it moves the outputs by less
+than 1e-3 of their spread (section_mass from a slow sine): its interval then holds only as far
+as the model is exact. A fit that leaves theta or x_m below what a validation asks (95 %,
+90 %), or any signal worse than the start, says so.
 """
 from __future__ import annotations
 
@@ -74,6 +85,11 @@ Z95 = 1.959963984540054
 # curvature is (1e-4 / 0.5)^2 = 4e-8. It is left out of the covariance.
 PRIOR = 1e-4
 CORRELATION_LIMIT = 0.99
+# A direction of the (column-normalized) Jacobian whose eigenvalue is below this share of
+# the largest moves the outputs by less than 1e-4 of what a single unknown does: "the
+# record does not see it". (The motor constants scaled together without a current signal
+# sit at 3e-10 once the unmeasured start current is off zero, not at 0.)
+NULL_EIGENVALUE = 1e-8
 
 
 def plant_metadata() -> dict:
@@ -430,8 +446,10 @@ class _SingleShooting:
 
     def checked_jacobian(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The covariance's Jacobian (outputs only): central differences at two steps,
-        CHECK_STEPS. Returns J at the larger step, each column's disagreement between the
-        two (relative), and whether all four runs of each column stayed finite.
+        CHECK_STEPS. Returns J at the smaller step (an exact null direction, such as the
+        motor constants scaled together without a current signal, stays null to its
+        O(h^2)), each column's disagreement between the two (relative), and whether all four
+        runs of each column stayed finite.
 
         With stick-slip the output is only piecewise smooth in the parameters (a load that
         sticks a period later), and near the edge of what the model can simulate a step
@@ -449,7 +467,7 @@ class _SingleShooting:
         norm = np.maximum(np.linalg.norm(small, axis=0), np.linalg.norm(large, axis=0))
         with np.errstate(divide='ignore', invalid='ignore'):
             disagreement = np.where(norm > 0, np.linalg.norm(small - large, axis=0) / norm, 0.0)
-        return large, disagreement, finite[CHECK_STEPS[0]] & finite[CHECK_STEPS[1]]
+        return small, disagreement, finite[CHECK_STEPS[0]] & finite[CHECK_STEPS[1]]
 
 
 # Finite-difference steps, relative (log coordinates) or times max(|value|, 1e-3): the
@@ -463,6 +481,10 @@ DERIVATIVE_LIMIT = 0.05
 # resolution (least_squares stops at relative steps of about 1e-9; the simulated outputs
 # are smooth in the parameters only to about their rounding): reported, not believed.
 RESOLUTION = 1e-8
+# A parameter whose relative change by 1 moves the outputs by less than this (NRMSE, all
+# signals) is only weakly identified: any model error, not the noise, sets its estimate
+# (section_mass from a slow sine: 5e-4; the six of the PRBS tests: 0.17 and more).
+WEAK = 1e-2
 
 
 def fd_steps(unknowns: list[Unknown], x: np.ndarray, step: float) -> np.ndarray:
@@ -522,9 +544,25 @@ def run(records: list[Record], base: PlantParameters, free: list[str],
 
     J, disagreement, finite = single.checked_jacobian(x)
     residual = single.outputs_residual(x)
-    std_x, corr, null_groups = _covariance(J, residual, single.mask)
     # a derivative that depends on its step, or does not exist, gives no interval
     rough = ~finite | (disagreement > DERIVATIVE_LIMIT)
+    std_x, corr, null_groups = _covariance(J, residual, single.mask)
+    # The weak pull towards the start (PRIOR) biases a parameter the record shows only
+    # faintly, and the covariance leaves it out: one Gauss-Newton step on the outputs
+    # alone takes it back off (section_mass from a 0.1 Hz sine: 0.5 % low, five times its
+    # interval, from the pull alone). Where it matters, the step is taken and checked.
+    step = _gauss_newton_step(J, residual, ~rough)
+    if np.any(np.abs(step) > 0.1 * std_x):
+        x_new = np.clip(x + step, lower, upper)
+        r_new = single.outputs_residual(x_new)
+        if _cost(r_new) < _cost(residual):
+            x = x_new
+            after = single.simulate([x])[0]
+            nrmse_after, per_after = problem.nrmse(after)
+            J, disagreement, finite = single.checked_jacobian(x)
+            residual = single.outputs_residual(x)
+            rough = ~finite | (disagreement > DERIVATIVE_LIMIT)
+            std_x, corr, null_groups = _covariance(J, residual, single.mask)
     std_x[rough] = np.inf
     estimate = np.array([u.from_x(v) for u, v in zip(unknowns, x)])
     interval = np.empty((len(x), 2))
@@ -532,22 +570,16 @@ def run(records: list[Record], base: PlantParameters, free: list[str],
         lo_x, hi_x = x[i] - Z95 * std_x[i], x[i] + Z95 * std_x[i]
         interval[i] = (u.from_x(lo_x), u.from_x(hi_x)) if np.isfinite(std_x[i]) else (
             -math.inf if not u.log else 0.0, math.inf)
-    # The encoder's resolution: a quantized angle is no noise around the truth but a
-    # deterministic error of up to half a count, which a weakly seen parameter follows.
-    shift = _quantization_shift(J, problem, single.mask)
-    weak = [bool(u.plant_name and np.isfinite(std_x[i]) and shift[i] > Z95 * std_x[i])
-            for i, u in enumerate(unknowns)]
-    for i, u in enumerate(unknowns):
-        if weak[i]:
-            lo_x, hi_x = x[i] - Z95 * std_x[i] - shift[i], x[i] + Z95 * std_x[i] + shift[i]
-            interval[i] = (u.from_x(lo_x), u.from_x(hi_x))
+    # how far the outputs move (NRMSE, all signals) per unit of relative change
+    sensitivity = np.linalg.norm(J, axis=0) * np.array(
+        [1.0 if u.log else max(abs(v), 1e-12) for u, v in zip(unknowns, x)])
     resolution = fd_steps(unknowns, x, RESOLUTION)
     warnings, identifiable = _identifiability(
         unknowns, estimate, interval, corr, null_groups,
         derivative=[(not finite[i], float(disagreement[i])) if rough[i] else None
                     for i in range(len(x))],
         too_narrow=[bool(Z95 * std_x[i] < resolution[i]) for i in range(len(x))],
-        weak=[(float(shift[i]), float(Z95 * std_x[i])) if weak[i] else None
+        weak=[float(sensitivity[i]) if 0 < sensitivity[i] < WEAK else None
               for i in range(len(x))])
     warnings += _nrmse_warnings(nrmse_before, nrmse_after)
     if not converged:
@@ -565,42 +597,21 @@ def run(records: list[Record], base: PlantParameters, free: list[str],
         initial_states=[list(map(float, z)) for z in fitted_starts])
 
 
-def theta_quantum(record: Record) -> float:
-    """The motor angle's count, rad: from the record's encoder_resolution, else found in the
-    data (every change of theta a whole number of one smallest step); 0 if not quantized."""
-    counts = record.metadata.get('encoder_resolution')
-    if isinstance(counts, (int, float)) and counts > 0:
-        return 2 * math.pi / counts
-    theta = record.signals.get('theta')
-    if theta is None or theta.size < 100:
-        return 0.0
-    steps = np.abs(np.diff(theta))
-    steps = steps[steps > 1e-12 * max(1.0, float(np.max(np.abs(theta))))]
-    if steps.size < 10:
-        return 0.0
-    q = float(np.min(steps))
-    ratio = steps / q
-    whole = np.abs(ratio - np.rint(ratio)) < 1e-4 * np.maximum(1.0, ratio)
-    return q if np.mean(whole) > 0.99 else 0.0
-
-
-def _quantization_shift(J: np.ndarray, problem: Problem, mask: np.ndarray) -> np.ndarray:
-    """How far (fitted coordinates) the estimate could move if every theta sample were off
-    by half a count in the worst direction: |pinv(J)| times the half counts (weighted as
-    the residuals are). On a PRBS record this is far inside the statistical interval; on a
-    slow record, whose angle creeps through few counts, it is not (section_mass from a
-    0.1 Hz sine: 1.6 % against a 0.2 % interval, and the estimate off by 0.5 %)."""
-    half = np.zeros(mask.shape)
-    for (lo, hi), record in zip(problem.plan.bounds, problem.records):
-        half[lo:hi, 0] = 0.5 * theta_quantum(record)
-    delta = (half * problem.weights)[mask]
-    if not np.any(delta):
-        return np.zeros(J.shape[1])
-    return np.abs(np.linalg.pinv(J)) @ delta
-
-
-def _relative(u: Unknown, width: float) -> str:
-    return f'+-{100 * width:.2g} %' if u.log else f'+-{width:.3g}'
+def _gauss_newton_step(J: np.ndarray, residual: np.ndarray, usable: np.ndarray
+                       ) -> np.ndarray:
+    """The least-squares step -pinv(J) r over the usable columns (the others stay), with
+    directions the outputs do not see left out as in ``_covariance``."""
+    step = np.zeros(J.shape[1])
+    cols = np.nonzero(usable & (np.linalg.norm(J, axis=0) > 0))[0]
+    if cols.size == 0:
+        return step
+    norms = np.linalg.norm(J[:, cols], axis=0)
+    Js = J[:, cols] / norms
+    w, v = np.linalg.eigh(Js.T @ Js)
+    keep = w >= NULL_EIGENVALUE * max(w.max(), 1e-300)
+    g = v.T @ (Js.T @ residual)
+    step[cols] = -(v[:, keep] @ (g[keep] / w[keep])) / norms
+    return step
 
 
 def _cost(r: np.ndarray) -> float:
@@ -619,6 +630,13 @@ def _nrmse_warnings(before: dict, after: dict) -> list:
     if not total_after < 0.99 * total_before:
         return [f'the fit did not improve the NRMSE ({listed}): these free parameters do not '
                 f'explain what the start leaves unexplained']
+    # what issue 10 asks of a validation: fit >= 95 % on theta, >= 90 % on x_m
+    missed = [n for n, limit in (('theta', 0.05), ('x_m', 0.10))
+              if n in after and not after[n] <= limit]
+    if missed:
+        return [f'the fitted model still misses {", ".join(missed)} (NRMSE {listed}): these '
+                f'free parameters do not explain this record, the estimates may be making up '
+                f'for something else, and their intervals (statistical only) do not say so']
     return []
 
 
@@ -635,7 +653,7 @@ def _covariance(J: np.ndarray, residual: np.ndarray, mask: np.ndarray
     Js = J * scale
     bread = Js.T @ Js
     w, v = np.linalg.eigh(bread)
-    tiny = w < 1e-12 * max(w.max(), 1e-300)
+    tiny = w < NULL_EIGENVALUE * max(w.max(), 1e-300)
     for k in np.nonzero(tiny)[0]:  # whoever takes part in an unseen direction is flagged
         members = [int(i) for i in np.nonzero((np.abs(v[:, k]) > 0.1) & ~null)[0]]
         if members:
@@ -744,15 +762,15 @@ def _identifiability(unknowns, estimate, interval, corr, null_groups, derivative
                             f'({RESOLUTION:g} relative): not a meaningful '
                             f'interval, the estimate {estimate[i]:.6g} is not confirmed')
     for i, u in enumerate(unknowns):
-        if i not in null and weak and weak[i] is not None:
+        if (i not in null and weak and weak[i] is not None and u.plant_name
+                and interval[i, 1] - interval[i, 0] <= abs(estimate[i])):
             ok[i] = False
             null.add(i)
-            shift, half = weak[i]
-            warnings.append(f'{u.name} is only weakly identified by this record: half an '
-                            f'encoder count on theta could move it by {_relative(u, shift)}, '
-                            f'more than its statistical 95 % interval {_relative(u, half)}; '
-                            f'the interval is widened to [{interval[i, 0]:.6g}, '
-                            f'{interval[i, 1]:.6g}]: record a livelier run to find it')
+            warnings.append(f'{u.name} is only weakly identified by this record: a 10 % '
+                            f'change of it moves the outputs by {0.1 * weak[i]:.2g} of their '
+                            f'spread (NRMSE); its estimate {estimate[i]:.6g} and interval '
+                            f'[{interval[i, 0]:.6g}, {interval[i, 1]:.6g}] hold only as far '
+                            f'as the model is exact: record a run that shows it more')
     flagged = set(null)
     for members in null_groups:
         members = [i for i in members if i not in flagged]

@@ -34,6 +34,18 @@ def record_run(params: PlantParameters, kind: str, duration: float, seed: int = 
                amplitude: float = 4.0, noise_seed: int = 7) -> synthetic.Run:
     """The conveyor `params` driven by an excitation profile, sampled as the node does."""
     times, values = excitation.profile(kind, amplitude, duration, seed=seed)
+    return record_profile(params, times, values, duration, noise_seed)
+
+
+def record_sine(params: PlantParameters, amplitude: float, frequency: float, duration: float,
+                noise_seed: int = 7) -> synthetic.Run:
+    """A slow sine amplitude sin(2 pi frequency t), V, sampled every 1 ms."""
+    times = np.arange(int(round(duration * 1000))) * 1e-3
+    return record_profile(params, times, amplitude * np.sin(2 * np.pi * frequency * times),
+                          duration, noise_seed)
+
+
+def record_profile(params, times, values, duration, noise_seed) -> synthetic.Run:
     run = synthetic.run(params, times, values, duration,
                         SensorModel(noise_seed=noise_seed, **SENSORS))
     noise = np.random.default_rng([noise_seed, 10])
