@@ -45,8 +45,9 @@ is estimated from the residuals themselves (Newey-West, Bartlett window, the win
 residuals' autocorrelation), over the scores of all signals at each sample summed: residuals
 of a quantized angle or of a stuck load are neither white nor independent across signals
 (one trajectory error moves theta and x_m alike), and the plain s^2 (J'J)^-1 would claim far
-too much. Over 20 PRBS records (``benchmarks/fit_coverage.py``) they covered the truth in
-about 95 % of cases; with a middle term per signal, the cross terms left out, in 83 %.
+too much. Over 20 PRBS records (``benchmarks/fit_coverage.py``, seeds 100-119) they covered
+the truth in 97 % of 120 cases; with a middle term per signal, the cross terms left out, in
+87 % (83 % on seeds 0-19).
 
 Flags: a parameter is not identifiable when its interval is wider than its estimate, when it
 correlates beyond 0.99 with another, when the record does not move the outputs with it, alone
