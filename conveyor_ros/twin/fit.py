@@ -24,27 +24,39 @@ quantized first sample is not the start, and a position error there never decays
 holds it and a spring stays stretched by it), so it would bend the parameters. So are the
 motor's start speed and current where the record does not measure them.
 
-Sensitivities: forward finite differences over the compiled stepper (central ones for the
-covariance), all runs of one Jacobian in one batch spread over the cores (``_batch``). Both
-stages cost (free values + 1) record simulations per Jacobian.
+Sensitivities: forward finite differences over the compiled stepper, all runs of one
+Jacobian in one batch spread over the cores (``_batch``); both stages cost (free values + 1)
+record simulations per Jacobian. A perturbed run that becomes non-finite gives no derivative
+(its clipped residual over a 1e-6 step was once taken for one, and steered the fit to the edge
+of what the model can simulate): that column is a backward difference, or zero.
+
+The covariance's Jacobian is checked: central differences at two steps (1e-4 and 1e-3,
+relative), which must agree within 5 % and whose runs must all stay finite. With stick-slip
+the outputs are only piecewise smooth in some parameters (a load that sticks a period
+earlier), and a derivative that changes with its step is no basis for an interval: such a
+parameter is flagged and gets none. So is an interval narrower than 1e-8 (relative), below
+what the fit resolves.
+
+The weak pull towards the start (``PRIOR``) biases a parameter the record barely shows; one
+Gauss-Newton step on the outputs alone takes it back where that matters.
 
 95 % intervals: from the Jacobian at the optimum, as a sandwich covariance whose middle term
-is estimated from the residuals themselves (Newey-West, Bartlett window), per signal: residuals
-of a quantized angle or of a stuck load are neither white nor equally large across signals,
-and the plain s^2 (J'J)^-1 would claim far too much. A parameter is flagged as not
-identifiable when its interval is wider than its estimate, when it correlates beyond 0.99 with
-another, or when the record does not move the outputs with it, alone or together with others
-(a null direction of the Jacobian, e.g. torque_constant, resistance and inductance scaled
-together when the current is not recorded).
+is estimated from the residuals themselves (Newey-West, Bartlett window, the window from the
+residuals' autocorrelation), over the scores of all signals at each sample summed: residuals
+of a quantized angle or of a stuck load are neither white nor independent across signals
+(one trajectory error moves theta and x_m alike), and the plain s^2 (J'J)^-1 would claim far
+too much. Over 20 PRBS records (``benchmarks/fit_coverage.py``, seeds 100-119) they covered
+the truth in 97 % of 120 cases; with a middle term per signal, the cross terms left out, in
+87 % (83 % on seeds 0-19).
 
-How far the intervals can be trusted (synthetic PRBS records, 4096-count encoder, 0.1 mm load
-noise): with white noise they equal the exact linear covariance, and over one trajectory with
-the encoder phase and noise drawn anew they covered the truth as often as they should (rms
-z 1.04). Over different trajectories they covered it in 83-88 % of cases per parameter, a
-little short of 95 %. On slow records whose motor stands still for seconds they are too
-narrow: a quantized angle that sits still is one error for the whole standstill, and a few
-such errors carry less information than the samples suggest (a 0.1 Hz sine: section_mass off
-by 0.75 % with a 0.2 % interval).
+Flags: a parameter is not identifiable when its interval is wider than its estimate, when it
+correlates beyond 0.99 with another, when the record does not move the outputs with it, alone
+or together with others (a null direction of the Jacobian, e.g. torque_constant, resistance
+and inductance scaled together when the current is not recorded), or when its derivative
+fails the check above; weakly identified when a 10 % change of it moves the outputs by less
+than 1e-3 of their spread (section_mass from a slow sine): its interval then holds only as far
+as the model is exact. A fit that leaves theta or x_m below what a validation asks (95 %,
+90 %), or any signal worse than the start, says so.
 """
 from __future__ import annotations
 
@@ -74,6 +86,11 @@ Z95 = 1.959963984540054
 # curvature is (1e-4 / 0.5)^2 = 4e-8. It is left out of the covariance.
 PRIOR = 1e-4
 CORRELATION_LIMIT = 0.99
+# A direction of the (column-normalized) Jacobian whose eigenvalue is below this share of
+# the largest moves the outputs by less than 1e-4 of what a single unknown does: "the
+# record does not see it". (The motor constants scaled together without a current signal
+# sit at 3e-10 once the unmeasured start current is off zero, not at 0.)
+NULL_EIGENVALUE = 1e-8
 
 
 def plant_metadata() -> dict:
@@ -103,7 +120,7 @@ class Unknown:
         return math.log(value) if self.log else float(value)
 
     def from_x(self, x: float) -> float:
-        return math.exp(x) if self.log else float(x)
+        return (math.exp(min(x, 700.0)) if x < 700.0 else math.inf) if self.log else float(x)
 
 
 def parse_free(items: list[str], sections: int) -> list[str]:
@@ -393,28 +410,86 @@ class _SingleShooting:
     def fun(self, x: np.ndarray) -> np.ndarray:
         return np.concatenate([self.outputs_residual(x), self.prior * (x - self.x_start)])
 
-    def jac(self, x: np.ndarray, central: bool = False, prior: bool = True) -> np.ndarray:
-        h = _fd_steps(self.p.unknowns, x)
+    def jac(self, x: np.ndarray) -> np.ndarray:
+        """The optimizer's Jacobian: forward differences of FD_STEP. A perturbed run that
+        becomes non-finite has no derivative to offer (its clipped residual divided by the
+        step is a number of 1e12, and was taken for one): that column is a backward
+        difference instead, or zero when both sides fail."""
+        h = fd_steps(self.p.unknowns, x, FD_STEP)
+        r0 = self.outputs_residual(x)
+        res, ok = self._perturbed(x, h, [1.0])
+        cols = [(r - r0) / h[i] for i, r in enumerate(res[0])]
+        failed = [i for i, good in enumerate(ok[0]) if not good]
+        if failed:
+            back, back_ok = self._perturbed(x, h, [-1.0], failed)
+            for i, r, good in zip(failed, back[0], back_ok[0]):
+                cols[i] = (r0 - r) / h[i] if good else np.zeros_like(r0)
+        return np.vstack([np.column_stack(cols), np.diag(self.prior)])
+
+    def _perturbed(self, x, h, signs, which=None):
+        """Residuals at x + sign h_i e_i, for each sign and each i in ``which`` (default
+        all), in one batch; and whether each run stayed finite."""
+        which = list(range(len(x))) if which is None else list(which)
         xs = []
-        for i in range(len(x)):
-            e = np.zeros(len(x))
-            e[i] = h[i]
-            xs.append(x + e)
-            if central:
-                xs.append(x - e)
+        for sign in signs:
+            for i in which:
+                e = np.zeros(len(x))
+                e[i] = sign * h[i]
+                xs.append(x + e)
         outputs = self.simulate(xs)
-        r = [self.residual_of(o) for o in outputs]
-        if central:
-            cols = [(r[2 * i] - r[2 * i + 1]) / (2 * h[i]) for i in range(len(x))]
-        else:
-            r0 = self.outputs_residual(x)
-            cols = [(r[i] - r0) / h[i] for i in range(len(x))]
-        J = np.column_stack(cols)
-        return np.vstack([J, np.diag(self.prior)]) if prior else J
+        measured = np.isfinite(self.p.plan.measured)
+        n = len(which)
+        res = [[self.residual_of(o) for o in outputs[k * n:(k + 1) * n]]
+               for k in range(len(signs))]
+        ok = [[bool(np.all(np.isfinite(o[measured]))) for o in outputs[k * n:(k + 1) * n]]
+              for k in range(len(signs))]
+        return res, ok
+
+    def checked_jacobian(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The covariance's Jacobian (outputs only): central differences at two steps,
+        CHECK_STEPS. Returns J at the smaller step (an exact null direction, such as the
+        motor constants scaled together without a current signal, stays null to its
+        O(h^2)), each column's disagreement between the two (relative), and whether all four
+        runs of each column stayed finite.
+
+        With stick-slip the output is only piecewise smooth in the parameters (a load that
+        sticks a period later), and near the edge of what the model can simulate a step
+        may make the run blow up; a derivative that changes with its step, or does not
+        exist, is no basis for an interval."""
+        cols, finite = {}, {}
+        signs = [1.0, -1.0]
+        for step in CHECK_STEPS:
+            h = fd_steps(self.p.unknowns, x, step)
+            res, ok = self._perturbed(x, h, signs)
+            cols[step] = np.column_stack([(res[0][i] - res[1][i]) / (2 * h[i])
+                                          for i in range(len(x))])
+            finite[step] = np.array(ok[0]) & np.array(ok[1])
+        small, large = (cols[s] for s in CHECK_STEPS)
+        norm = np.maximum(np.linalg.norm(small, axis=0), np.linalg.norm(large, axis=0))
+        with np.errstate(divide='ignore', invalid='ignore'):
+            disagreement = np.where(norm > 0, np.linalg.norm(small - large, axis=0) / norm, 0.0)
+        return small, disagreement, finite[CHECK_STEPS[0]] & finite[CHECK_STEPS[1]]
 
 
-def _fd_steps(unknowns: list[Unknown], x: np.ndarray) -> np.ndarray:
-    return np.array([1e-6 if u.log else 1e-6 * max(abs(v), 1e-3)
+# Finite-difference steps, relative (log coordinates) or times max(|value|, 1e-3): the
+# optimizer's forward differences, and the covariance's two central ones. The covariance
+# steps are large enough that a piecewise-smooth output (stick-slip) gives a derivative that
+# means something at the scale of an interval, and the two are compared (DERIVATIVE_LIMIT).
+FD_STEP = 1e-6
+CHECK_STEPS = (1e-4, 1e-3)
+DERIVATIVE_LIMIT = 0.05
+# An interval narrower than this (relative half-width) is below the fit's numerical
+# resolution (least_squares stops at relative steps of about 1e-9; the simulated outputs
+# are smooth in the parameters only to about their rounding): reported, not believed.
+RESOLUTION = 1e-8
+# A parameter whose relative change by 1 moves the outputs by less than this (NRMSE, all
+# signals) is only weakly identified: any model error, not the noise, sets its estimate
+# (section_mass from a slow sine: 5e-4; the six of the PRBS tests: 0.17 and more).
+WEAK = 1e-2
+
+
+def fd_steps(unknowns: list[Unknown], x: np.ndarray, step: float) -> np.ndarray:
+    return np.array([step if u.log else step * max(abs(v), 1e-3)
                      for u, v in zip(unknowns, x)])
 
 
@@ -447,7 +522,11 @@ def run(records: list[Record], base: PlantParameters, free: list[str],
                             method='trf', x_scale='jac', max_nfev=options.max_nfev,
                             ftol=1e-8, xtol=1e-8, gtol=1e-8)
         iterations['segment_wise'] = int(sol.nfev)
-        x_plant = sol.x
+        # The polish starts from the better of the two in its own cost: where the segment-
+        # wise estimate replays the record worse than the start, it is no step forward
+        # (least_squares then only goes downhill from the start).
+        if _cost(single.fun(sol.x)) < _cost(single.fun(x_plant0)):
+            x_plant = sol.x
 
     if options.verbose:
         print(f'single shooting polish: {len(unknowns)} unknowns', flush=True)
@@ -464,16 +543,46 @@ def run(records: list[Record], base: PlantParameters, free: list[str],
     if not np.all(np.isfinite(after[np.isfinite(problem.plan.measured)])):
         converged, reason = False, 'the simulation with the best estimate became non-finite'
 
-    J = single.jac(x, central=True, prior=False)
+    J, disagreement, finite = single.checked_jacobian(x)
     residual = single.outputs_residual(x)
+    # a derivative that depends on its step, or does not exist, gives no interval
+    rough = ~finite | (disagreement > DERIVATIVE_LIMIT)
     std_x, corr, null_groups = _covariance(J, residual, single.mask)
+    # The weak pull towards the start (PRIOR) biases a parameter the record shows only
+    # faintly, and the covariance leaves it out: one Gauss-Newton step on the outputs
+    # alone takes it back off (section_mass from a 0.1 Hz sine: 0.5 % low, five times its
+    # interval, from the pull alone). Where it matters, the step is taken and checked.
+    step = _gauss_newton_step(J, residual, ~rough)
+    if np.any(np.abs(step) > 0.1 * std_x):
+        x_new = np.clip(x + step, lower, upper)
+        r_new = single.outputs_residual(x_new)
+        if _cost(r_new) < _cost(residual):
+            x = x_new
+            after = single.simulate([x])[0]
+            nrmse_after, per_after = problem.nrmse(after)
+            J, disagreement, finite = single.checked_jacobian(x)
+            residual = single.outputs_residual(x)
+            rough = ~finite | (disagreement > DERIVATIVE_LIMIT)
+            std_x, corr, null_groups = _covariance(J, residual, single.mask)
+    std_x[rough] = np.inf
     estimate = np.array([u.from_x(v) for u, v in zip(unknowns, x)])
     interval = np.empty((len(x), 2))
     for i, u in enumerate(unknowns):
         lo_x, hi_x = x[i] - Z95 * std_x[i], x[i] + Z95 * std_x[i]
         interval[i] = (u.from_x(lo_x), u.from_x(hi_x)) if np.isfinite(std_x[i]) else (
             -math.inf if not u.log else 0.0, math.inf)
-    warnings, identifiable = _identifiability(unknowns, estimate, interval, corr, null_groups)
+    # how far the outputs move (NRMSE, all signals) per unit of relative change
+    sensitivity = np.linalg.norm(J, axis=0) * np.array(
+        [1.0 if u.log else max(abs(v), 1e-12) for u, v in zip(unknowns, x)])
+    resolution = fd_steps(unknowns, x, RESOLUTION)
+    warnings, identifiable = _identifiability(
+        unknowns, estimate, interval, corr, null_groups,
+        derivative=[(not finite[i], float(disagreement[i])) if rough[i] else None
+                    for i in range(len(x))],
+        too_narrow=[bool(Z95 * std_x[i] < resolution[i]) for i in range(len(x))],
+        weak=[float(sensitivity[i]) if 0 < sensitivity[i] < WEAK else None
+              for i in range(len(x))])
+    warnings += _nrmse_warnings(nrmse_before, nrmse_after)
     if not converged:
         warnings.insert(0, f'the fit did not converge: {reason}')
     params = problem.params_of(x)
@@ -489,6 +598,49 @@ def run(records: list[Record], base: PlantParameters, free: list[str],
         initial_states=[list(map(float, z)) for z in fitted_starts])
 
 
+def _gauss_newton_step(J: np.ndarray, residual: np.ndarray, usable: np.ndarray
+                       ) -> np.ndarray:
+    """The least-squares step -pinv(J) r over the usable columns (the others stay), with
+    directions the outputs do not see left out as in ``_covariance``."""
+    step = np.zeros(J.shape[1])
+    cols = np.nonzero(usable & (np.linalg.norm(J, axis=0) > 0))[0]
+    if cols.size == 0:
+        return step
+    norms = np.linalg.norm(J[:, cols], axis=0)
+    Js = J[:, cols] / norms
+    w, v = np.linalg.eigh(Js.T @ Js)
+    keep = w >= NULL_EIGENVALUE * max(w.max(), 1e-300)
+    g = v.T @ (Js.T @ residual)
+    step[cols] = -(v[:, keep] @ (g[keep] / w[keep])) / norms
+    return step
+
+
+def _cost(r: np.ndarray) -> float:
+    return 0.5 * float(r @ r)
+
+
+def _nrmse_warnings(before: dict, after: dict) -> list:
+    """A fit that leaves the record explained worse, or no better, than its start says so."""
+    worse = [n for n in after if after[n] > 1.01 * before[n]]
+    total_before = sum(v * v for v in before.values())
+    total_after = sum(v * v for v in after.values())
+    listed = ', '.join(f'{n} {before[n]:.4g} -> {after[n]:.4g}' for n in after)
+    if worse:
+        return [f'the fit made {", ".join(worse)} fit worse than the start (NRMSE {listed}): '
+                f'these free parameters do not explain this record; do not use this result']
+    if not total_after < 0.99 * total_before:
+        return [f'the fit did not improve the NRMSE ({listed}): these free parameters do not '
+                f'explain what the start leaves unexplained']
+    # what issue 10 asks of a validation: fit >= 95 % on theta, >= 90 % on x_m
+    missed = [n for n, limit in (('theta', 0.05), ('x_m', 0.10))
+              if n in after and not after[n] <= limit]
+    if missed:
+        return [f'the fitted model still misses {", ".join(missed)} (NRMSE {listed}): these '
+                f'free parameters do not explain this record, the estimates may be making up '
+                f'for something else, and their intervals (statistical only) do not say so']
+    return []
+
+
 def _covariance(J: np.ndarray, residual: np.ndarray, mask: np.ndarray
                 ) -> tuple[np.ndarray, np.ndarray, list]:
     """Standard deviations (fitted coordinates), correlation matrix and the groups of
@@ -502,7 +654,7 @@ def _covariance(J: np.ndarray, residual: np.ndarray, mask: np.ndarray
     Js = J * scale
     bread = Js.T @ Js
     w, v = np.linalg.eigh(bread)
-    tiny = w < 1e-12 * max(w.max(), 1e-300)
+    tiny = w < NULL_EIGENVALUE * max(w.max(), 1e-300)
     for k in np.nonzero(tiny)[0]:  # whoever takes part in an unseen direction is flagged
         members = [int(i) for i in np.nonzero((np.abs(v[:, k]) > 0.1) & ~null)[0]]
         if members:
@@ -511,12 +663,17 @@ def _covariance(J: np.ndarray, residual: np.ndarray, mask: np.ndarray
         null[members] = True
     w_inv = np.where(tiny, 0.0, 1.0 / np.where(tiny, 1.0, w))
     bread_inv = (v * w_inv) @ v.T
-    # the residual rows are ordered (sample, signal) row-major: split them per signal
-    row_signal = np.nonzero(mask)[1]
-    meat = np.zeros((p, p))
-    for o in np.unique(row_signal):
-        rows = row_signal == o
-        meat += _newey_west(Js[rows] * residual[rows, None], residual[rows])
+    # The residual rows are ordered (sample, signal) row-major. The scores of all signals at
+    # one sample are summed before the Newey-West sum over time: the signals' residuals are
+    # correlated with each other (one trajectory error moves theta and x_m alike), and a
+    # middle term per signal, which leaves those cross terms out, covered the truth in
+    # only 83 % of PRBS records (benchmarks/fit_coverage.py). The window is the longest
+    # any one signal's residual needs.
+    row_sample, row_signal = np.nonzero(mask)
+    scores = np.zeros((mask.shape[0], p))
+    np.add.at(scores, row_sample, Js * residual[:, None])
+    window = max(_window(residual[row_signal == o]) for o in np.unique(row_signal))
+    meat = _newey_west(scores, window)
     cov_s = bread_inv @ meat @ bread_inv
     cov = cov_s * np.outer(scale, scale)
     var = np.diag(cov).copy()
@@ -530,15 +687,13 @@ def _covariance(J: np.ndarray, residual: np.ndarray, mask: np.ndarray
     return std, corr, groups
 
 
-def _newey_west(scores: np.ndarray, residual: np.ndarray) -> np.ndarray:
-    """sum_t sum_u s_t s_u' w(t - u), Bartlett window w(l) = 1 - |l|/(L+1) for |l| <= L.
-
-    L from the residual's own correlation: four times its integrated autocorrelation time
-    (summed up to the first zero crossing), at least 1, at most a quarter of the samples. A
-    quantized angle that sits still for seconds has a small but long-lived correlation that
-    a first-drop rule misses, and it is what makes a slow record less informative than its
-    sample count. Computed in the frequency domain (Parseval)."""
-    m = scores.shape[0]
+def _window(residual: np.ndarray) -> int:
+    """Newey-West window L from a residual's own correlation: four times its integrated
+    autocorrelation time (summed up to the first zero crossing), at least 1, at most a
+    quarter of the samples. A quantized angle that sits still for seconds has a small but
+    long-lived correlation that a first-drop rule misses, and it is what makes a slow record
+    less informative than its sample count. (Computed in the frequency domain.)"""
+    m = residual.shape[0]
     size = 1 << int(math.ceil(math.log2(2 * m)))
     e = residual - residual.mean()
     spec = np.fft.rfft(e, size)
@@ -550,7 +705,15 @@ def _newey_west(scores: np.ndarray, residual: np.ndarray) -> np.ndarray:
         tau = 1.0 + 2.0 * float(np.sum(acf[1:window]))
     else:
         tau = 1.0
-    L = int(min(max(math.ceil(4 * tau), 1), max(1, m // 4)))
+    return int(min(max(math.ceil(4 * tau), 1), max(1, m // 4)))
+
+
+def _newey_west(scores: np.ndarray, window: int) -> np.ndarray:
+    """sum_t sum_u s_t s_u' w(t - u), Bartlett window w(l) = 1 - |l|/(L+1) for |l| <= L
+    (Parseval: in the frequency domain)."""
+    m = scores.shape[0]
+    size = 1 << int(math.ceil(math.log2(2 * m)))
+    L = int(window)
     weights = np.zeros(size)
     lags = np.arange(L + 1)
     weights[lags] = 1.0 - lags / (L + 1)
@@ -561,13 +724,59 @@ def _newey_west(scores: np.ndarray, residual: np.ndarray) -> np.ndarray:
     return 0.5 * (meat + meat.T)
 
 
-def _identifiability(unknowns, estimate, interval, corr, null_groups) -> tuple[list, list]:
+def _identifiability(unknowns, estimate, interval, corr, null_groups, derivative=None,
+                     too_narrow=None, weak=None) -> tuple[list, list]:
     """Warnings (one line each) and a flag per unknown. The interval test is for plant
     parameters only: an initial state may well be 0. Nuisance unknowns are only reported
-    through the plant parameters they are entangled with."""
+    through the plant parameters they are entangled with, or when their own derivative
+    fails (then no interval of the fit can be trusted). ``derivative[i]``: None, or
+    (the run failed, disagreement) of a derivative that failed the check; ``too_narrow[i]``:
+    the interval is narrower than the finite differences resolve."""
     warnings, ok = [], [True] * len(unknowns)
+    derivative = derivative or [None] * len(unknowns)
+    too_narrow = too_narrow or [False] * len(unknowns)
     null = set()
+    for i, u in enumerate(unknowns):
+        if derivative[i] is None:
+            continue
+        ok[i] = False
+        null.add(i)
+        failed, disagreement = derivative[i]
+        if failed:
+            warnings.append(f'{u.name} is not identifiable here: a step of at most '
+                            f'{CHECK_STEPS[1]:g} (relative) from the estimate '
+                            f'{estimate[i]:.6g} makes the simulation fail (non-finite), so '
+                            f'the estimate sits at the edge of what the model can simulate '
+                            f'and has no interval')
+        else:
+            warnings.append(f'{u.name} is not identifiable here: the outputs do not change '
+                            f'smoothly with it (derivatives at steps {CHECK_STEPS[0]:g} and '
+                            f'{CHECK_STEPS[1]:g} differ by {100 * disagreement:.0f} %, e.g. '
+                            f'stick-slip that starts a period earlier or later), so the '
+                            f'estimate {estimate[i]:.6g} has no interval')
+    for i, u in enumerate(unknowns):
+        if i not in null and too_narrow[i] and u.plant_name:
+            ok[i] = False
+            null.add(i)
+            warnings.append(f'{u.name}: its 95 % interval [{interval[i, 0]:.10g}, '
+                            f'{interval[i, 1]:.10g}] is narrower than the fit resolves '
+                            f'({RESOLUTION:g} relative): not a meaningful '
+                            f'interval, the estimate {estimate[i]:.6g} is not confirmed')
+    for i, u in enumerate(unknowns):
+        if (i not in null and weak and weak[i] is not None and u.plant_name
+                and interval[i, 1] - interval[i, 0] <= abs(estimate[i])):
+            ok[i] = False
+            null.add(i)
+            warnings.append(f'{u.name} is only weakly identified by this record: a 10 % '
+                            f'change of it moves the outputs by {0.1 * weak[i]:.2g} of their '
+                            f'spread (NRMSE); its estimate {estimate[i]:.6g} and interval '
+                            f'[{interval[i, 0]:.6g}, {interval[i, 1]:.6g}] hold only as far '
+                            f'as the model is exact: record a run that shows it more')
+    flagged = set(null)
     for members in null_groups:
+        members = [i for i in members if i not in flagged]
+        if not members:
+            continue
         null.update(members)
         for i in members:
             ok[i] = False
