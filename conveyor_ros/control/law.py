@@ -276,7 +276,7 @@ class StateFeedbackLaw:
                 keep = np.eye(self.n) - gain @ self.C  # Joseph form: P stays symmetric, >= 0
                 self.P = keep @ self.P @ keep.T + gain @ self.R @ gain.T
             x = self.prior + gain @ (y - self.C @ self.prior)
-        setpoint = self._follow(setpoint, x)
+        setpoint = self._follow(setpoint, x, periods)
         unclamped = self.Nu * setpoint - self.K @ (x - self.Nz * setpoint) - self.Ki * self.integral
         if not math.isfinite(unclamped):  # the estimate ran away (the model is badly off)
             self.restart()
@@ -302,16 +302,17 @@ class StateFeedbackLaw:
             p = self.Ad @ self.P @ self.Ad.T + self.Qd
             self.P = 0.5 * (p + p.T)
 
-    def _follow(self, target: float, x: np.ndarray) -> float:
+    def _follow(self, target: float, x: np.ndarray, periods: int = 1) -> float:
         """The reference this period: the target, or (setpoint_rate > 0) a ramp from where
-        the load was towards it."""
+        the load was towards it, advanced by the time since the last step (``periods``: a
+        loop that runs late must not ramp slower)."""
         rate = self.settings.setpoint_rate
         if rate <= 0.0:
             self.reference = target
             return target
         if self.reference is None:
             self.reference = float(self.Cx @ x)
-        largest = rate * self.period
+        largest = rate * self.period * periods
         self.reference += max(-largest, min(largest, target - self.reference))
         return self.reference
 

@@ -51,7 +51,7 @@ from .params import bind, declare_settings
 
 RATE_CHECK_AFTER = 500  # joint states before their rate is compared with rate_hz (once)
 RATE_TOLERANCE = 0.25  # relative
-QUEUE_DEPTH = 10  # joint_states and voltage_applied
+QUEUE_DEPTH = 50  # joint_states and voltage_applied
 RESTART_GAP = 1.0  # s: a fresh state this long after the estimate's time starts it again
 
 
@@ -80,9 +80,11 @@ class StateFeedbackController(Node):
         self._applied = collections.deque(maxlen=QUEUE_DEPTH)
         sensor_qos = QoSProfile(depth=QUEUE_DEPTH, reliability=ReliabilityPolicy.BEST_EFFORT)
         # created before joint_states: when both are waiting, the executor serves this first
-        self.create_subscription(Float64, 'voltage_applied', self._on_applied, sensor_qos)
+        self._applied_sub = self.create_subscription(Float64, 'voltage_applied',
+                                                     self._on_applied, sensor_qos)
         # best effort matches the interface's reliable publisher too, and never queues old states
-        self.create_subscription(JointState, 'joint_states', self._on_joint_state, sensor_qos)
+        self._joint_sub = self.create_subscription(JointState, 'joint_states',
+                                                   self._on_joint_state, sensor_qos)
         self.create_timer(min(0.05, self.settings.measurement_timeout / 4), self._watch)
         self.get_logger().info(
             f'state feedback ({self.settings.design or "design"}; states '
@@ -100,13 +102,32 @@ class StateFeedbackController(Node):
         self.law.limit = settings.output_limit
         self.law.integral_limit = settings.integral_limit
 
-    def _on_applied(self, message: Float64) -> None:
-        self._applied.append(message.data)
+    def _on_applied(self, message: Float64, info=None) -> None:
+        self._applied.append((_source_ns(info), message.data))
 
-    def _take_applied(self) -> list:
-        """The voltages applied over the periods up to this joint state, oldest first."""
-        values = list(self._applied)
+    def _drain(self, subscription, callback) -> None:
+        """Take what else is waiting on ``subscription`` now (the executor takes one message
+        per wake-up: a loop slower than the interface's would otherwise work on ever older
+        states, a queue's depth behind)"""
+        with subscription.handle:
+            while (taken := subscription.handle.take_message(subscription.msg_type,
+                                                             False)) is not None:
+                callback(*taken)
+
+    def _take_applied(self, source_ns) -> list:
+        """The voltages applied over the periods up to this joint state, oldest first: those
+        the interface published before it (by the DDS source timestamps: the two topics may
+        arrive in either order); later ones are kept for the next state."""
+        self._drain(self._applied_sub, self._on_applied)
+        if source_ns is None:
+            values = [value for _, value in self._applied]
+            self._applied.clear()
+            return values
+        values = [value for stamp, value in self._applied if stamp is None or stamp <= source_ns]
+        later = [(stamp, value) for stamp, value in self._applied
+                 if stamp is not None and stamp > source_ns]
         self._applied.clear()
+        self._applied.extend(later)
         return values
 
     def _unusable(self, why: str) -> None:
@@ -116,8 +137,15 @@ class StateFeedbackController(Node):
         self.law.restart()
         self.output.publish(0.0)
 
-    def _on_joint_state(self, message: JointState) -> None:
+    def _on_joint_state(self, message: JointState, info=None) -> None:
         self._note_arrival()
+        newest = [message, info]
+
+        def keep(later, later_info):
+            self._note_arrival()
+            newest[:] = later, later_info
+        self._drain(self._joint_sub, keep)  # the newest state only: the rest are past
+        message, info = newest
         sample = parse_joint_state(message, self.settings.motor_joint_name,
                                    self.settings.load_joint_name)
         if sample is None:
@@ -137,7 +165,7 @@ class StateFeedbackController(Node):
                 self._bad = False
                 self.get_logger().info('measurements finite again: controlling')
         elif self.staleness.stale or self.law.prior is None:
-            self._applied.clear()
+            self._take_applied(_source_ns(info))
             return  # nothing new to start from: the watchdog keeps publishing 0 V
         arrival = time.monotonic_ns()
         if new:
@@ -159,7 +187,7 @@ class StateFeedbackController(Node):
                 self.law.restart()
                 periods = 1
         y = np.array([getattr(sample, name) for name in self.measured]) if new else None
-        applied = self._take_applied()  # taken in any case: none of it is for a later state
+        applied = self._take_applied(_source_ns(info))  # taken in any case: none of it is for a later state
         if self.law.prior is None:
             applied = []  # the estimate starts from this measurement
         volts = self.law.step(y, self.setpoint.value, periods=max(1, periods), applied=applied)
@@ -187,6 +215,12 @@ class StateFeedbackController(Node):
         if self.staleness.check():
             self.law.restart()
             self.output.publish(0.0)
+
+
+def _source_ns(info) -> int | None:
+    """The publisher's time of a message (DDS source timestamp, ns), None where unknown."""
+    stamp = info.get('source_timestamp') if info else None
+    return stamp or None
 
 
 def main(args=None) -> int:
