@@ -94,10 +94,14 @@ def print_table(rows):
 
 
 def through_nodes(design):
-    """The nominal case with the simulator and state_feedback_controller nodes in real time."""
+    """The nominal case with the simulator and state_feedback_controller nodes in real time.
+    The response is the simulator's own record of every period (``record_file``): a
+    subscriber here would drop samples on a loaded machine and squeeze the time axis."""
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
     from std_msgs.msg import Float64
+
+    from conveyor_ros.twin import data
     domain = 1 + os.getpid() % 100
     env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', ROS_DOMAIN_ID=str(domain),
                PYTHONPATH=ROOT + os.pathsep + os.environ.get('PYTHONPATH', ''))
@@ -105,32 +109,36 @@ def through_nodes(design):
     os.environ.update(ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
     folder = tempfile.mkdtemp()
     path = os.path.join(folder, 'controller.yaml')
+    record = os.path.join(folder, 'run.mcap')
     write_params_file(path, design.settings.replace(setpoint=SETPOINT), ['benchmark'])
     context = rclpy.context.Context()
     rclpy.init(context=context, domain_id=domain)
     node = rclpy.create_node('benchmark', context=context)
-    loads, volts = [], []
-    node.create_subscription(Float64, '/load_position', lambda m: loads.append(m.data), 1000)
-    node.create_subscription(Float64, '/voltage_applied', lambda m: volts.append(m.data), 1000)
+    seen = {'count': 0, 'moved_at': None}
+
+    def on_applied(message):
+        seen['count'] += 1
+        if message.data != 0.0 and seen['moved_at'] is None:
+            seen['moved_at'] = time.monotonic()
+    node.create_subscription(Float64, '/voltage_applied', on_applied, 10)
     executor = SingleThreadedExecutor(context=context)
     executor.add_node(node)
     sim = subprocess.Popen([sys.executable, '-m', 'conveyor_ros.nodes.simulator', '--ros-args',
-                            '-p', 'command_timeout:=0.0'], env=env, cwd=ROOT,
-                           stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
+                            '-p', 'command_timeout:=0.0', '-p', f'record_file:={record}'],
+                           env=env, cwd=ROOT, stdout=subprocess.DEVNULL,
+                           stderr=subprocess.STDOUT)
     controller = None
     try:
         deadline = time.monotonic() + 30.0
-        while len(volts) < 100 and time.monotonic() < deadline:
+        while seen['count'] < 100 and time.monotonic() < deadline:
             executor.spin_once(timeout_sec=0.05)
-        loads.clear()
-        volts.clear()
         controller = subprocess.Popen([sys.executable, '-m',
                                        'conveyor_ros.nodes.state_feedback_controller',
                                        '--ros-args', '--params-file', path], env=env, cwd=ROOT,
                                       stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
-        # from the first non-zero voltage (the controller's start) for DURATION s of samples
-        while (not volts or max(map(abs, volts)) == 0.0 or len(volts) - first_move(volts)
-               < DURATION * RATE) and time.monotonic() < deadline + 60.0:
+        # from the controller's first non-zero voltage on for DURATION s (and a margin)
+        while (seen['moved_at'] is None or time.monotonic() - seen['moved_at'] < DURATION + 1.0) \
+                and time.monotonic() < deadline + 60.0:
             executor.spin_once(timeout_sec=0.05)
     finally:
         for process in (controller, sim):
@@ -140,11 +148,13 @@ def through_nodes(design):
         executor.shutdown()
         node.destroy_node()
         rclpy.try_shutdown(context=context)
+    run = data.load(record)
+    volts = list(run.voltage)
     start = max(0, first_move(volts) - 1)
-    n = min(len(loads), len(volts)) - start
-    x = np.array(loads[start:start + n])
-    u = np.array(volts[start:start + n])
-    return dz.Response(np.arange(n) / RATE, x, u, SETPOINT)
+    n = min(len(volts) - start, int(DURATION * RATE))
+    x = np.asarray(run.signals['x_m'][start:start + n])
+    u = np.asarray(run.voltage[start:start + n])
+    return dz.Response(np.asarray(run.time[start:start + n]) - run.time[start], x, u, SETPOINT)
 
 
 def first_move(volts):

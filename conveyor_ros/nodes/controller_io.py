@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import time
 
 from rclpy.duration import Duration
@@ -133,6 +134,25 @@ def parse_joint_state(message, motor_joint: str, load_joint: str) -> JointSample
     return JointSample(stamp.sec * 10**9 + stamp.nanosec,
                        entry(message.position, motor), entry(message.velocity, motor),
                        entry(message.effort, motor), entry(message.position, load))
+
+
+def raise_priority(node, priority: int) -> str:
+    """SCHED_FIFO ``priority`` for every thread of this process (the executor's and the DDS
+    threads that deliver its messages): at normal scheduling a loaded machine takes the CPU
+    from the controller for tens, at times hundreds, of milliseconds while the interface's
+    real-time loop keeps the plant running on the last command. 0: normal scheduling. Not
+    granted: a warning, and it runs on. Returns what it got (for the log)."""
+    if not priority:
+        return 'normal scheduling (realtime_priority 0)'
+    try:
+        for thread in os.listdir('/proc/self/task'):
+            os.sched_setscheduler(int(thread), os.SCHED_FIFO, os.sched_param(priority))
+    except (PermissionError, OSError) as error:
+        node.get_logger().warning(f'realtime_priority {priority} not granted ({error}); '
+                                  f'running with normal scheduling: on a loaded machine the '
+                                  f'controller may miss periods')
+        return f'normal scheduling (SCHED_FIFO {priority} not granted)'
+    return f'SCHED_FIFO {priority}'
 
 
 def run_controller(node_class, args=None) -> int:

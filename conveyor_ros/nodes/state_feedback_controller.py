@@ -45,6 +45,7 @@ from .controller_io import (
     Throttle,
     VoltageOutput,
     parse_joint_state,
+    raise_priority,
     run_controller,
 )
 from .params import bind, declare_settings
@@ -86,10 +87,11 @@ class StateFeedbackController(Node):
         self._joint_sub = self.create_subscription(JointState, 'joint_states',
                                                    self._on_joint_state, sensor_qos)
         self.create_timer(min(0.05, self.settings.measurement_timeout / 4), self._watch)
+        scheduling = raise_priority(self, self.settings.realtime_priority)
         self.get_logger().info(
             f'state feedback ({self.settings.design or "design"}; states '
             f'{self.settings.state_names}) on {", ".join(self.measured)}: setpoint '
-            f'{self.setpoint.value:g} m, limit {self.settings.output_limit:g} V')
+            f'{self.setpoint.value:g} m, limit {self.settings.output_limit:g} V, {scheduling}')
 
     def _retune(self, changes: dict) -> None:
         settings = dataclasses.replace(self.settings, **changes)
