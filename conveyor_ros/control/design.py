@@ -61,6 +61,8 @@ class DesignOptions:
     noise: dict = dataclasses.field(default_factory=dict)  # over DEFAULT_NOISE
     process_noise: dict = dataclasses.field(default_factory=dict)  # over DEFAULT_PROCESS_NOISE
     voltage_limit: float = 24.0
+    input_delay: int = 0  # periods from a state to its command's first period (law.py)
+    applied_offset: int = -1  # which period voltage_applied is for (law.py)
     alpha: float = 0.0
     q: float = 0.5
 
@@ -247,16 +249,31 @@ def design(params: PlantParameters, options: DesignOptions = DesignOptions()) ->
                                             method='zoh')
     bd = bd[:, 0]
 
-    # --- feedback on [state, integral]: xi_k+1 = xi_k + T (r - C_x x_k)
-    a_aug = np.zeros((n + 1, n + 1))
+    # --- feedback on [state, w_k .. w_k+d-1, integral]: xi_k+1 = xi_k + T (r - C_x x_k);
+    # with an input delay d the state is augmented by the voltages already commanded
+    # (x_k+1 = A_d x_k + B_d w_k, w shifts, the new u_k is w_k+d)
+    d = int(options.input_delay)
+    if not 0 <= d <= 20:
+        raise ValueError(f'input_delay {options.input_delay!r} is invalid: allowed 0 .. 20 '
+                         f'periods')
+    size = n + d + 1
+    a_aug = np.zeros((size, size))
     a_aug[:n, :n] = ad
-    a_aug[n, :n] = -period * cx
-    a_aug[n, n] = 1.0
-    b_aug = np.append(bd, 0.0)[:, None]
+    b_aug = np.zeros((size, 1))
+    if d:
+        a_aug[:n, n] = bd
+        for i in range(d - 1):
+            a_aug[n + i, n + i + 1] = 1.0
+        b_aug[n + d - 1, 0] = 1.0
+    else:
+        b_aug[:n, 0] = bd
+    a_aug[n + d, :n] = -period * cx
+    a_aug[n + d, n + d] = 1.0
     if options.method == 'lqr':
         weights = _merged(DEFAULT_WEIGHTS, options.weights, 'weight',
                           dm.states + ['integral', 'voltage'])
-        q_full = np.diag([weights.get(name, 0.0) for name in dm.states] + [weights['integral']])
+        q_full = np.diag([weights.get(name, 0.0) for name in dm.states] + [0.0] * d
+                         + [weights['integral']])
         if weights['voltage'] <= 0.0:
             raise ValueError('weight voltage=0 is invalid: allowed a number > 0 (R of the LQR)')
         r = np.array([[weights['voltage']]])
@@ -270,11 +287,17 @@ def design(params: PlantParameters, options: DesignOptions = DesignOptions()) ->
                 raise ValueError(f'{len(options.poles)} poles given: allowed {n + 1} (the '
                                  f'{n} design states {", ".join(dm.states)} and the integrator)')
             target = np.exp(np.array(options.poles, dtype=complex) * period)
+            # the delay's states get poles near the origin (the delay itself; distinct, as
+            # one input can place each pole once)
+            target = np.concatenate([target, np.linspace(0.0, 0.01, d)])
         else:
-            target = default_poles(a_aug, period, options.bandwidth)
+            plain = np.zeros((n + 1, n + 1))
+            plain[:n, :n], plain[n, :n], plain[n, n] = ad, -period * cx, 1.0
+            target = np.concatenate([default_poles(plain, period, options.bandwidth),
+                                     np.linspace(0.0, 0.01, d)])
         placed = scipy.signal.place_poles(a_aug, b_aug, target)
         gain = placed.gain_matrix[0]
-    k, ki = gain[:n], float(gain[n])
+    k, kw, ki = gain[:n], gain[n:n + d], float(gain[n + d])
 
     # --- feedforward: the rest state at x_m = 1 m and the voltage that holds it
     square = np.zeros((n + 1, n + 1))
@@ -309,49 +332,67 @@ def design(params: PlantParameters, options: DesignOptions = DesignOptions()) ->
         plant_a=tuple(ad.ravel()), plant_b=tuple(bd), output_c=tuple(c.ravel()),
         observer_gain=tuple(m_gain.ravel()), process_covariance=tuple(qd.ravel()),
         noise_variance=tuple(np.diag(rv)), prior_covariance=tuple(pp.ravel()),
-        feedback_gain=tuple(k), integral_gain=ki,
+        feedback_gain=tuple(k), integral_gain=ki, input_delay=d, delay_gain=tuple(kw),
+        applied_offset=int(options.applied_offset),
         load_row=tuple(cx), reference_state=tuple(nz), reference_voltage=nu)
     return Design(options, dm, settings, ad, bd, c, m_gain, k, ki, cx, nz, nu,
                   controller_poles, observer_poles)
 
 
 # ------------------------------------------------------------------------------- analysis
+def controller_matrices(settings: StateFeedbackSettings):
+    """The controller as the law runs it, linear (unclamped, r = 0, every period measured):
+    state s = [prior estimate, the voltages commanded for the next input_delay periods,
+    integrator], s' = A_k s + B_k y, and w = C_k s + D_k y the voltage the plant holds over
+    this period (the output itself when input_delay is 0). Read off the law's own step, one
+    unit vector at a time, independently of how the design computed its gains."""
+    law = StateFeedbackLaw(settings.replace(setpoint_rate=0.0, integral_limit=1000.0,
+                                            output_limit=1000.0))
+    n, d, m = law.n, law.delay, law.m
+    size = n + d + 1
+    eps = 1e-6  # small: nothing clamps
+
+    def run(state, y):
+        law.prior = state[:n].copy()
+        law.commanded = list(state[n:n + d])
+        law.integral = float(state[n + d])
+        law.held, law.known = 0.0, {}
+        law.P = law.P_steady.copy() if law.tracking else None
+        law.step(y, 0.0)
+        return (np.concatenate([law.prior, law.commanded, [law.integral]]), law.held)
+    ak, bk = np.zeros((size, size)), np.zeros((size, m))
+    ck, dk = np.zeros(size), np.zeros(m)
+    for j in range(size):
+        unit = np.zeros(size)
+        unit[j] = eps
+        after, held = run(unit, np.zeros(m))
+        ak[:, j], ck[j] = after / eps, held / eps
+    for j in range(m):
+        unit = np.zeros(m)
+        unit[j] = eps
+        after, held = run(np.zeros(size), unit)
+        bk[:, j], dk[j] = after / eps, held / eps
+    return law, ak, bk, ck, dk
+
+
 def closed_loop_matrix(settings: StateFeedbackSettings) -> np.ndarray:
     """The discrete closed loop of the design model and the controller as ``settings`` say
-    (unclamped, r = 0), state [plant x, prior estimate, integrator]: built from the
-    controller's own equations, independently of how the design computed its poles."""
-    law = StateFeedbackLaw(settings)
-    n = law.n
-    ad, bd, c, m, k, ki, cx, t = law.Ad, law.Bd, law.C, law.M, law.K, law.Ki, law.Cx, law.period
-    i_mc = np.eye(n) - m @ c
-    # x_hat = (I - M C) prior + M C x;  u = -K x_hat - Ki xi
-    u_x, u_p, u_xi = -k @ m @ c, -k @ i_mc, -ki
-    top = np.hstack([ad + np.outer(bd, u_x), np.outer(bd, u_p), bd[:, None] * u_xi])
-    mid = np.hstack([ad @ m @ c + np.outer(bd, u_x), ad @ i_mc + np.outer(bd, u_p),
-                     bd[:, None] * u_xi])
-    bottom = np.hstack([-t * cx @ m @ c, -t * cx @ i_mc, [1.0]])[None, :]
-    return np.vstack([top, mid, bottom])
+    (unclamped, r = 0), state [plant x, controller state (``controller_matrices``)]."""
+    law, ak, bk, ck, dk = controller_matrices(settings)
+    ad, bd, c = law.Ad, law.Bd, law.C
+    top = np.hstack([ad + np.outer(bd, dk @ c), np.outer(bd, ck)])
+    bottom = np.hstack([bk @ c, ak])
+    return np.vstack([top, bottom])
 
 
 def loop_transfer(settings: StateFeedbackSettings, omega: np.ndarray) -> np.ndarray:
     """L(e^{j omega T}) with the loop broken at the plant input (the voltage): plant
-    P = (A_d, B_d, C), controller from y to u with its own u fed to its estimator; the loop is
-    1 + L = 0."""
-    law = StateFeedbackLaw(settings)
-    n = law.n
-    ad, bd, c, m, k, ki, cx, t = law.Ad, law.Bd, law.C, law.M, law.K, law.Ki, law.Cx, law.period
-    i_mc = np.eye(n) - m @ c
-    # controller state [prior, xi], input y, output u = ck s + dk y
-    ck = np.append(-k @ i_mc, -ki)
-    dk = -k @ m
-    ak = np.zeros((n + 1, n + 1))
-    ak[:n, :n] = ad @ i_mc + np.outer(bd, ck[:n])
-    ak[:n, n] = bd * ck[n]
-    ak[n, :n] = -t * cx @ i_mc
-    ak[n, n] = 1.0
-    bk = np.vstack([ad @ m + np.outer(bd, dk), -t * (cx @ m)[None, :]])
-    z = np.exp(1j * omega * t)
-    eye_p, eye_k = np.eye(n), np.eye(n + 1)
+    P = (A_d, B_d, C), controller from y to the voltage it holds over each period, with its
+    own commands fed to its estimator; the loop is 1 + L = 0."""
+    law, ak, bk, ck, dk = controller_matrices(settings)
+    ad, bd, c, n = law.Ad, law.Bd, law.C, law.n
+    z = np.exp(1j * omega * law.period)
+    eye_p, eye_k = np.eye(n), np.eye(len(ak))
     plant = np.linalg.solve(z[:, None, None] * eye_p - ad, np.broadcast_to(bd, (len(z), n))[..., None])
     y = np.einsum('mn,fnk->fmk', c, plant)  # (f, m, 1): y per unit u
     inner = np.linalg.solve(z[:, None, None] * eye_k - ak, np.einsum('nm,fmk->fnk', bk, y))
@@ -442,7 +483,8 @@ def step_on_model(d: Design, setpoint: float = 0.5, duration: float = 6.0) -> Re
     times, loads, volts = [], [], []
     for k in range(steps + 1):
         y = d.C @ x
-        u = law.step(y, setpoint) if k < steps else 0.0
+        # the plant holds w_k, the voltage commanded for this period (u itself without delay)
+        u = (law.step(y, setpoint), law.held)[1] if k < steps else 0.0
         times.append(k * d.period)
         loads.append(float(d.Cx @ x))
         volts.append(u)
@@ -486,7 +528,8 @@ def state_feedback_controller(law: StateFeedbackLaw, setpoint: float):
                        'motor_velocity': feedback.motor_velocity,
                        'load_position': feedback.load_position,
                        'motor_effort': feedback.motor_torque}[name] for name in names])
-        return law.step(y, setpoint)
+        law.step(y, setpoint)
+        return law.held  # the voltage commanded for this period (the output without delay)
     return controller
 
 

@@ -21,6 +21,13 @@ not always get u_k (a late interface catches up periods back to back with an old
 the watchdog; the interface's own limit): given the voltage u'_k really applied over period k
 (the interface's ``voltage_applied``), the next step corrects the prior by B_d (u'_k - u_k)
 before its measurement update.
+
+With ``input_delay`` d > 0 (the driver: its state is older than the command it sends) u_k is
+first held over period k + d: the feedback also weighs the d voltages already commanded for
+periods k .. k+d-1 (``delay_gain``, the design's state augmented by them), and the prediction
+uses w_k, the voltage commanded for period k. ``voltage_applied`` tells which voltage the plant
+really holds over which period (``applied_offset``): known ones replace the assumed ones, in
+the prediction and in the feedback alike.
 """
 from __future__ import annotations
 
@@ -104,6 +111,20 @@ class StateFeedbackSettings(Settings):
     prior_covariance: tuple = _numbers('', 'P, n x n: the steady-state prior covariance '
                                        '(every period measured)')
     feedback_gain: tuple = _numbers('V per state unit', 'K, n: u = -K x ...')
+    input_delay: int = setting(0, 'd: periods from a joint state to the period its command is '
+                               'first held over (0: the simulator, which applies it over the '
+                               'period that starts at the state; 2: the driver, whose state is '
+                               'sampled a period before its cycle writes the last command)',
+                               min=0, max=20, read_only=True)
+    delay_gain: tuple = _numbers('V/V', 'K_w, input_delay: ... - K_w (w - N_u r), w the '
+                                 'voltages already commanded for the next input_delay periods')
+    applied_offset: int = setting(-1, 'the voltage_applied published with a joint state is the '
+                                  'voltage held over the period that starts this many periods '
+                                  'after the state: -1 for the simulator (the period that ends '
+                                  'at it), +1 for the driver in CiA 402 sync mode or with VESC '
+                                  'status every period (its state is a period old, its '
+                                  'voltage_applied the command it just sent)', min=-20, max=20,
+                                  read_only=True)
     integral_gain: float = _field(0.0, 'V/(m s)', 'K_i: ... - K_i xi, xi the integral of '
                                   'the load position error', -1e9, 1e9)
     load_row: tuple = _numbers('', 'C_x, n: load position x_m = C_x x')
@@ -136,7 +157,8 @@ class StateFeedbackSettings(Settings):
                                  'design ... --out controller.yaml` and load it with '
                                  '--params-file controller.yaml')
         sizes = [('plant_a', n * n), ('plant_b', n), ('output_c', m * n),
-                 ('observer_gain', n * m), ('load_row', n), ('reference_state', n)]
+                 ('observer_gain', n * m), ('load_row', n), ('reference_state', n),
+                 ('delay_gain', self.input_delay)]
         if self.process_covariance or self.noise_variance or self.prior_covariance:
             sizes += [('process_covariance', n * n), ('noise_variance', m),
                       ('prior_covariance', n * n)]
@@ -213,6 +235,9 @@ class StateFeedbackLaw:
             self.Qd = np.array(settings.process_covariance).reshape(n, n)
             self.R = np.diag(settings.noise_variance)
             self.P_steady = np.array(settings.prior_covariance).reshape(n, n)
+        self.delay = settings.input_delay
+        self.Kw = np.array(settings.delay_gain)
+        self.applied_offset = settings.applied_offset
         self.P = None
         self.prior = None  # x-_k; None until the first measurement
         self.estimate = np.zeros(n)  # x_k of the last step
@@ -220,6 +245,11 @@ class StateFeedbackLaw:
         self.clamped = False
         self.reference = None  # the reference of the last step (m)
         self.output = 0.0  # V, of the last step
+        self.held = 0.0  # V: w_k, what the prior was predicted with over the last step's period
+        # V: the voltages commanded for the periods after it (d of them; the last one is the
+        # output, held beyond), and those voltage_applied told (period offset -> V)
+        self.commanded: list = [0.0] * self.delay
+        self.known: dict = {}
 
     def initialize(self, y: np.ndarray) -> None:
         """Start the estimate at rest at the measured position, corrected (least norm) to the
@@ -241,33 +271,45 @@ class StateFeedbackLaw:
 
     def step(self, y: np.ndarray | None, setpoint: float, integrate: bool = True,
              periods: int = 1, applied=()) -> float:
-        """One period: the voltage to hold over it. ``y`` None: no new measurement this period
-        (the prediction stands in); ``integrate`` False holds the integrator. ``periods`` > 1:
-        y comes that many periods after the prior (states missed in between): the prior is
-        first carried over the missed ones. ``applied``: the voltages the plant really got
-        over the periods since the last step, oldest first (the last one the period that ends
-        at y; fewer than ``periods``: the latest ones); where a value is missing (or not
-        finite) the prediction keeps this law's own last output."""
+        """One period: the voltage to hold from period k + input_delay on. ``y`` None: no new
+        measurement this period (the prediction stands in); ``integrate`` False holds the
+        integrator. ``periods`` > 1: y comes that many periods after the prior (states missed
+        in between): the prior is first carried over the missed ones. ``applied``: the
+        voltage_applied values since the last step, oldest first; the last one is for the
+        period ``applied_offset`` periods after this state, each one before it a period
+        earlier. Where a voltage is not known (or not finite) the prediction and the feedback
+        take the one this law commanded for that period (held: the last one)."""
         if self.prior is None:
             if y is None:
                 return 0.0
             self.initialize(y)
             periods = 1
             applied = ()
+            self.known = {}
+            self.held = self.output
+            self.commanded = [self.output] * self.delay
         if self.tracking and self.P is None:
             self.P = self.P_steady.copy()  # a prior set from outside
         periods = max(1, int(periods))
-        # the voltage of each period, oldest first: the really applied, or the own output
-        volts = [self.output] * periods
-        applied = list(applied)[-periods:]
-        for i, value in enumerate(applied, start=periods - len(applied)):
+        # offsets from the last step's state (period 0, the one the prior's prediction used)
+        known = dict(self.known)  # voltage_applied told before, offsets from the last state
+        applied = list(applied)
+        for i, value in enumerate(reversed(applied)):
             if value is not None and math.isfinite(value):
-                volts[i] = float(value)
-        # the prior was predicted with the own output over the first period: correct it by
-        # the difference (linear), then carry it over the missed ones
-        self.prior = self.prior + self.Bd * (volts[0] - self.output)
-        for u_j in volts[1:]:
-            self.prior = self.Ad @ self.prior + self.Bd * u_j
+                known.setdefault(periods + self.applied_offset - i, float(value))
+
+        def voltage(j: int) -> float:
+            """Over period j (offset from the last step's state)."""
+            if j in known:
+                return known[j]
+            if j == 0:
+                return self.held
+            return self.commanded[j - 1] if j - 1 < len(self.commanded) else self.output
+        # the prior was predicted with w_0 = held: correct it by the difference (linear), then
+        # carry it over the missed periods
+        self.prior = self.prior + self.Bd * (voltage(0) - self.held)
+        for j in range(1, periods):
+            self.prior = self.Ad @ self.prior + self.Bd * voltage(j)
             self._predict_covariance()
         if y is None:
             x = self.prior
@@ -280,8 +322,12 @@ class StateFeedbackLaw:
                 keep = np.eye(self.n) - gain @ self.C  # Joseph form: P stays symmetric, >= 0
                 self.P = keep @ self.P @ keep.T + gain @ self.R @ gain.T
             x = self.prior + gain @ (y - self.C @ self.prior)
+        # the voltages already commanded for this period and the d - 1 after it
+        ahead = [voltage(periods + j) for j in range(self.delay)]
         setpoint = self._follow(setpoint, x, periods)
         unclamped = self.Nu * setpoint - self.K @ (x - self.Nz * setpoint) - self.Ki * self.integral
+        if self.delay:
+            unclamped -= float(self.Kw @ (np.array(ahead) - self.Nu * setpoint))
         if not math.isfinite(unclamped):  # the estimate ran away (the model is badly off)
             self.restart()
             self.output = 0.0
@@ -297,7 +343,13 @@ class StateFeedbackLaw:
                 self.integral = math.copysign(self.integral_limit / abs(self.Ki), self.integral)
         self.estimate = x
         self.output = u
-        self.prior = self.Ad @ x + self.Bd * u
+        self.known = {j - periods: v for j, v in known.items() if j >= periods}
+        if self.delay:
+            self.held = ahead[0]
+            self.commanded = ahead[1:] + [u]
+        else:
+            self.held = u
+        self.prior = self.Ad @ x + self.Bd * self.held
         self._predict_covariance()
         return u
 

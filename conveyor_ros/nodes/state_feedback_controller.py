@@ -173,6 +173,8 @@ class StateFeedbackController(Node):
         if new:
             self._fresh = (sample.stamp_ns, arrival)
         periods = 1
+        # taken in any case: none of it is for a later state
+        applied = self._take_applied(_source_ns(info))
         if self.law.prior is not None and self._prior_stamp is not None:
             if new:
                 target = sample.stamp_ns
@@ -181,7 +183,12 @@ class StateFeedbackController(Node):
                 # predict up to the time now, as far as this clock says since that state came
                 # (never past it: the next state will not be earlier than that)
                 target = self._fresh[0] + arrival - self._fresh[1]
-            periods = round((target - self._prior_stamp) / self._period_ns) + 1
+            elapsed = (target - self._prior_stamp) / self._period_ns + 1  # periods, by stamps
+            periods = round(elapsed)
+            if new and applied and abs(elapsed - len(applied)) < 1.0:
+                # the interface publishes one voltage_applied per cycle: the count of cycles,
+                # where the stamps (a drive's receive times) jitter with the driver's loop
+                periods = len(applied)
             if not new and periods < 1:
                 self.output.publish(self.law.output)  # still within the period predicted
                 return
@@ -189,7 +196,6 @@ class StateFeedbackController(Node):
                 self.law.restart()
                 periods = 1
         y = np.array([getattr(sample, name) for name in self.measured]) if new else None
-        applied = self._take_applied(_source_ns(info))  # taken in any case: none of it is for a later state
         if self.law.prior is None:
             applied = []  # the estimate starts from this measurement
         volts = self.law.step(y, self.setpoint.value, periods=max(1, periods), applied=applied)
