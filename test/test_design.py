@@ -28,19 +28,24 @@ def run_design(capsys, tmp_path, *args):
 
 def stepped_closed_loop(settings: StateFeedbackSettings) -> np.ndarray:
     """The closed loop's matrix from the law itself: each column is one period of (design
-    model, StateFeedbackLaw.step) from a unit state [plant x, prior estimate, integrator], with
-    the setpoint 0 and nothing clamped. Nothing of the design's formulas is used."""
+    model, StateFeedbackLaw.step) from a unit state [plant x, prior estimate, the voltages
+    commanded for the next input_delay periods, integrator], with the setpoint 0 and nothing
+    clamped; the plant holds what the law commanded for the period. Nothing of the design's
+    formulas is used."""
     law = StateFeedbackLaw(settings.replace(setpoint_rate=0.0, integral_limit=1000.0,
                                             output_limit=1000.0))
-    n = law.n
+    n, d = law.n, law.delay
+    size = 2 * n + d + 1
     columns = []
-    for j in range(2 * n + 1):
-        start = np.zeros(2 * n + 1)
+    for j in range(size):
+        start = np.zeros(size)
         start[j] = 1e-6  # small: nothing clamps
         x = start[:n]
-        law.prior, law.integral = start[n:2 * n].copy(), start[2 * n]
-        u = law.step(law.C @ x, 0.0)
-        columns.append(np.concatenate([law.Ad @ x + law.Bd * u, law.prior, [law.integral]]) / 1e-6)
+        law.prior, law.integral = start[n:2 * n].copy(), start[-1]
+        law.commanded, law.held = list(start[2 * n:2 * n + d]), 0.0
+        law.step(law.C @ x, 0.0)
+        columns.append(np.concatenate([law.Ad @ x + law.Bd * law.held, law.prior,
+                                       law.commanded, [law.integral]]) / 1e-6)
     return np.array(columns).T
 
 
@@ -48,10 +53,13 @@ def as_complex(pairs):
     return np.array([complex(re, im) for re, im in pairs])
 
 
-@pytest.mark.parametrize('model, method', [('linear', 'lqr'), ('linearized', 'lqr'),
-                                           ('linear', 'poles')])
-def test_printed_poles_are_those_of_the_discrete_closed_loop(capsys, tmp_path, model, method):
-    report, out = run_design(capsys, tmp_path, '--model', model, '--method', method)
+@pytest.mark.parametrize('model, method, delay', [('linear', 'lqr', 0), ('linearized', 'lqr', 0),
+                                                  ('linear', 'poles', 0), ('linear', 'lqr', 2),
+                                                  ('linear', 'poles', 1)])
+def test_printed_poles_are_those_of_the_discrete_closed_loop(capsys, tmp_path, model, method,
+                                                             delay):
+    report, out = run_design(capsys, tmp_path, '--model', model, '--method', method,
+                             '--input-delay', str(delay))
     settings = StateFeedbackSettings.from_mapping(load_ros_parameters(str(out)))
     printed = np.concatenate([as_complex(report['controller_poles']),
                               as_complex(report['observer_poles'])])
@@ -59,9 +67,16 @@ def test_printed_poles_are_those_of_the_discrete_closed_loop(capsys, tmp_path, m
     assert len(printed) == len(actual)
     # each eigenvalue of the loop is one that was printed, compared as s = ln z / T (rad/s):
     # poles placed close together are ill-conditioned, to some 1e-4 in z
-    s_printed, s_actual = np.log(printed) * 1000.0, np.log(actual) * 1000.0
-    for pole in s_actual:
+    # (poles at the origin, the delay's, compare in z: ln z is ill-conditioned there)
+    origin = np.abs(printed) < 1e-3
+    s_printed = np.log(printed[~origin]) * 1000.0
+    for z in actual:
+        if abs(z) < 1e-3:
+            assert origin.any(), (z, printed)
+            continue
+        pole = np.log(z) * 1000.0
         assert np.min(np.abs(s_printed - pole)) < 0.05 + 0.02 * abs(pole), (pole, s_printed)
+    assert np.sum(np.abs(actual) < 1e-3) == np.sum(origin)
     assert np.all(np.abs(actual) < 1.0)  # and the loop is stable
     margins = report['margins']
     assert margins['phase_margin_deg'] > 30.0 and margins['delay_margin'] > 0.002
@@ -168,3 +183,25 @@ def test_the_estimator_predicts_with_the_voltage_really_applied():
     told, untold = run(True), run(False)
     assert told['settling_time'] < 1.5 and told['peak_voltage'] < 5.0, told
     assert untold['peak_voltage'] > 20.0, untold  # the defect this guards against
+
+
+def test_the_setpoint_ramp_keeps_time_when_the_loop_steps_late():
+    """A loaded machine: the node steps only every g-th period (each step told periods=g).
+    The reference ramp (setpoint_rate) must advance by the time that passed, not by one
+    period a step: it used to ramp g times slower (1.7 s to settle at g = 2, never at 10)."""
+    d = design(PlantParameters(), DesignOptions(model='linear'))
+
+    def run(every):
+        law, state = d.law(), {'k': 0, 'u': 0.0}
+
+        def controller(feedback):
+            if state['k'] % every == 0:
+                y = np.array([feedback.motor_angle, feedback.motor_velocity,
+                              feedback.load_position, feedback.motor_torque])
+                state['u'] = law.step(y, 0.5, periods=every if state['k'] else 1)
+            state['k'] += 1
+            return state['u']
+        return metrics(run_on_plant(controller, PlantParameters(), 1000.0, 6.0))
+    every_period, every_tenth = run(1), run(10)
+    assert every_period['settling_time'] < 1.5, every_period
+    assert every_tenth['settling_time'] < every_period['settling_time'] + 0.2, every_tenth

@@ -89,6 +89,13 @@ def add_subcommands(subparsers) -> None:
                    help='measurement noise std. dev. by measurement name, SI (Kalman R)')
     p.add_argument('--process-noise', action='append', default=[], metavar='NAME=STD',
                    help='voltage=V (at the input) and force=N (on the load), Kalman Q')
+    p.add_argument('--input-delay', type=int, default=0, metavar='D',
+                   help='periods from a joint state to the period its command is first held '
+                   'over: 0 for the simulator, 2 for the driver (default 0)')
+    p.add_argument('--applied-offset', type=int, default=-1, metavar='A',
+                   help='voltage_applied with a joint state is the voltage of the period '
+                   'starting A periods after it: -1 for the simulator, +1 for the driver '
+                   '(default -1)')
     p.add_argument('--voltage-limit', type=positive_float, default=24.0,
                    help='the output clamp, V (the node\'s output_limit)')
     p.add_argument('--integral-limit', type=positive_float, default=None,
@@ -136,7 +143,8 @@ def cmd_design(args) -> int:
         bandwidth=args.bandwidth, measurements=measurements,
         noise=_assignments(args.noise, '--noise'),
         process_noise=_assignments(args.process_noise, '--process-noise'),
-        voltage_limit=args.voltage_limit, alpha=args.alpha, q=args.q)
+        voltage_limit=args.voltage_limit, input_delay=args.input_delay,
+        applied_offset=args.applied_offset, alpha=args.alpha, q=args.q)
     result = dz.design(params, options)
     changes = {'setpoint': args.setpoint}
     if args.integral_limit is not None:
@@ -187,6 +195,7 @@ def cmd_design(args) -> int:
         'rate_hz': args.rate_hz, 'method': args.method, 'states': s.state_names.split(','),
         'left_out': result.model.left_out, 'measurements': list(result.settings.measured),
         'feedback_gain': list(s.feedback_gain), 'integral_gain': s.integral_gain,
+        'input_delay': s.input_delay, 'delay_gain': list(s.delay_gain),
         'reference_state': list(s.reference_state), 'reference_voltage': s.reference_voltage,
         'observer_gain': result.M.tolist(),
         'controller_poles': _complex(_sorted(result.controller_poles)),
@@ -204,6 +213,9 @@ def cmd_design(args) -> int:
         print(f'  left out: {line}')
     with np.printoptions(precision=5, suppress=False, linewidth=150):
         print(f'feedback gain K [V per state unit] = {np.array(s.feedback_gain)}')
+        if s.input_delay:
+            print(f'input delay {s.input_delay} periods: gain on the voltages already '
+                  f'commanded K_w = {np.array(s.delay_gain)}')
         print(f'integral gain K_i = {s.integral_gain:.6g} V/(m s); feedforward N_u = '
               f'{s.reference_voltage:.6g} V/m, N_z = {np.array(s.reference_state)}')
         print(f'observer gain M ({len(result.M)} x {result.M.shape[1]}, columns '
