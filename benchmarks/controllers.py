@@ -96,8 +96,10 @@ def print_table(rows):
 def through_nodes(design):
     """The nominal case with the simulator and state_feedback_controller nodes in real time.
     The response is the simulator's own record of every period (``record_file``): a
-    subscriber here would drop samples on a loaded machine and squeeze the time axis."""
+    subscriber here would drop samples on a loaded machine and squeeze the time axis. Returns
+    it and the simulator's timing (its last diagnostics)."""
     import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
     from rclpy.executors import SingleThreadedExecutor
     from std_msgs.msg import Float64
 
@@ -121,6 +123,15 @@ def through_nodes(design):
         if message.data != 0.0 and seen['moved_at'] is None:
             seen['moved_at'] = time.monotonic()
     node.create_subscription(Float64, '/voltage_applied', on_applied, 10)
+    timing = {}  # the simulator's own timing (diagnostics): how late its loop ran
+
+    def on_diagnostics(message):
+        for status in message.status:
+            values = {v.key: v.value for v in status.values}
+            if 'lateness_max' in values:
+                timing.update({k: values[k] for k in ('lateness_max', 'overruns',
+                                                      'command_to_state_max')})
+    node.create_subscription(DiagnosticArray, '/diagnostics', on_diagnostics, 10)
     executor = SingleThreadedExecutor(context=context)
     executor.add_node(node)
     sim = subprocess.Popen([sys.executable, '-m', 'conveyor_ros.nodes.simulator', '--ros-args',
@@ -154,7 +165,8 @@ def through_nodes(design):
     n = min(len(volts) - start, int(DURATION * RATE))
     x = np.asarray(run.signals['x_m'][start:start + n])
     u = np.asarray(run.voltage[start:start + n])
-    return dz.Response(np.asarray(run.time[start:start + n]) - run.time[start], x, u, SETPOINT)
+    return (dz.Response(np.asarray(run.time[start:start + n]) - run.time[start], x, u, SETPOINT),
+            timing)
 
 
 def first_move(volts):
@@ -171,9 +183,15 @@ def main():
     print(f'offline, {DURATION:g} s each ({time.perf_counter() - started:.1f} s wall):')
     print_table(rows)
     if args.node:
-        response = through_nodes(nominal_design)
+        response, timing = through_nodes(nominal_design)
         m = dz.metrics(response)
         print(f'{"nominal, through the nodes":<26}{"":<44}{fmt(m):<52}{verdict("nominal", m)}')
+        # a simulator loop late by more than the design's delay margin (about 18 ms) runs the
+        # missed periods back to back on the last command: the controller cannot act meanwhile
+        print(f'  simulator loop: lateness max {float(timing.get("lateness_max", "nan")) * 1e3:.0f}'
+              f' ms, overruns {timing.get("overruns", "?")}, command to state max '
+              f'{float(timing.get("command_to_state_max", "nan")) * 1e3:.0f} ms; load '
+              f'{os.getloadavg()[0]:.1f}')
         figure_cases.insert(1, ('nominal, through the nodes (real time)', [
             ('state feedback', response.time, response.load_position, response.voltage, 'C0',
              '-'),

@@ -1,5 +1,6 @@
 """The driver node with a drive emulator on python-can's virtual bus (one process, see
-drive_rig.py), and the example PID controller unchanged in its own process."""
+drive_rig.py), and the example PID and the state-feedback controller unchanged in their own
+processes."""
 import signal
 import subprocess
 import sys
@@ -14,7 +15,12 @@ from ros_helpers import ROOT, diagnostic_values, ros_env
 from std_msgs.msg import Float64
 from std_srvs.srv import Trigger
 
+from conveyor_ros.control.design import DesignOptions, design
+from conveyor_ros.control.law import write_params_file
+from conveyor_ros.plant.parameters import PlantParameters
+
 PID = 'conveyor_ros.nodes.pid_controller'
+STATE_FEEDBACK = 'conveyor_ros.nodes.state_feedback_controller'
 PROTOCOLS = ['cia402', 'vesc']
 
 
@@ -122,6 +128,15 @@ def drive(probe, volts, seconds):
         time.sleep(0.01)
 
 
+def held_at(probe, loads, target, band=0.01, hold=2.0):
+    """The recorded load positions have stayed within ``band`` of ``target`` for ``hold`` s."""
+    with probe.lock:
+        if not loads or loads[-1][0] - loads[0][0] < hold:
+            return False
+        tail = [m.data for t, m in loads if t > loads[-1][0] - hold]
+    return max(abs(x - target) for x in tail) < band
+
+
 @pytest.mark.parametrize('protocol', PROTOCOLS)
 def test_pid_controller_unchanged_brings_load_to_setpoint(rig_factory, launch, probe, protocol):
     loads = probe.record(Float64, '/load_position')
@@ -130,14 +145,8 @@ def test_pid_controller_unchanged_brings_load_to_setpoint(rig_factory, launch, p
     finer = ('-p', 'drive.angle_source:=pid_pos') if protocol == 'vesc' else ()
     rig = start(rig_factory, probe, protocol, *finer)
     launch(PID, params={'setpoint': 0.3})
-
-    def held():
-        with probe.lock:
-            if not loads or loads[-1][0] - loads[0][0] < 2.0:
-                return False
-            tail = [m.data for t, m in loads if t > loads[-1][0] - 2.0]
-        return max(abs(x - 0.3) for x in tail) < 0.01
-    probe.wait_for(held, 90.0, 'the load held within 1 cm of 0.3 m for 2 s')
+    probe.wait_for(lambda: held_at(probe, loads, 0.3), 90.0,
+                   'the load held within 1 cm of 0.3 m for 2 s')
     values = diagnostics_now(probe)
     assert values['_level'] == 0, values
     assert values['backend'] == protocol
@@ -307,3 +316,54 @@ def test_enable_and_disable_are_the_lifecycle_transitions(rig_factory, probe, pr
     assert state() == 'active'
     drive_until_applied(probe, 4.0)
     assert rig.process.poll() is None, rig.text
+
+
+DRIVER_RATE = 200.0  # Hz: what driver and emulated drive sharing one process hold here
+#: feedback every control period: CiA 402 TPDOs on every SYNC (the master sends one after each
+#: command), VESC status frames every period (and its encoder position: see the PID test)
+FEEDBACK_EVERY_PERIOD = {
+    'cia402': ('-p', 'drive.feedback_mode:=sync', '-p', 'drive.tpdo1_sync_every:=1',
+               '-p', 'drive.tpdo2_sync_every:=1',
+               # room for this shared process's stalls, as the rig gives every other limit
+               '-p', 'drive.sync_timeout:=1.0'),
+    'vesc': ('-p', f'drive.status_period:={1.0 / DRIVER_RATE}', '-p', 'drive.angle_source:=pid_pos'),
+}
+
+
+@pytest.fixture(scope='module')
+def driver_controller_yaml(tmp_path_factory):
+    """The default design at the driver's rate, on what the driver measures (no load sensor:
+    its load_position is r theta), for the driver's timing: its state is sampled a period
+    before the cycle that publishes it, and the command goes out in the cycle after (input
+    delay 2); its voltage_applied is the command of the period after the state's. Gentler
+    than the simulator's default (voltage weight 10, a tenth of the load force noise): driver
+    and emulated drive share one process here, whose loop skips periods and stalls (seen: 16 %
+    of the periods skipped, 0.33 s late at worst); this design's delay margin is 40 ms, the
+    default's 13 ms."""
+    path = tmp_path_factory.mktemp('design') / 'controller.yaml'
+    d = design(PlantParameters(), DesignOptions(
+        model='linear', rate_hz=DRIVER_RATE, input_delay=2, applied_offset=1,
+        measurements=('motor_position', 'motor_velocity', 'motor_effort'),
+        process_noise={'force': 0.3}, weights={'voltage': 10.0}))
+    write_params_file(str(path), d.settings.replace(setpoint=0.3), ['test design'])
+    return str(path)
+
+
+@pytest.mark.parametrize('protocol', PROTOCOLS)
+def test_state_feedback_controller_through_the_driver_settles(rig_factory, launch, probe,
+                                                              driver_controller_yaml, protocol):
+    loads = probe.record(Float64, '/load_position')
+    rig = start(rig_factory, probe, protocol, '-p', f'rate_hz:={DRIVER_RATE}',
+                *FEEDBACK_EVERY_PERIOD[protocol])
+    controller = launch(STATE_FEEDBACK, params_file=driver_controller_yaml)
+    try:
+        probe.wait_for(lambda: held_at(probe, loads, 0.3), 150.0,
+                       'the load held within 1 cm of 0.3 m for 2 s', controller)
+    except AssertionError as error:  # what the driver said and last reported, to see why
+        raise AssertionError(f'{error}\ndriver diagnostics: {diagnostics_now(probe)}\n'
+                             f'driver output (tail):\n{rig.text[-3000:]}') from None
+    values = diagnostics_now(probe)
+    assert values['_level'] == 0, values
+    assert values['backend'] == protocol
+    assert rig.process.poll() is None, rig.text
+    assert 'Traceback' not in controller.text

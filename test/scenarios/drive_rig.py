@@ -84,7 +84,13 @@ def main(argv=None, on_emulator=None, on_exit=None):
     argv = sys.argv if argv is None else argv
     protocol, channel, ros_args = argv[1], argv[2], argv[3:]
     bus = BusConfig(interface='virtual', channel=channel)
-    emulator = make_emulator(protocol, make_plant(), bus)
+    # a drive.status_period the test gives is also the emulated VESC's status rate (else the
+    # emulator's default, 10 ms: the rig's own 0.2 s below only widens the driver's stale limit)
+    status_period = [arg.split(':=', 1)[1] for arg in ros_args
+                     if arg.startswith('drive.status_period:=')]
+    extra = {'status_period': float(status_period[-1])} if protocol == 'vesc' and status_period \
+        else {}
+    emulator = make_emulator(protocol, make_plant(), bus, **extra)
     if on_emulator is not None:
         on_emulator(emulator)
     emulator.open()
