@@ -82,10 +82,13 @@ class StateFeedbackSettings(Settings):
     measurement_timeout: float = _field(0.1, 's', 'no new joint state for this long: 0 V and '
                                         'a warning', 0.0, 60.0, low_inclusive=False, runtime=True)
     best_effort: bool = _flag(False, 'publish voltage_cmd best effort instead of reliable')
-    # below the interface's 50 (its loop) and 49 (its executor): the plant's loop goes first
-    realtime_priority: int = setting(40, 'SCHED_FIFO priority of the node\'s threads (0 = '
-                                     'normal scheduling; needs CAP_SYS_NICE or rtprio)',
-                                     min=0, max=98, read_only=True)
+    # opt-in: at SCHED_FIFO a 1 kHz Python controller and the interface's loop take both cores
+    # of a small machine, and everything at normal scheduling there starves (a test's probe,
+    # the interface's own DDS threads). 40 is below the interface's 50 (loop) and 49 (executor)
+    realtime_priority: int = setting(0, 'SCHED_FIFO priority of the node\'s threads (0 = '
+                                     'normal scheduling; e.g. 40, below the interface\'s loop; '
+                                     'needs CAP_SYS_NICE or rtprio)', min=0, max=98,
+                                     read_only=True)
     motor_joint_name: str = _text('motor', 'JointState name of the motor joint (as the '
                                   'interface\'s motor_joint_name)')
     load_joint_name: str = _text('load', 'JointState name of the load joint (as the '
