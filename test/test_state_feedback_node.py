@@ -1,6 +1,6 @@
 """The state_feedback_controller node from outside, as separate processes in their own domain:
 the designed controller against the simulator, and its 0 V on NaN measurements, on silence
-and on SIGTERM. (Through the driver: not yet, see docs/control.md.)"""
+and on SIGTERM. (Through the driver: test_driver_node.py.)"""
 import math
 import signal
 import time

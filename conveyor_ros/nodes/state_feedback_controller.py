@@ -14,11 +14,13 @@ missed periods; one with the stamp of the previous one (a drive whose feedback i
 the loop) is no new measurement, and the estimator's prediction stands in for it.
 
 The estimator predicts with the voltage the plant really got, not with its own output: the
-interface publishes ``voltage_applied`` in the same period as ``joint_states`` (a late
-interface catches up periods back to back with the command it had, older than the
-controller's latest). The values that arrived since the last joint state are those of the
-periods up to it (the interface publishes voltage_applied first; the subscription is served
-first); where one is missing (dropped, or later than its joint state) the own output stands in.
+interface publishes ``voltage_applied`` in the same cycle as ``joint_states``, just before it
+(a late interface catches up periods back to back with the command it had, older than the
+controller's latest). The values published before a joint state (DDS source timestamps) are
+those of the cycles up to it; which period each one is for is the design's
+``applied_offset`` (simulator -1, driver +1); where one is missing the law's own command
+stands in. Each callback works on the newest joint state waiting (a loop slower than the
+interface's would otherwise fall a queue's depth behind).
 
 Safety: a NaN/inf measurement publishes 0 V (and warns) and the estimate starts again from the
 next finite one; no new joint state for ``measurement_timeout`` publishes 0 V (and warns);
