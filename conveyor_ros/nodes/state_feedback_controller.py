@@ -14,11 +14,13 @@ missed periods; one with the stamp of the previous one (a drive whose feedback i
 the loop) is no new measurement, and the estimator's prediction stands in for it.
 
 The estimator predicts with the voltage the plant really got, not with its own output: the
-interface publishes ``voltage_applied`` in the same period as ``joint_states`` (a late
-interface catches up periods back to back with the command it had, older than the
-controller's latest). The values that arrived since the last joint state are those of the
-periods up to it (the interface publishes voltage_applied first; the subscription is served
-first); where one is missing (dropped, or later than its joint state) the own output stands in.
+interface publishes ``voltage_applied`` in the same cycle as ``joint_states``, just before it
+(a late interface catches up periods back to back with the command it had, older than the
+controller's latest). The values published before a joint state (DDS source timestamps) are
+those of the cycles up to it; which period each one is for is the design's
+``applied_offset`` (simulator -1, driver +1); where one is missing the law's own command
+stands in. Each callback works on the newest joint state waiting (a loop slower than the
+interface's would otherwise fall a queue's depth behind).
 
 Safety: a NaN/inf measurement publishes 0 V (and warns) and the estimate starts again from the
 next finite one; no new joint state for ``measurement_timeout`` publishes 0 V (and warns);
@@ -45,13 +47,14 @@ from .controller_io import (
     Throttle,
     VoltageOutput,
     parse_joint_state,
+    raise_priority,
     run_controller,
 )
 from .params import bind, declare_settings
 
 RATE_CHECK_AFTER = 500  # joint states before their rate is compared with rate_hz (once)
 RATE_TOLERANCE = 0.25  # relative
-QUEUE_DEPTH = 10  # joint_states and voltage_applied
+QUEUE_DEPTH = 50  # joint_states and voltage_applied
 RESTART_GAP = 1.0  # s: a fresh state this long after the estimate's time starts it again
 
 
@@ -80,14 +83,17 @@ class StateFeedbackController(Node):
         self._applied = collections.deque(maxlen=QUEUE_DEPTH)
         sensor_qos = QoSProfile(depth=QUEUE_DEPTH, reliability=ReliabilityPolicy.BEST_EFFORT)
         # created before joint_states: when both are waiting, the executor serves this first
-        self.create_subscription(Float64, 'voltage_applied', self._on_applied, sensor_qos)
+        self._applied_sub = self.create_subscription(Float64, 'voltage_applied',
+                                                     self._on_applied, sensor_qos)
         # best effort matches the interface's reliable publisher too, and never queues old states
-        self.create_subscription(JointState, 'joint_states', self._on_joint_state, sensor_qos)
+        self._joint_sub = self.create_subscription(JointState, 'joint_states',
+                                                   self._on_joint_state, sensor_qos)
         self.create_timer(min(0.05, self.settings.measurement_timeout / 4), self._watch)
+        scheduling = raise_priority(self, self.settings.realtime_priority)
         self.get_logger().info(
             f'state feedback ({self.settings.design or "design"}; states '
             f'{self.settings.state_names}) on {", ".join(self.measured)}: setpoint '
-            f'{self.setpoint.value:g} m, limit {self.settings.output_limit:g} V')
+            f'{self.setpoint.value:g} m, limit {self.settings.output_limit:g} V, {scheduling}')
 
     def _retune(self, changes: dict) -> None:
         settings = dataclasses.replace(self.settings, **changes)
@@ -100,13 +106,32 @@ class StateFeedbackController(Node):
         self.law.limit = settings.output_limit
         self.law.integral_limit = settings.integral_limit
 
-    def _on_applied(self, message: Float64) -> None:
-        self._applied.append(message.data)
+    def _on_applied(self, message: Float64, info=None) -> None:
+        self._applied.append((_source_ns(info), message.data))
 
-    def _take_applied(self) -> list:
-        """The voltages applied over the periods up to this joint state, oldest first."""
-        values = list(self._applied)
+    def _drain(self, subscription, callback) -> None:
+        """Take what else is waiting on ``subscription`` now (the executor takes one message
+        per wake-up: a loop slower than the interface's would otherwise work on ever older
+        states, a queue's depth behind)"""
+        with subscription.handle:
+            while (taken := subscription.handle.take_message(subscription.msg_type,
+                                                             False)) is not None:
+                callback(*taken)
+
+    def _take_applied(self, source_ns) -> list:
+        """The voltages applied over the periods up to this joint state, oldest first: those
+        the interface published before it (by the DDS source timestamps: the two topics may
+        arrive in either order); later ones are kept for the next state."""
+        self._drain(self._applied_sub, self._on_applied)
+        if source_ns is None:
+            values = [value for _, value in self._applied]
+            self._applied.clear()
+            return values
+        values = [value for stamp, value in self._applied if stamp is None or stamp <= source_ns]
+        later = [(stamp, value) for stamp, value in self._applied
+                 if stamp is not None and stamp > source_ns]
         self._applied.clear()
+        self._applied.extend(later)
         return values
 
     def _unusable(self, why: str) -> None:
@@ -116,8 +141,15 @@ class StateFeedbackController(Node):
         self.law.restart()
         self.output.publish(0.0)
 
-    def _on_joint_state(self, message: JointState) -> None:
+    def _on_joint_state(self, message: JointState, info=None) -> None:
         self._note_arrival()
+        newest = [message, info]
+
+        def keep(later, later_info):
+            self._note_arrival()
+            newest[:] = later, later_info
+        self._drain(self._joint_sub, keep)  # the newest state only: the rest are past
+        message, info = newest
         sample = parse_joint_state(message, self.settings.motor_joint_name,
                                    self.settings.load_joint_name)
         if sample is None:
@@ -137,12 +169,14 @@ class StateFeedbackController(Node):
                 self._bad = False
                 self.get_logger().info('measurements finite again: controlling')
         elif self.staleness.stale or self.law.prior is None:
-            self._applied.clear()
+            self._take_applied(_source_ns(info))
             return  # nothing new to start from: the watchdog keeps publishing 0 V
         arrival = time.monotonic_ns()
         if new:
             self._fresh = (sample.stamp_ns, arrival)
         periods = 1
+        # taken in any case: none of it is for a later state
+        applied = self._take_applied(_source_ns(info))
         if self.law.prior is not None and self._prior_stamp is not None:
             if new:
                 target = sample.stamp_ns
@@ -151,7 +185,12 @@ class StateFeedbackController(Node):
                 # predict up to the time now, as far as this clock says since that state came
                 # (never past it: the next state will not be earlier than that)
                 target = self._fresh[0] + arrival - self._fresh[1]
-            periods = round((target - self._prior_stamp) / self._period_ns) + 1
+            elapsed = (target - self._prior_stamp) / self._period_ns + 1  # periods, by stamps
+            periods = round(elapsed)
+            if new and applied and abs(elapsed - len(applied)) < 1.0:
+                # the interface publishes one voltage_applied per cycle: the count of cycles,
+                # where the stamps (a drive's receive times) jitter with the driver's loop
+                periods = len(applied)
             if not new and periods < 1:
                 self.output.publish(self.law.output)  # still within the period predicted
                 return
@@ -159,7 +198,6 @@ class StateFeedbackController(Node):
                 self.law.restart()
                 periods = 1
         y = np.array([getattr(sample, name) for name in self.measured]) if new else None
-        applied = self._take_applied()  # taken in any case: none of it is for a later state
         if self.law.prior is None:
             applied = []  # the estimate starts from this measurement
         volts = self.law.step(y, self.setpoint.value, periods=max(1, periods), applied=applied)
@@ -187,6 +225,12 @@ class StateFeedbackController(Node):
         if self.staleness.check():
             self.law.restart()
             self.output.publish(0.0)
+
+
+def _source_ns(info) -> int | None:
+    """The publisher's time of a message (DDS source timestamp, ns), None where unknown."""
+    stamp = info.get('source_timestamp') if info else None
+    return stamp or None
 
 
 def main(args=None) -> int:
