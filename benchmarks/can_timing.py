@@ -13,9 +13,10 @@ Printed per protocol (no floors, no asserts; the figures are this machine's, whi
    accepts the FIRST feedback frame that the emulated drive sent AFTER its power stage applied v
    (cia402: TPDO1/TPDO2, the drive's TPDO after it applied the RPDO; vesc: STATUS/STATUS_4/5,
    the first of which is STATUS carrying the duty echo, checked). "Applied" is seen by wrapping
-   the emulator's status sender: the first plant step whose applied voltage is v stamps the
-   wall time, and a received frame counts only if its send timestamp (python-can virtual sets
-   it in send) is not earlier. Round trip = t1 - t0; also split into send -> applied and
+   the emulator's status senders: the first status send (a plant step's; cia402 sync mode: the
+   TPDOs right after a SYNC, where the drive applies the command) whose applied voltage is v
+   stamps the wall time, and a received frame counts only if its send timestamp (python-can
+   virtual sets it in send) is not earlier. Round trip = t1 - t0; also split into send -> applied and
    applied -> received. Commands alternate 2 V / 3 V, each held a random 0-9 ms after its
    answer so the command falls at every phase of the drive's feedback timer (a command with no
    answer in 100 ms counts as lost). Includes the wait
@@ -178,15 +179,10 @@ class Loop:
         self.applied_wall = self.applied_mono = None
         self.answer = None  # (receive monotonic, echo ok)
         # emulator side: stamp the first status send after the power stage applied the target
-        send_status = self.emulator._send_status
-
-        def stamped(sim_time):
-            target = self.target
-            if target is not None and self.applied_wall is None \
-                    and abs(self.emulator.applied_voltage - target) < 0.01:
-                self.applied_mono, self.applied_wall = time.monotonic(), time.time()
-            send_status(sim_time)
-        self.emulator._send_status = stamped
+        # (cia402 sync mode: the TPDOs sent right after each SYNC, `_send_sync_status`)
+        for sender in ('_send_status', '_send_sync_status'):
+            if hasattr(self.emulator, sender):
+                setattr(self.emulator, sender, self._stamped(getattr(self.emulator, sender)))
         # master side: the first feedback frame sent after that stamp
         handle = self.backend.protocol.handle
 
@@ -205,6 +201,15 @@ class Loop:
                 self.answer = (now, echo)
             return accepted
         self.backend.protocol.handle = observed  # DriveBus takes it in configure()
+
+    def _stamped(self, send_status):
+        def stamped(*args):
+            target = self.target
+            if target is not None and self.applied_wall is None \
+                    and abs(self.emulator.applied_voltage - target) < 0.01:
+                self.applied_mono, self.applied_wall = time.monotonic(), time.time()
+            send_status(*args)
+        return stamped
 
     def __enter__(self):
         self.emulator.open()

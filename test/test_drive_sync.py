@@ -103,6 +103,28 @@ def test_a_command_is_applied_at_the_sync_after_it_not_on_arrival(rig):
     assert [entry['applied_volts'] for entry in log[-len(volts):]] == pytest.approx(volts)
 
 
+def test_the_power_stage_takes_the_command_at_the_sync_and_the_tpdos_follow(rig):
+    """As a drive in a cyclic synchronous mode: the command is applied at the SYNC's reception,
+    not at the emulator's next plant step, and the TPDOs of that SYNC are sent after it."""
+    rig.emulator.stop()  # no plant steps from here: only a SYNC can change the power stage
+    sent = []  # (applied volts when the drive sent it, COB-ID) for each TPDO the drive sends
+    raw_send = rig.emulator.bus.send
+
+    def send(msg):
+        sent.append((rig.emulator.applied_voltage, msg.arbitration_id))
+        return raw_send(msg)
+    rig.emulator.bus.send = send
+    for volts in (4.0, 5.0, 6.0):
+        count = len(rig.emulator.sync_log)
+        sent.clear()
+        rig.tick(volts)  # RPDO, then SYNC
+        wait_until(lambda: len(rig.emulator.sync_log) > count and
+                   any(cob == 0x181 for _, cob in sent))
+        assert rig.emulator.sync_log[-1]['applied_volts'] == pytest.approx(volts)
+        assert rig.emulator.applied_voltage == pytest.approx(volts)  # without a plant step
+        assert [v for v, cob in sent if cob == 0x181] == pytest.approx([volts])
+
+
 def step_then_sync(rig):
     """Step the plant with no SYNC (the feedback must not change), then one period: the
     feedback is what the drive sampled at that SYNC."""

@@ -366,7 +366,14 @@ class Cia402DriveEmulator(DriveEmulator):
 
     def _on_sync(self, can_id, data, timestamp) -> None:
         """SYNC: apply the held synchronous RPDO, then sample and send the synchronous TPDOs
-        due at this SYNC, all under the plant's lock (one consistent sample)."""
+        due at this SYNC, all under the plant's lock (one consistent sample).
+
+        As a drive in a cyclic synchronous mode does: the power stage takes the command at
+        the SYNC's reception (not at the emulator's next plant step), and the actual values
+        are those at that SYNC (the plant's latest step), sent right after it. So the TPDOs
+        of the SYNC that applied a command are the first frames sent after it was applied;
+        they cannot show its effect yet, the next SYNC's do (the plant integrates the new
+        voltage from its next step on: a 1 ms zero-order hold)."""
         with self._lock:
             if self.node.nmt.state != 'OPERATIONAL':
                 return
@@ -375,6 +382,7 @@ class Cia402DriveEmulator(DriveEmulator):
             writes, self._sync_rpdo = self._sync_rpdo, None
             if writes is not None:
                 self._write_objects(writes)
+            self.applied_voltage = self._voltage()  # the power stage, from this SYNC on
             plant = self.plant
             self.sync_log.append({
                 'time': timestamp, 'count': self._sync_count,
@@ -387,6 +395,10 @@ class Cia402DriveEmulator(DriveEmulator):
                    if self._sync_count % every == 0]
             for pdo_map in due:
                 self._sample(pdo_map)
+        self._send_sync_status(due)
+
+    def _send_sync_status(self, due) -> None:
+        """The synchronous TPDOs sampled at this SYNC, right after it (outside the lock)."""
         for pdo_map in due:
             try:
                 pdo_map.transmit()
