@@ -118,7 +118,7 @@ def test_the_power_stage_takes_the_command_at_the_sync_and_the_tpdos_follow(rig)
         count = len(rig.emulator.sync_log)
         sent.clear()
         rig.tick(volts)  # RPDO, then SYNC
-        wait_until(lambda: len(rig.emulator.sync_log) > count and
+        wait_until(lambda count=count: len(rig.emulator.sync_log) > count and
                    any(cob == 0x181 for _, cob in sent))
         assert rig.emulator.sync_log[-1]['applied_volts'] == pytest.approx(volts)
         assert rig.emulator.applied_voltage == pytest.approx(volts)  # without a plant step

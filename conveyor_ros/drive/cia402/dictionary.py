@@ -70,13 +70,24 @@ def ensure_object(dictionary: od.ObjectDictionary, index: int, subindex: int, da
     return var
 
 
+class CountCodec:
+    """A physical value already in counts -> what the object can hold (rounded, clamped), with
+    the object's limits worked out once (the master encodes its command every period)."""
+
+    def __init__(self, var: od.ODVariable):
+        self.real = var.data_type in od.FLOAT_TYPES
+        bits = len(var)
+        if var.data_type in od.SIGNED_TYPES:
+            self.lo, self.hi = -(1 << (bits - 1)), (1 << (bits - 1)) - 1
+        else:
+            self.lo, self.hi = 0, (1 << bits) - 1
+
+    def encode(self, value: float) -> int | float:
+        if self.real:
+            return float(value)
+        return int(min(max(round(value), self.lo), self.hi))
+
+
 def encode_count(var: od.ODVariable, value: float) -> int | float:
     """A physical value already in counts -> what the object can hold (rounded, clamped)."""
-    if var.data_type in od.FLOAT_TYPES:
-        return float(value)
-    bits = len(var)
-    if var.data_type in od.SIGNED_TYPES:
-        lo, hi = -(1 << (bits - 1)), (1 << (bits - 1)) - 1
-    else:
-        lo, hi = 0, (1 << bits) - 1
-    return int(min(max(round(value), lo), hi))
+    return CountCodec(var).encode(value)

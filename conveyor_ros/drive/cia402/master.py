@@ -42,6 +42,7 @@ import typing
 
 import can
 import canopen
+from canopen import objectdictionary as od
 from canopen.emcy import EmcyError
 from canopen.nmt import NMT_STATES
 from canopen.profiles.p402 import State402
@@ -49,7 +50,7 @@ from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
 from conveyor_ros.drive.bus import DriveBus, PeriodicSender
 from conveyor_ros.drive.cia402.config import Cia402Config
-from conveyor_ros.drive.cia402.dictionary import encode_count, load_dictionary
+from conveyor_ros.drive.cia402.dictionary import CountCodec, load_dictionary
 from conveyor_ros.drive.cia402.network import BusNetwork
 from conveyor_ros.drive.cia402.state import (
     CW_FAULT_RESET,
@@ -76,6 +77,27 @@ class _Expected:
 
 def _heartbeat_ok(data: bytes) -> bool:
     return (data[0] & 0x7F) in NMT_STATES
+
+
+#: struct codes of the object data types a PDO of ours may map
+_STRUCT_CODES = {od.INTEGER8: 'b', od.INTEGER16: 'h', od.INTEGER32: 'i', od.UNSIGNED8: 'B',
+                 od.UNSIGNED16: 'H', od.UNSIGNED32: 'I', od.REAL32: 'f'}
+
+
+def pdo_struct(pdo_map) -> struct.Struct | None:
+    """The PDO's data as one little-endian struct of its mapped objects, back to back, or None
+    where the mapping is not that (bit fields, other types). Built once at configure: the
+    control loop and the receive thread pack and unpack frames with it instead of canopen's
+    per-variable PDO machinery, which costs tens of microseconds a frame."""
+    fmt, offset = '<', 0
+    for var in pdo_map:
+        code = _STRUCT_CODES.get(var.od.data_type)
+        if code is None or var.offset != offset or var.length != 8 * struct.calcsize('<' + code):
+            return None
+        fmt += code
+        offset += var.length
+    packer = struct.Struct(fmt)
+    return packer if packer.size == len(pdo_map.data) else None
 
 
 class Cia402Protocol(DriveProtocol):
@@ -112,6 +134,13 @@ class Cia402Protocol(DriveProtocol):
                                      data=b'')
         #: SYNC periods between two position feedbacks in sync mode (None: event mode)
         self.sync_periods: int | None = None
+        self._voltage_codec = CountCodec(self._vars['voltage'])
+        self._rpdo_packer: struct.Struct | None = None  # RPDO1 (controlword, voltage)
+        self._rpdo_cob_id = 0
+        #: COB-ID -> (struct, names of its fields: 'statusword' or a configured object's):
+        #: the TPDOs decoded in the receive thread without canopen's PDO machinery
+        self._tpdo_decoders: dict[int, tuple[struct.Struct, tuple[str, ...]]] = {}
+        self._feedback: DriveFeedback | None = None  # built from _raw once per new TPDO
 
     # frames ----------------------------------------------------------------------------------
     def filters(self) -> list[dict]:
@@ -128,13 +157,32 @@ class Cia402Protocol(DriveProtocol):
             return False
         if expected.check is not None and not expected.check(data):
             return False
+        if stamp is None:
+            stamp = time.monotonic()
+        decoder = self._tpdo_decoders.get(msg.arbitration_id)
+        if decoder is not None:  # feedback at the control rate: straight into _raw
+            self._take_tpdo(decoder[1], decoder[0].unpack(data), stamp)
+            return True
         # the receive time, on the monotonic clock: canopen keeps it as the heartbeat's and the
         # TPDO's timestamp, which the supervision compares with time.monotonic()
-        self.network.notify(msg.arbitration_id, bytearray(data),
-                            time.monotonic() if stamp is None else stamp)
+        self.network.notify(msg.arbitration_id, bytearray(data), stamp)
         return True
 
+    def _take_tpdo(self, names: tuple[str, ...], values: tuple, stamp: float) -> None:
+        with self._lock:
+            raw, raw_time = self._raw, self._raw_time
+            for name, value in zip(names, values):
+                if name == 'statusword':
+                    self._statusword = value
+                    self._status_seq += 1
+                else:
+                    raw[name] = value
+                    raw_time[name] = stamp
+            self._feedback = None
+            self._status_update.notify_all()
+
     def _on_tpdo(self, pdo_map) -> None:
+        """A TPDO whose mapping `pdo_struct` cannot decode, through canopen."""
         now = pdo_map.timestamp if pdo_map.timestamp is not None else time.monotonic()
         with self._lock:
             for var in pdo_map:
@@ -142,10 +190,10 @@ class Cia402Protocol(DriveProtocol):
                 if var.index == 0x6041 and var.subindex == 0:
                     self._statusword = int(var.raw)
                     self._status_seq += 1
-                    self._status_update.notify_all()
                 elif name is not None:
                     self._raw[name] = var.raw
                     self._raw_time[name] = now
+            self._feedback = None
             self._status_update.notify_all()
 
     def _on_emcy(self, error: EmcyError) -> None:
@@ -167,6 +215,8 @@ class Cia402Protocol(DriveProtocol):
         with self._lock:  # nothing from an earlier connection counts
             self._raw.clear()
             self._raw_time.clear()
+            self._feedback = None
+            self._tpdo_decoders = {}
             self._statusword = None
             self._emcy_faults.clear()
             self._enabled = self._enabled_confirmed = False
@@ -304,9 +354,20 @@ class Cia402Protocol(DriveProtocol):
                 pdo_map.save()
         self._expected.update({tpdo.cob_id: _Expected(len(tpdo.data), self._tpdo_check(tpdo))
                                for number, tpdo in node.tpdo.map.items() if number in tpdos})
+        decoders = {}
         for number in tpdos:
-            node.tpdo.map[number].add_callback(self._on_tpdo)
+            tpdo = node.tpdo.map[number]
+            packer = pdo_struct(tpdo)
+            if packer is None:
+                tpdo.add_callback(self._on_tpdo)
+            else:
+                decoders[tpdo.cob_id] = (packer, tuple(
+                    'statusword' if (var.index, var.subindex) == (0x6041, 0)
+                    else self._keys.get((var.index, var.subindex), '') for var in tpdo))
         self._rpdo = node.rpdo.map[1]
+        self._rpdo_packer, self._rpdo_cob_id = pdo_struct(self._rpdo), self._rpdo.cob_id
+        with self._lock:
+            self._tpdo_decoders = decoders
         self._status_cob_id = next(node.tpdo.map[n].cob_id for n, m in tpdos.items()
                                    if (0x6041, 0) in m)
         self.sync_periods = cfg.tpdo1_sync_every if self._sync else None
@@ -351,12 +412,14 @@ class Cia402Protocol(DriveProtocol):
         with self._lock:
             cw = self._controlword
             volts = volts if self._enabled else 0.0
-            var = self._vars['voltage']
-            counts = encode_count(var, volts * self.config.voltage_counts_per_volt)
-            self._rpdo[0].raw = cw
-            self._rpdo[1].raw = counts
-            data = bytes(self._rpdo.data)
-        ok = self.bus.send(can.Message(arbitration_id=self._rpdo.cob_id, is_extended_id=False,
+            counts = self._voltage_codec.encode(volts * self.config.voltage_counts_per_volt)
+            if self._rpdo_packer is not None:
+                data = self._rpdo_packer.pack(cw, counts)
+            else:
+                self._rpdo[0].raw = cw
+                self._rpdo[1].raw = counts
+                data = bytes(self._rpdo.data)
+        ok = self.bus.send(can.Message(arbitration_id=self._rpdo_cob_id, is_extended_id=False,
                                        data=data))
         if self._sync and ok:
             # right after the command: the drive applies it and samples its feedback now
@@ -530,11 +593,14 @@ class Cia402Protocol(DriveProtocol):
         return out
 
     def feedback(self) -> DriveFeedback | None:
-        cfg = self.config
         with self._lock:
-            if 'position' not in self._raw:
-                return None
-            raw, stamp = dict(self._raw), dict(self._raw_time)
+            feedback = self._feedback
+            if feedback is None and 'position' in self._raw:
+                feedback = self._feedback = self._decode_feedback(self._raw, self._raw_time)
+            return feedback
+
+    def _decode_feedback(self, raw: dict, stamp: dict) -> DriveFeedback:
+        cfg = self.config
         two_pi = 2.0 * math.pi
         load = raw.get('load')
         return DriveFeedback(
