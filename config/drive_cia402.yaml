@@ -31,7 +31,7 @@
       drive_heartbeat_timeout: 0.25  # The drive is lost when its heartbeat is silent this long [s] (0.01..60.0)
       master_heartbeat_timeout: 0.25  # Set in the drive (0x1016:01): it faults and stops when the master heartbeat is silent this long [s] (0.01..60.0)
       sdo_timeout: 0.3  # Wait for each SDO reply (up to 3 attempts) while configuring [s] (0.01..10.0)
-      feedback_mode: 'event'  # How the drive sends feedback: sync = the command RPDO and the feedback TPDOs are synchronous, the master sends SYNC once per control period right after the command; event = the TPDOs go on the event timer tpdo_period (drives without SYNC) (sync | event)
+      feedback_mode: 'sync'  # How the drive sends feedback: sync = the command RPDO and the feedback TPDOs are synchronous, the master sends SYNC once per control period right after the command; event = the TPDOs go on the event timer tpdo_period (drives without SYNC) (sync | event)
       sync_cob_id: 128  # 0x080: COB-ID of the SYNC frame (set in the drive, 0x1005) (1..2047)
       tpdo1_sync_every: 1  # Sync mode: TPDO1 (position + velocity) is sent after every N-th SYNC (transmission type N) (1..240)
       tpdo2_sync_every: 2  # Sync mode: TPDO2 (statusword + current) is sent after every N-th SYNC (transmission type N) (1..240)

@@ -179,8 +179,11 @@ def test_garbage_frames_are_counted_and_ignored(rig_factory, probe, protocol):
 @pytest.mark.parametrize('protocol', PROTOCOLS)
 def test_a_stalled_loop_skips_its_missed_periods_instead_of_a_burst_of_commands(
         rig_factory, probe, protocol):
-    rate = 1000.0  # the driver's default rate_hz: one command frame per period
     rig = start(rig_factory, probe, protocol)
+    # the rig's rate_hz (drive_rig.py: cia402 200 Hz, vesc the default 1 kHz): one command
+    # frame per period
+    probe.wait_for(lambda: diagnostics_now(probe).get('period'), 10.0, 'diagnostics')
+    rate = 1.0 / float(diagnostics_now(probe)['period'])
 
     def line(prefix, after):
         probe.wait_for(lambda: any(x.startswith(prefix) for x in rig.output[after:]), 10.0,
@@ -204,8 +207,8 @@ def test_a_stalled_loop_skips_its_missed_periods_instead_of_a_burst_of_commands(
     assert sent < rate * (t1 - t0 - 0.5) + 0.25 * rate * 0.5, \
         f'{sent} command frames in {t1 - t0:.3f} s around a 0.5 s stall: a burst'
     assert sent > 0.2 * rate * 0.3, f'only {sent} command frames: the loop did not go on'
-    probe.wait_for(lambda: int(diagnostics_now(probe).get('skipped_periods', 0) or 0) >= 400,
-                   10.0, 'the skipped periods in diagnostics')
+    probe.wait_for(lambda: int(diagnostics_now(probe).get('skipped_periods', 0) or 0)
+                   >= 0.8 * rate * 0.5, 10.0, 'the skipped periods in diagnostics')
     assert rig.process.poll() is None
 
 

@@ -19,6 +19,7 @@ import _paths  # noqa: E402, F401  (sys.path: the repository, test/helpers)
 from std_msgs.msg import Float64  # noqa: E402
 
 from conveyor_ros.drive.bus import BusConfig  # noqa: E402
+from conveyor_ros.drive.cia402 import Cia402Config  # noqa: E402
 from conveyor_ros.drive.emulation import make_emulator, make_plant  # noqa: E402
 from conveyor_ros.drive.testing import FaultInjector  # noqa: E402
 from conveyor_ros.nodes import driver  # noqa: E402
@@ -84,7 +85,10 @@ def main(argv=None, on_emulator=None, on_exit=None):
     argv = sys.argv if argv is None else argv
     protocol, channel, ros_args = argv[1], argv[2], argv[3:]
     bus = BusConfig(interface='virtual', channel=channel)
-    emulator = make_emulator(protocol, make_plant(), bus)
+    # the drive's own SYNC watchdog gets the same room as its heartbeat and command watchdogs
+    # below: a stall of this whole process (emulator included) must not count as sync loss
+    emulator = make_emulator(protocol, make_plant(), bus,
+                             Cia402Config(sync_timeout=1.0) if protocol == 'cia402' else None)
     if on_emulator is not None:
         on_emulator(emulator)
     emulator.open()
@@ -99,13 +103,18 @@ def main(argv=None, on_emulator=None, on_exit=None):
     # shorter than this shared machine's stalls when emulator and driver share a process (and
     # a stall of this whole process longer than that limit faults the driver). Tests check
     # behaviour, not timing: give every supervision limit room (0.6 s and more). Enable and
-    # recover step the CiA 402 state machine one statusword (0.1 s TPDO) at a time: the default
-    # 0.5 s state_timeout has no room left on a loaded machine.
+    # recover step the CiA 402 state machine one statusword at a time (0.1 s TPDOs in event
+    # mode): the default 0.5 s state_timeout has no room left on a loaded machine.
     args += ['-p', 'drive.state_timeout:=3.0', '-p', 'drive.stale_min_time:=0.6']
     if protocol == 'vesc':
         args += ['-p', 'drive.status_period:=0.2']
     else:
-        args += ['-p', 'drive.tpdo_period:=0.1', '-p', 'drive.command_timeout:=1.0',
+        # CiA 402 in sync mode (the default) sends RPDO + SYNC each period and the drive its
+        # TPDOs after each SYNC: at 1 kHz driver and drive in this one process and GIL would
+        # take most of a core, so 200 Hz here (feedback every 5 ms; a real drive is other
+        # hardware). tpdo_period is for a test that asks for event mode.
+        args += ['-p', 'rate_hz:=200.0',
+                 '-p', 'drive.tpdo_period:=0.1', '-p', 'drive.command_timeout:=1.0',
                  '-p', 'drive.drive_heartbeat_timeout:=2.0',
                  '-p', 'drive.master_heartbeat_timeout:=2.0']
     args += ros_args

@@ -98,7 +98,8 @@ STALL = 1.0
 DRIVER = {'rate_hz': 200.0, 'command_timeout': 0.0, 'realtime_priority': 0,
           'drive.connect_timeout': 20.0}
 DRIVE = {
-    'cia402': {'drive.tpdo_period': 0.1, 'drive.stale_periods': 6, 'drive.command_timeout': 5.0,
+    'cia402': {'drive.tpdo_period': 0.1, 'drive.stale_periods': 6, 'drive.stale_min_time': 0.6,
+               'drive.command_timeout': 5.0,
                'drive.master_heartbeat_timeout': 5.0, 'drive.drive_heartbeat_timeout': 5.0},
     'vesc': {'drive.status_period': 0.2},
 }
@@ -120,11 +121,14 @@ def stall(protocol: str) -> int:
     from std_srvs.srv import Trigger
 
     from conveyor_ros.drive.bus import BusConfig
+    from conveyor_ros.drive.cia402 import Cia402Config
     from conveyor_ros.drive.emulation import make_emulator, make_plant
 
     extra = {'command_timeout': 5.0} if protocol == 'vesc' else {}
+    # CiA 402 (sync mode, the default): the drive's SYNC watchdog gets 5 s as its others
+    config = Cia402Config(sync_timeout=5.0) if protocol == 'cia402' else None
     emulator = make_emulator(protocol, make_plant(),
-                             BusConfig(interface='udp_multicast', channel=GROUP), **extra)
+                             BusConfig(interface='udp_multicast', channel=GROUP), config, **extra)
     commands: list[tuple[float, float]] = []  # (receive time, volts the drive applies)
     emulator.command_listeners.append(lambda volts: commands.append((time.monotonic(), volts)))
     emulator.open()

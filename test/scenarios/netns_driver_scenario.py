@@ -13,6 +13,7 @@ from __future__ import annotations
 import os
 import signal
 import sys
+import tempfile
 import threading
 import time
 
@@ -42,6 +43,9 @@ RELAXED_DRIVE = {
     # only what the driver expects (the emulator still sends every 10 ms): stale after 600 ms
     'vesc': {'drive.status_period': 0.2},
 }
+#: the emulated CiA 402 drive's own SYNC watchdog (sync mode, the default), as relaxed as its
+#: command deadline above: a driver stall of 0.1 s (its default) is no rarity here
+RELAXED_EMULATOR_FILE = {'cia402': 'protocol: cia402\ndrive: {sync_timeout: 1.0}\n'}
 
 
 def main() -> int:
@@ -104,11 +108,17 @@ def main() -> int:
 
     ok = False
     start = time.monotonic()
+    tmpdir = tempfile.TemporaryDirectory()
     try:
-        children['emulator'] = Child('emulator', [
-            sys.executable, '-m', 'conveyor_ros.drive.emulator_cli', '--protocol', protocol,
-            '--interface', 'udp_multicast', '--channel', GROUP, '--rate-hz', EMULATOR_RATE_HZ],
-            env)
+        emulator = [sys.executable, '-m', 'conveyor_ros.drive.emulator_cli', '--protocol',
+                    protocol, '--interface', 'udp_multicast', '--channel', GROUP, '--rate-hz',
+                    EMULATOR_RATE_HZ]
+        if os.environ.get('NETNS_DEFAULT_TIMING') != '1' and protocol in RELAXED_EMULATOR_FILE:
+            emulator_file = os.path.join(tmpdir.name, f'{protocol}_emulator.yaml')
+            with open(emulator_file, 'w') as stream:
+                stream.write(RELAXED_EMULATOR_FILE[protocol])
+            emulator += ['--drive-file', emulator_file]
+        children['emulator'] = Child('emulator', emulator, env)
         driver_params = {'protocol': protocol, 'bus.interface': 'udp_multicast',
                          'bus.channel': GROUP, 'drive.connect_timeout': CONNECT_TIMEOUT}
         if protocol == 'vesc':
@@ -169,6 +179,7 @@ def main() -> int:
     finally:
         for child in children.values():
             child.kill()
+        tmpdir.cleanup()
         spinning = False
         spinner.join(timeout=2)
         executor.shutdown()

@@ -66,9 +66,10 @@ RELAXED_DRIVER = {'rate_hz': 20.0, 'command_timeout': 2.0, 'diagnostics_period':
                   # SCHED_FIFO drivers would starve the emulators on the two vCPUs they share
                   'realtime_priority': 0}
 RELAXED_DRIVE = {
-    # TPDOs every 0.1 s (slower ones delay the PID's loop too much), stale after 10 of them: 1 s
-    # (TCG stalls reach several hundred ms when seven processes start)
-    'cia402': {'drive.tpdo_period': 0.1, 'drive.stale_periods': 10.0,
+    # sync mode: one SYNC per 20 Hz period, position and velocity after each (every 50 ms),
+    # statusword and current after every 2nd; stale after 1 s (TCG stalls reach several
+    # hundred ms when seven processes start)
+    'cia402': {'drive.feedback_mode': 'sync', 'drive.stale_min_time': 1.0,
                'drive.master_heartbeat_timeout': 5.0,
                'drive.drive_heartbeat_timeout': 5.0, 'drive.command_timeout': 2.0},
     # the emulator sends every 50 ms (drive file below); the driver expects 200 ms; stale (and
@@ -84,6 +85,13 @@ VESC_EMULATOR_FILE = """\
 protocol: vesc
 bus: {interface: socketcan, channel: vcan0}
 drive: {status_period: 0.05}
+"""
+# the emulated CiA 402 drive's SYNC watchdog as relaxed as its command deadline (2 s): the
+# guest's stalls must not pass for sync loss
+CIA402_EMULATOR_FILE = """\
+protocol: cia402
+bus: {interface: socketcan, channel: vcan0}
+drive: {sync_timeout: 2.0}
 """
 
 results: list[tuple[str, bool, str]] = []
@@ -575,11 +583,10 @@ def run_all(probe: GuestProbe, servers: dict[str, ForkServer], env: dict, protoc
             emulator = [sys.executable, '-m', 'conveyor_ros.drive.emulator_cli', '--protocol',
                         protocol, '--interface', 'socketcan', '--channel', CHANNEL, '--rate-hz',
                         EMULATOR_RATE_HZ]
-            if protocol == 'vesc':
-                path = os.path.join(tmpdir, 'vesc_emulator.yaml')
-                with open(path, 'w') as stream:
-                    stream.write(VESC_EMULATOR_FILE)
-                emulator += ['--drive-file', path]
+            path = os.path.join(tmpdir, f'{protocol}_emulator.yaml')
+            with open(path, 'w') as stream:
+                stream.write({'vesc': VESC_EMULATOR_FILE, 'cia402': CIA402_EMULATOR_FILE}[protocol])
+            emulator += ['--drive-file', path]
             start(f'{protocol} emulator', emulator, 'emulators')
             params = {'protocol': protocol, 'bus.interface': 'socketcan', 'bus.channel': CHANNEL,
                       **RELAXED_DRIVER, **RELAXED_DRIVE[protocol]}

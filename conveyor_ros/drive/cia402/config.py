@@ -87,7 +87,7 @@ class Cia402Config(DriveConfig):
                                             unit='s', min=0.01, max=60.0)
     sdo_timeout: float = param(0.3, 'Wait for each SDO reply (up to 3 attempts) while configuring',
                                unit='s', min=0.01, max=10.0)
-    feedback_mode: str = param('event', 'How the drive sends feedback: sync = the command RPDO '
+    feedback_mode: str = param('sync', 'How the drive sends feedback: sync = the command RPDO '
                                'and the feedback TPDOs are synchronous, the master sends SYNC '
                                'once per control period right after the command; event = the '
                                'TPDOs go on the event timer tpdo_period (drives without SYNC)',
