@@ -3,6 +3,8 @@ and a physical value in counts as an object holds it. Shared by the master and t
 No ROS imports."""
 from __future__ import annotations
 
+import struct
+
 import canopen
 from canopen import objectdictionary as od
 
@@ -91,3 +93,24 @@ class CountCodec:
 def encode_count(var: od.ODVariable, value: float) -> int | float:
     """A physical value already in counts -> what the object can hold (rounded, clamped)."""
     return CountCodec(var).encode(value)
+
+
+#: struct codes of the object data types a PDO of ours may map
+_STRUCT_CODES = {od.INTEGER8: 'b', od.INTEGER16: 'h', od.INTEGER32: 'i', od.UNSIGNED8: 'B',
+                 od.UNSIGNED16: 'H', od.UNSIGNED32: 'I', od.REAL32: 'f'}
+
+
+def pdo_struct(pdo_map) -> struct.Struct | None:
+    """The PDO's data as one little-endian struct of its mapped objects, back to back, or None
+    where the mapping is not that (bit fields, other types). Built once at configure: the
+    control loop, the receive thread and the emulated drive pack and unpack frames with it
+    instead of canopen's per-variable PDO machinery, which costs tens of microseconds a frame."""
+    fmt, offset = '<', 0
+    for var in pdo_map:
+        code = _STRUCT_CODES.get(var.od.data_type)
+        if code is None or var.offset != offset or var.length != 8 * struct.calcsize('<' + code):
+            return None
+        fmt += code
+        offset += var.length
+    packer = struct.Struct(fmt)
+    return packer if packer.size == len(pdo_map.data) else None

@@ -42,7 +42,6 @@ import typing
 
 import can
 import canopen
-from canopen import objectdictionary as od
 from canopen.emcy import EmcyError
 from canopen.nmt import NMT_STATES
 from canopen.profiles.p402 import State402
@@ -50,7 +49,7 @@ from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
 from conveyor_ros.drive.bus import DriveBus, PeriodicSender
 from conveyor_ros.drive.cia402.config import Cia402Config
-from conveyor_ros.drive.cia402.dictionary import CountCodec, load_dictionary
+from conveyor_ros.drive.cia402.dictionary import CountCodec, load_dictionary, pdo_struct
 from conveyor_ros.drive.cia402.network import BusNetwork
 from conveyor_ros.drive.cia402.state import (
     CW_FAULT_RESET,
@@ -77,27 +76,6 @@ class _Expected:
 
 def _heartbeat_ok(data: bytes) -> bool:
     return (data[0] & 0x7F) in NMT_STATES
-
-
-#: struct codes of the object data types a PDO of ours may map
-_STRUCT_CODES = {od.INTEGER8: 'b', od.INTEGER16: 'h', od.INTEGER32: 'i', od.UNSIGNED8: 'B',
-                 od.UNSIGNED16: 'H', od.UNSIGNED32: 'I', od.REAL32: 'f'}
-
-
-def pdo_struct(pdo_map) -> struct.Struct | None:
-    """The PDO's data as one little-endian struct of its mapped objects, back to back, or None
-    where the mapping is not that (bit fields, other types). Built once at configure: the
-    control loop and the receive thread pack and unpack frames with it instead of canopen's
-    per-variable PDO machinery, which costs tens of microseconds a frame."""
-    fmt, offset = '<', 0
-    for var in pdo_map:
-        code = _STRUCT_CODES.get(var.od.data_type)
-        if code is None or var.offset != offset or var.length != 8 * struct.calcsize('<' + code):
-            return None
-        fmt += code
-        offset += var.length
-    packer = struct.Struct(fmt)
-    return packer if packer.size == len(pdo_map.data) else None
 
 
 class Cia402Protocol(DriveProtocol):

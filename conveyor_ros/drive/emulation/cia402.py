@@ -23,7 +23,12 @@ from canopen.sdo.exceptions import SdoAbortedError
 
 from conveyor_ros.drive.bus import BusConfig
 from conveyor_ros.drive.cia402.config import Cia402Config
-from conveyor_ros.drive.cia402.dictionary import encode_count, load_dictionary
+from conveyor_ros.drive.cia402.dictionary import (
+    CountCodec,
+    encode_count,
+    load_dictionary,
+    pdo_struct,
+)
 from conveyor_ros.drive.cia402.network import BusNetwork
 from conveyor_ros.drive.cia402.state import (
     CW_FAULT_RESET,
@@ -151,6 +156,10 @@ class Cia402DriveEmulator(DriveEmulator):
         self.last_controlword: int | None = None
         self._sync_rpdo: list[tuple[int, int, bytes]] | None = None  # held until the next SYNC
         self._sync_tpdos: list = []  # (pdo map, every N-th SYNC)
+        #: TPDO -> (struct, one reader of each mapped object): sampled without canopen's
+        #: per-variable machinery (TPDOs mapping other objects go through `_sample`)
+        self._tpdo_samplers: dict = {}
+        self._rpdo_lengths: dict[int, int] = {}  # COB-ID -> bytes mapped, enabled RPDOs
         self._sync_used = False
         self._sync_count = 0
         self._last_sync: float | None = None
@@ -287,10 +296,15 @@ class Cia402DriveEmulator(DriveEmulator):
                     timer = pdo_map.com_record[5].raw
                 if timer:
                     self._rpdo_deadline = timer / 1000.0
-        self._tpdos, self._sync_tpdos = [], []
+        self._rpdo_lengths = {m.cob_id: len(m.data) for m in self.node.rpdo.map.values()
+                              if m.enabled}
+        self._tpdos, self._sync_tpdos, self._tpdo_samplers = [], [], {}
         for pdo_map in self.node.tpdo.map.values():
             if not pdo_map.enabled:
                 continue
+            sampler = self._sampler(pdo_map)
+            if sampler is not None:
+                self._tpdo_samplers[pdo_map] = sampler
             if pdo_map.trans_type in SYNC_TYPES:
                 self._sync_tpdos.append((pdo_map, max(1, pdo_map.trans_type)))
             else:
@@ -311,10 +325,7 @@ class Cia402DriveEmulator(DriveEmulator):
             return False
         # frames canopen's handlers would choke on (struct errors, SDO server tracebacks):
         # a real drive ignores them, so the emulator counts them instead
-        expected = None
-        for pdo_map in self.node.rpdo.map.values():
-            if pdo_map.enabled and pdo_map.cob_id == cob_id:
-                expected = len(pdo_map.data)
+        expected = self._rpdo_lengths.get(cob_id)
         if expected is not None and len(msg.data) != expected:
             self._note_malformed('RPDO length', f'0x{cob_id:03X} with {len(msg.data)} bytes, '
                                  f'{expected} mapped')
@@ -391,19 +402,54 @@ class Cia402DriveEmulator(DriveEmulator):
                 'armature_current': plant.armature_current})
             if not self._status_enabled:
                 return
-            due = [pdo_map for pdo_map, every in self._sync_tpdos
+            due = [self._sampled(pdo_map) for pdo_map, every in self._sync_tpdos
                    if self._sync_count % every == 0]
-            for pdo_map in due:
-                self._sample(pdo_map)
         self._send_sync_status(due)
 
     def _send_sync_status(self, due) -> None:
         """The synchronous TPDOs sampled at this SYNC, right after it (outside the lock)."""
-        for pdo_map in due:
-            try:
-                pdo_map.transmit()
-            except can.CanError:
-                pass  # counted by the bus
+        for frame in due:
+            self._transmit(frame)
+
+    def _sampler(self, pdo_map):
+        """(struct, readers) for a TPDO whose objects are all live ones (`_on_read`) in a
+        struct's layout, else None."""
+        packer = pdo_struct(pdo_map)
+        if packer is None:
+            return None
+        fixed = {0x6041: self._statusword, 0x6040: lambda: self._controlword,
+                 0x603F: lambda: self._fault_code, 0x1001: lambda: self._error_register}
+        readers = []
+        for var in pdo_map:
+            name = self._keys.get((var.index, var.subindex))
+            if var.subindex == 0 and var.index in fixed:
+                readers.append(fixed[var.index])
+            elif name is not None:
+                codec = CountCodec(var.od)
+                readers.append(lambda codec=codec, name=name: codec.encode(self._counts(name)))
+            else:
+                return None
+        return packer, readers
+
+    def _sampled(self, pdo_map):
+        """A TPDO sampled now (under the lock): its frame, or the map itself, sampled, for
+        canopen to send."""
+        sampler = self._tpdo_samplers.get(pdo_map)
+        if sampler is None:
+            self._sample(pdo_map)
+            return pdo_map
+        packer, readers = sampler
+        return can.Message(arbitration_id=pdo_map.cob_id, is_extended_id=False,
+                           data=packer.pack(*[read() for read in readers]))
+
+    def _transmit(self, frame) -> None:
+        if isinstance(frame, can.Message):
+            self.bus.send(frame)  # a failure is counted by the bus
+            return
+        try:
+            frame.transmit()
+        except can.CanError:
+            pass  # counted by the bus
 
     def _sample(self, pdo_map) -> None:
         for var in pdo_map:  # what an SDO upload of each object would return now
@@ -536,12 +582,8 @@ class Cia402DriveEmulator(DriveEmulator):
             last = self._tpdo_sent.get(pdo_map.cob_id)
             if last is not None and sim_time - last < period - 1e-9:
                 continue
-            self._sample(pdo_map)
             self._tpdo_sent[pdo_map.cob_id] = sim_time
-            try:
-                pdo_map.transmit()
-            except can.CanError:
-                pass  # counted by the bus
+            self._transmit(self._sampled(pdo_map))
 
     # frames for injection
     def garbage_frame(self) -> can.Message:
