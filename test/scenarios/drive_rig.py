@@ -112,9 +112,11 @@ def main(argv=None, on_emulator=None, on_exit=None):
         # CiA 402 in sync mode (the default) sends RPDO + SYNC each period and the drive its
         # TPDOs after each SYNC: at 1 kHz driver and drive in this one process and GIL would
         # take most of a core, so 200 Hz here (feedback every 5 ms; a real drive is other
-        # hardware). tpdo_period is for a test that asks for event mode.
-        args += ['-p', 'rate_hz:=200.0',
-                 '-p', 'drive.tpdo_period:=0.1', '-p', 'drive.command_timeout:=1.0',
+        # hardware), unless the caller sets rate_hz. tpdo_period is for a test that asks for
+        # event mode.
+        if not any(arg.startswith('rate_hz:=') for arg in ros_args):
+            args += ['-p', 'rate_hz:=200.0']
+        args += ['-p', 'drive.tpdo_period:=0.1', '-p', 'drive.command_timeout:=1.0',
                  '-p', 'drive.drive_heartbeat_timeout:=2.0',
                  '-p', 'drive.master_heartbeat_timeout:=2.0']
     args += ros_args
