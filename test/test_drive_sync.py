@@ -154,6 +154,28 @@ def test_feedback_is_the_state_sampled_at_the_sync(rig):
         step_then_sync(rig)
 
 
+def test_a_configured_drive_not_yet_active_keeps_its_feedback_fresh(request):
+    """Between configure and activate (or while disabled) no control loop sends SYNC: the
+    master does, slowly, so the feedback stays fresh and activate finds the drive ready."""
+    rig = make_rig('cia402', cia402_test_config(feedback_mode='sync'), name=request.node.name)
+    try:
+        time.sleep(1.5)  # three stale limits (0.5 s) without a single update
+        assert 'stale' not in rig.backend.status().message, rig.backend.status().message
+        rig.backend.activate()  # raised "feedback stale" before
+        rig.run(0.3, 2.0)
+        assert rig.backend.status().health == Health.OK, rig.backend.status().message
+        count = len(rig.emulator.sync_log)
+        time.sleep(0.3)  # enabled: only the control loop sends SYNC (none without update)
+        assert len(rig.emulator.sync_log) == count
+        rig.backend.deactivate()
+        count = len(rig.emulator.sync_log)
+        time.sleep(1.0)
+        assert len(rig.emulator.sync_log) > count  # disabled: the master's idle SYNC again
+        assert 'stale' not in rig.backend.status().message, rig.backend.status().message
+    finally:
+        rig.close()
+
+
 def test_stale_supervision_counts_sync_periods(request):
     """Position every 6th SYNC at 10 Hz: feedback every 0.6 s, longer than the 0.5 s floor, is
     still fresh (limit 3 x 6 periods = 1.8 s); it goes stale when the drive stops sending."""

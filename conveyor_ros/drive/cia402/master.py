@@ -110,6 +110,9 @@ class Cia402Protocol(DriveProtocol):
         self._sync = config.feedback_mode == 'sync'
         self._sync_msg = can.Message(arbitration_id=config.sync_cob_id, is_extended_id=False,
                                      data=b'')
+        self._last_sync = -math.inf  # monotonic time of the last SYNC sent
+        self._idle_sync: threading.Thread | None = None
+        self._idle_stop = threading.Event()
         #: SYNC periods between two position feedbacks in sync mode (None: event mode)
         self.sync_periods: int | None = None
         self._voltage_codec = CountCodec(self._vars['voltage'])
@@ -211,6 +214,8 @@ class Cia402Protocol(DriveProtocol):
         self._find(timeout)
         self._configure_drive(timeout)
         self._connected = True
+        if self._sync:
+            self._start_idle_sync()
 
     def _find(self, timeout: float) -> None:
         cfg, node = self.config, self.node
@@ -401,7 +406,7 @@ class Cia402Protocol(DriveProtocol):
                                        data=data))
         if self._sync and ok:
             # right after the command: the drive applies it and samples its feedback now
-            ok = self.bus.send(self._sync_msg)
+            ok = self._send_sync()
         return counts / self.config.voltage_counts_per_volt if ok else None
 
     def command_voltage(self, volts: float) -> float | None:
@@ -428,7 +433,40 @@ class Cia402Protocol(DriveProtocol):
                 if done():
                     return
             if self._sync and self.bus is not None:
-                self.bus.send(self._sync_msg)
+                self._send_sync()
+
+    def _send_sync(self) -> bool:
+        self._last_sync = time.monotonic()
+        return self.bus.send(self._sync_msg)
+
+    @property
+    def idle_sync_period(self) -> float:
+        """Sync mode, while the drive is not enabled: the longest SYNC gap (s) before the
+        master sends one by itself, a quarter of the shortest stale limit (stale_min_time)
+        per position TPDO (every tpdo1_sync_every-th SYNC)."""
+        return max(self.STATE_SYNC_PERIOD,
+                   self.config.stale_min_time / (4 * self.config.tpdo1_sync_every))
+
+    def _start_idle_sync(self) -> None:
+        """Feedback in sync mode comes only after SYNC, and the control loop sends SYNC only
+        while it runs: configured but not active (a lifecycle node's inactive state, between
+        configure and activate, after a fault) the drive would fall silent and its feedback
+        go stale, so activate and recover would refuse. While the drive is not enabled, this
+        thread sends a SYNC whenever none went out for `idle_sync_period`. Never while
+        enabled: then a stalled control loop must starve the drive of SYNC (its sync loss
+        watchdog stops the motor)."""
+        if self._idle_sync is not None and self._idle_sync.is_alive():
+            return
+        self._idle_stop.clear()
+        period = self.idle_sync_period
+
+        def run():
+            while not self._idle_stop.wait(period / 2):
+                if not self._enabled and self.bus is not None \
+                        and time.monotonic() - self._last_sync >= period:
+                    self._send_sync()
+        self._idle_sync = threading.Thread(target=run, daemon=True, name='cia402-idle-sync')
+        self._idle_sync.start()
 
     def _drive_to(self, done: typing.Callable[[str], bool], controlword_for, timeout: float):
         """Send controlwords until a statusword received after one of them shows ``done``;
@@ -615,6 +653,10 @@ class Cia402Protocol(DriveProtocol):
 
     def close(self) -> None:
         """Leave the drive quiet: consumer off (so it does not fault), pre-operational."""
+        self._idle_stop.set()
+        if self._idle_sync is not None and self._idle_sync is not threading.current_thread():
+            self._idle_sync.join(timeout=2.0)
+        self._idle_sync = None
         if self.node is not None and self._connected:
             try:
                 self.node.sdo.RESPONSE_TIMEOUT, self.node.sdo.MAX_RETRIES = 0.1, 1
