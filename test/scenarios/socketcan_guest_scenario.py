@@ -67,9 +67,9 @@ RELAXED_DRIVER = {'rate_hz': 20.0, 'command_timeout': 2.0, 'diagnostics_period':
                   'realtime_priority': 0}
 RELAXED_DRIVE = {
     # sync mode: one SYNC per 20 Hz period, position and velocity after each (every 50 ms),
-    # statusword and current after every 2nd; stale after 1 s (TCG stalls reach several
-    # hundred ms when seven processes start)
-    'cia402': {'drive.feedback_mode': 'sync', 'drive.stale_min_time': 1.0,
+    # statusword and current after every 2nd; stale after 2 s (TCG stalls reach several
+    # hundred ms when seven processes start, and passed 1.2 s on a loaded host)
+    'cia402': {'drive.feedback_mode': 'sync', 'drive.stale_min_time': 2.0,
                'drive.master_heartbeat_timeout': 5.0,
                'drive.drive_heartbeat_timeout': 5.0, 'drive.command_timeout': 2.0},
     # the emulator sends every 50 ms (drive file below); the driver expects 200 ms; stale (and
