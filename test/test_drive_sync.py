@@ -103,6 +103,28 @@ def test_a_command_is_applied_at_the_sync_after_it_not_on_arrival(rig):
     assert [entry['applied_volts'] for entry in log[-len(volts):]] == pytest.approx(volts)
 
 
+def test_the_power_stage_takes_the_command_at_the_sync_and_the_tpdos_follow(rig):
+    """As a drive in a cyclic synchronous mode: the command is applied at the SYNC's reception,
+    not at the emulator's next plant step, and the TPDOs of that SYNC are sent after it."""
+    rig.emulator.stop()  # no plant steps from here: only a SYNC can change the power stage
+    sent = []  # (applied volts when the drive sent it, COB-ID) for each TPDO the drive sends
+    raw_send = rig.emulator.bus.send
+
+    def send(msg):
+        sent.append((rig.emulator.applied_voltage, msg.arbitration_id))
+        return raw_send(msg)
+    rig.emulator.bus.send = send
+    for volts in (4.0, 5.0, 6.0):
+        count = len(rig.emulator.sync_log)
+        sent.clear()
+        rig.tick(volts)  # RPDO, then SYNC
+        wait_until(lambda count=count: len(rig.emulator.sync_log) > count and
+                   any(cob == 0x181 for _, cob in sent))
+        assert rig.emulator.sync_log[-1]['applied_volts'] == pytest.approx(volts)
+        assert rig.emulator.applied_voltage == pytest.approx(volts)  # without a plant step
+        assert [v for v, cob in sent if cob == 0x181] == pytest.approx([volts])
+
+
 def step_then_sync(rig):
     """Step the plant with no SYNC (the feedback must not change), then one period: the
     feedback is what the drive sampled at that SYNC."""
@@ -130,6 +152,28 @@ def test_feedback_is_the_state_sampled_at_the_sync(rig):
     wait_until(lambda: rig.emulator.last_command_volts == 10.0)
     for _ in range(3):
         step_then_sync(rig)
+
+
+def test_a_configured_drive_not_yet_active_keeps_its_feedback_fresh(request):
+    """Between configure and activate (or while disabled) no control loop sends SYNC: the
+    master does, slowly, so the feedback stays fresh and activate finds the drive ready."""
+    rig = make_rig('cia402', cia402_test_config(feedback_mode='sync'), name=request.node.name)
+    try:
+        time.sleep(1.5)  # three stale limits (0.5 s) without a single update
+        assert 'stale' not in rig.backend.status().message, rig.backend.status().message
+        rig.backend.activate()  # raised "feedback stale" before
+        rig.run(0.3, 2.0)
+        assert rig.backend.status().health == Health.OK, rig.backend.status().message
+        count = len(rig.emulator.sync_log)
+        time.sleep(0.3)  # enabled: only the control loop sends SYNC (none without update)
+        assert len(rig.emulator.sync_log) == count
+        rig.backend.deactivate()
+        count = len(rig.emulator.sync_log)
+        time.sleep(1.0)
+        assert len(rig.emulator.sync_log) > count  # disabled: the master's idle SYNC again
+        assert 'stale' not in rig.backend.status().message, rig.backend.status().message
+    finally:
+        rig.close()
 
 
 def test_stale_supervision_counts_sync_periods(request):

@@ -49,7 +49,7 @@ from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
 from conveyor_ros.drive.bus import DriveBus, PeriodicSender
 from conveyor_ros.drive.cia402.config import Cia402Config
-from conveyor_ros.drive.cia402.dictionary import encode_count, load_dictionary
+from conveyor_ros.drive.cia402.dictionary import CountCodec, load_dictionary, pdo_struct
 from conveyor_ros.drive.cia402.network import BusNetwork
 from conveyor_ros.drive.cia402.state import (
     CW_FAULT_RESET,
@@ -110,8 +110,18 @@ class Cia402Protocol(DriveProtocol):
         self._sync = config.feedback_mode == 'sync'
         self._sync_msg = can.Message(arbitration_id=config.sync_cob_id, is_extended_id=False,
                                      data=b'')
+        self._last_sync = -math.inf  # monotonic time of the last SYNC sent
+        self._idle_sync: threading.Thread | None = None
+        self._idle_stop = threading.Event()
         #: SYNC periods between two position feedbacks in sync mode (None: event mode)
         self.sync_periods: int | None = None
+        self._voltage_codec = CountCodec(self._vars['voltage'])
+        self._rpdo_packer: struct.Struct | None = None  # RPDO1 (controlword, voltage)
+        self._rpdo_cob_id = 0
+        #: COB-ID -> (struct, names of its fields: 'statusword' or a configured object's):
+        #: the TPDOs decoded in the receive thread without canopen's PDO machinery
+        self._tpdo_decoders: dict[int, tuple[struct.Struct, tuple[str, ...]]] = {}
+        self._feedback: DriveFeedback | None = None  # built from _raw once per new TPDO
 
     # frames ----------------------------------------------------------------------------------
     def filters(self) -> list[dict]:
@@ -128,13 +138,32 @@ class Cia402Protocol(DriveProtocol):
             return False
         if expected.check is not None and not expected.check(data):
             return False
+        if stamp is None:
+            stamp = time.monotonic()
+        decoder = self._tpdo_decoders.get(msg.arbitration_id)
+        if decoder is not None:  # feedback at the control rate: straight into _raw
+            self._take_tpdo(decoder[1], decoder[0].unpack(data), stamp)
+            return True
         # the receive time, on the monotonic clock: canopen keeps it as the heartbeat's and the
         # TPDO's timestamp, which the supervision compares with time.monotonic()
-        self.network.notify(msg.arbitration_id, bytearray(data),
-                            time.monotonic() if stamp is None else stamp)
+        self.network.notify(msg.arbitration_id, bytearray(data), stamp)
         return True
 
+    def _take_tpdo(self, names: tuple[str, ...], values: tuple, stamp: float) -> None:
+        with self._lock:
+            raw, raw_time = self._raw, self._raw_time
+            for name, value in zip(names, values):
+                if name == 'statusword':
+                    self._statusword = value
+                    self._status_seq += 1
+                else:
+                    raw[name] = value
+                    raw_time[name] = stamp
+            self._feedback = None
+            self._status_update.notify_all()
+
     def _on_tpdo(self, pdo_map) -> None:
+        """A TPDO whose mapping `pdo_struct` cannot decode, through canopen."""
         now = pdo_map.timestamp if pdo_map.timestamp is not None else time.monotonic()
         with self._lock:
             for var in pdo_map:
@@ -142,10 +171,10 @@ class Cia402Protocol(DriveProtocol):
                 if var.index == 0x6041 and var.subindex == 0:
                     self._statusword = int(var.raw)
                     self._status_seq += 1
-                    self._status_update.notify_all()
                 elif name is not None:
                     self._raw[name] = var.raw
                     self._raw_time[name] = now
+            self._feedback = None
             self._status_update.notify_all()
 
     def _on_emcy(self, error: EmcyError) -> None:
@@ -167,6 +196,8 @@ class Cia402Protocol(DriveProtocol):
         with self._lock:  # nothing from an earlier connection counts
             self._raw.clear()
             self._raw_time.clear()
+            self._feedback = None
+            self._tpdo_decoders = {}
             self._statusword = None
             self._emcy_faults.clear()
             self._enabled = self._enabled_confirmed = False
@@ -183,6 +214,8 @@ class Cia402Protocol(DriveProtocol):
         self._find(timeout)
         self._configure_drive(timeout)
         self._connected = True
+        if self._sync:
+            self._start_idle_sync()
 
     def _find(self, timeout: float) -> None:
         cfg, node = self.config, self.node
@@ -304,9 +337,20 @@ class Cia402Protocol(DriveProtocol):
                 pdo_map.save()
         self._expected.update({tpdo.cob_id: _Expected(len(tpdo.data), self._tpdo_check(tpdo))
                                for number, tpdo in node.tpdo.map.items() if number in tpdos})
+        decoders = {}
         for number in tpdos:
-            node.tpdo.map[number].add_callback(self._on_tpdo)
+            tpdo = node.tpdo.map[number]
+            packer = pdo_struct(tpdo)
+            if packer is None:
+                tpdo.add_callback(self._on_tpdo)
+            else:
+                decoders[tpdo.cob_id] = (packer, tuple(
+                    'statusword' if (var.index, var.subindex) == (0x6041, 0)
+                    else self._keys.get((var.index, var.subindex), '') for var in tpdo))
         self._rpdo = node.rpdo.map[1]
+        self._rpdo_packer, self._rpdo_cob_id = pdo_struct(self._rpdo), self._rpdo.cob_id
+        with self._lock:
+            self._tpdo_decoders = decoders
         self._status_cob_id = next(node.tpdo.map[n].cob_id for n, m in tpdos.items()
                                    if (0x6041, 0) in m)
         self.sync_periods = cfg.tpdo1_sync_every if self._sync else None
@@ -351,16 +395,18 @@ class Cia402Protocol(DriveProtocol):
         with self._lock:
             cw = self._controlword
             volts = volts if self._enabled else 0.0
-            var = self._vars['voltage']
-            counts = encode_count(var, volts * self.config.voltage_counts_per_volt)
-            self._rpdo[0].raw = cw
-            self._rpdo[1].raw = counts
-            data = bytes(self._rpdo.data)
-        ok = self.bus.send(can.Message(arbitration_id=self._rpdo.cob_id, is_extended_id=False,
+            counts = self._voltage_codec.encode(volts * self.config.voltage_counts_per_volt)
+            if self._rpdo_packer is not None:
+                data = self._rpdo_packer.pack(cw, counts)
+            else:
+                self._rpdo[0].raw = cw
+                self._rpdo[1].raw = counts
+                data = bytes(self._rpdo.data)
+        ok = self.bus.send(can.Message(arbitration_id=self._rpdo_cob_id, is_extended_id=False,
                                        data=data))
         if self._sync and ok:
             # right after the command: the drive applies it and samples its feedback now
-            ok = self.bus.send(self._sync_msg)
+            ok = self._send_sync()
         return counts / self.config.voltage_counts_per_volt if ok else None
 
     def command_voltage(self, volts: float) -> float | None:
@@ -387,7 +433,40 @@ class Cia402Protocol(DriveProtocol):
                 if done():
                     return
             if self._sync and self.bus is not None:
-                self.bus.send(self._sync_msg)
+                self._send_sync()
+
+    def _send_sync(self) -> bool:
+        self._last_sync = time.monotonic()
+        return self.bus.send(self._sync_msg)
+
+    @property
+    def idle_sync_period(self) -> float:
+        """Sync mode, while the drive is not enabled: the longest SYNC gap (s) before the
+        master sends one by itself, a quarter of the shortest stale limit (stale_min_time)
+        per position TPDO (every tpdo1_sync_every-th SYNC)."""
+        return max(self.STATE_SYNC_PERIOD,
+                   self.config.stale_min_time / (4 * self.config.tpdo1_sync_every))
+
+    def _start_idle_sync(self) -> None:
+        """Feedback in sync mode comes only after SYNC, and the control loop sends SYNC only
+        while it runs: configured but not active (a lifecycle node's inactive state, between
+        configure and activate, after a fault) the drive would fall silent and its feedback
+        go stale, so activate and recover would refuse. While the drive is not enabled, this
+        thread sends a SYNC whenever none went out for `idle_sync_period`. Never while
+        enabled: then a stalled control loop must starve the drive of SYNC (its sync loss
+        watchdog stops the motor)."""
+        if self._idle_sync is not None and self._idle_sync.is_alive():
+            return
+        self._idle_stop.clear()
+        period = self.idle_sync_period
+
+        def run():
+            while not self._idle_stop.wait(period / 2):
+                if not self._enabled and self.bus is not None \
+                        and time.monotonic() - self._last_sync >= period:
+                    self._send_sync()
+        self._idle_sync = threading.Thread(target=run, daemon=True, name='cia402-idle-sync')
+        self._idle_sync.start()
 
     def _drive_to(self, done: typing.Callable[[str], bool], controlword_for, timeout: float):
         """Send controlwords until a statusword received after one of them shows ``done``;
@@ -530,11 +609,14 @@ class Cia402Protocol(DriveProtocol):
         return out
 
     def feedback(self) -> DriveFeedback | None:
-        cfg = self.config
         with self._lock:
-            if 'position' not in self._raw:
-                return None
-            raw, stamp = dict(self._raw), dict(self._raw_time)
+            feedback = self._feedback
+            if feedback is None and 'position' in self._raw:
+                feedback = self._feedback = self._decode_feedback(self._raw, self._raw_time)
+            return feedback
+
+    def _decode_feedback(self, raw: dict, stamp: dict) -> DriveFeedback:
+        cfg = self.config
         two_pi = 2.0 * math.pi
         load = raw.get('load')
         return DriveFeedback(
@@ -571,6 +653,10 @@ class Cia402Protocol(DriveProtocol):
 
     def close(self) -> None:
         """Leave the drive quiet: consumer off (so it does not fault), pre-operational."""
+        self._idle_stop.set()
+        if self._idle_sync is not None and self._idle_sync is not threading.current_thread():
+            self._idle_sync.join(timeout=2.0)
+        self._idle_sync = None
         if self.node is not None and self._connected:
             try:
                 self.node.sdo.RESPONSE_TIMEOUT, self.node.sdo.MAX_RETRIES = 0.1, 1
