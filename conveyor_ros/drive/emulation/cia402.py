@@ -485,6 +485,8 @@ class Cia402DriveEmulator(DriveEmulator):
         if state != 'OPERATION ENABLED':
             if self.state == 'OPERATION ENABLED' or state in FAULT_STATES:
                 self._command_volts = 0.0
+            # the power stage is off from this moment, not from the next plant step
+            self.applied_voltage = 0.0
         self.state = state
 
     # faults
