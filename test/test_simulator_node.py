@@ -156,10 +156,11 @@ def test_commands_beyond_limit_clamped_nan_rejected(launch, probe):
     eventually(probe, lambda: applied_now(probe), 12.0)
     drive(probe, [(-100.0, 0.3)])
     eventually(probe, lambda: applied_now(probe), -12.0)
-    drive(probe, [(5.0, 0.2), (math.nan, 0.1), (math.inf, 0.1)])
+    drive(probe, [(5.0, 0.2), (math.nan, 0.3), (math.inf, 0.3)])
     settle_time = time.monotonic()
     eventually(probe, lambda: applied_now(probe), 5.0)  # held the last valid command
     assert time.monotonic() - settle_time < 1.5
+    # of ~120 non-finite commands sent (fewer on a loaded machine)
     probe.wait_for(lambda: int((diagnostics_now(probe) or {}).get('commands_rejected', 0)) >= 20,
                    5.0, 'rejected commands in diagnostics')
     values = diagnostics_now(probe)

@@ -99,7 +99,7 @@ DRIVER = {'rate_hz': 200.0, 'command_timeout': 0.0, 'realtime_priority': 0,
           'drive.connect_timeout': 20.0}
 DRIVE = {
     'cia402': {'drive.tpdo_period': 0.1, 'drive.stale_periods': 6, 'drive.stale_min_time': 0.6,
-               'drive.command_timeout': 5.0,
+               'drive.command_timeout': 5.0, 'drive.state_timeout': 3.0,
                'drive.master_heartbeat_timeout': 5.0, 'drive.drive_heartbeat_timeout': 5.0},
     'vesc': {'drive.status_period': 0.2, 'drive.status4_period': 0.2,
              'drive.status5_period': 0.2},
