@@ -3,10 +3,26 @@
 In a private network namespace (`unshare -n`, udp_multicast frames and DDS stay on its own
 loopback): a VESC drive emulator runs a plant whose parameters the fit is not told (its
 ``--params-file``), the driver records with ``record_file`` while ``play`` sends a PRBS; then
-``conveyor-model fit`` on that MCAP from Table 1; then a chirp is played to a fresh emulated drive
-(through the driver, recording) and to the simulator loaded with the fitted.yaml (recording):
-the drive's chirp run replayed through the fitted model (`validate`) must reproduce its motor
-angle with fit >= 90 %, and the simulator node on fitted.yaml must follow the drive.
+``conveyor-model fit`` on that MCAP from Table 1; then a chirp (the validation profile) is played
+to a fresh emulated drive through the driver, recording. The drive's chirp run replayed through
+the fitted model (`validate`) must reproduce its motor angle with fit >= 90 %; and the simulator
+node on fitted.yaml, played the chirp as the drive got it, must follow the drive live with fit
+>= 90 % on theta.
+
+Why "as the drive got it": a profile reaches each node through DDS at that node's own moments, and
+on a loaded machine those differ by more than stick-slip forgives. Measured here (load 10-12 on
+2 cores): `play` delivered 70 % of the chirp's 1 ms rows to the driver, each 9 ms early to 13 ms
+late; the driver's loop skipped 40 % of its periods (the drive holds the last command); the
+simulator's simulated clock fell up to 0.2 s behind the wall clock and caught up in bursts, so the
+same row reached the two plants up to 40 ms apart, varying along the run: the chirp played to both
+gave a 31-97 % fit with a fitted model that `validate` scores at > 98 %. So the profile is played
+once, to the drive, and what the drive really got (its recorded ``voltage_applied``: every
+command it sent, at its time) is played to the simulator node, at a quarter of real time
+(``real_time_factor`` 0.25) so that DDS delivery and loop wake-ups, ms of wall time, are a
+quarter of that in the plant's time. Whether the simulator then got the drive's input is checked
+on its own record (its ``voltage_applied`` against the drive's), independently of theta; a run
+the machine stalled (its input differs) is measured again, at most ATTEMPTS times, and named in
+the failure if none got through.
 """
 import json
 import os
@@ -18,16 +34,23 @@ import sys
 import numpy as np
 import pytest
 import yaml
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
 from ros_helpers import ROOT, new_domain_id, ros_env
 from twin_helpers import SIX, TRUE_FACTORS
 
 from conveyor_ros.plant.parameters import PlantParameters
 from conveyor_ros.twin import data
 
-pytestmark = [pytest.mark.timeout(600), pytest.mark.solo]
+pytestmark = [pytest.mark.timeout(900), pytest.mark.solo]
 GROUP = '239.74.163.9'
+#: the simulator's simulated seconds per wall second while it replays the drive's input
+REAL_TIME_FACTOR = 0.25
+#: the simulator's applied voltage against the drive's (fit %) at least: it got the drive's input
+INPUT_AGREEMENT = 85.0
+ATTEMPTS = 3  # simulator replays at most, for one whose input the machine's stalls spoilt
 
-SCRIPT = r'''
+PRELUDE = r'''
 set -e
 ip link set lo up
 ip route add 224.0.0.0/4 dev lo
@@ -35,6 +58,8 @@ PY="$PYTHON"
 until_recording() {  # the node records from the start of its loop: the drive is active then
   for i in $(seq 900); do [ -s "$1" ] && return 0; sleep 0.1; done; echo "no $1"; return 1
 }
+'''
+DRIVE_SCRIPT = PRELUDE + r'''
 # stale_min_time 1 s: a stall of the driver's loop beyond the stale limit latches a fault (0 V
 # for the rest of the run), which a shared machine's stalls must not cause in a fidelity test
 rig() {  # profile, record file: a fresh emulated drive, the driver recording, play
@@ -54,19 +79,81 @@ echo "STEP fit"
 "$PY" -m conveyor_ros.plant.cli fit --data "$DIR/prbs.mcap" --params "$ROOT/config/conveyor.yaml" \
     --free $FREE --out "$DIR/fitted.yaml" --json > "$DIR/fit.json"
 rig "$DIR/chirp.csv" "$DIR/chirp_drive.mcap"
-echo "STEP simulator"
+echo "STEP done"
+'''
+SIMULATOR_SCRIPT = PRELUDE + r'''
 "$PY" -m conveyor_ros.nodes.simulator --ros-args --params-file "$DIR/fitted.yaml" \
-    -p realtime_priority:=0 -p record_file:="$DIR/chirp_sim.mcap" & SIM=$!
-until_recording "$DIR/chirp_sim.mcap"
-"$PY" -m conveyor_ros.nodes.play "$DIR/chirp.csv" --wait 90
+    -p realtime_priority:=0 -p real_time_factor:=$RTF -p record_file:="$OUT" & SIM=$!
+until_recording "$OUT"
+"$PY" -m conveyor_ros.nodes.play "$PROFILE" --wait 90
 kill -INT $SIM; wait $SIM
 echo "STEP done"
 '''
 
 
+def in_netns(script: str, env: dict, timeout: float) -> str:
+    """Run ``script`` in a private network namespace; its output, or the test fails."""
+    process = subprocess.Popen(['unshare', '-n', 'bash', '-c', script], cwd=ROOT, env=env,
+                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                               start_new_session=True)
+    try:
+        output, _ = process.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(process.pid, signal.SIGKILL)
+        output, _ = process.communicate()
+        pytest.fail(f'the scenario did not finish in {timeout:g} s:\n{output[-6000:]}',
+                    pytrace=False)
+    assert process.returncode == 0 and 'STEP done' in output, output[-6000:]
+    return output
+
+
 def fit_percent(measured: np.ndarray, simulated: np.ndarray) -> float:
     return 100.0 * (1.0 - np.linalg.norm(measured - simulated)
                     / np.linalg.norm(measured - measured.mean()))
+
+
+def applied_messages(path) -> np.ndarray:
+    """(log time ns, volts) of every recorded ``voltage_applied``: each period's voltage, at it."""
+    with open(path, 'rb') as stream:
+        reader = make_reader(stream, decoder_factories=[DecoderFactory()])
+        return np.array([(message.log_time, decoded.data) for _schema, _channel, message, decoded
+                         in reader.iter_decoded_messages(topics=['/voltage_applied'])])
+
+
+def write_applied_profile(record_path, csv_path, real_time_factor: float) -> None:
+    """The drive's applied voltage, from its first volt on, as a ``play`` profile with time
+    stretched by 1 / ``real_time_factor``: a row per change, held until the next (as the drive
+    held each command it sent until the next, through the periods its loop skipped)."""
+    applied = applied_messages(record_path)
+    applied = applied[int(np.argmax(applied[:, 1] != 0.0)):]
+    change = np.concatenate(([True], np.diff(applied[:, 1]) != 0.0))
+    times = (applied[change, 0] - applied[0, 0]) * 1e-9 / real_time_factor
+    end = (applied[-1, 0] - applied[0, 0]) * 1e-9 / real_time_factor + 1e-3
+    rows = [f'{t:.6f},{v:.9g}' for t, v in zip(times, applied[change, 1])]
+    (csv_path).write_text('time,voltage\n' + '\n'.join(rows) + f'\n{end:.6f},0\n')
+
+
+def last_diagnostics(path) -> dict:
+    """The node's last recorded diagnostics values (its own account of the run)."""
+    with open(path, 'rb') as stream:
+        reader = make_reader(stream, decoder_factories=[DecoderFactory()])
+        last = None
+        for _schema, _channel, _message, decoded in reader.iter_decoded_messages(
+                topics=['/diagnostics']):
+            last = decoded
+    if last is None:
+        return {}
+    status = last.status[0]
+    return {'message': status.message, **{kv.key: kv.value for kv in status.values}}
+
+
+def health(path) -> str:
+    """What the machine did to a run, for a failure message: faults, skipped periods, stalls."""
+    values = last_diagnostics(path)
+    keys = ('message', 'cycles', 'faults_total', 'skipped_periods', 'overruns', 'lateness_max',
+            'record_dropped')
+    return f'{os.path.basename(str(path))}: ' + ', '.join(
+        f'{k} {values[k]}' for k in keys if k in values)
 
 
 def from_first_voltage(record: data.Record) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -78,11 +165,28 @@ def from_first_voltage(record: data.Record) -> tuple[np.ndarray, np.ndarray, np.
 
 
 def best_lag(reference: np.ndarray, other: np.ndarray, most: int = 50) -> int:
-    """The shift (samples) of ``other`` that best matches ``reference``: each run's profile
-    reached its node through DDS at its own moments, a few ms apart."""
+    """The shift (samples) of ``other`` that best matches ``reference``."""
     n = min(len(reference), len(other)) - most
     scores = [np.dot(reference[most:n], other[most + lag:n + lag]) for lag in range(-most, most)]
     return int(np.argmax(scores)) - most
+
+
+def compare(drive_path, sim_path) -> dict:
+    """The two runs on one 1 ms grid from each one's first volt, aligned on their recorded
+    applied voltages: fit % of the simulator's theta to the drive's, and of its input."""
+    t_drive, v_drive, theta_drive = from_first_voltage(data.load(str(drive_path)))
+    t_sim, v_sim, theta_sim = from_first_voltage(data.load(str(sim_path)))
+    end = min(t_drive[-1], t_sim[-1]) - 0.1
+    grid = np.arange(0.0, end, 1e-3)
+    v_drive, theta_drive = (np.interp(grid, t_drive, y) for y in (v_drive, theta_drive))
+    v_sim, theta_sim = (np.interp(grid, t_sim, y) for y in (v_sim, theta_sim))
+    lag = best_lag(v_drive, v_sim)
+    drive_from, sim_from = max(0, -lag), max(0, lag)
+    n = min(len(grid) - drive_from, len(grid) - sim_from)
+    v_drive, theta_drive = (y[drive_from:drive_from + n] for y in (v_drive, theta_drive))
+    v_sim, theta_sim = (y[sim_from:sim_from + n] for y in (v_sim, theta_sim))
+    return {'theta': fit_percent(theta_drive - theta_drive[0], theta_sim - theta_sim[0]),
+            'input': fit_percent(v_drive, v_sim), 'lag_ms': lag}
 
 
 def test_fit_through_the_can_path_reproduces_the_drive(tmp_path):
@@ -102,51 +206,48 @@ def test_fit_through_the_can_path_reproduces_the_drive(tmp_path):
                        env=dict(os.environ, PYTHONPATH=ROOT))
     env = dict(ros_env(new_domain_id()), PYTHON=sys.executable, DIR=str(tmp_path), ROOT=ROOT,
                GROUP=GROUP, FREE=','.join(SIX))
-    process = subprocess.Popen(['unshare', '-n', 'bash', '-c', SCRIPT], cwd=ROOT, env=env,
-                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                               start_new_session=True)
-    try:
-        output, _ = process.communicate(timeout=480)
-    except subprocess.TimeoutExpired:
-        os.killpg(process.pid, signal.SIGKILL)
-        output, _ = process.communicate()
-        pytest.fail(f'the scenario did not finish in 480 s:\n{output[-6000:]}', pytrace=False)
-    assert process.returncode == 0 and 'STEP done' in output, output[-6000:]
+    in_netns(DRIVE_SCRIPT, env, timeout=480)
+    drive_path = tmp_path / 'chirp_drive.mcap'
+    drive_health = f'{health(tmp_path / "prbs.mcap")}; {health(drive_path)}'
 
     result = json.loads((tmp_path / 'fit.json').read_text())
     fitted = yaml.safe_load((tmp_path / 'fitted.yaml').read_text())
     estimates = fitted['conveyor_simulator']['ros__parameters']
-    errors = {k: estimates[k] / v - 1.0 for k, v in hidden.items()}
-    drive = data.load(str(tmp_path / 'chirp_drive.mcap'))
-    assert 'x_m' not in drive.signals  # the driver's load position is r * theta: not fitted
-    simulated = data.load(str(tmp_path / 'chirp_sim.mcap'))
-    t_drive, v_drive, theta_drive = from_first_voltage(drive)
-    t_sim, v_sim, theta_sim = from_first_voltage(simulated)
-    end = min(t_drive[-1], t_sim[-1]) - 0.1
-    grid = np.arange(0.0, end, 1e-3)
-    v_drive, theta_drive = (np.interp(grid, t_drive, y) for y in (v_drive, theta_drive))
-    v_sim, theta_sim = (np.interp(grid, t_sim, y) for y in (v_sim, theta_sim))
-    lag = best_lag(v_drive, v_sim)
-    if lag > 0:
-        theta_sim = theta_sim[lag:] - theta_sim[lag]
-        theta_drive = theta_drive[:len(theta_sim)]
-    elif lag < 0:
-        theta_drive = theta_drive[-lag:] - theta_drive[-lag]
-        theta_sim = theta_sim[:len(theta_drive)]
-    fit = fit_percent(theta_drive, theta_sim)
-    print(f'parameter errors {json.dumps({k: round(v, 4) for k, v in errors.items()})}; '
-          f'chirp theta fit, simulator on fitted.yaml vs drive: {fit:.1f} % (lag {lag} ms); '
-          f"fit NRMSE after {result['nrmse']['after']}")
+    errors = {k: round(estimates[k] / v - 1.0, 4) for k, v in hidden.items()}
+    assert 'x_m' not in data.load(str(drive_path)).signals  # the driver's x_m is r * theta
+    print(f'parameter errors {json.dumps(errors)}; fit NRMSE after {result["nrmse"]["after"]}; '
+          f'{drive_health}')
     # The drive's run replayed through the fitted model with the voltage the drive really got
     # (what `validate` does, the simulator's stepper): the model's own fidelity, >= 90 %.
     replay = subprocess.run([sys.executable, '-m', 'conveyor_ros.plant.cli', 'validate',
-                             '--data', str(tmp_path / 'chirp_drive.mcap'), '--params',
+                             '--data', str(drive_path), '--params',
                              str(tmp_path / 'fitted.yaml'), '--json'], cwd=ROOT,
                             capture_output=True, text=True, env=dict(os.environ, PYTHONPATH=ROOT))
     assert replay.returncode == 0, replay.stderr
     theta_fit = json.loads(replay.stdout)['records'][0]['fit_percent']['theta']
-    assert theta_fit >= 90.0, f'validate: theta fit {theta_fit:.1f} % < 90 %'
-    # The simulator node on fitted.yaml against the drive, the same chirp played to each: two
-    # live runs whose applied voltages differ by their DDS timing, which stick-slip amplifies
-    # (89-98 % in the runs seen here): this floor checks that the node runs the fitted conveyor.
-    assert fit >= 85.0, f'simulator vs drive: fit {fit:.1f} % < 85 %; parameter errors {errors}'
+    assert theta_fit >= 90.0, (f'validate: theta fit {theta_fit:.1f} % < 90 %; parameter '
+                               f'errors {errors}; {drive_health}')
+
+    # The simulator node on fitted.yaml, live, played the chirp as the drive got it.
+    profile = tmp_path / 'chirp_as_driven.csv'
+    write_applied_profile(drive_path, profile, REAL_TIME_FACTOR)
+    attempts = []
+    for attempt in range(ATTEMPTS):
+        sim_path = tmp_path / f'chirp_sim_{attempt}.mcap'
+        in_netns(SIMULATOR_SCRIPT, dict(env, RTF=str(REAL_TIME_FACTOR), OUT=str(sim_path),
+                                        PROFILE=str(profile)), timeout=240)
+        figures = compare(drive_path, sim_path)
+        attempts.append(f'attempt {attempt + 1}: theta fit {figures["theta"]:.1f} %, input '
+                        f'agreement {figures["input"]:.1f} % (lag {figures["lag_ms"]} ms); '
+                        f'{health(sim_path)}; load {os.getloadavg()[0]:.1f}')
+        print(f'simulator on fitted.yaml vs drive, chirp, {attempts[-1]}')
+        if figures['input'] >= INPUT_AGREEMENT:
+            break
+    else:
+        pytest.fail(f'the simulator never got the drive\'s input (its voltage_applied against '
+                    f'the drive\'s < {INPUT_AGREEMENT:g} % in {ATTEMPTS} runs): its loop or play '
+                    f'stalled (see lateness_max, overruns; the machine is overloaded), not a '
+                    f'fidelity failure:\n' + '\n'.join(attempts), pytrace=False)
+    assert figures['theta'] >= 90.0, (
+        f'simulator on fitted.yaml vs drive: theta fit {figures["theta"]:.1f} % < 90 % with the '
+        f'drive\'s own input; parameter errors {errors}; {drive_health}\n' + '\n'.join(attempts))
