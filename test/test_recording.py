@@ -1,16 +1,21 @@
-"""``record_file``: every control period of the simulator node in an MCAP file rosbag2 reads.
+"""``record_file``: every control period of the simulator node, and of the driver node with an
+emulated drive (test/scenarios/drive_rig.py), in an MCAP file rosbag2 reads.
 
 The files are read back with the ``mcap`` reader and decoded with ``mcap-ros2-support``, the
 libraries any MCAP user has; no code of ours is between the file and the assertions.
 """
 import json
 import signal
+import time
 
 import pytest
+import test_driver_node as driver_tests
 from mcap.reader import NonSeekingReader, make_reader
 from mcap_ros2.decoder import DecoderFactory
 from std_msgs.msg import Float64
 from std_srvs.srv import Trigger
+
+from conveyor_ros.nodes.recorder import CHUNK_SIZE
 
 pytestmark = pytest.mark.timeout(180)
 SIMULATOR = 'conveyor_ros.nodes.simulator'
@@ -83,12 +88,8 @@ def test_reset_closes_the_file_and_goes_on_in_the_next(tmp_path, launch, probe):
     assert second['/joint_states'][0][1].position[1] == pytest.approx(0.0, abs=1e-4)
 
 
-def test_after_kill_9_the_file_reads_up_to_its_last_chunk(tmp_path, launch, probe):
-    path = tmp_path / 'run.mcap'
-    sim = launch(SIMULATOR, params={'record_file': str(path)})
-    command_for(probe, sim, 4.0)
-    sim.process.kill()
-    sim.wait(10)
+def states_readable_after_kill_9(path):
+    """The joint_states a reader gets from a file whose writer was killed mid-run."""
     count = 0
     with open(path, 'rb') as stream:
         reader = NonSeekingReader(stream, decoder_factories=[DecoderFactory()])
@@ -98,4 +99,103 @@ def test_after_kill_9_the_file_reads_up_to_its_last_chunk(tmp_path, launch, prob
                 count += channel.topic == '/joint_states'
         except Exception:  # noqa: BLE001 - the cut-off end of the file, as expected
             pass
+    return count
+
+
+def test_after_kill_9_the_file_reads_up_to_its_last_chunk(tmp_path, launch, probe):
+    path = tmp_path / 'run.mcap'
+    sim = launch(SIMULATOR, params={'record_file': str(path)})
+    command_for(probe, sim, 4.0)
+    sim.process.kill()
+    sim.wait(10)
+    count = states_readable_after_kill_9(path)
     assert count > 1000, f'only {count} states readable after kill -9'
+
+
+# --- the driver: the same recorder behind the same interface, periods in wall time ----------
+PROTOCOLS = driver_tests.PROTOCOLS
+rig_factory = driver_tests.rig_factory  # the fixture: rigs stopped at the end
+start, drive, near = driver_tests.start, driver_tests.drive, driver_tests.near
+drive_until_applied = driver_tests.drive_until_applied
+DRIVER_TOPICS = {'/voltage_cmd', '/voltage_applied', '/joint_states', '/diagnostics'}
+
+
+def driver_recording(rig_factory, probe, protocol, path, *ros_args):
+    """The driver recording to ``path``, commanded 3 V until it applies it, then 1.5 s more."""
+    rig = start(rig_factory, probe, protocol, '-p', f'record_file:={path}', '-p',
+                'diagnostics_period:=0.25', '-p', 'command_timeout:=5.0', *ros_args)
+    drive_until_applied(probe, 3.0)
+    drive(probe, 3.0, 1.5)
+    return rig
+
+
+@pytest.mark.parametrize('sig', [signal.SIGTERM, signal.SIGINT])
+@pytest.mark.parametrize('protocol', PROTOCOLS)
+def test_driver_records_every_period_and_the_file_is_whole_after_a_signal(
+        tmp_path, rig_factory, probe, protocol, sig):
+    path = tmp_path / 'drive.mcap'
+    rig = driver_recording(rig_factory, probe, protocol, path)
+    assert rig.stop(sig) == 0, rig.text
+    topics, metadata, summary = read_all(path)
+    assert summary is not None and summary.statistics.message_count > 0  # summary and index
+    assert set(topics) == DRIVER_TOPICS
+    states, applied = topics['/joint_states'], topics['/voltage_applied']
+    # (the emulated drive shares the rig's process: its loop skips periods on a loaded machine)
+    assert len(states) == len(applied) > 100
+    # each period once, at its own time: log times strictly increase (a stall skips periods)
+    logs = [t for t, _ in states]
+    assert all(b > a for a, b in zip(logs, logs[1:]))
+    # the driver's own count of cycles, as its last recorded diagnostics said it
+    log_time, diagnostics = topics['/diagnostics'][-1]
+    values = {kv.key: kv.value for kv in diagnostics.status[0].values}
+    assert int(values['record_dropped']) == 0
+    assert sum(1 for t, _ in states if t <= log_time) == int(values['cycles'])
+    assert values['backend'] == protocol
+    assert states[0][1].name == ['motor', 'load']
+    assert any(near(m.data, 3.0) for _, m in applied) and applied[0][1].data == 0.0
+    assert {m.data for _, m in topics['/voltage_cmd']} == {3.0}
+    meta = metadata['conveyor_ros']
+    assert meta['protocol'] == protocol and json.loads(meta['rate_hz']) == 1000.0
+    assert json.loads(meta['load_position_is_estimate']) is True  # no load sensor: r * theta
+
+
+@pytest.mark.parametrize('protocol', PROTOCOLS)
+def test_driver_refuses_reset_and_records_on_in_the_same_file(tmp_path, rig_factory, probe,
+                                                               protocol):
+    path = tmp_path / 'drive.mcap'
+    rig = driver_recording(rig_factory, probe, protocol, path)
+    answer = probe.call(Trigger, '/conveyor_driver/reset', Trigger.Request())
+    assert not answer.success and 'cannot be reset' in answer.message, answer.message
+    drive(probe, 3.0, 1.0)
+    assert rig.stop(signal.SIGTERM) == 0, rig.text
+    assert sorted(p.name for p in tmp_path.iterdir()) == ['drive.mcap']  # no drive-1.mcap
+    topics, _, summary = read_all(path)
+    assert summary is not None
+    # one continuous run: the periods before and after the refused reset, in one file
+    log_time, diagnostics = topics['/diagnostics'][-1]
+    values = {kv.key: kv.value for kv in diagnostics.status[0].values}
+    assert sum(1 for t, _ in topics['/joint_states'] if t <= log_time) == int(values['cycles'])
+    assert int(values['cycles']) > 100 and int(values['record_dropped']) == 0
+
+
+@pytest.mark.parametrize('protocol', PROTOCOLS)
+def test_driver_file_reads_up_to_its_last_chunk_after_kill_9(tmp_path, rig_factory, probe,
+                                                             protocol):
+    path = tmp_path / 'drive.mcap'
+    rig = driver_recording(rig_factory, probe, protocol, path)
+    # a period is >= 150 bytes in a chunk (a JointState and a Float64 record, before zstd): a
+    # kill -9 loses at most the chunk being filled, this many periods
+    chunk_periods = CHUNK_SIZE // 150
+    written = 0
+    publisher = probe.publisher(Float64, '/voltage_cmd')
+    deadline = time.monotonic() + 60.0
+    while written < 3 * chunk_periods and time.monotonic() < deadline:
+        publisher.publish(Float64(data=3.0))
+        written = int(driver_tests.diagnostics_now(probe).get('record_periods', 0))
+        time.sleep(0.01)
+    assert written >= 3 * chunk_periods, f'only {written} periods recorded in 60 s'
+    rig.process.kill()
+    rig.process.wait(10)
+    count = states_readable_after_kill_9(path)
+    assert count >= written - chunk_periods, \
+        f'only {count} states readable after kill -9; {written} were written before it'
