@@ -133,27 +133,33 @@ def write_applied_profile(record_path, csv_path, real_time_factor: float) -> Non
     (csv_path).write_text('time,voltage\n' + '\n'.join(rows) + f'\n{end:.6f},0\n')
 
 
-def last_diagnostics(path) -> dict:
-    """The node's last recorded diagnostics values (its own account of the run)."""
+def run_account(path) -> tuple[dict, float]:
+    """The node's last recorded diagnostics values (its own account of the run), and the longest
+    gap between the feedback its states came from (s; a drive stamps each state with the receive
+    time of its feedback frame, so a stalled drive or bus shows as a gap)."""
+    last, stamps = None, []
     with open(path, 'rb') as stream:
         reader = make_reader(stream, decoder_factories=[DecoderFactory()])
-        last = None
-        for _schema, _channel, _message, decoded in reader.iter_decoded_messages(
-                topics=['/diagnostics']):
-            last = decoded
+        for _schema, channel, _message, decoded in reader.iter_decoded_messages(
+                topics=['/diagnostics', '/joint_states']):
+            if channel.topic == '/diagnostics':
+                last = decoded
+            else:
+                stamps.append(decoded.header.stamp.sec * 10**9 + decoded.header.stamp.nanosec)
+    gap = float(np.diff(np.unique(stamps)).max()) * 1e-9 if len(stamps) > 1 else float('nan')
     if last is None:
-        return {}
+        return {}, gap
     status = last.status[0]
-    return {'message': status.message, **{kv.key: kv.value for kv in status.values}}
+    return {'message': status.message, **{kv.key: kv.value for kv in status.values}}, gap
 
 
 def health(path) -> str:
     """What the machine did to a run, for a failure message: faults, skipped periods, stalls."""
-    values = last_diagnostics(path)
+    values, gap = run_account(path)
     keys = ('message', 'cycles', 'faults_total', 'skipped_periods', 'overruns', 'lateness_max',
             'record_dropped')
     return f'{os.path.basename(str(path))}: ' + ', '.join(
-        f'{k} {values[k]}' for k in keys if k in values)
+        f'{k} {values[k]}' for k in keys if k in values) + f', longest feedback gap {gap:.3f} s'
 
 
 def from_first_voltage(record: data.Record) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
