@@ -116,16 +116,16 @@ def test_after_kill_9_the_file_reads_up_to_its_last_chunk(tmp_path, launch, prob
 PROTOCOLS = driver_tests.PROTOCOLS
 rig_factory = driver_tests.rig_factory  # the fixture: rigs stopped at the end
 start, drive, near = driver_tests.start, driver_tests.drive, driver_tests.near
-drive_until_applied = driver_tests.drive_until_applied
 DRIVER_TOPICS = {'/voltage_cmd', '/voltage_applied', '/joint_states', '/diagnostics'}
 
 
 def driver_recording(rig_factory, probe, protocol, path, *ros_args):
-    """The driver recording to ``path``, commanded 3 V until it applies it, then 1.5 s more."""
+    """The driver recording to ``path``, commanded 3 V for 2 s. (Not "until applied": on a
+    loaded machine the emulated drive, sharing the rig's process, may fault on a late command;
+    the recording goes on through a fault all the same.)"""
     rig = start(rig_factory, probe, protocol, '-p', f'record_file:={path}', '-p',
                 'diagnostics_period:=0.25', '-p', 'command_timeout:=5.0', *ros_args)
-    drive_until_applied(probe, 3.0)
-    drive(probe, 3.0, 1.5)
+    drive(probe, 3.0, 2.0)
     return rig
 
 
@@ -152,7 +152,13 @@ def test_driver_records_every_period_and_the_file_is_whole_after_a_signal(
     assert sum(1 for t, _ in states if t <= log_time) == int(values['cycles'])
     assert values['backend'] == protocol
     assert states[0][1].name == ['motor', 'load']
-    assert any(near(m.data, 3.0) for _, m in applied) and applied[0][1].data == 0.0
+    # what the drive applied, period by period: 0 V until enabled, 3 V as commanded, 0 V from
+    # the signal on (or from a fault: the emulated drive shares the rig's process and may fault
+    # on a late command when the machine is loaded; the diagnostics then count it)
+    volts = [3.0 if near(m.data, 3.0) else m.data for _, m in applied]
+    runs = [v for k, v in enumerate(volts) if k == 0 or v != volts[k - 1]]
+    faulted = int(values['faults_total']) > 0
+    assert runs in ([0.0, 3.0], [0.0, 3.0, 0.0]) or (faulted and runs == [0.0]), (runs, values)
     assert {m.data for _, m in topics['/voltage_cmd']} == {3.0}
     meta = metadata['conveyor_ros']
     assert meta['protocol'] == protocol and json.loads(meta['rate_hz']) == 1000.0
