@@ -91,8 +91,9 @@ echo "STEP done"
 '''
 
 
-def in_netns(script: str, env: dict, timeout: float) -> str:
-    """Run ``script`` in a private network namespace; its output, or the test fails."""
+def in_netns(script: str, env: dict, timeout: float, records=()) -> str:
+    """Run ``script`` in a private network namespace; its output, or the test fails naming
+    what the machine did to the ``records`` made so far (see ``health``)."""
     process = subprocess.Popen(['unshare', '-n', 'bash', '-c', script], cwd=ROOT, env=env,
                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                                start_new_session=True)
@@ -103,7 +104,11 @@ def in_netns(script: str, env: dict, timeout: float) -> str:
         output, _ = process.communicate()
         pytest.fail(f'the scenario did not finish in {timeout:g} s:\n{output[-6000:]}',
                     pytrace=False)
-    assert process.returncode == 0 and 'STEP done' in output, output[-6000:]
+    if process.returncode != 0 or 'STEP done' not in output:
+        accounts = '\n'.join(health(path) for path in records if os.path.exists(path))
+        pytest.fail(f'the scenario failed (exit status {process.returncode}); load '
+                    f'{os.getloadavg()[0]:.1f}; the runs recorded so far:\n{accounts}\n'
+                    f'its output:\n{output[-4000:]}', pytrace=False)
     return output
 
 
@@ -155,7 +160,10 @@ def run_account(path) -> tuple[dict, float]:
 
 def health(path) -> str:
     """What the machine did to a run, for a failure message: faults, skipped periods, stalls."""
-    values, gap = run_account(path)
+    try:
+        values, gap = run_account(path)
+    except Exception as error:  # noqa: BLE001 - a file cut off by a crash: say so, go on
+        return f'{os.path.basename(str(path))}: unreadable ({error!r})'
     keys = ('message', 'cycles', 'faults_total', 'skipped_periods', 'overruns', 'lateness_max',
             'record_dropped')
     return f'{os.path.basename(str(path))}: ' + ', '.join(
@@ -212,8 +220,8 @@ def test_fit_through_the_can_path_reproduces_the_drive(tmp_path):
                        env=dict(os.environ, PYTHONPATH=ROOT))
     env = dict(ros_env(new_domain_id()), PYTHON=sys.executable, DIR=str(tmp_path), ROOT=ROOT,
                GROUP=GROUP, FREE=','.join(SIX))
-    in_netns(DRIVE_SCRIPT, env, timeout=480)
     drive_path = tmp_path / 'chirp_drive.mcap'
+    in_netns(DRIVE_SCRIPT, env, timeout=480, records=(tmp_path / 'prbs.mcap', drive_path))
     drive_health = f'{health(tmp_path / "prbs.mcap")}; {health(drive_path)}'
 
     result = json.loads((tmp_path / 'fit.json').read_text())
@@ -241,7 +249,7 @@ def test_fit_through_the_can_path_reproduces_the_drive(tmp_path):
     for attempt in range(ATTEMPTS):
         sim_path = tmp_path / f'chirp_sim_{attempt}.mcap'
         in_netns(SIMULATOR_SCRIPT, dict(env, RTF=str(REAL_TIME_FACTOR), OUT=str(sim_path),
-                                        PROFILE=str(profile)), timeout=240)
+                                        PROFILE=str(profile)), timeout=240, records=(sim_path,))
         figures = compare(drive_path, sim_path)
         attempts.append(f'attempt {attempt + 1}: theta fit {figures["theta"]:.1f} %, input '
                         f'agreement {figures["input"]:.1f} % (lag {figures["lag_ms"]} ms); '
