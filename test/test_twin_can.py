@@ -22,7 +22,9 @@ command it sent, at its time) is played to the simulator node, at a quarter of r
 quarter of that in the plant's time. Whether the simulator then got the drive's input is checked
 on its own record (its ``voltage_applied`` against the drive's), independently of theta; a run
 the machine stalled (its input differs) is measured again, at most ATTEMPTS times, and named in
-the failure if none got through.
+the failure if none got through. (At a load of 10 and more on 2 cores, with other nodes at
+SCHED_FIFO, the simulator's loop was seen to stall for 1-4 s: no replay in real time survives
+that, and the failure says so.)
 """
 import json
 import os
@@ -48,6 +50,9 @@ GROUP = '239.74.163.9'
 REAL_TIME_FACTOR = 0.25
 #: the simulator's applied voltage against the drive's (fit %) at least: it got the drive's input
 INPUT_AGREEMENT = 85.0
+#: the simulator's watchdog (wall s) while it replays: a stalled play must not make it apply 0 V
+#: where the drive had a voltage (the drive's own watchdog trips are in its applied voltage)
+COMMAND_TIMEOUT = 2.0
 ATTEMPTS = 3  # simulator replays at most, for one whose input the machine's stalls spoilt
 
 PRELUDE = r'''
@@ -83,7 +88,8 @@ echo "STEP done"
 '''
 SIMULATOR_SCRIPT = PRELUDE + r'''
 "$PY" -m conveyor_ros.nodes.simulator --ros-args --params-file "$DIR/fitted.yaml" \
-    -p realtime_priority:=0 -p real_time_factor:=$RTF -p record_file:="$OUT" & SIM=$!
+    -p realtime_priority:=0 -p real_time_factor:=$RTF -p command_timeout:=$TIMEOUT \
+    -p record_file:="$OUT" & SIM=$!
 until_recording "$OUT"
 "$PY" -m conveyor_ros.nodes.play "$PROFILE" --wait 90
 kill -INT $SIM; wait $SIM
@@ -245,12 +251,14 @@ def test_fit_through_the_can_path_reproduces_the_drive(tmp_path):
     # The simulator node on fitted.yaml, live, played the chirp as the drive got it.
     profile = tmp_path / 'chirp_as_driven.csv'
     write_applied_profile(drive_path, profile, REAL_TIME_FACTOR)
-    attempts = []
+    attempts, stalls = [], []
     for attempt in range(ATTEMPTS):
         sim_path = tmp_path / f'chirp_sim_{attempt}.mcap'
         in_netns(SIMULATOR_SCRIPT, dict(env, RTF=str(REAL_TIME_FACTOR), OUT=str(sim_path),
+                                        TIMEOUT=str(COMMAND_TIMEOUT),
                                         PROFILE=str(profile)), timeout=240, records=(sim_path,))
         figures = compare(drive_path, sim_path)
+        stalls.append(float(run_account(sim_path)[0].get('lateness_max', 'nan')))
         attempts.append(f'attempt {attempt + 1}: theta fit {figures["theta"]:.1f} %, input '
                         f'agreement {figures["input"]:.1f} % (lag {figures["lag_ms"]} ms); '
                         f'{health(sim_path)}; load {os.getloadavg()[0]:.1f}')
@@ -259,9 +267,11 @@ def test_fit_through_the_can_path_reproduces_the_drive(tmp_path):
             break
     else:
         pytest.fail(f'the simulator never got the drive\'s input (its voltage_applied against '
-                    f'the drive\'s < {INPUT_AGREEMENT:g} % in {ATTEMPTS} runs): its loop or play '
-                    f'stalled (see lateness_max, overruns; the machine is overloaded), not a '
-                    f'fidelity failure:\n' + '\n'.join(attempts), pytrace=False)
+                    f'the drive\'s < {INPUT_AGREEMENT:g} % in {ATTEMPTS} runs): its loop stalled '
+                    f'up to {max(stalls):.2f} s of wall time (lateness_max; the replay runs at '
+                    f'{REAL_TIME_FACTOR:g} of real time, a stall of more than a few ms moves the '
+                    f'chirp), the machine is overloaded: not a fidelity failure.\n'
+                    + '\n'.join(attempts), pytrace=False)
     assert figures['theta'] >= 90.0, (
         f'simulator on fitted.yaml vs drive: theta fit {figures["theta"]:.1f} % < 90 % with the '
         f'drive\'s own input; parameter errors {errors}; {drive_health}\n' + '\n'.join(attempts))
