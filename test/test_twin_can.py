@@ -22,7 +22,10 @@ command it sent, at its time) is played to the simulator node, at a quarter of r
 quarter of that in the plant's time. Whether the simulator then got the drive's input is checked
 on its own record (its ``voltage_applied`` against the drive's), independently of theta; a run
 the machine stalled (its input differs) is measured again, at most ATTEMPTS times, and named in
-the failure if none got through. (At a load of 10 and more on 2 cores, with other nodes at
+the failure if none got through. Likewise a drive run is checked against the plant its emulator
+runs (``validate`` with hidden.yaml, theta >= OWN_PLANT): a run the machine spoilt (the emulator
+lost plant time, the feedback stalled) is not data to fit or compare with; it is run again, and
+named in the failure if none got through. (At a load of 10 and more on 2 cores, with other nodes at
 SCHED_FIFO, the simulator's loop was seen to stall for 1-4 s: no replay in real time survives
 that, and the failure says so.)
 """
@@ -53,7 +56,11 @@ INPUT_AGREEMENT = 85.0
 #: the simulator's watchdog (wall s) while it replays: a stalled play must not make it apply 0 V
 #: where the drive had a voltage (the drive's own watchdog trips are in its applied voltage)
 COMMAND_TIMEOUT = 2.0
-ATTEMPTS = 3  # simulator replays at most, for one whose input the machine's stalls spoilt
+#: a drive run replayed through the plant the emulator runs (hidden.yaml) fits its theta this
+#: well at least (>= 97 % seen), or the machine spoilt it: the emulator, a normal process, loses
+#: plant time when it falls 0.1 s behind, and a stalled bus delays the feedback (38-91 % seen)
+OWN_PLANT = 95.0
+ATTEMPTS = 3  # drive runs and simulator replays at most, for one whose input the machine's stalls spoilt
 
 PRELUDE = r'''
 set -e
@@ -65,6 +72,7 @@ until_recording() {  # the node records from the start of its loop: the drive is
 }
 '''
 DRIVE_SCRIPT = PRELUDE + r'''
+# one run: $PROFILE played to a fresh emulated drive through the driver, recorded to $OUT
 # stale_min_time 1 s: a stall of the driver's loop beyond the stale limit latches a fault (0 V
 # for the rest of the run), which a shared machine's stalls must not cause in a fidelity test
 rig() {  # profile, record file: a fresh emulated drive, the driver recording, play
@@ -79,11 +87,7 @@ rig() {  # profile, record file: a fresh emulated drive, the driver recording, p
   kill -INT $DRV; wait $DRV
   kill -INT $EMU; wait $EMU
 }
-rig "$DIR/prbs.csv" "$DIR/prbs.mcap"
-echo "STEP fit"
-"$PY" -m conveyor_ros.plant.cli fit --data "$DIR/prbs.mcap" --params "$ROOT/config/conveyor.yaml" \
-    --free $FREE --out "$DIR/fitted.yaml" --json > "$DIR/fit.json"
-rig "$DIR/chirp.csv" "$DIR/chirp_drive.mcap"
+rig "$PROFILE" "$OUT"
 echo "STEP done"
 '''
 SIMULATOR_SCRIPT = PRELUDE + r'''
@@ -116,6 +120,36 @@ def in_netns(script: str, env: dict, timeout: float, records=()) -> str:
                     f'{os.getloadavg()[0]:.1f}; the runs recorded so far:\n{accounts}\n'
                     f'its output:\n{output[-4000:]}', pytrace=False)
     return output
+
+
+def validate_theta(record, params) -> float:
+    """``conveyor-model validate``: the record replayed through ``params``, theta fit %."""
+    replay = subprocess.run([sys.executable, '-m', 'conveyor_ros.plant.cli', 'validate',
+                             '--data', str(record), '--params', str(params), '--json'], cwd=ROOT,
+                            capture_output=True, text=True, env=dict(os.environ, PYTHONPATH=ROOT))
+    assert replay.returncode == 0, replay.stderr
+    return json.loads(replay.stdout)['records'][0]['fit_percent']['theta']
+
+
+def drive_run(kind: str, folder, env: dict) -> tuple:
+    """The profile ``kind`` played to a fresh emulated drive through the driver, recorded: a
+    run whose record its own plant reproduces (``OWN_PLANT``), measured again up to ATTEMPTS
+    times; (its path, an account of every attempt)."""
+    accounts = []
+    for attempt in range(ATTEMPTS):
+        path = folder / f'{kind}_drive_{attempt}.mcap'
+        in_netns(DRIVE_SCRIPT, dict(env, PROFILE=str(folder / f'{kind}.csv'), OUT=str(path)),
+                 timeout=240, records=(path,))
+        own = validate_theta(path, folder / 'hidden.yaml')
+        accounts.append(f'{kind} attempt {attempt + 1}: its own plant replays it at {own:.1f} %; '
+                        f'{health(path)}; load {os.getloadavg()[0]:.1f}')
+        print(accounts[-1])
+        if own >= OWN_PLANT:
+            return path, accounts
+    pytest.fail(f'no {kind} run of the emulated drive that its own plant (hidden.yaml) '
+                f'reproduces >= {OWN_PLANT:g} % in {ATTEMPTS} runs: the emulator or the bus '
+                f'stalled (see the longest feedback gap, lateness_max), the machine is '
+                f'overloaded: not a fidelity failure.\n' + '\n'.join(accounts), pytrace=False)
 
 
 def fit_percent(measured: np.ndarray, simulated: np.ndarray) -> float:
@@ -225,10 +259,17 @@ def test_fit_through_the_can_path_reproduces_the_drive(tmp_path):
                         '--out', str(tmp_path / f'{kind}.csv')], check=True, cwd=ROOT,
                        env=dict(os.environ, PYTHONPATH=ROOT))
     env = dict(ros_env(new_domain_id()), PYTHON=sys.executable, DIR=str(tmp_path), ROOT=ROOT,
-               GROUP=GROUP, FREE=','.join(SIX))
-    drive_path = tmp_path / 'chirp_drive.mcap'
-    in_netns(DRIVE_SCRIPT, env, timeout=480, records=(tmp_path / 'prbs.mcap', drive_path))
-    drive_health = f'{health(tmp_path / "prbs.mcap")}; {health(drive_path)}'
+               GROUP=GROUP)
+    prbs_path, accounts = drive_run('prbs', tmp_path, env)
+    fit = subprocess.run([sys.executable, '-m', 'conveyor_ros.plant.cli', 'fit', '--data',
+                          str(prbs_path), '--params', os.path.join(ROOT, 'config', 'conveyor.yaml'),
+                          '--free', ','.join(SIX), '--out', str(tmp_path / 'fitted.yaml'),
+                          '--json'], cwd=ROOT, capture_output=True, text=True,
+                         env=dict(os.environ, PYTHONPATH=ROOT))
+    assert fit.returncode == 0, f'fit failed: {fit.stderr[-3000:]}\n' + '\n'.join(accounts)
+    (tmp_path / 'fit.json').write_text(fit.stdout)
+    drive_path, chirp_accounts = drive_run('chirp', tmp_path, env)
+    drive_health = f'{accounts[-1]}; {chirp_accounts[-1]}'
 
     result = json.loads((tmp_path / 'fit.json').read_text())
     fitted = yaml.safe_load((tmp_path / 'fitted.yaml').read_text())
@@ -239,12 +280,8 @@ def test_fit_through_the_can_path_reproduces_the_drive(tmp_path):
           f'{drive_health}')
     # The drive's run replayed through the fitted model with the voltage the drive really got
     # (what `validate` does, the simulator's stepper): the model's own fidelity, >= 90 %.
-    replay = subprocess.run([sys.executable, '-m', 'conveyor_ros.plant.cli', 'validate',
-                             '--data', str(drive_path), '--params',
-                             str(tmp_path / 'fitted.yaml'), '--json'], cwd=ROOT,
-                            capture_output=True, text=True, env=dict(os.environ, PYTHONPATH=ROOT))
-    assert replay.returncode == 0, replay.stderr
-    theta_fit = json.loads(replay.stdout)['records'][0]['fit_percent']['theta']
+    theta_fit = validate_theta(drive_path, tmp_path / 'fitted.yaml')
+    print(f'validate, chirp drive run through fitted.yaml: theta fit {theta_fit:.1f} %')
     assert theta_fit >= 90.0, (f'validate: theta fit {theta_fit:.1f} % < 90 %; parameter '
                                f'errors {errors}; {drive_health}')
 
