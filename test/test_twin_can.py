@@ -51,14 +51,17 @@ pytestmark = [pytest.mark.timeout(900), pytest.mark.solo]
 GROUP = '239.74.163.9'
 #: the simulator's simulated seconds per wall second while it replays the drive's input
 REAL_TIME_FACTOR = 0.25
-#: the simulator's applied voltage against the drive's (fit %) at least: it got the drive's input
+#: the simulator got the drive's input: its applied voltage against the drive's (fit %) at
+#: least this, and no stall of its loop longer than MAX_STALL (wall s; 25 ms of plant time at
+#: 0.25: a stall is caught up at the latest command; 0.77 s took theta from 99 % to 60 %)
 INPUT_AGREEMENT = 85.0
+MAX_STALL = 0.1
 #: the simulator's watchdog (wall s) while it replays: a stalled play must not make it apply 0 V
 #: where the drive had a voltage (the drive's own watchdog trips are in its applied voltage)
 COMMAND_TIMEOUT = 2.0
 #: a drive run replayed through the plant the emulator runs (hidden.yaml) fits its theta this
-#: well at least (>= 97 % seen), or the machine spoilt it: the emulator, a normal process, loses
-#: plant time when it falls 0.1 s behind, and a stalled bus delays the feedback (38-91 % seen)
+#: well at least (>= 97 % seen), or the machine spoilt it: a stalled emulator steps its plant
+#: through the missed periods at the latest command, or loses them past 0.1 s (38-91 % seen)
 OWN_PLANT = 95.0
 ATTEMPTS = 3  # drive runs and simulator replays at most, for one whose input the machine's stalls spoilt
 
@@ -75,8 +78,12 @@ DRIVE_SCRIPT = PRELUDE + r'''
 # one run: $PROFILE played to a fresh emulated drive through the driver, recorded to $OUT
 # stale_min_time 1 s: a stall of the driver's loop beyond the stale limit latches a fault (0 V
 # for the rest of the run), which a shared machine's stalls must not cause in a fidelity test
+# The emulated drive at SCHED_FIFO 60 (chrt), above the nodes of whatever else runs here: a
+# drive is hardware with its own real-time controller. At normal priority, a stall made it step
+# its plant through the missed periods at the latest command (up to 0.1 s; the chirp's 20 Hz end
+# has a period of 50 ms), which moved the belt where the recorded voltages would not.
 rig() {  # profile, record file: a fresh emulated drive, the driver recording, play
-  "$PY" -m conveyor_ros.drive.emulator_cli --protocol vesc --interface udp_multicast \
+  chrt -f 60 "$PY" -m conveyor_ros.drive.emulator_cli --protocol vesc --interface udp_multicast \
       --channel $GROUP --params-file "$DIR/hidden.yaml" & EMU=$!
   "$PY" -m conveyor_ros.nodes.driver --ros-args -p protocol:=vesc \
       -p bus.interface:=udp_multicast -p bus.channel:=$GROUP -p drive.angle_source:=pid_pos \
@@ -300,15 +307,14 @@ def test_fit_through_the_can_path_reproduces_the_drive(tmp_path):
                         f'agreement {figures["input"]:.1f} % (lag {figures["lag_ms"]} ms); '
                         f'{health(sim_path)}; load {os.getloadavg()[0]:.1f}')
         print(f'simulator on fitted.yaml vs drive, chirp, {attempts[-1]}')
-        if figures['input'] >= INPUT_AGREEMENT:
+        if figures['input'] >= INPUT_AGREEMENT and stalls[-1] <= MAX_STALL:
             break
     else:
-        pytest.fail(f'the simulator never got the drive\'s input (its voltage_applied against '
-                    f'the drive\'s < {INPUT_AGREEMENT:g} % in {ATTEMPTS} runs): its loop stalled '
-                    f'up to {max(stalls):.2f} s of wall time (lateness_max; the replay runs at '
-                    f'{REAL_TIME_FACTOR:g} of real time, a stall of more than a few ms moves the '
-                    f'chirp), the machine is overloaded: not a fidelity failure.\n'
-                    + '\n'.join(attempts), pytrace=False)
+        pytest.fail(f'the simulator never got the drive\'s input in {ATTEMPTS} runs (its '
+                    f'voltage_applied against the drive\'s >= {INPUT_AGREEMENT:g} %, no loop '
+                    f'stall > {MAX_STALL:g} s): its loop stalled up to {max(stalls):.2f} s of '
+                    f'wall time (lateness_max), the machine is overloaded: not a fidelity '
+                    f'failure.\n' + '\n'.join(attempts), pytrace=False)
     assert figures['theta'] >= 90.0, (
         f'simulator on fitted.yaml vs drive: theta fit {figures["theta"]:.1f} % < 90 % with the '
         f'drive\'s own input; parameter errors {errors}; {drive_health}\n' + '\n'.join(attempts))
