@@ -52,10 +52,11 @@ GROUP = '239.74.163.9'
 #: the simulator's simulated seconds per wall second while it replays the drive's input
 REAL_TIME_FACTOR = 0.25
 #: the simulator got the drive's input: its applied voltage against the drive's (fit %) at
-#: least this, and no stall of its loop longer than MAX_STALL (wall s; 25 ms of plant time at
-#: 0.25: a stall is caught up at the latest command; 0.77 s took theta from 99 % to 60 %)
+#: least this, and no stall of its loop longer than MAX_STALL (wall s; 60 ms of plant time at
+#: 0.25: a stall is caught up at the latest command; 0.77 s took theta from 99 % to 60 %, 0.35 s
+#: to 91 %, 0.16 s left 96 %)
 INPUT_AGREEMENT = 85.0
-MAX_STALL = 0.1
+MAX_STALL = 0.25
 #: the simulator's watchdog (wall s) while it replays: a stalled play must not make it apply 0 V
 #: where the drive had a voltage (the drive's own watchdog trips are in its applied voltage)
 COMMAND_TIMEOUT = 2.0
@@ -98,8 +99,10 @@ rig "$PROFILE" "$OUT"
 echo "STEP done"
 '''
 SIMULATOR_SCRIPT = PRELUDE + r'''
+# at its default realtime_priority (SCHED_FIFO 50), as a user runs it: at normal priority its
+# loop stalled 0.15-0.4 s at a load of 6-7 (others' nodes at SCHED_FIFO)
 "$PY" -m conveyor_ros.nodes.simulator --ros-args --params-file "$DIR/fitted.yaml" \
-    -p realtime_priority:=0 -p real_time_factor:=$RTF -p command_timeout:=$TIMEOUT \
+    -p real_time_factor:=$RTF -p command_timeout:=$TIMEOUT \
     -p record_file:="$OUT" & SIM=$!
 until_recording "$OUT"
 "$PY" -m conveyor_ros.nodes.play "$PROFILE" --wait 90
