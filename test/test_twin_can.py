@@ -83,8 +83,10 @@ DRIVE_SCRIPT = PRELUDE + r'''
 # drive is hardware with its own real-time controller. At normal priority, a stall made it step
 # its plant through the missed periods at the latest command (up to 0.1 s; the chirp's 20 Hz end
 # has a period of 50 ms), which moved the belt where the recorded voltages would not.
+# (Without the right to SCHED_FIFO, at normal priority: the runs' own-plant check then decides.)
+REALTIME=""; chrt -f 60 true 2>/dev/null && REALTIME="chrt -f 60"
 rig() {  # profile, record file: a fresh emulated drive, the driver recording, play
-  chrt -f 60 "$PY" -m conveyor_ros.drive.emulator_cli --protocol vesc --interface udp_multicast \
+  $REALTIME "$PY" -m conveyor_ros.drive.emulator_cli --protocol vesc --interface udp_multicast \
       --channel $GROUP --params-file "$DIR/hidden.yaml" & EMU=$!
   "$PY" -m conveyor_ros.nodes.driver --ros-args -p protocol:=vesc \
       -p bus.interface:=udp_multicast -p bus.channel:=$GROUP -p drive.angle_source:=pid_pos \
