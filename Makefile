@@ -64,8 +64,8 @@ lint: $(STAMP)
 # (e.g. PYTEST_ARGS='-k recording' selects no solo test): not a failure.
 test: $(STAMP) $(CHROMIUM)
 	$(VENV)/bin/ruff check .
-	$(PY) -m pytest test -n 2 --dist loadfile -m "not solo" $(PYTEST_ARGS) || [ $$? -eq 5 ]
-	$(PY) -m pytest test -m solo $(PYTEST_ARGS) || [ $$? -eq 5 ]
+	$(PY) -m pytest test -n 2 --dist loadfile -m "not solo" --durations=15 $(PYTEST_ARGS) || [ $$? -eq 5 ]
+	$(PY) -m pytest test -m solo --durations=5 $(PYTEST_ARGS) || [ $$? -eq 5 ]
 
 benchmark: $(STAMP)
 	$(PY) benchmarks/plant_speed.py
