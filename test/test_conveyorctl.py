@@ -547,3 +547,24 @@ def test_ring_keeps_the_newest_rows_in_order():
     np.testing.assert_array_equal(ring.last(2.0)[:, 0], [9, 10, 11])
     ring.extend(np.array([[t, 0] for t in range(20, 30)], dtype=float))  # more than it holds
     np.testing.assert_array_equal(ring.rows()[:, 0], [25, 26, 27, 28, 29])
+
+
+def test_a_signal_that_lands_inside_rclpy_still_counts_as_the_stop():
+    """pybind11 turns the handler's KeyboardInterrupt into a RuntimeError when SIGINT lands while
+    rclpy's C++ converts a message (seen: `conveyorctl voltage` exited 1 with that traceback
+    after Ctrl-C, though its 0 V went out). After a stop signal, any error is that stop."""
+    from conveyor_ros.ctl.client import install_interrupt_handlers, stopped_by_signal
+    previous = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    converted = RuntimeError("Unable to convert call argument '0' to Python object")
+    try:
+        install_interrupt_handlers()
+        assert not stopped_by_signal(converted)  # no signal yet: a real error
+        with pytest.raises(KeyboardInterrupt):
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(1.0)
+        assert stopped_by_signal(converted)
+        install_interrupt_handlers()  # a new command starts with no signal
+        assert not stopped_by_signal(converted)
+    finally:
+        signal.signal(signal.SIGINT, previous[0])
+        signal.signal(signal.SIGTERM, previous[1])

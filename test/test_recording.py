@@ -161,7 +161,9 @@ def test_driver_records_every_period_and_the_file_is_whole_after_a_signal(
     assert runs in ([0.0, 3.0], [0.0, 3.0, 0.0]) or (faulted and runs == [0.0]), (runs, values)
     assert {m.data for _, m in topics['/voltage_cmd']} == {3.0}
     meta = metadata['conveyor_ros']
-    assert meta['protocol'] == protocol and json.loads(meta['rate_hz']) == 1000.0
+    # the file says the rate the driver ran at (the rig's CiA 402 runs 200 Hz, see drive_rig.py)
+    assert meta['protocol'] == protocol
+    assert json.loads(meta['rate_hz']) == pytest.approx(1.0 / float(values['period']))
     assert json.loads(meta['load_position_is_estimate']) is True  # no load sensor: r * theta
 
 

@@ -136,6 +136,11 @@ def main(argv=None) -> int:
         return error.status
     except KeyboardInterrupt:
         return 130
+    except Exception as error:
+        from .client import stopped_by_signal
+        if stopped_by_signal(error):
+            return 130
+        raise
 
 
 def _dispatch(args) -> int:
@@ -197,7 +202,7 @@ def _near(applied, volts: float) -> bool:
 
 
 def cmd_voltage(session, args) -> int:
-    from .client import ignore_interrupts, install_interrupt_handlers
+    from .client import ignore_interrupts, install_interrupt_handlers, stopped_by_signal
     from .status import StateWatcher
     volts, target = args.volts, session.target
     settings = session.get_parameters(target, ['voltage_limit', 'command_timeout'], args.timeout)
@@ -234,6 +239,10 @@ def cmd_voltage(session, args) -> int:
                 shown = '--' if watcher.applied is None else f'{watcher.applied:+.3f} V'
                 sys.stdout.write(f'\r{time.monotonic() - start:6.1f} s   applied {shown}\x1b[K')
                 sys.stdout.flush()
+    except Exception as error:  # a signal inside rclpy's C++ arrives as another exception
+        if not stopped_by_signal(error):
+            raise
+        interrupted = True
     except KeyboardInterrupt:
         interrupted = True
     finally:

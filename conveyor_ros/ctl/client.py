@@ -105,13 +105,26 @@ class Target:
         return not self.hardware_id or status.hardware_id == self.hardware_id
 
 
+_SIGNALS: list = []  # the stop signals that arrived since the handlers were installed
+
+
 def install_interrupt_handlers() -> None:
     """SIGINT and SIGTERM both raise KeyboardInterrupt, so every ``finally`` (0 V!) runs;
     rclpy's own handlers would shut the context down first, and a last 0 V could not be sent."""
+    _SIGNALS.clear()
+
     def interrupt(signum, frame):
+        _SIGNALS.append(signum)
         raise KeyboardInterrupt
     signal.signal(signal.SIGINT, interrupt)
     signal.signal(signal.SIGTERM, interrupt)
+
+
+def stopped_by_signal(error: BaseException) -> bool:
+    """Whether ``error`` is a stop signal: a KeyboardInterrupt, or whatever the handler's
+    KeyboardInterrupt became when the signal landed inside rclpy's C++ (pybind11 turns it into
+    a RuntimeError "Unable to convert call argument")."""
+    return isinstance(error, KeyboardInterrupt) or bool(_SIGNALS)
 
 
 def ignore_interrupts() -> None:

@@ -23,7 +23,7 @@ import time
 from rclpy.serialization import deserialize_message
 
 from ..twin import record_format as rf
-from .client import TOPIC_TYPES, CtlError, Session, join
+from .client import TOPIC_TYPES, CtlError, Session, join, stopped_by_signal
 from .samples import Assembler, CsvWriter
 
 DEFAULT_TOPICS = ('joint_states', 'voltage_applied', 'voltage_cmd', 'load_position_setpoint',
@@ -191,6 +191,10 @@ class Recorder:
                 # applied before states: a state's voltage is published before it
                 batch = {topic: tap.take(topic) for topic in sorted(
                     self.topics, key=lambda t: t != 'voltage_applied')}
+        except Exception as error:  # a signal inside rclpy's C++ arrives as another exception
+            if not stopped_by_signal(error):
+                raise
+            stopped_early = True
         except KeyboardInterrupt:
             stopped_early = True
         finally:

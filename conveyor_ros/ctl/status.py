@@ -13,7 +13,7 @@ import math
 import sys
 import time
 
-from .client import HEALTH, Session, diagnostic_values, number
+from .client import HEALTH, Session, diagnostic_values, number, stopped_by_signal
 from .samples import stamp_ns
 
 REFRESH = 0.25  # s between redraws of the live view
@@ -211,6 +211,10 @@ def run_live(session: Session, out=sys.stdout) -> int:
                 out.write('\n'.join(lines) + '\n\n')
             out.flush()
             session.spin(REFRESH)
+    except Exception as error:  # a signal inside rclpy's C++ arrives as another exception
+        if not stopped_by_signal(error):
+            raise
+        return 0
     except KeyboardInterrupt:
         return 0
     finally:
