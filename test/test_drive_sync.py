@@ -176,6 +176,26 @@ def test_a_configured_drive_not_yet_active_keeps_its_feedback_fresh(request):
         rig.close()
 
 
+def test_an_enabled_drive_keeps_its_sync_until_the_control_loop_commands(request):
+    """Enabled (activate, recover) but no command from the loop yet, e.g. a recover that goes on
+    with SDO for seconds on a slow machine: the master's idle SYNC goes on, so the drive does
+    not fault on sync loss (seen in the QEMU guest after a link-down recovery). Once the loop
+    commands, a stall of the loop starves the drive of SYNC again: sync loss stops the motor."""
+    rig = make_rig('cia402', cia402_test_config(feedback_mode='sync', command_timeout=0.0,
+                                                sync_timeout=0.4), name=request.node.name)
+    try:
+        rig.backend.activate()
+        time.sleep(1.2)  # three sync timeouts without a single update
+        assert rig.emulator.state == 'OPERATION ENABLED', rig.emulator.state
+        rig.run(0.3, 2.0)
+        assert rig.emulator.state == 'OPERATION ENABLED'
+        time.sleep(1.2)  # the loop stalls after commanding: no SYNC from anyone
+        assert rig.emulator.state == 'FAULT', rig.emulator.state
+        assert rig.emulator.applied_voltage == 0.0
+    finally:
+        rig.close()
+
+
 def test_stale_supervision_counts_sync_periods(request):
     """Position every 6th SYNC at 10 Hz: feedback every 0.6 s, longer than the 0.5 s floor, is
     still fresh (limit 3 x 6 periods = 1.8 s); it goes stale when the drive stops sending."""

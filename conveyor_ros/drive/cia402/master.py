@@ -103,6 +103,10 @@ class Cia402Protocol(DriveProtocol):
         self._status_seq = 0
         self._controlword = State402.CW_DISABLE_VOLTAGE
         self._enabled = False
+        # the control loop has commanded since the drive was last enabled: until it has, the
+        # idle SYNC goes on (an enable or recover can take seconds past OPERATION ENABLED on a
+        # slow machine before the loop's first command, and its sync loss would fault the drive)
+        self._commanding = False
         self._enabled_confirmed = False
         self._emcy_faults: list[str] = []
         self._connected = False
@@ -412,6 +416,7 @@ class Cia402Protocol(DriveProtocol):
     def command_voltage(self, volts: float) -> float | None:
         if self.network is None or self.bus is None:
             return None
+        self._commanding = True
         return self._send_command(volts)
 
     def _wait_status(self, seq: int, timeout: float) -> None:
@@ -452,9 +457,9 @@ class Cia402Protocol(DriveProtocol):
         while it runs: configured but not active (a lifecycle node's inactive state, between
         configure and activate, after a fault) the drive would fall silent and its feedback
         go stale, so activate and recover would refuse. While the drive is not enabled, this
-        thread sends a SYNC whenever none went out for `idle_sync_period`. Never while
-        enabled: then a stalled control loop must starve the drive of SYNC (its sync loss
-        watchdog stops the motor)."""
+        thread sends a SYNC whenever none went out for `idle_sync_period`. Never once the
+        control loop commands an enabled drive: then a stalled loop must starve the drive of
+        SYNC (its sync loss watchdog stops the motor)."""
         if self._idle_sync is not None and self._idle_sync.is_alive():
             return
         self._idle_stop.clear()
@@ -462,7 +467,7 @@ class Cia402Protocol(DriveProtocol):
 
         def run():
             while not self._idle_stop.wait(period / 2):
-                if not self._enabled and self.bus is not None \
+                if not (self._enabled and self._commanding) and self.bus is not None \
                         and time.monotonic() - self._last_sync >= period:
                     self._send_sync()
         self._idle_sync = threading.Thread(target=run, daemon=True, name='cia402-idle-sync')
@@ -520,6 +525,7 @@ class Cia402Protocol(DriveProtocol):
                                f'ENABLED within {self.config.state_timeout:g} s (stuck in '
                                f'{state}, statusword 0x{self._statusword or 0:04X})')
         with self._lock:
+            self._commanding = False
             self._enabled = True
             self._enabled_confirmed = True
 
