@@ -58,6 +58,7 @@ class _SignalWatch:
         self.on_signal = None
         self.received: int | None = None
         self._armed = True  # the handler raises KeyboardInterrupt once, while armed
+        self.spinning = False  # in the spin loop: the handler flags instead of raising
         self._interrupted = False  # the handler ran (it may run before the watcher reads)
         self._main = threading.main_thread().ident
         self._reader, self._writer = socket.socketpair()
@@ -69,11 +70,16 @@ class _SignalWatch:
         self._thread.start()
 
     def _handler(self, signum, frame):
-        # main thread; once only, so that a second Ctrl-C cannot cut on_exit short
+        # main thread; once only, so that a second Ctrl-C cannot cut on_exit short. While the
+        # executor spins it only flags (the watcher has woken the executor, and the spin loop
+        # ends on the flag): raised there, it lands inside rclpy's own code and leaves half-built
+        # objects behind (seen: "Exception ignored in Future.__del__ ... 'Task' object has no
+        # attribute '_exception'" at exit)
         if self._armed:
             self._armed = False
             self._interrupted = True
-            raise KeyboardInterrupt
+            if not self.spinning:
+                raise KeyboardInterrupt
 
     def _watch(self) -> None:
         while True:
@@ -197,7 +203,9 @@ def run(make_node, args=None, on_exit=None, on_signal=None, start=None,
         executor.add_node(node)
         if start is not None:
             start(node)
-        executor.spin()
+        watch.spinning = True
+        while not watch.signalled:  # the watcher wakes the executor when a signal arrives
+            executor.spin_once(timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException, *stop_on):
         pass
     except (StartupError, *STARTUP_ERRORS) as error:
