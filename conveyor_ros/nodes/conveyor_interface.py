@@ -365,15 +365,14 @@ class ConveyorNodeCore:
                         # a drive without a load sensor publishes r * theta as load_position
                         load_position_is_estimate=bool(self.backend.read().load_is_estimate))
         self._recorder = LoopRecorder(numbered(path, self._recorded_files.get(path, 0)),
-                                      metadata, node.get_namespace(), node.get_logger())
-        self._recording_name = path
+                                      metadata, node.get_namespace(), node.get_logger(), path)
         node.get_logger().info(f'recording every period to {self._recorder.path}')
 
     def _stop_recording(self) -> None:
         recorder, self._recorder = self._recorder, None
         if recorder is not None:
             recorder.close()
-            name = self._recording_name
+            name = recorder.name
             self._recorded_files[name] = self._recorded_files.get(name, 0) + len(recorder.files)
             self.node.get_logger().info(
                 f'recorded {recorder.periods} periods to {", ".join(recorder.files)}'

@@ -35,8 +35,10 @@ def numbered(path: str, index: int) -> str:
 class LoopRecorder:
     """One record file at a time, fed from the control loop, written by its own thread."""
 
-    def __init__(self, path: str, metadata: dict, namespace: str = '', logger=None):
+    def __init__(self, path: str, metadata: dict, namespace: str = '', logger=None,
+                 name: str = ''):
         self.path = path
+        self.name = name or path  # the record_file it records for (path may be numbered)
         self.metadata = metadata
         self.namespace = namespace
         self.logger = logger
