@@ -395,8 +395,23 @@ def test_killing_the_scope_changes_nothing_on_the_node(rig):
     # a new scope on the same port: the page reconnects by itself
     rig.scope = Scope(rig.domain, rig.port)
     eventually(lambda: page.locator('#link').inner_text() == 'live', 30, 'the page back live')
-    # the new scope first has to discover the node again (DDS): room for a loaded machine
-    eventually(lambda: rig.tmax() is not None, 60,
-               'data from the new scope:\n' + ''.join(rig.scope.output))
+    # the new scope first has to discover the node again (DDS): room for a loaded machine.
+    # Fast DDS 2.14's shared-memory transport can leave a process restarted after kill -9
+    # unreached (eProsima/Fast-DDS#5053, seen once in CI: no data in 60 s), so one more scope
+    # may be started; a fault of the scope or the page would fail both.
+    tries = []
+    for attempt in range(2):
+        deadline = time.monotonic() + 40
+        while rig.tmax() is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        if rig.tmax() is not None:
+            break
+        tries.append(''.join(rig.scope.output))
+        if attempt:
+            break
+        rig.scope.stop()
+        rig.scope = Scope(rig.domain, rig.port)
+        eventually(lambda: page.locator('#link').inner_text() == 'live', 30, 'the page back live')
+    assert rig.tmax() is not None, 'no data from a new scope (two tries):\n' + '\n'.join(tries)
     t = rig.tmax()  # the new scope's time axis starts where it first heard the node
     eventually(lambda: rig.tmax() > t + 0.5, 30, 'the plots advancing again')
