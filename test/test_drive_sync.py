@@ -214,3 +214,35 @@ def test_stale_supervision_counts_sync_periods(request):
         assert rig.backend.applied_voltage() == 0.0
     finally:
         rig.close()
+
+
+def test_outside_the_loop_the_master_sends_sync_at_the_control_period_not_faster(request):
+    """Enable and recover wait for the drive with the master's own SYNC: at the control period,
+    as the drive is set up for, whatever the drive answers. Before, it sent a SYNC at every
+    TPDO received and every 2 ms without one: in the QEMU guest (20 Hz loop) the emulated
+    drive fell seconds behind that flood and faulted on sync loss after each recovery."""
+    period = 0.05
+    rig = make_rig('cia402', cia402_test_config(feedback_mode='sync'), name=request.node.name,
+                   period=period)
+    bus = can.Bus(interface='virtual', channel=rig.backend.bus_config.channel)
+    recorder = Recorder()
+    notifier = can.Notifier(bus, [recorder], timeout=0.01)
+    try:
+        start = len(recorder.take(SYNC))
+        rig.backend.activate()  # several state changes, each waited for after SYNC
+        time.sleep(period)  # the control loop's first period
+        rig.emulator.inject_fault()
+        wait_until(lambda: rig.backend.status().health == Health.ERROR, timeout=5.0,
+                   interval=period, on_tick=lambda: rig.tick(0.0, period))
+        ok, message = rig.backend.recover()  # fault reset, then enable again
+        assert ok, message
+        times = [t for t, _, _ in recorder.take(SYNC)[start:]]
+        assert len(times) > 5, times
+        gaps = [b - a for a, b in zip(times, times[1:])]
+        # the loop's ticks above send theirs at the same period; receive jitter shortens a gap
+        # a little, a SYNC per TPDO would make it a fraction of a millisecond
+        assert min(gaps) > 0.5 * period, sorted(gaps)[:5]
+    finally:
+        notifier.stop()
+        bus.shutdown()
+        rig.close()

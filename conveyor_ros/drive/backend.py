@@ -326,10 +326,12 @@ class CanDriveBackend(ConveyorBackend):
 
 def make_backend(protocol: str, bus_config: BusConfig | typing.Mapping,
                  drive_config: DriveConfig | typing.Mapping | None = None,
-                 bus_factory: BusFactory | None = None) -> CanDriveBackend:
+                 bus_factory: BusFactory | None = None,
+                 period: float = 0.0) -> CanDriveBackend:
     """The factory: choose the protocol by name ('cia402' | 'vesc').
 
     Configs may be dataclasses or plain mappings (as read from YAML or ROS parameters).
+    ``period``: the control period (s) the backend will be updated at, 0 when not known.
     Raises ValueError naming a wrong parameter.
     """
     if protocol not in PROTOCOLS:
@@ -344,7 +346,9 @@ def make_backend(protocol: str, bus_config: BusConfig | typing.Mapping,
         drive_config = config_from_dict(config_cls, drive_config, prefix='drive.')
     bus_config.validate('bus.')
     drive_config.validate('drive.')
-    return CanDriveBackend(protocol_cls(drive_config), bus_config, bus_factory)
+    drive = protocol_cls(drive_config)
+    drive.cycle_period = period
+    return CanDriveBackend(drive, bus_config, bus_factory)
 
 
 def load_drive_config(path: str | pathlib.Path) -> tuple[str, BusConfig, DriveConfig]:

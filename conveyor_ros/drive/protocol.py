@@ -113,6 +113,8 @@ class DriveProtocol(abc.ABC):
         config.validate()
         self.config = config
         self.bus = None  # set by connect()
+        #: the control period the node runs at (s), 0 when not known; set by the backend
+        self.cycle_period = 0.0
 
     @abc.abstractmethod
     def filters(self) -> list[dict]:

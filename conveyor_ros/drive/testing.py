@@ -195,9 +195,10 @@ class Rig:
 
 
 def make_rig(protocol: str, drive_config=None, *, real_time: bool = True, rate_hz: float = 200.0,
-             name: str = 'rig', configure: bool = True, plant=None, **emulator_kwargs) -> Rig:
+             name: str = 'rig', configure: bool = True, plant=None, period: float = 0.0,
+             **emulator_kwargs) -> Rig:
     """Emulator (started in real time unless ``real_time`` is False) + configured backend whose
-    bus comes from a `FaultInjector`."""
+    bus comes from a `FaultInjector`; ``period``: the backend's control period (0: unknown)."""
     if drive_config is None:
         drive_config = cia402_test_config() if protocol == 'cia402' else vesc_test_config()
     bus_config = BusConfig(interface='virtual', channel=unique_channel(name),
@@ -208,7 +209,8 @@ def make_rig(protocol: str, drive_config=None, *, real_time: bool = True, rate_h
     if real_time:
         emulator.start(rate_hz)
     injector = FaultInjector()
-    backend = make_backend(protocol, bus_config, drive_config, bus_factory=injector)
+    backend = make_backend(protocol, bus_config, drive_config, bus_factory=injector,
+                           period=period)
     rig = Rig(protocol, emulator, backend, injector, plant)
     if configure:
         try:

@@ -69,7 +69,7 @@ class DriverNode(LifecycleNode):
         values = declare(self, specs(BusConfig, 'bus.') + specs(PROTOCOLS[protocol][1], 'drive.'))
         bus = {k[len('bus.'):]: v for k, v in values.items() if k.startswith('bus.')}
         drive = {k[len('drive.'):]: v for k, v in values.items() if k.startswith('drive.')}
-        return make_backend(protocol, bus, drive, self._bus_factory)
+        return make_backend(protocol, bus, drive, self._bus_factory, period)
 
     # --- lifecycle ---
     def on_configure(self, state) -> TransitionCallbackReturn:

@@ -66,13 +66,10 @@ RELAXED_DRIVER = {'rate_hz': 20.0, 'command_timeout': 2.0, 'diagnostics_period':
                   # SCHED_FIFO drivers would starve the emulators on the two vCPUs they share
                   'realtime_priority': 0}
 RELAXED_DRIVE = {
-    # event mode (TPDOs every 0.1 s, stale after 10 of them): in sync mode (the default) the
-    # CiA 402 fault cases failed here in 2 of 3 runs after their recovery: the drive stopped
-    # applying the command and later faulted on sync loss (EMCY 0x8100), not understood yet
-    # (issue 12 stays open). Stale after 2 s (TCG stalls reach several hundred ms when seven
+    # sync mode (the default): one SYNC per 20 Hz period, the master's own SYNC outside the
+    # loop at that period too. Stale after 2 s (TCG stalls reach several hundred ms when seven
     # processes start, and passed 1.2 s on a loaded host)
-    'cia402': {'drive.feedback_mode': 'event', 'drive.tpdo_period': 0.1,
-               'drive.stale_periods': 10.0, 'drive.stale_min_time': 2.0,
+    'cia402': {'drive.stale_periods': 10.0, 'drive.stale_min_time': 2.0,
                'drive.master_heartbeat_timeout': 5.0,
                'drive.drive_heartbeat_timeout': 5.0, 'drive.command_timeout': 2.0},
     # the emulator sends every 50 ms (drive file below); the driver expects 200 ms; stale (and
@@ -221,6 +218,11 @@ class DriveView:
             values = {kv.key: kv.value for kv in status.values}
             with self.lock:
                 self.diag.append((now, level, status.message, values))
+
+    def last_values(self) -> dict:
+        """The diagnostics key/values of the driver's last status."""
+        with self.lock:
+            return dict(self.diag[-1][3]) if self.diag else {}
 
     def _send_command(self):
         if self.command is not None:
@@ -537,6 +539,10 @@ def settle(views: list[DriveView], children: dict, t0: float) -> list[DriveView]
                 if outside:
                     result(f'{protocol}.settle', False,
                            f'{len(outside)} samples left the band while settled: {outside[:5]}')
+                elif protocol == 'cia402' and view.last_values().get('drive.feedback_mode') \
+                        != 'sync':
+                    result(f'{protocol}.settle', False, 'the driver does not run sync mode: '
+                           f'{view.last_values().get("drive.feedback_mode")}')
                 else:
                     settled.append(view)
                     result(f'{protocol}.settle', True,

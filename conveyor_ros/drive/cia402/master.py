@@ -413,6 +413,13 @@ class Cia402Protocol(DriveProtocol):
             ok = self._send_sync()
         return counts / self.config.voltage_counts_per_volt if ok else None
 
+    def _send_paced(self) -> None:
+        """0 V with the current controlword, outside the control loop: in sync mode its SYNC
+        no sooner than one `state_sync_period` after the last one."""
+        if self._sync:
+            time.sleep(max(0.0, self._last_sync + self.state_sync_period - time.monotonic()))
+        self._send_command(0.0)
+
     def command_voltage(self, volts: float) -> float | None:
         if self.network is None or self.bus is None:
             return None
@@ -423,21 +430,36 @@ class Cia402Protocol(DriveProtocol):
         """Wait for a statusword newer than ``seq``."""
         self._wait_for(lambda: self._status_seq != seq, timeout)
 
+    @property
+    def state_sync_period(self) -> float:
+        """Sync mode, outside the control loop (configure, enable, recover): the master's own
+        SYNC period, the control period (`cycle_period`) or `STATE_SYNC_PERIOD` if shorter
+        or unknown. Never faster than the cycle the drive is set up for: paced by the clock,
+        not by the drive's answers (a SYNC per TPDO received, or per 2 ms without one, once
+        flooded a drive slower than that: its backlog grew until it saw sync loss)."""
+        return max(self.STATE_SYNC_PERIOD, self.cycle_period)
+
     def _wait_for(self, done: typing.Callable[[], bool], timeout: float) -> None:
         """Wait until ``done()`` (checked under the lock, at every TPDO). In sync mode the drive
         sends only after SYNC: while the control loop is not running (configure, enable,
-        recover) this produces SYNC itself, every `STATE_SYNC_PERIOD`."""
+        recover) this produces SYNC itself, one per `state_sync_period`."""
         deadline = time.monotonic() + timeout
+        period = self.state_sync_period
         while True:
             with self._lock:
-                remaining = deadline - time.monotonic()
+                now = time.monotonic()
+                remaining = deadline - now
                 if done() or remaining <= 0:
                     return
-                self._status_update.wait(min(remaining, self.STATE_SYNC_PERIOD)
-                                         if self._sync else remaining)
-                if done():
-                    return
-            if self._sync and self.bus is not None:
+                wait = remaining
+                if self._sync:
+                    wait = min(remaining, self._last_sync + period - now)
+                if wait > 0:
+                    self._status_update.wait(wait)
+                    if done():
+                        return
+            if self._sync and self.bus is not None \
+                    and time.monotonic() - self._last_sync >= period:
                 self._send_sync()
 
     def _send_sync(self) -> bool:
@@ -449,7 +471,7 @@ class Cia402Protocol(DriveProtocol):
         """Sync mode, while the drive is not enabled: the longest SYNC gap (s) before the
         master sends one by itself, a quarter of the shortest stale limit (stale_min_time)
         per position TPDO (every tpdo1_sync_every-th SYNC)."""
-        return max(self.STATE_SYNC_PERIOD,
+        return max(self.state_sync_period,
                    self.config.stale_min_time / (4 * self.config.tpdo1_sync_every))
 
     def _start_idle_sync(self) -> None:
@@ -473,12 +495,17 @@ class Cia402Protocol(DriveProtocol):
         self._idle_sync = threading.Thread(target=run, daemon=True, name='cia402-idle-sync')
         self._idle_sync.start()
 
+    @property
+    def _status_wait(self) -> float:
+        """How long a statusword may take outside the control loop: three of its periods."""
+        return max(3 * (self.config.tpdo_period if not self._sync else
+                        self.state_sync_period * self.config.tpdo2_sync_every), 0.005)
+
     def _drive_to(self, done: typing.Callable[[str], bool], controlword_for, timeout: float):
         """Send controlwords until a statusword received after one of them shows ``done``;
         returns the last state seen. Never trusts a statusword older than the last command."""
         deadline = time.monotonic() + timeout
-        resend = max(3 * (self.config.tpdo_period if not self._sync else
-                          self.STATE_SYNC_PERIOD * self.config.tpdo2_sync_every), 0.005)
+        resend = self._status_wait
         state = self.state
         while True:
             cw = controlword_for(state)
@@ -486,7 +513,7 @@ class Cia402Protocol(DriveProtocol):
                 if cw is not None:
                     self._controlword = cw
                 seq = self._status_seq
-            self._send_command(0.0)
+            self._send_paced()
             # the statusword in flight may predate this command: take the second one
             for _ in range(2):
                 self._wait_status(seq, min(resend, max(0.0, deadline - time.monotonic())))
@@ -561,15 +588,20 @@ class Cia402Protocol(DriveProtocol):
                 self._configure_drive(self.config.connect_timeout)
             except BackendError as exc:
                 return False, str(exc)
+        # the state from a statusword sent after this call: the last one may predate the
+        # fault that is being recovered from (its EMCY comes at once, the TPDO on its period)
+        with self._lock:
+            seq = self._status_seq
+        self._wait_status(seq, self._status_wait)
         if self.state in FAULT_STATES:
             with self._lock:
                 self._controlword = State402.CW_DISABLE_VOLTAGE
-            self._send_command(0.0)  # bit 7 low first: the reset is its rising edge
+            self._send_paced()  # bit 7 low first: the reset is its rising edge
             state = self._drive_to(lambda s: s not in FAULT_STATES,
                                    lambda s: CW_FAULT_RESET, self.config.state_timeout)
             with self._lock:
                 self._controlword = State402.CW_DISABLE_VOLTAGE
-            self._send_command(0.0)
+            self._send_paced()
             if state in FAULT_STATES:
                 return False, (f'fault reset refused: drive node {nid} still in {state} '
                                f'(statusword 0x{self._statusword or 0:04X}); its cause persists')
@@ -646,6 +678,7 @@ class Cia402Protocol(DriveProtocol):
         stamp = self.node.nmt.timestamp if self.node is not None else None
         return {
             'node_id': self.config.node_id,
+            'feedback_mode': self.config.feedback_mode,
             'nmt_state': self.node.nmt.state if self.node is not None else 'not connected',
             'cia402_state': self.state,
             'statusword': f'0x{self._statusword or 0:04X}',
