@@ -329,7 +329,10 @@ FEEDBACK_EVERY_PERIOD = {
                '-p', 'drive.tpdo2_sync_every:=1',
                # room for this shared process's stalls, as the rig gives every other limit
                '-p', 'drive.sync_timeout:=1.0'),
-    'vesc': ('-p', f'drive.status_period:={1.0 / DRIVER_RATE}', '-p', 'drive.angle_source:=pid_pos'),
+    # the encoder position (pid_pos) comes in STATUS_4: every period too (at its default 10 ms,
+    # every other period, the loop hunted +-1.5 cm and held within 1 cm for 2 s after 40-140 s)
+    'vesc': ('-p', f'drive.status_period:={1.0 / DRIVER_RATE}', '-p', 'drive.angle_source:=pid_pos',
+             '-p', f'drive.status4_period:={1.0 / DRIVER_RATE}'),
 }
 
 
