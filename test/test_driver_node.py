@@ -1,6 +1,7 @@
 """The driver node with a drive emulator on python-can's virtual bus (one process, see
 drive_rig.py), and the example PID and the state-feedback controller unchanged in their own
 processes."""
+import functools
 import signal
 import subprocess
 import sys
@@ -336,23 +337,35 @@ FEEDBACK_EVERY_PERIOD = {
 }
 
 
+#: what the design measures per protocol: a VESC's STATUS rounds the speed to 1 ERPM (0.105
+#: rad/s on a brushed motor), coarse at standstill, where the loop hunted +-1.5 cm on the
+#: stiction with it (the 2 s hold after 12-82 s; without it 9-20 s): position and effort there
+MEASURED = {'cia402': ('motor_position', 'motor_velocity', 'motor_effort'),
+            'vesc': ('motor_position', 'motor_effort')}
+
+
 @pytest.fixture(scope='module')
 def driver_controller_yaml(tmp_path_factory):
     """The default design at the driver's rate, on what the driver measures (no load sensor:
-    its load_position is r theta), for the driver's timing: its state is sampled a period
-    before the cycle that publishes it, and the command goes out in the cycle after (input
-    delay 2); its voltage_applied is the command of the period after the state's. Gentler
-    than the simulator's default (voltage weight 10, a tenth of the load force noise): driver
-    and emulated drive share one process here, whose loop skips periods and stalls (seen: 16 %
-    of the periods skipped, 0.33 s late at worst); this design's delay margin is 40 ms, the
-    default's 13 ms."""
-    path = tmp_path_factory.mktemp('design') / 'controller.yaml'
-    d = design(PlantParameters(), DesignOptions(
-        model='linear', rate_hz=DRIVER_RATE, input_delay=2, applied_offset=1,
-        measurements=('motor_position', 'motor_velocity', 'motor_effort'),
-        process_noise={'force': 0.3}, weights={'voltage': 10.0}))
-    write_params_file(str(path), d.settings.replace(setpoint=0.3), ['test design'])
-    return str(path)
+    its load_position is r theta; `MEASURED`), for the driver's timing: its state is sampled a
+    period before the cycle that publishes it, and the command goes out in the cycle after
+    (input delay 2); its voltage_applied is the command of the period after the state's.
+    Gentler than the simulator's default (voltage weight 10, a tenth of the load force noise):
+    driver and emulated drive share one process here, whose loop skips periods and stalls
+    (seen: 16 % of the periods skipped, 0.33 s late at worst); this design's delay margin is
+    40 ms, the default's 13 ms. A function of the protocol: the controller's params file."""
+    folder = tmp_path_factory.mktemp('design')
+
+    @functools.cache
+    def for_protocol(protocol: str) -> str:
+        path = folder / f'controller_{protocol}.yaml'
+        d = design(PlantParameters(), DesignOptions(
+            model='linear', rate_hz=DRIVER_RATE, input_delay=2, applied_offset=1,
+            measurements=MEASURED[protocol], process_noise={'force': 0.3},
+            weights={'voltage': 10.0}))
+        write_params_file(str(path), d.settings.replace(setpoint=0.3), ['test design'])
+        return str(path)
+    return for_protocol
 
 
 @pytest.mark.parametrize('protocol', PROTOCOLS)
@@ -361,7 +374,7 @@ def test_state_feedback_controller_through_the_driver_settles(rig_factory, launc
     loads = probe.record(Float64, '/load_position')
     rig = start(rig_factory, probe, protocol, '-p', f'rate_hz:={DRIVER_RATE}',
                 *FEEDBACK_EVERY_PERIOD[protocol])
-    controller = launch(STATE_FEEDBACK, params_file=driver_controller_yaml)
+    controller = launch(STATE_FEEDBACK, params_file=driver_controller_yaml(protocol))
     try:
         probe.wait_for(lambda: held_at(probe, loads, 0.3), 150.0,
                        'the load held within 1 cm of 0.3 m for 2 s', controller)
