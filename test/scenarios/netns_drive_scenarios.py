@@ -17,7 +17,6 @@
 """
 from __future__ import annotations
 
-import os
 import signal
 import socket
 import sys
@@ -107,14 +106,10 @@ DRIVE = {
 
 
 def stall(protocol: str) -> int:
-    domain_id = os.environ.get('ROS_DOMAIN_ID')
-    if not domain_id:
-        print('RESULT fail: ROS_DOMAIN_ID not set', flush=True)
+    from scenario_children import Child, ros_node, scenario_ros_env
+    env = scenario_ros_env()
+    if env is None:
         return 2
-    from scenario_children import Child, child_ros_env, ros_node
-    env = child_ros_env(domain_id)
-    os.environ.update(ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
-    os.environ.pop('ROS_LOCALHOST_ONLY', None)
 
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
@@ -136,7 +131,7 @@ def stall(protocol: str) -> int:
     emulator.start(500.0)
 
     context = rclpy.context.Context()
-    rclpy.init(context=context, domain_id=int(domain_id))
+    rclpy.init(context=context, domain_id=int(env['ROS_DOMAIN_ID']))
     node = rclpy.create_node('netns_stall_probe', context=context)
     executor = SingleThreadedExecutor(context=context)
     executor.add_node(node)

@@ -18,7 +18,7 @@ import threading
 import time
 
 import _paths  # noqa: E402, F401  (sys.path: the repository, test/helpers)
-from scenario_children import Child, child_ros_env, ros_node  # noqa: E402
+from scenario_children import Child, ros_node, scenario_ros_env  # noqa: E402
 
 GROUP = '239.74.163.3'  # multicast group on the namespace's loopback only
 SETPOINT = 0.3
@@ -51,14 +51,9 @@ RELAXED_EMULATOR_FILE = {'cia402': 'protocol: cia402\ndrive: {sync_timeout: 1.0}
 
 def main() -> int:
     protocol = sys.argv[1] if len(sys.argv) > 1 else 'cia402'
-    domain_id = os.environ.get('ROS_DOMAIN_ID')
-    if not domain_id:
-        print('RESULT fail: ROS_DOMAIN_ID not set', flush=True)
+    env = scenario_ros_env()  # before rclpy is imported: this process keeps to loopback too
+    if env is None:
         return 2
-    # Before rclpy is imported: this process keeps to loopback too.
-    env = child_ros_env(domain_id)
-    os.environ.update(ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
-    os.environ.pop('ROS_LOCALHOST_ONLY', None)
 
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
@@ -68,7 +63,7 @@ def main() -> int:
     samples: list[tuple[float, float]] = []
     lock = threading.Lock()
     context = rclpy.context.Context()
-    rclpy.init(context=context, domain_id=int(domain_id))
+    rclpy.init(context=context, domain_id=int(env['ROS_DOMAIN_ID']))
     node = rclpy.create_node('netns_probe', context=context)
     executor = SingleThreadedExecutor(context=context)
     executor.add_node(node)

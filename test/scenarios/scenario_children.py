@@ -341,6 +341,19 @@ def child_ros_env(domain_id: str) -> dict:
     return env
 
 
+def scenario_ros_env() -> dict | None:
+    """A scenario's start: the children's environment for this process's ROS_DOMAIN_ID, and
+    this process kept to loopback too (call it before rclpy is imported); None, with a
+    ``RESULT fail`` line printed, when ROS_DOMAIN_ID is not set."""
+    domain_id = os.environ.get('ROS_DOMAIN_ID')
+    if not domain_id:
+        print('RESULT fail: ROS_DOMAIN_ID not set', flush=True)
+        return None
+    os.environ.update(ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+    os.environ.pop('ROS_LOCALHOST_ONLY', None)
+    return child_ros_env(domain_id)
+
+
 def ros_node(module: str, params: dict, namespace: str | None = None) -> list[str]:
     args = [sys.executable, '-m', module, '--ros-args']
     if namespace:
