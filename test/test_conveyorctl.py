@@ -152,6 +152,14 @@ def test_status_live_view_refreshes_until_ctrl_c(sim):
     assert 'Ctrl-C quits' in output and 'lateness p99' in output
 
 
+def seen_applied(probe, applied, volts: float, tolerance: float = 1e-9,
+                 last: int | None = None) -> bool:
+    """Whether a recorded voltage_applied (of the last ``last``) is ``volts``."""
+    with probe.lock:
+        seen = [m.data for _, m in applied]
+    return any(abs(v - volts) < tolerance for v in (seen[-last:] if last else seen))
+
+
 # ---------------------------------------------------------------------- voltage
 def test_voltage_holds_then_sends_zero_at_the_end_and_on_ctrl_c(sim):
     # with the watchdog off only conveyorctl's own 0 V can bring the voltage back to zero
@@ -161,9 +169,9 @@ def test_voltage_holds_then_sends_zero_at_the_end_and_on_ctrl_c(sim):
         assert result.returncode == 0, result.stdout + result.stderr
         assert 'watchdog off' in result.stderr  # it says what a kill would leave behind
         assert re.search(r'held 3 V for 2\.\d s; 0 V sent', result.stdout), result.stdout
-        with sim.probe.lock:
-            seen = [m.data for _, m in sim.applied]
-        assert any(abs(v - 3.0) < 1e-9 for v in seen[-3000:]), 'never applied 3 V'
+        # conveyorctl saw it; this process's subscriber may still be taking it in (load)
+        sim.probe.wait_for(lambda: seen_applied(sim.probe, sim.applied, 3.0, last=3000), 5.0,
+                           'voltage_applied 3 V in the record')
         sim.wait_applied(0.0, 2.0)
 
         process = ctl_background(sim.domain, 'voltage', '-4.5')  # until Ctrl-C
@@ -430,9 +438,8 @@ def test_status_voltage_and_recover_on_the_driver(rig_factory, probe, domain_id)
 
     result = ctl(domain_id, 'voltage', '2', '--for', '1.5')
     assert result.returncode == 0, result.stdout + result.stderr
-    with probe.lock:
-        seen = [m.data for _, m in applied]
-    assert any(abs(v - 2.0) < 0.01 for v in seen), 'the drive never applied 2 V'
+    probe.wait_for(lambda: seen_applied(probe, applied, 2.0, tolerance=0.01), 5.0,
+                   'the drive applying 2 V')
     probe.wait_for(lambda: abs(probe.latest('/voltage_applied').data) < 0.01, 5.0, '0 V')
     rig.inject('last')
     probe.wait_for(lambda: rig.last_command_volts() is not None, 5.0, 'the last command')
@@ -498,8 +505,8 @@ def test_ns_finds_the_node_in_that_namespace_and_only_there(probe, domain_id, tm
         one_line_error(root, 2)  # nothing behind the interface in the root namespace
         held = ctl(domain_id, '--ns', 'line1', 'voltage', '1', '--for', '1')
         assert held.returncode == 0, held.stdout + held.stderr
-        with probe.lock:
-            assert any(abs(m.data - 1.0) < 1e-9 for _, m in applied)
+        probe.wait_for(lambda: seen_applied(probe, applied, 1.0), 5.0,
+                       '/line1/voltage_applied 1 V')
         reset = ctl(domain_id, '--ns', 'line1', 'reset')
         assert reset.returncode == 0 and reset.stdout.startswith('reset: '), reset.stderr
         # a recording of a chosen subset has just those topics
