@@ -36,17 +36,18 @@ CONNECT_TIMEOUT = 20.0
 EMULATOR_RATE_HZ = '500'  # plant steps of 2 ms in real time: half the CPU of 1 kHz
 RELAXED_DRIVER = {'rate_hz': 200.0, 'command_timeout': 0.5}
 RELAXED_DRIVE = {
-    # stale after 3 feedback periods, here at least 600 ms (TPDOs really come every 100 ms)
-    'cia402': {'drive.tpdo_period': 0.1, 'drive.stale_min_time': 0.6,
+    # stale after 1.5 s: in CI, beside the other worker's SCHED_FIFO loops, the emulator's
+    # feedback once paused 603 ms, past the 600 ms this had, and the drive faulted for good
+    'cia402': {'drive.tpdo_period': 0.1, 'drive.stale_min_time': 1.5,
                'drive.master_heartbeat_timeout': 2.0,
-               'drive.drive_heartbeat_timeout': 2.0, 'drive.command_timeout': 1.0},
-    # only what the driver expects (the emulator still sends every 10 ms): stale after 600 ms
+               'drive.drive_heartbeat_timeout': 2.0, 'drive.command_timeout': 2.0},
+    # only what the driver expects (the emulator still sends every 10 ms): stale after 1.5 s
     'vesc': {'drive.status_period': 0.2, 'drive.status4_period': 0.2,
-             'drive.status5_period': 0.2},
+             'drive.status5_period': 0.2, 'drive.stale_min_time': 1.5},
 }
 #: the emulated CiA 402 drive's own SYNC watchdog (sync mode, the default), as relaxed as its
 #: command deadline above: a driver stall of 0.1 s (its default) is no rarity here
-RELAXED_EMULATOR_FILE = {'cia402': 'protocol: cia402\ndrive: {sync_timeout: 1.0}\n'}
+RELAXED_EMULATOR_FILE = {'cia402': 'protocol: cia402\ndrive: {sync_timeout: 2.0}\n'}
 
 
 def main() -> int:
