@@ -417,7 +417,7 @@ class Cia402Protocol(DriveProtocol):
         """0 V with the current controlword, outside the control loop: in sync mode its SYNC
         no sooner than one `state_sync_period` after the last one."""
         if self._sync:
-            time.sleep(max(0.0, self._last_sync + self.state_sync_period - time.monotonic()))
+            time.sleep(self._sync_due_in(self.state_sync_period))
         self._send_command(0.0)
 
     def command_voltage(self, volts: float) -> float | None:
@@ -453,14 +453,19 @@ class Cia402Protocol(DriveProtocol):
                     return
                 wait = remaining
                 if self._sync:
-                    wait = min(remaining, self._last_sync + period - now)
+                    wait = min(remaining, self._sync_due_in(period, now))
                 if wait > 0:
                     self._status_update.wait(wait)
                     if done():
                         return
-            if self._sync and self.bus is not None \
-                    and time.monotonic() - self._last_sync >= period:
+            if self._sync and self.bus is not None and not self._sync_due_in(period):
                 self._send_sync()
+
+    def _sync_due_in(self, period: float, now: float | None = None) -> float:
+        """Outside the control loop, the one rule for the master's own SYNC: seconds until
+        one may go, ``period`` after the last SYNC anyone sent (0: now)."""
+        now = time.monotonic() if now is None else now
+        return max(0.0, self._last_sync + period - now)
 
     def _send_sync(self) -> bool:
         self._last_sync = time.monotonic()
@@ -490,7 +495,7 @@ class Cia402Protocol(DriveProtocol):
         def run():
             while not self._idle_stop.wait(period / 2):
                 if not (self._enabled and self._commanding) and self.bus is not None \
-                        and time.monotonic() - self._last_sync >= period:
+                        and not self._sync_due_in(period):
                     self._send_sync()
         self._idle_sync = threading.Thread(target=run, daemon=True, name='cia402-idle-sync')
         self._idle_sync.start()
