@@ -239,9 +239,50 @@ def test_outside_the_loop_the_master_sends_sync_at_the_control_period_not_faster
         times = [t for t, _, _ in recorder.take(SYNC)[start:]]
         assert len(times) > 5, times
         gaps = [b - a for a, b in zip(times, times[1:])]
-        # the loop's ticks above send theirs at the same period; receive jitter shortens a gap
-        # a little, a SYNC per TPDO would make it a fraction of a millisecond
-        assert min(gaps) > 0.5 * period, sorted(gaps)[:5]
+        # the loop's ticks above send theirs at the same period, and so does the master from
+        # the enable to the loop's first command: where the loop takes over (after activate and
+        # after recover) one gap may be short, its phase being the loop's. Receive jitter
+        # shortens a gap a little; a SYNC per TPDO would make many a fraction of a millisecond
+        short = [gap for gap in gaps if gap <= 0.5 * period]
+        assert len(short) <= 2, sorted(gaps)[:5]
+    finally:
+        notifier.stop()
+        bus.shutdown()
+        rig.close()
+
+
+@pytest.mark.parametrize('feedback_mode', ['sync', 'event'])
+def test_from_the_enable_to_the_loops_first_command_the_master_feeds_the_drive(
+        request, feedback_mode):
+    """On a loaded machine the control loop's first period can come long after the enable (the
+    lifecycle starts the loop after activate). Until it does, the master sends the 0 V command
+    (with its SYNC in sync mode) at the control period, so the drive's RPDO deadline never
+    trips; before, the drive faulted with EMCY 0x8250 (in sync mode it got SYNC only). Once
+    the loop has commanded, a stalled loop still starves the drive."""
+    period = 0.05
+    rig = make_rig('cia402', cia402_test_config(feedback_mode=feedback_mode),
+                   name=request.node.name, period=period)
+    bus = can.Bus(interface='virtual', channel=rig.backend.bus_config.channel)
+    recorder = Recorder()
+    notifier = can.Notifier(bus, [recorder], timeout=0.01)
+    deadline = rig.backend.protocol.config.command_timeout
+    try:
+        rig.backend.activate()
+        start = time.monotonic()
+        time.sleep(4 * deadline)  # no update(): the loop has not started
+        assert rig.emulator.state == 'OPERATION ENABLED', rig.emulator.state
+        assert rig.emulator.error_register == 0
+        commands = [t for t, _, data in recorder.take(RPDO1) if t > start]
+        gaps = [b - a for a, b in zip([start] + commands, commands)]
+        assert len(commands) > 0.5 * 4 * deadline / period, len(commands)
+        assert max(gaps) < deadline, max(gaps)
+        assert all(struct.unpack_from('<h', data, 2)[0] == 0
+                   for t, _, data in recorder.take(RPDO1) if t > start)
+        assert rig.backend.status().health == Health.OK, rig.backend.status().message
+        # the loop takes over; then stalls: the drive's own deadline stops the motor
+        rig.tick(2.0, period)
+        wait_until(lambda: rig.emulator.state == 'FAULT', timeout=4 * deadline + 5.0)
+        assert rig.emulator.applied_voltage == 0.0
     finally:
         notifier.stop()
         bus.shutdown()

@@ -66,6 +66,9 @@ class CanDriveBackend(ConveyorBackend):
         self._fault_count = 0
         self._load_prev: tuple[float, float] | None = None  # (time, position) of the sensor
         self._load_velocity = 0.0
+        #: SCHED_FIFO priority of the bus's threads (receive, heartbeat, the master's own SYNC),
+        #: 0 for normal scheduling: the owner's control loop priority (the driver node sets it)
+        self.realtime_priority = 0
 
     # lifecycle -------------------------------------------------------------------------------
     def configure(self) -> None:
@@ -74,6 +77,7 @@ class CanDriveBackend(ConveyorBackend):
                 return
             bus = DriveBus(self.bus_config, self.protocol.filters(), self.protocol.handle,
                            self._bus_factory, name=self.protocol.name)
+            bus.thread_priority = self.realtime_priority
             bus.open()
             try:
                 self.protocol.connect(bus, self.protocol.config.connect_timeout)

@@ -39,6 +39,7 @@ import can
 from conveyor_ros.config import ParameterError
 from conveyor_ros.drive.protocol import ConfigBase, param
 from conveyor_ros.hardware import BackendError
+from conveyor_ros.realtime import set_fifo
 
 logger = logging.getLogger(__name__)
 
@@ -315,6 +316,13 @@ class DriveBus:
         }
         self.receive_errors_by_kind: collections.Counter = collections.Counter()
         self.send_failures_by_kind: collections.Counter = collections.Counter()
+        #: SCHED_FIFO priority of the threads that serve this bus (receive, periodic senders),
+        #: 0 for normal scheduling; set before `open`. A drive's feedback is judged by its
+        #: kernel receive time, so a receive thread starved by other processes makes fresh
+        #: feedback look stale (the owner's control loop runs at SCHED_FIFO too).
+        self.thread_priority = 0
+        #: why thread_priority was not granted ('' when it was, or not asked for)
+        self.priority_problem = ''
 
     # lifecycle -------------------------------------------------------------------------------
     def _open_raw(self) -> can.BusABC:
@@ -408,7 +416,17 @@ class DriveBus:
         return self._bus is not None and not self._vanished.is_set()
 
     # receive ---------------------------------------------------------------------------------
+    def run_at_priority(self) -> None:
+        """In one of this bus's threads, at its start: take `thread_priority`."""
+        if self.thread_priority:
+            problem = set_fifo(self.thread_priority)
+            if problem and not self.priority_problem:
+                self.priority_problem = problem
+                logger.warning('%s: SCHED_FIFO %d not granted (%s): its threads run at normal '
+                               'scheduling', self.where, self.thread_priority, problem)
+
     def _receive_loop(self) -> None:
+        self.run_at_priority()
         while not self._stop.is_set():
             if self._vanished.is_set():
                 self._reopen_with_backoff()
@@ -669,6 +687,11 @@ class DriveBus:
             if self._last_error_frame:
                 out['last_error_frame'] = self._last_error_frame
             out['max_receive_lateness'] = self._lateness
+            out['thread_scheduling'] = (
+                'normal' if not self.thread_priority else
+                f'normal (SCHED_FIFO {self.thread_priority} not granted: '
+                f'{self.priority_problem})' if self.priority_problem else
+                f'SCHED_FIFO {self.thread_priority}')
             return out
 
 
@@ -688,6 +711,7 @@ class PeriodicSender:
         self._thread.start()
 
     def _run(self) -> None:
+        self._bus.run_at_priority()
         next_time = time.monotonic()
         while not self._stop.is_set():
             with self._lock:

@@ -47,6 +47,8 @@ class DriverNode(LifecycleNode):
         self.driver_settings = declare_settings(self, DriverSettings)
         self.interface = ConveyorNodeCore(self, self._make_backend)
         self.backend = self.interface.backend
+        # the bus's threads judge the drive's feedback: as real-time as the loop they serve
+        self.backend.realtime_priority = self.interface.settings.realtime_priority
         self._active = False
         self._last_error = ''  # why the last transition failed (the services' answer)
         for name, handler in (('enable', self._on_enable), ('disable', self._on_disable),

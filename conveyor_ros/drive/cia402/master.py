@@ -104,8 +104,9 @@ class Cia402Protocol(DriveProtocol):
         self._controlword = State402.CW_DISABLE_VOLTAGE
         self._enabled = False
         # the control loop has commanded since the drive was last enabled: until it has, the
-        # idle SYNC goes on (an enable or recover can take seconds past OPERATION ENABLED on a
-        # slow machine before the loop's first command, and its sync loss would fault the drive)
+        # keeper sends the 0 V command (and SYNC) for it (an enable or recover can take
+        # seconds past OPERATION ENABLED on a slow machine before the loop's first command, and
+        # the drive's RPDO deadline or sync loss would fault it)
         self._commanding = False
         self._enabled_confirmed = False
         self._emcy_faults: list[str] = []
@@ -115,8 +116,10 @@ class Cia402Protocol(DriveProtocol):
         self._sync_msg = can.Message(arbitration_id=config.sync_cob_id, is_extended_id=False,
                                      data=b'')
         self._last_sync = -math.inf  # monotonic time of the last SYNC sent
-        self._idle_sync: threading.Thread | None = None
+        self._idle_sync: threading.Thread | None = None  # `_start_keeper`
         self._idle_stop = threading.Event()
+        self._feed_lock = threading.Lock()  # the keeper's frame or the loop's, never both
+        self._last_feed = -math.inf  # monotonic time of the last command frame sent
         #: SYNC periods between two position feedbacks in sync mode (None: event mode)
         self.sync_periods: int | None = None
         self._voltage_codec = CountCodec(self._vars['voltage'])
@@ -218,8 +221,7 @@ class Cia402Protocol(DriveProtocol):
         self._find(timeout)
         self._configure_drive(timeout)
         self._connected = True
-        if self._sync:
-            self._start_idle_sync()
+        self._start_keeper()
 
     def _find(self, timeout: float) -> None:
         cfg, node = self.config, self.node
@@ -406,6 +408,7 @@ class Cia402Protocol(DriveProtocol):
                 self._rpdo[0].raw = cw
                 self._rpdo[1].raw = counts
                 data = bytes(self._rpdo.data)
+        self._last_feed = time.monotonic()
         ok = self.bus.send(can.Message(arbitration_id=self._rpdo_cob_id, is_extended_id=False,
                                        data=data))
         if self._sync and ok:
@@ -423,7 +426,9 @@ class Cia402Protocol(DriveProtocol):
     def command_voltage(self, volts: float) -> float | None:
         if self.network is None or self.bus is None:
             return None
-        self._commanding = True
+        if not self._commanding:  # the loop takes over from the keeper: never both at once
+            with self._feed_lock:
+                self._commanding = True
         return self._send_command(volts)
 
     def _wait_status(self, seq: int, timeout: float) -> None:
@@ -464,8 +469,12 @@ class Cia402Protocol(DriveProtocol):
     def _sync_due_in(self, period: float, now: float | None = None) -> float:
         """Outside the control loop, the one rule for the master's own SYNC: seconds until
         one may go, ``period`` after the last SYNC anyone sent (0: now)."""
+        return self._due_in(self._last_sync, period, now)
+
+    @staticmethod
+    def _due_in(last: float, period: float, now: float | None = None) -> float:
         now = time.monotonic() if now is None else now
-        return max(0.0, self._last_sync + period - now)
+        return max(0.0, last + period - now)
 
     def _send_sync(self) -> bool:
         self._last_sync = time.monotonic()
@@ -479,25 +488,41 @@ class Cia402Protocol(DriveProtocol):
         return max(self.state_sync_period,
                    self.config.stale_min_time / (4 * self.config.tpdo1_sync_every))
 
-    def _start_idle_sync(self) -> None:
-        """Feedback in sync mode comes only after SYNC, and the control loop sends SYNC only
-        while it runs: configured but not active (a lifecycle node's inactive state, between
-        configure and activate, after a fault) the drive would fall silent and its feedback
-        go stale, so activate and recover would refuse. While the drive is not enabled, this
-        thread sends a SYNC whenever none went out for `idle_sync_period`. Never once the
-        control loop commands an enabled drive: then a stalled loop must starve the drive of
-        SYNC (its sync loss watchdog stops the motor)."""
+    def _start_keeper(self) -> None:
+        """The master's own frames while the control loop does not command the drive, on a
+        thread (as real-time as the bus's):
+
+        * drive enabled, the loop not commanding yet (from the enable to the loop's first
+          command, also after a recover): the 0 V command, in sync mode with its SYNC, once per
+          control period. On a loaded machine the loop's first period can come hundreds of
+          milliseconds after the enable; until then the drive must see what the loop will
+          send, or its RPDO deadline (and sync watchdog) trips.
+        * sync mode, drive not enabled: feedback comes only after SYNC, and the loop sends SYNC
+          only while it runs; configured but not active (a lifecycle node's inactive state,
+          after a fault) the drive would fall silent, its feedback go stale and activate and
+          recover refuse. So a SYNC whenever none went out for `idle_sync_period`.
+        * the loop commands an enabled drive: nothing. A stalled loop must starve the drive
+          (its RPDO deadline and sync loss stop the motor)."""
         if self._idle_sync is not None and self._idle_sync.is_alive():
             return
         self._idle_stop.clear()
-        period = self.idle_sync_period
+        idle = self.idle_sync_period
+        feed = self.cycle_period or self.STATE_SYNC_PERIOD
+        bus = self.bus
 
         def run():
-            while not self._idle_stop.wait(period / 2):
-                if not (self._enabled and self._commanding) and self.bus is not None \
-                        and not self._sync_due_in(period):
-                    self._send_sync()
-        self._idle_sync = threading.Thread(target=run, daemon=True, name='cia402-idle-sync')
+            bus.run_at_priority()
+            while not self._idle_stop.wait(feed if self._enabled and not self._commanding
+                                           else idle / 2):
+                if self.bus is None:
+                    continue
+                with self._feed_lock:
+                    if self._enabled and not self._commanding:
+                        if not self._due_in(self._last_feed, feed):
+                            self._send_command(0.0)
+                    elif self._sync and not self._enabled and not self._sync_due_in(idle):
+                        self._send_sync()
+        self._idle_sync = threading.Thread(target=run, daemon=True, name='cia402-keeper')
         self._idle_sync.start()
 
     @property
