@@ -394,8 +394,17 @@ def test_quick_stop_brakes(active):
     rig.backend.protocol.quick_stop()
     wait_until(lambda: rig.emulator.last_command_packet == Packet.SET_CURRENT_BRAKE)
     assert rig.emulator.mode == 'brake' and rig.emulator.last_command_volts == 0.0
-    rig.tick(6.0)  # stays braking until enabled again
-    wait_until(lambda: rig.emulator.commands_received and rig.emulator.mode == 'brake')
+    # stays braking until enabled again: every command the VESC gets after the brake, however
+    # much the loop asks for, is the brake (0 V), and its power stage applies 0 V
+    received = []
+    rig.emulator.command_listeners.append(  # in the VESC's receive thread, under its lock
+        lambda volts: received.append((rig.emulator.last_command_packet, volts)))
+    steps = rig.emulator.steps
+    for _ in range(5):
+        rig.tick(6.0)
+    wait_until(lambda: len(received) >= 5 and rig.emulator.steps > steps + 5)
+    assert received == [(Packet.SET_CURRENT_BRAKE, 0.0)] * len(received), received
+    assert rig.emulator.mode == 'brake' and rig.emulator.applied_voltage == 0.0
     assert rig.backend.applied_voltage() == 0.0
 
 
