@@ -86,6 +86,7 @@ class ScopeRig:
         self.scope = Scope(self.domain, self.port)
         self.stalled = self._stalled_client()
         self.playwright = playwright
+        self.errors = []  # uncaught exceptions on any page (none expected)
         self.browser = playwright.chromium.launch(executable_path=CHROMIUM, headless=True)
         self.page, self.blocked = self.open(self.browser)
 
@@ -114,6 +115,7 @@ class ScopeRig:
                 blocked.append(r.request.url)
                 r.abort()
         page.route('**/*', route)
+        page.on('pageerror', lambda error: self.errors.append(f'{page.url}: {error}'))
         page.goto(self.url)
         page.wait_for_function('window.scope && window.scope.frames > 3', timeout=60000)
         return page, blocked
@@ -309,6 +311,98 @@ def test_csv_download_has_rows_and_a_screenshot_is_saved(rig):
     shot = os.path.join(OUT, 'scope_browser.png')
     page.screenshot(path=shot, full_page=True)
     assert open(shot, 'rb').read(8) == b'\x89PNG\r\n\x1a\n'
+
+
+# What each plot shows: the y tick labels uPlot drew (axes[1]._values: the strings it put on
+# the canvas), the width each takes in the axis' font beside the room the axis leaves it, the y
+# range, and the least and greatest value plotted inside the visible time range.
+AXES = '''(() => Object.fromEntries(Object.entries(window.scope.charts).map(([name, c]) => {
+  const u = c.plot, axis = u.axes[1], x = u.scales.x;
+  u.ctx.font = axis.font[0];
+  const labels = axis._values || [];
+  let lo = Infinity, hi = -Infinity;
+  u.data.slice(1).forEach((series) => series.forEach((v, i) => {
+    const t = u.data[0][i];
+    if (v != null && t >= x.min && t <= x.max) { lo = Math.min(lo, v); hi = Math.max(hi, v); }
+  }));
+  return [name, {labels, x_labels: u.axes[0]._values || [],
+    widths: labels.map((v) => u.ctx.measureText(v).width / devicePixelRatio),
+    room: axis._size - axis.ticks.size - axis.gap,
+    ymin: u.scales.y.min, ymax: u.scales.y.max, lo, hi}];
+})))()'''
+
+
+def _axes(page) -> dict:
+    page.wait_for_function('window.scope.draws > 0', timeout=10000)
+    return page.evaluate(AXES)
+
+
+def _check_axes(axes: dict, state: str, settled: bool) -> None:
+    """Every plot's tick labels differ and fit; a settled signal is drawn flat in the middle."""
+    assert len(axes) == 4, axes
+    for name, a in axes.items():
+        where = f'{state}: the {name} plot ({a})'
+        labels = a['labels']
+        assert len(labels) >= 2 and len(set(labels)) == len(labels), \
+            f'{where}: its y tick labels repeat or are too few: {labels}'
+        assert len(set(a['x_labels'])) == len(a['x_labels']) >= 2, where
+        assert max(a['widths']) <= a['room'] + 0.5, f'{where}: labels wider than their axis'
+        assert a['ymin'] <= a['lo'] <= a['hi'] <= a['ymax'], f'{where}: data off the plot'
+        if settled:
+            span, spread = a['ymax'] - a['ymin'], a['hi'] - a['lo']
+            middle = (a['ymin'] + a['ymax']) / 2
+            assert spread <= span / 3, f'{where}: a settled signal stretched over the plot'
+            assert abs((a['lo'] + a['hi']) / 2 - middle) <= span / 10, \
+                f'{where}: a settled signal off the middle of its plot'
+
+
+# A signal at rest over the whole visible window moves less than this (the test's own idea of
+# settled, well inside the least span the page gives each plot)
+SETTLED = {'x_m': 2e-4, 'theta': 2e-3, 'voltage_applied': 0.0, 'current': 2e-3}
+SPREADS = '''Object.fromEntries(%s.map((k) => {
+  const s = window.scope, d = s.data, from = s.tmax - s.window;
+  const v = d[k].filter((x, i) => x != null && d.t[i] >= from);
+  return [k, v.length ? Math.max(...v) - Math.min(...v) : null];
+}))''' % list(SETTLED)
+
+
+def _wait_settled(page, what: str, timeout: float = 60.0) -> None:
+    last = {}
+
+    def settled():
+        last.update(page.evaluate(SPREADS))
+        return all(last[k] is not None and last[k] <= limit for k, limit in SETTLED.items())
+    try:
+        eventually(settled, timeout, what)
+    except AssertionError as error:
+        raise AssertionError(f'{error}: spreads over the window {last}') from None
+
+
+def test_axes_label_each_tick_distinctly_and_show_a_settled_signal_flat(rig):
+    """The y axes (issue 20): at rest, after a voltage step and settled away from 0, every
+    plot's tick labels differ (a settled x_m once read "0.5" four times), and a settled signal
+    is flat in the middle of its plot, not its noise stretched over the full height."""
+    page = rig.page
+    page.click('#reset')
+    eventually(lambda: page.locator('#answer').inner_text() ==
+               'reset: plant back to its initial state', 10, 'the reset answer')
+    _wait_settled(page, 'the plant at rest after its reset')
+    _check_axes(_axes(page), 'at rest, 0 V', settled=True)
+
+    rig.set_parameter('command_timeout', 0.0)  # only the page's release ends the step
+    try:
+        page.locator('#voltage').fill('2')
+        rig.wait_applied(2.0)
+        time.sleep(1.5)
+        _check_axes(_axes(page), 'moving, 2 V step', settled=False)
+        page.click('#release')
+        rig.wait_applied(0.0)
+    finally:
+        rig.set_parameter('command_timeout', 0.2)
+    _wait_settled(page, 'the load at rest after the step')
+    assert abs(page.evaluate('window.scope.data.x_m[window.scope.data.x_m.length - 1]')) > 0.05
+    _check_axes(_axes(page), 'settled away from 0 after the step, 0 V', settled=True)
+    assert rig.errors == [], rig.errors
 
 
 def _chromium_roots() -> set:

@@ -16,6 +16,55 @@
   // ---------------------------------------------------------------- charts
   const charts = {};
   const CHART_HEIGHT = 160;
+  // The least span of each plot's y axis, centred on the signal when it moves less: a settled
+  // signal (constant, or noise in its last digits) is drawn flat in the middle, not stretched
+  // over the full height. The current plot shows torque [N m] when the node's K_m is unknown.
+  const MIN_SPAN = {
+    load: 0.001, // m: 1 mm of x_m (and the setpoint)
+    angle: 0.01, // rad of motor theta (1 mm of belt at the rig's 0.1 m pulley radius)
+    voltage: 0.1, // V, commanded and applied
+    current: 0.01, // A of armature current
+    torque: 0.01, // N m of motor torque (0.005 A at the rig's K_m of 2 N m/A)
+  };
+  const Y_AXIS_MIN = 50; // px: the y axes' least width (ticks, gap and labels)
+  const yAxisWidth = {}; // px each plot's y labels need now: all plots take the widest
+
+  function yRange(span) {
+    return (u, lo, hi) => {
+      if (lo == null || hi == null || !Number.isFinite(lo) || !Number.isFinite(hi)) {
+        return [-span / 2, span / 2];
+      }
+      if (hi - lo < span) {
+        const mid = (lo + hi) / 2;
+        return [mid - span / 2, mid + span / 2];
+      }
+      return uPlot.rangeNum(lo, hi, 0.1, true); // uPlot's own: 10 % padding, round ends
+    };
+  }
+  // Tick labels with as many decimals as the tick step has (0.0002 m: four), so two ticks
+  // never read alike; the ticks are multiples of the step, so the step's digits are enough.
+  function decimals(step) {
+    let d = 0;
+    while (d < 12 && Math.abs(step * 10 ** d - Math.round(step * 10 ** d)) > 1e-6 * step * 10 ** d) d++;
+    return d;
+  }
+  function tickLabels(u, splits, axisIdx, space, step) {
+    const d = decimals(step);
+    return splits.map((v) => (Math.abs(v) < step / 2 ? 0 : v).toFixed(d)); // no "-0.000"
+  }
+  function ySize(name) { // as wide as the widest plot's labels need (uPlot's axis-autosize)
+    return (u, values, axisIdx, cycle) => {
+      const axis = u.axes[axisIdx];
+      if (cycle > 1) return axis._size; // uPlot asks again while labels change: settle
+      let width = 0;
+      if (values) {
+        u.ctx.font = axis.font[0];
+        values.forEach((v) => { width = Math.max(width, u.ctx.measureText(v).width); });
+      }
+      yAxisWidth[name] = Math.ceil(width / devicePixelRatio) + axis.ticks.size + axis.gap + 2;
+      return Math.max(Y_AXIS_MIN, ...Object.values(yAxisWidth));
+    };
+  }
   function chartWidth() { return Math.max(300, $('charts').clientWidth - 2); }
   function makeCharts(hello) {
     const colour = hello.colours, label = hello.labels;
@@ -37,11 +86,12 @@
       const el = $(spec.el);
       el.innerHTML = '';
       const unit = (spec.y.match(/\[.*\]$/) || [''])[0];
+      const span = MIN_SPAN[name === 'current' ? current : name];
       const opts = {
         title: spec.y, width: chartWidth(), height: CHART_HEIGHT,
-        scales: { x: { time: false, range: () => xRange() } },
+        scales: { x: { time: false, range: () => xRange() }, y: { range: yRange(span) } },
         axes: [{ label: name === 'current' ? 'time [s]' : null, size: name === 'current' ? 45 : 28 },
-               { label: unit, size: 60, space: 20 }],
+               { label: unit, size: ySize(name), space: 20, values: tickLabels }],
         series: [{ label: 't [s]', value: (u, v) => v == null ? '--' : v.toFixed(3) }].concat(
           spec.series.map((s) => ({ label: s.label, stroke: s.stroke, width: 1.5,
             dash: s.dash, spanGaps: false,
@@ -93,6 +143,12 @@
       const d = state.data;
       Object.values(charts).forEach((c) => {
         c.plot.setData([d.t].concat(c.keys.map((k) => d[k])));
+      });
+      // a plot whose y axis is narrower than the widest one's labels: lay it out again, so
+      // the time axes of all plots stay one above the other
+      const width = Math.max(Y_AXIS_MIN, ...Object.values(yAxisWidth));
+      Object.values(charts).forEach((c) => {
+        if (c.plot.axes[1]._size !== width) c.plot.redraw(false, true);
       });
       state.draws = (state.draws || 0) + 1;
     }
