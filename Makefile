@@ -50,7 +50,7 @@ run: $(STAMP)
 	$(PY) -m conveyor_ros.nodes.simulator --ros-args --params-file $(PARAMS)
 
 figures: $(STAMP)
-	$(PY) -m conveyor_ros.plant.cli paper --out out/paper
+	$(PY) -m conveyor_ros.cli paper --out out/paper
 
 $(CHROMIUM):
 	apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium

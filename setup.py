@@ -25,8 +25,8 @@ setup(
     license='Apache-2.0',
     entry_points={
         'console_scripts': [
-            'model = conveyor_ros.plant.cli:main',
-            'conveyor-model = conveyor_ros.plant.cli:main',
+            'model = conveyor_ros.cli.main:main',
+            'conveyor-model = conveyor_ros.cli.main:main',
             'simulator = conveyor_ros.nodes.simulator:main',
             'pid_controller = conveyor_ros.nodes.pid_controller:main',
             'state_feedback_controller = conveyor_ros.nodes.state_feedback_controller:main',

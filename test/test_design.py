@@ -6,6 +6,7 @@ import os
 import numpy as np
 import pytest
 
+from conveyor_ros.cli.main import main
 from conveyor_ros.control.design import (
     DesignOptions,
     design,
@@ -14,7 +15,6 @@ from conveyor_ros.control.design import (
     state_feedback_controller,
 )
 from conveyor_ros.control.law import StateFeedbackLaw, StateFeedbackSettings
-from conveyor_ros.plant.cli import main
 from conveyor_ros.plant.parameters import PlantParameters, load_ros_parameters
 
 
@@ -151,6 +151,14 @@ def test_bad_design_input_is_one_line_and_writes_nothing(capsys, tmp_path, args,
     assert code == 2
     assert len(err.strip().splitlines()) == 1 and words in err, err
     assert not os.path.exists(out)
+
+
+def test_the_parser_s_copies_of_the_design_names_agree_with_control():
+    from conveyor_ros.cli import control
+    from conveyor_ros.control.design import DESIGN_MODELS, METHODS
+    from conveyor_ros.control.law import MEASUREMENTS
+    assert (control.DESIGN_MODELS, control.METHODS, control.MEASUREMENTS) == \
+        (DESIGN_MODELS, METHODS, MEASUREMENTS)
 
 
 def test_nonlinear_model_is_refused_with_the_choices(capsys, tmp_path):

@@ -10,9 +10,9 @@ import pytest
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def run(*args, check=True):
+def run(*args, check=True, module='conveyor_ros.cli'):
     env = dict(os.environ, PYTHONPATH=ROOT)
-    result = subprocess.run([sys.executable, '-m', 'conveyor_ros.plant.cli', *args],
+    result = subprocess.run([sys.executable, '-m', module, *args],
                             capture_output=True, text=True, env=env, timeout=300, cwd=ROOT)
     if check:
         assert result.returncode == 0, result.stderr
@@ -150,3 +150,52 @@ def test_unparseable_voltage_csv(tmp_path):
     bad.write_text('time,voltage\n0,1\nzero,one\n')
     result = run('simulate', '--input', 'csv', '--csv', str(bad), check=False)
     assert result.returncode == 2 and 'bad.csv:3' in result.stderr
+
+
+#: what building conveyor-model's parser must not load (slow: scipy.signal alone is ~1 s), and
+#: what the plant layer must not load at all
+HEAVY = ('scipy.signal', 'matplotlib', 'numba', 'conveyor_ros.twin', 'conveyor_ros.control')
+ABOVE_PLANT = ('conveyor_ros.twin', 'conveyor_ros.control', 'conveyor_ros.cli',
+               'conveyor_ros.nodes', 'conveyor_ros.drive', 'conveyor_ros.ctl')
+
+
+def loaded_after(code: str, prefixes: tuple) -> list:
+    """The modules under ``prefixes`` a fresh interpreter holds after running ``code``."""
+    probe = (f'{code}\nimport json, sys\nprint(json.dumps(sorted(m for m in sys.modules if any('
+             f'm == p or m.startswith(p + ".") for p in {prefixes!r}))))')
+    result = subprocess.run([sys.executable, '-c', probe], capture_output=True, text=True,
+                            env=dict(os.environ, PYTHONPATH=ROOT), timeout=120, cwd=ROOT)
+    assert result.returncode == 0, result.stderr
+    return json.loads(result.stdout)
+
+
+def test_building_the_parser_loads_no_subcommand_s_heavy_imports():
+    assert loaded_after('from conveyor_ros.cli.main import build_parser; build_parser()',
+                        HEAVY) == []
+
+
+def test_the_plant_layer_and_its_cli_handlers_load_nothing_above_it():
+    every_plant_module = ('import importlib, pkgutil, conveyor_ros.plant as plant\n'
+                          'for m in pkgutil.iter_modules(plant.__path__):\n'
+                          '    importlib.import_module(f"conveyor_ros.plant.{m.name}")')
+    assert loaded_after(every_plant_module, ABOVE_PLANT) == []
+
+
+def test_the_parser_s_copies_of_the_layers_names_agree_with_them():
+    from conveyor_ros.cli import common, model, twin
+    from conveyor_ros.plant.models import MODEL_NAMES
+    from conveyor_ros.plant.simulation import DEFAULT_STEP
+    from conveyor_ros.twin.excitation import KINDS
+    assert common.MODEL_NAMES == MODEL_NAMES
+    assert model.DEFAULT_STEP == DEFAULT_STEP
+    assert twin.KINDS == KINDS
+
+
+@pytest.mark.parametrize('module', ['conveyor_ros.plant.cli', 'conveyor_ros.twin.cli'])
+def test_the_old_module_spellings_still_run_every_subcommand(module):
+    """``python -m conveyor_ros.plant.cli`` / ``.twin.cli``, as from before conveyor_ros/cli/."""
+    assert 'eigenvalues' in json.dumps(json.loads(run('eig', '--json', module=module).stdout))
+    top = run('--help', module=module).stdout
+    assert all(name in top for name in ('simulate', 'excite', 'validate', 'design'))
+    bad = run('design', '--model', 'nonlinear', '--out', 'x.yaml', check=False, module=module)
+    assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1

@@ -1,13 +1,8 @@
-"""``conveyor-model`` (also ``ros2 run conveyor_ros model``): the paper's models from a shell.
+"""The handlers of ``conveyor-model eig | matrices | simulate | paper``: the paper's models.
 
-    conveyor-model eig --model linear --sections 1 [--json]
-    conveyor-model matrices --model linearized --alpha 0.2 --q 0.5 [--json]
-    conveyor-model simulate --model nonlinear --model linear --input pulse --amplitude 12 \
-        --start 0.1 --width 0.5 --duration 10 --out run.csv --plot run.png
-    conveyor-model simulate --input step --duration 2            # a summary; --out - for CSV
-    conveyor-model paper --out out/paper       # the paper's Fig. 3 and Fig. 4, all models
-
-Errors are one line on stderr and exit status 2.
+Their arguments (and usage examples) are in ``conveyor_ros/cli/model.py``, which imports this
+module only when one of them runs; this layer imports nothing above it. Errors (``CliError`` and
+the plant's ``ValueError`` subclasses) are one line on stderr and exit status 2 (``cli/main.py``).
 """
 from __future__ import annotations
 
@@ -21,21 +16,22 @@ import sys
 import numpy as np
 
 from . import inputs
-from .argtypes import positive_int
 from .models import MODEL_NAMES, NonlinearModel, equilibrium, make_model
-from .parameters import ParameterError, PlantParameters
-from .simulation import DEFAULT_STEP, InitialState, simulate
+from .parameters import PlantParameters
+from .simulation import InitialState, simulate
 
 # The paper's Fig. 3 initial state, and our Fig. 4 pulse (the paper gives no amplitude/width).
 PAPER_INITIAL = InitialState(load_position=0.1, motor_angle=math.pi / 4)
 PAPER_PULSE = dict(amplitude=12.0, start=0.5, width=0.5)
 
 
-class CliError(Exception):
-    pass
+class CliError(ValueError):
+    """A usage problem a handler finds (a ValueError: main prints it as one line, exit 2)."""
 
 
-def _parameters(args) -> PlantParameters:
+def plant_parameters(args) -> PlantParameters:
+    """The plant of ``--params`` (default Table 1) with ``--sections``, as every subcommand
+    that takes them reads it (design too)."""
     values = {}
     if args.params:
         from .parameters import load_ros_parameters
@@ -76,7 +72,7 @@ def _system(args, params):
 
 
 def cmd_eig(args) -> int:
-    params = _parameters(args)
+    params = plant_parameters(args)
     result = {}
     for name in args.model:
         args_one = argparse.Namespace(**{**vars(args), 'model': name})
@@ -94,7 +90,7 @@ def cmd_eig(args) -> int:
 
 
 def cmd_matrices(args) -> int:
-    params = _parameters(args)
+    params = plant_parameters(args)
     a, b, c, d, names = _system(args, params)
     if args.json:
         print(json.dumps({'model': args.model, 'sections': params.sections, 'states': names,
@@ -189,7 +185,7 @@ def _output_paths(out: str, models: list[str]) -> list[str]:
 
 
 def cmd_simulate(args) -> int:
-    params = _parameters(args)
+    params = plant_parameters(args)
     signal = _input_signal(args)
     if args.out == '-' and len(args.model) > 1:
         raise CliError('--out - writes one model\'s CSV to stdout: give one --model, or --out FILE')
@@ -218,7 +214,7 @@ def cmd_simulate(args) -> int:
 
 
 def cmd_paper(args) -> int:
-    params = _parameters(args)
+    params = plant_parameters(args)
     os.makedirs(args.out, exist_ok=True)
     cases = [
         ('fig3_zero_input', 'Fig. 3: zero input, x_m(0) = 0.1 m, theta(0) = pi/4',
@@ -238,86 +234,9 @@ def cmd_paper(args) -> int:
     return 0
 
 
-class _OneLineErrors(argparse.ArgumentParser):
-    """argparse, but a usage error is one line (and exit 2), like every other error here."""
-
-    def error(self, message):
-        self.exit(2, f'{self.prog}: error: {message}\n')
-
-
-def build_parser() -> argparse.ArgumentParser:
-    parser = _OneLineErrors(prog='conveyor-model', description=__doc__.split('\n')[0])
-    sub = parser.add_subparsers(dest='command', required=True, parser_class=_OneLineErrors)
-
-    def common(p, many_models: bool, default_model: str):
-        if many_models:
-            p.add_argument('--model', action='append', choices=MODEL_NAMES,
-                           help=f'one of {", ".join(MODEL_NAMES)}; repeat for several '
-                                f'(default {default_model})')
-        else:
-            p.add_argument('--model', choices=MODEL_NAMES, default=default_model)
-        p.add_argument('--sections', '-N', type=positive_int, default=None,
-                       help='number of belt sections N (default from the parameters: 1)')
-        p.add_argument('--params', help='a ROS 2 params YAML (e.g. config/conveyor.yaml)')
-        p.add_argument('--alpha', type=float, default=0.0,
-                       help='equilibrium position alpha, m (eq. 15)')
-        p.add_argument('--q', type=float, default=0.5,
-                       help='generalized-Jacobian weight q in [0, 1]')
-
-    p = sub.add_parser('eig', help='eigenvalues')
-    common(p, True, 'linear and linearized')
-    p.add_argument('--json', action='store_true')
-    p.set_defaults(func=cmd_eig, default_models=['linear', 'linearized'])
-
-    p = sub.add_parser('matrices', help='A, B, C, D')
-    common(p, False, 'linear')
-    p.add_argument('--json', action='store_true')
-    p.set_defaults(func=cmd_matrices)
-
-    p = sub.add_parser('simulate', help='fixed-step simulation to CSV and PNG')
-    common(p, True, 'nonlinear')
-    p.add_argument('--duration', type=float, default=10.0, help='s')
-    p.add_argument('--step', type=float, default=DEFAULT_STEP, help='integration step, s')
-    p.add_argument('--record', type=float, default=0.0, help='CSV row spacing, s (0: every step)')
-    p.add_argument('--initial', action='append', default=[], metavar='NAME=VALUE',
-                   help='initial state, e.g. --initial x_m=0.1 --initial theta=0.785')
-    p.add_argument('--input', choices=('zero', 'step', 'pulse', 'csv'), default='zero')
-    p.add_argument('--amplitude', type=float, default=12.0, help='V')
-    p.add_argument('--start', type=float, default=0.0, help='s')
-    p.add_argument('--width', type=float, default=0.5, help='pulse width, s')
-    p.add_argument('--csv', help='with --input csv: a CSV of time,voltage rows (s, V), each '
-                   'voltage held until the next row; the last one holds to --duration')
-    p.add_argument('--out', help='CSV file (one per model, suffixed, when several); "-" writes '
-                   'the CSV to stdout. Without --out a short summary is printed')
-    p.add_argument('--plot', help='PNG file with all models overlaid')
-    p.set_defaults(func=cmd_simulate, default_models=['nonlinear'])
-
-    p = sub.add_parser('paper', help="regenerate the paper's Fig. 3 and Fig. 4")
-    p.add_argument('--out', default='out/paper', help='folder')
-    p.add_argument('--sections', '-N', type=positive_int, default=None)
-    p.add_argument('--params', help='a ROS 2 params YAML')
-    p.add_argument('--duration', type=float, default=10.0, help='s')
-    p.add_argument('--step', type=float, default=DEFAULT_STEP, help='s')
-    p.set_defaults(func=cmd_paper)
-
-    from ..twin.cli import add_subcommands  # excite, fit, validate: the digital twin
-    add_subcommands(sub)
-    from ..control.cli import add_subcommands as add_design  # design: a controller
-    add_design(sub)
-    return parser
-
-
-def main(argv=None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if hasattr(args, 'default_models') and not args.model:
-        args.model = args.default_models
-    try:
-        return args.func(args)
-    except (CliError, ParameterError, inputs.InputError, ValueError) as error:
-        print(f'conveyor-model: error: {error}', file=sys.stderr)
-        return 2
-
-
 if __name__ == '__main__':
-    sys.exit(main())
+    # `python -m conveyor_ros.plant.cli` (the spelling from before conveyor_ros/cli/, which
+    # scripts and tests still use) runs the whole command line. Only as a script: importing this
+    # module loads nothing above plant/.
+    import runpy
+    runpy.run_module('conveyor_ros.cli', run_name='__main__', alter_sys=True)

@@ -5,20 +5,19 @@
         [--params base.yaml] --free spring_k,coulomb_per_kg --out fitted.yaml [--plot fit.png]
     conveyor-model validate --data check.mcap --params fitted.yaml [--plot cmp.png] [--json]
 
-``add_subcommands(subparsers)`` registers the three on ``conveyor-model``'s parser
-(``plant/cli.py``); ``main`` here runs them alone. Errors are one line and exit status 2; a fit
-that does not converge exits 1 after writing its best estimate.
+These are their handlers; their arguments are in ``conveyor_ros/cli/twin.py``, which imports
+this module only when one of them runs. Errors are one line and exit status 2 (``cli/main.py``
+prints every ValueError so); a fit that does not converge exits 1 after writing its best
+estimate.
 """
 from __future__ import annotations
 
-import argparse
 import datetime
 import json
 import math
 import os
 import sys
 
-from ..plant.argtypes import non_negative_float, positive_float, positive_int
 from ..plant.models import MODEL_NAMES
 
 PROG = 'conveyor-model'
@@ -26,66 +25,6 @@ PROG = 'conveyor-model'
 
 class TwinError(ValueError):
     """A usage problem found by a handler (one line, exit status 2)."""
-
-
-def add_subcommands(subparsers) -> None:
-    """Register excite, fit and validate on an argparse subparsers object."""
-    from .excitation import KINDS
-    p = subparsers.add_parser('excite', help='an excitation voltage profile (CSV time,voltage)',
-                              description='Voltage profiles for identification: prbs (several '
-                              'parameters at once), chirp (resonances; validation), steps '
-                              '(steady-state friction and motor constants). See '
-                              'conveyor_ros/twin/excitation.py for which suits which.')
-    p.add_argument('--kind', choices=KINDS, required=True)
-    p.add_argument('--amplitude', type=positive_float, required=True, help='V')
-    p.add_argument('--duration', type=positive_float, required=True, help='s')
-    p.add_argument('--seed', type=int, default=0, help='prbs: random seed (default 0)')
-    p.add_argument('--rate-hz', type=positive_float, default=1000.0,
-                   help='time grid of the holds and the chirp samples (default 1000)')
-    p.add_argument('--out', help='CSV file (default: standard output)')
-    p.set_defaults(func=cmd_excite)
-
-    p = subparsers.add_parser('fit', help='fit plant parameters to recorded runs',
-                              description='Nonlinear least squares on the simulated output '
-                              'error (segment-wise, then single shooting); writes a params '
-                              'file the simulator loads as it is.')
-    p.add_argument('--data', action='append', required=True, metavar='RUN',
-                   help='an MCAP record or a CSV time,voltage,theta[,omega][,current][,x_m]; '
-                        'repeat for several')
-    p.add_argument('--model', choices=MODEL_NAMES, default=None,
-                   help='default: the base params file\'s model (nonlinear)')
-    p.add_argument('--sections', '-N', type=positive_int, default=None,
-                   help='belt sections N (default: the base params file\'s)')
-    p.add_argument('--params', help='base params YAML: start values and everything not fitted '
-                                    '(default config/conveyor.yaml)')
-    p.add_argument('--free', action='append', required=True, metavar='NAME[,NAME...]',
-                   help='parameters to fit: Table 1 names and initial_* state entries')
-    p.add_argument('--out', required=True, help='the fitted params YAML to write')
-    p.add_argument('--plot', help='PNG of measured vs start and fitted, with residuals')
-    p.add_argument('--json', action='store_true', help='the result as JSON on standard output')
-    p.add_argument('--step', type=positive_float, default=None,
-                   help='integration step, s (default: the record\'s, else its sample period)')
-    p.add_argument('--segment', type=non_negative_float, default=1.0,
-                   help='segment length of the segment-wise stage, s (0 skips it; default 1)')
-    p.add_argument('--max-evaluations', type=positive_int, default=40,
-                   help='least_squares evaluations per stage before giving up (default 40)')
-    p.set_defaults(func=cmd_fit)
-
-    p = subparsers.add_parser('validate', help='replay records through a parameter set',
-                              description='Replays each record\'s applied voltage from its '
-                              'initial state; fit per signal = 100 (1 - |y - y_sim| / '
-                              '|y - mean(y)|) %.')
-    p.add_argument('--data', action='append', required=True, metavar='RUN')
-    p.add_argument('--params', required=True, help='params YAML (e.g. the fitted.yaml)')
-    p.add_argument('--model', choices=MODEL_NAMES, default=None,
-                   help='default: the params file\'s model (nonlinear)')
-    p.add_argument('--sections', '-N', type=positive_int, default=None)
-    p.add_argument('--step', type=positive_float, default=None, help='integration step, s')
-    p.add_argument('--plot', help='PNG of measured vs simulated, with residuals')
-    p.add_argument('--json', action='store_true')
-    p.add_argument('--min-fit', type=float, default=None, metavar='PERCENT',
-                   help='exit status 1 when a signal fits worse than this')
-    p.set_defaults(func=cmd_validate)
 
 
 # ---------------------------------------------------------------------------- excite
@@ -312,22 +251,9 @@ def cmd_validate(args) -> int:
 
 
 # ---------------------------------------------------------------------------- alone
-def build_parser() -> argparse.ArgumentParser:
-    from ..plant.cli import _OneLineErrors
-    parser = _OneLineErrors(prog=PROG, description=__doc__.split('\n')[0])
-    sub = parser.add_subparsers(dest='command', required=True, parser_class=_OneLineErrors)
-    add_subcommands(sub)
-    return parser
-
-
-def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
-    try:
-        return args.func(args)
-    except ValueError as error:  # DataError, FitError, ParameterError, ...: all one line
-        print(f'{PROG}: error: {error}', file=sys.stderr)
-        return 2
-
-
 if __name__ == '__main__':
-    sys.exit(main())
+    # `python -m conveyor_ros.twin.cli` (as before conveyor_ros/cli/; the tests' twin_cli helper
+    # runs it) is the whole command line. Only as a script: importing this module loads nothing
+    # above the twin.
+    import runpy
+    runpy.run_module('conveyor_ros.cli', run_name='__main__', alter_sys=True)
