@@ -58,8 +58,9 @@ def as_complex(pairs):
                                                   ('linear', 'poles', 1)])
 def test_printed_poles_are_those_of_the_discrete_closed_loop(capsys, tmp_path, model, method,
                                                              delay):
+    # --force: the linearized design does not settle on the nonlinear plant (below)
     report, out = run_design(capsys, tmp_path, '--model', model, '--method', method,
-                             '--input-delay', str(delay))
+                             '--input-delay', str(delay), *(['--force'] * (model != 'linear')))
     settings = StateFeedbackSettings.from_mapping(load_ros_parameters(str(out)))
     printed = np.concatenate([as_complex(report['controller_poles']),
                               as_complex(report['observer_poles'])])
@@ -87,7 +88,8 @@ def test_printed_poles_are_those_of_the_discrete_closed_loop(capsys, tmp_path, m
 
 
 def test_linearized_design_leaves_out_the_bristle_states(capsys, tmp_path):
-    report, _ = run_design(capsys, tmp_path, '--model', 'linearized', '--sections', '2')
+    report, _ = run_design(capsys, tmp_path, '--model', 'linearized', '--sections', '2',
+                           '--force')
     assert report['states'] == ['x_m', 'x_1', 'x_2', 'v_m', 'v_1', 'v_2', 'theta', 'omega', 'i_a']
     assert [line.split(':')[0] for line in report['left_out']] == ['p_m', 'p_1', 'p_2']
     assert all('uncontrollable' in line for line in report['left_out'])
@@ -151,6 +153,53 @@ def test_bad_design_input_is_one_line_and_writes_nothing(capsys, tmp_path, args,
     assert code == 2
     assert len(err.strip().splitlines()) == 1 and words in err, err
     assert not os.path.exists(out)
+
+
+def design_cli(capsys, tmp_path, *args):
+    """(exit status, stdout, stderr lines, the params file or None) of a design run."""
+    out = tmp_path / 'controller.yaml'
+    code = main(['design', *args, '--out', str(out)])
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err.strip().splitlines(), \
+        out.read_text() if out.exists() else None
+
+
+def test_a_design_that_does_not_settle_on_the_plant_exits_1_and_writes_nothing(capsys, tmp_path):
+    # the linearized model's friction is a spring: settling inf, 30 cm overshoot (docs/control.md)
+    code, printed, err, written = design_cli(capsys, tmp_path, '--model', 'linearized')
+    assert code == 1 and written is None
+    assert 'nonlinear plant' in printed  # the report is still printed
+    warnings = [line for line in err if 'warning' in line]
+    assert len(warnings) == 1 and 'does not settle to 1 cm on the nonlinear plant' in warnings[0]
+    assert 'not written' in err[-1] and '--force' in err[-1], err
+
+
+def test_force_writes_the_failing_design_with_the_warning_and_exits_0(capsys, tmp_path):
+    code, _, err, written = design_cli(capsys, tmp_path, '--model', 'linearized', '--force')
+    assert code == 0 and written is not None
+    assert any('warning' in line and 'does not settle' in line for line in err), err
+    assert not any('error' in line for line in err), err
+    assert 'WARNING: the 0.5 m step does not settle' in written  # and the file says so
+
+
+def test_a_design_clamped_at_its_voltage_limit_is_a_failure_too(capsys, tmp_path):
+    code, _, err, written = design_cli(capsys, tmp_path, '--model', 'linear', '--voltage-limit',
+                                       '0.5', '--json')
+    assert code == 1 and written is None
+    assert any('needs more than the 0.5 V voltage limit' in line for line in err), err
+
+
+@pytest.mark.parametrize('args', [
+    ('--model', 'linear', '--rate-hz', '200'),
+    # the README's design for the drive, on Table 1 in place of its fitted.yaml
+    ('--model', 'linear', '--rate-hz', '200', '--measure',
+     'motor_position,motor_velocity,motor_effort', '--input-delay', '2', '--applied-offset', '1',
+     '--voltage-limit', '12'),
+])
+def test_the_readme_designs_settle_and_exit_0_without_a_warning(capsys, tmp_path, args):
+    code, _, err, written = design_cli(capsys, tmp_path, *args)
+    assert code == 0 and written is not None
+    assert err == [f'wrote {tmp_path / "controller.yaml"}'], err
 
 
 def test_the_parser_s_copies_of_the_design_names_agree_with_control():

@@ -68,4 +68,7 @@ def add_subcommands(subparsers) -> None:
     p.add_argument('--out', required=True, help='the controller params YAML to write')
     p.add_argument('--json', action='store_true', help='the result as JSON on standard output')
     p.add_argument('--plot', help='PNG: the step on the design model and on the nonlinear plant')
+    p.add_argument('--force', action='store_true',
+                   help='write --out even when the step does not settle on the nonlinear plant '
+                   'or needs more than --voltage-limit (a warning still; exit status 0)')
     p.set_defaults(func=handler('conveyor_ros.control.cli', 'cmd_design'))

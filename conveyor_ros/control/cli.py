@@ -6,9 +6,10 @@
 
 It prints (or with --json writes as JSON) the gains, the observer gain, the closed-loop poles
 of the controller and of the observer, the margins at the plant input and the step response
-predicted on the design model next to the one simulated on the nonlinear plant. This is the
-handler; its arguments are in ``conveyor_ros/cli/control.py``, which imports this module only
-when it runs.
+predicted on the design model next to the one simulated on the nonlinear plant. A design whose
+step does not settle on the nonlinear plant, or runs into the voltage limit there, is a warning
+and exit status 1, its file not written, unless ``--force``. This is the handler; its arguments
+are in ``conveyor_ros/cli/control.py``, which imports this module only when it runs.
 """
 from __future__ import annotations
 
@@ -112,11 +113,15 @@ def cmd_design(args) -> int:
         f'settling to 1 cm {predicted["settling_time"]:.3g} / {simulated["settling_time"]:.3g} '
         f's, overshoot {predicted["overshoot"] * 100:.3g} / {simulated["overshoot"] * 100:.3g} '
         f'cm', 'The interface must run at rate_hz (one step per joint state).']
-    try:
-        from .law import write_params_file
-        write_params_file(args.out, result.settings, comments)
-    except OSError as error:
-        raise ValueError(f'cannot write {args.out!r}: {error.strerror}') from None
+    failures = _failures(simulated, args, dz.SETTLE_BAND)
+    comments += [f'WARNING: {failure} (written with --force)' for failure in failures]
+    written = not failures or args.force
+    if written:
+        try:
+            from .law import write_params_file
+            write_params_file(args.out, result.settings, comments)
+        except OSError as error:
+            raise ValueError(f'cannot write {args.out!r}: {error.strerror}') from None
     if args.plot:
         from ..plant.plotting import save, step_responses_figure
         runs = [('design model', model_step.time, model_step.load_position,
@@ -141,11 +146,11 @@ def cmd_design(args) -> int:
         'margins': margins.as_dict(),
         'step': {'setpoint': args.setpoint, 'voltage_limit': args.voltage_limit,
                  'predicted': predicted, 'nonlinear_plant': simulated},
-        'out': args.out,
+        'out': args.out, 'written': written, 'warnings': failures,
     }
     if args.json:
         print(json.dumps(report, default=lambda v: None if v is None else float(v)))
-        return 0
+        return _verdict(failures, args)
     print(f'{s.design}: design states {s.state_names}; measured {s.measurements}')
     for line in result.model.left_out:
         print(f'  left out: {line}')
@@ -174,5 +179,31 @@ def cmd_design(args) -> int:
             ('peak voltage [V]', 'peak_voltage', 1.0))
     for label, key, scale in rows:
         print(f'  {label:<42}{predicted[key] * scale:>12.4g}   {simulated[key] * scale:>12.4g}')
-    print(f'wrote {args.out}' + (f' and {args.plot}' if args.plot else ''), file=sys.stderr)
+    wrote = ([args.out] if written else []) + ([args.plot] if args.plot else [])
+    if wrote:
+        print(f'wrote {" and ".join(wrote)}', file=sys.stderr)
+    return _verdict(failures, args)
+
+
+def _failures(simulated: dict, args, band: float) -> list[str]:
+    """What makes the design unfit to run, from its step on the nonlinear plant: the numbers
+    printed alone did not stop anybody writing and running a controller that never settles."""
+    failures = []
+    if not math.isfinite(simulated['settling_time']):
+        failures.append(f'the {args.setpoint:g} m step does not settle to {band * 100:g} cm on '
+                        f'the nonlinear plant within {args.duration:g} s')
+    if simulated['peak_voltage'] >= args.voltage_limit:  # the law clamps at exactly the limit
+        failures.append(f'the {args.setpoint:g} m step needs more than the '
+                        f'{args.voltage_limit:g} V voltage limit on the nonlinear plant (the '
+                        f'command is clamped at it)')
+    return failures
+
+
+def _verdict(failures: list[str], args) -> int:
+    for failure in failures:
+        print(f'conveyor-model: warning: {failure}', file=sys.stderr)
+    if failures and not args.force:
+        print(f'conveyor-model: error: {args.out} not written: the design fails on the nonlinear '
+              f'plant (--force writes it anyway)', file=sys.stderr)
+        return 1
     return 0
