@@ -10,8 +10,8 @@ import pytest
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def run(*args, check=True, module='conveyor_ros.cli'):
-    env = dict(os.environ, PYTHONPATH=ROOT)
+def run(*args, check=True, module='conveyor_ros.cli', **extra_env):
+    env = dict(os.environ, PYTHONPATH=ROOT, **extra_env)
     result = subprocess.run([sys.executable, '-m', module, *args],
                             capture_output=True, text=True, env=env, timeout=300, cwd=ROOT)
     if check:
@@ -179,6 +179,22 @@ def test_the_plant_layer_and_its_cli_handlers_load_nothing_above_it():
                           'for m in pkgutil.iter_modules(plant.__path__):\n'
                           '    importlib.import_module(f"conveyor_ros.plant.{m.name}")')
     assert loaded_after(every_plant_module, ABOVE_PLANT) == []
+
+
+def test_eig_and_matrices_alone_skip_numba_with_the_same_numbers_and_callers_keep_it():
+    for args in (('eig', '-N', '2', '--json'), ('matrices', '--model', 'nonlinear', '--json')):
+        compiled = ('import runpy, sys\nsys.argv = ["conveyor-model", *%r]\n'
+                    'import conveyor_ros.plant.kernels  # numba first: eig keeps it\n'
+                    'runpy.run_module("conveyor_ros.cli", run_name="__main__")' % (args,))
+        with_numba = subprocess.run([sys.executable, '-c', compiled], capture_output=True,
+                                    text=True, env=dict(os.environ, PYTHONPATH=ROOT), cwd=ROOT)
+        assert with_numba.returncode == 0, with_numba.stderr
+        assert run(*args).stdout == with_numba.stdout
+    # main([...]) in a caller's process leaves numba importable for what that process runs next
+    code = ('import io, contextlib\nfrom conveyor_ros.cli.main import main\n'
+            'with contextlib.redirect_stdout(io.StringIO()): main(["eig"])\n'
+            'from conveyor_ros.plant import _jit\nassert _jit.HAVE_NUMBA')
+    assert 'numba' in loaded_after(code, ('numba',))
 
 
 def test_the_parser_s_copies_of_the_layers_names_agree_with_them():

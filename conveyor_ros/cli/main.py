@@ -26,6 +26,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    args.own_process = argv is None  # the console script or python -m, not a caller's main([...])
     if hasattr(args, 'default_models') and not args.model:
         args.model = args.default_models
     try:

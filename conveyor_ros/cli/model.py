@@ -9,12 +9,29 @@
 """
 from __future__ import annotations
 
+import sys
+
 from ..plant.argtypes import positive_int
 from .common import MODEL_NAMES, handler
 
 #: ``plant.simulation.DEFAULT_STEP`` (s), copied as MODEL_NAMES is (common.py)
 DEFAULT_STEP = 1e-3
 HANDLERS = 'conveyor_ros.plant.cli'
+
+
+def _one_jacobian(name: str):
+    """eig and matrices evaluate one Jacobian: importing numba and loading its compiled kernels
+    from the cache (~0.5 s) costs far more than the plain Python kernels take, with the same
+    results (plant/_jit.py runs them so where numba is missing). So in a process of its own
+    (``args.own_process``: the console script, ``python -m``) that has not loaded numba, numba
+    stays out of it; a caller's process is left as it is (its kernels stay compiled)."""
+    run = handler(HANDLERS, name)
+
+    def one_jacobian(args) -> int:
+        if getattr(args, 'own_process', False):
+            sys.modules.setdefault('numba', None)  # None: `import numba` fails, as if missing
+        return run(args)
+    return one_jacobian
 
 
 def _common(p, many_models: bool, default_model: str) -> None:
@@ -38,12 +55,12 @@ def add_subcommands(sub) -> None:
     p = sub.add_parser('eig', help='eigenvalues')
     _common(p, True, 'linear and linearized')
     p.add_argument('--json', action='store_true')
-    p.set_defaults(func=handler(HANDLERS, 'cmd_eig'), default_models=['linear', 'linearized'])
+    p.set_defaults(func=_one_jacobian('cmd_eig'), default_models=['linear', 'linearized'])
 
     p = sub.add_parser('matrices', help='A, B, C, D')
     _common(p, False, 'linear')
     p.add_argument('--json', action='store_true')
-    p.set_defaults(func=handler(HANDLERS, 'cmd_matrices'))
+    p.set_defaults(func=_one_jacobian('cmd_matrices'))
 
     p = sub.add_parser('simulate', help='fixed-step simulation to CSV and PNG')
     _common(p, True, 'nonlinear')
