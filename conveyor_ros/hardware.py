@@ -29,6 +29,11 @@ class BackendError(RuntimeError):
     """
 
 
+class DriveNotFound(BackendError):
+    """Nothing answered where the drive should be (not powered yet, not wired, wrong id): the
+    one configure failure that waiting can cure (the driver's autostart tries again)."""
+
+
 class Health(enum.IntEnum):
     """Matches diagnostic_msgs/DiagnosticStatus levels, without importing ROS."""
 

@@ -6,6 +6,12 @@ time. No ROS: for hardware-in-the-loop rehearsals against the driver node, or ag
         --rate-hz 1000 --params-file config/conveyor.yaml
 
 SIGINT / SIGTERM stop it cleanly (the drive falls silent, as a powered-off drive does).
+
+A drive is real-time hardware; this is a process. So its threads (the plant's steps, the bus
+receive thread that answers SYNC and commands, the heartbeat) run at SCHED_FIFO
+``--realtime-priority`` (default 60, above the driver's control loop at 50) where the system
+allows it, and say so in one line where it does not; ``--no-realtime`` runs them at normal
+scheduling (e.g. beside other real-time work on few cores).
 """
 from __future__ import annotations
 
@@ -14,11 +20,16 @@ import logging
 import signal
 import sys
 import threading
+import time
 
 from conveyor_ros.drive.backend import PROTOCOLS, load_drive_config
 from conveyor_ros.drive.bus import BusConfig
 from conveyor_ros.drive.emulation import make_emulator, make_plant
 from conveyor_ros.drive.protocol import config_from_dict
+from conveyor_ros.realtime import set_fifo
+
+#: SCHED_FIFO priority of the emulated drive: above the driver's loop (realtime_priority 50)
+DEFAULT_PRIORITY = 60
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -40,8 +51,24 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--step', type=float, default=1e-3, help='plant integration step, s')
     parser.add_argument('--bus-voltage', type=float, default=24.0,
                         help='vesc: input voltage reported in STATUS_5, V')
+    parser.add_argument('--realtime-priority', type=int, default=DEFAULT_PRIORITY,
+                        metavar='N', help='SCHED_FIFO priority (1..99) of the emulated '
+                        f"drive's threads (default {DEFAULT_PRIORITY}); 0 = normal scheduling")
+    parser.add_argument('--no-realtime', dest='realtime_priority', action='store_const',
+                        const=0, help='normal scheduling (the same as --realtime-priority 0)')
+    parser.add_argument('--report-period', type=float, default=0.0, metavar='SECONDS',
+                        help="print the drive's own account every SECONDS: the voltage range it "
+                        'applied, its state, commands received, faults; 0 = off')
     parser.add_argument('--log-level', default='WARNING')
     return parser
+
+
+def format_report(report: dict) -> str:
+    """One line of the drive's own account (parsed by tests: keep ``key=value`` fields)."""
+    return (f"drive_emulator: report time={time.monotonic():.3f} "
+            f"applied_min={report['applied_min']:.3f} applied_max={report['applied_max']:.3f} "
+            f"state={report['state'].replace(' ', '_') or '-'} commands={report['commands']} "
+            f"faults={report['faults']}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -60,6 +87,13 @@ def main(argv: list[str] | None = None) -> int:
         drive['node_id' if args.protocol == 'cia402' else 'controller_id'] = args.node_id
     if not args.rate_hz > 0:
         print('drive_emulator: --rate-hz must be positive', file=sys.stderr)
+        return 2
+    if not 0 <= args.realtime_priority <= 99:
+        print(f'drive_emulator: --realtime-priority {args.realtime_priority} is invalid: '
+              f'allowed 0 (normal scheduling) or 1..99 (SCHED_FIFO)', file=sys.stderr)
+        return 2
+    if not args.report_period >= 0:
+        print('drive_emulator: --report-period must be 0 (off) or positive', file=sys.stderr)
         return 2
     try:
         drive_config = config_from_dict(PROTOCOLS[args.protocol][1], drive, prefix='drive.')
@@ -81,6 +115,17 @@ def main(argv: list[str] | None = None) -> int:
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
+    # after the plant's numba kernels loaded (seconds of CPU that must not run at SCHED_FIFO),
+    # before any thread starts: every thread opened from here inherits the policy
+    scheduling = 'normal scheduling'
+    if args.realtime_priority:
+        problem = set_fifo(args.realtime_priority)
+        if problem:
+            print(f'drive_emulator: SCHED_FIFO {args.realtime_priority} not granted ({problem}): '
+                  f'running at normal scheduling, so on a loaded machine the emulated drive may '
+                  f'answer late', file=sys.stderr, flush=True)
+        else:
+            scheduling = f'SCHED_FIFO {args.realtime_priority}'
     try:
         emulator.open()
     except Exception as exc:  # BackendError from the bus, with the reason
@@ -89,10 +134,14 @@ def main(argv: list[str] | None = None) -> int:
     emulator.start(args.rate_hz)
     ident = drive.get('node_id', drive.get('controller_id', 1))
     print(f'drive_emulator: {args.protocol} id {ident} on {args.interface} {args.channel} at '
-          f'{args.rate_hz:g} Hz', flush=True)
+          f'{args.rate_hz:g} Hz, {scheduling}', flush=True)
     try:
-        while not stop.wait(0.2):
-            pass
+        wait = min(0.2, args.report_period or 0.2)
+        next_report = time.monotonic() + args.report_period
+        while not stop.wait(wait):
+            if args.report_period and time.monotonic() >= next_report:
+                next_report += args.report_period
+                print(format_report(emulator.take_report()), flush=True)
     finally:
         emulator.close()
     malformed = ', '.join(f'{kind}: {n}' for kind, n in sorted(emulator.malformed.items()))

@@ -20,7 +20,8 @@ from std_srvs.srv import Trigger
 from ..config import Settings, setting, specs
 from ..drive.backend import PROTOCOLS, make_backend
 from ..drive.bus import BusConfig, BusFactory
-from ..hardware import BackendError
+from ..hardware import BackendError, DriveNotFound
+from ..realtime import set_fifo
 from .conveyor_interface import ConveyorNodeCore
 from .params import declare, declare_settings
 from .run import reason, run
@@ -51,16 +52,54 @@ class DriverNode(LifecycleNode):
         self.backend.realtime_priority = self.interface.settings.realtime_priority
         self._active = False
         self._last_error = ''  # why the last transition failed (the services' answer)
+        self._not_found = False  # the last configure found no drive at all (DriveNotFound)
+        self._waiting_logged = False
+        self._retry_timer = None
         for name, handler in (('enable', self._on_enable), ('disable', self._on_disable),
                               ('recover', self._on_recover)):
             self.create_service(Trigger, f'~/{name}', handler)
 
     def start(self) -> None:
         """``autostart``: configure and activate. After construction, so that a signal during
-        configure (finding the drive can take seconds) still finds a node to shut down."""
+        configure (finding the drive can take seconds) still finds a node to shut down.
+
+        A drive that is not there yet (not powered, or started at the same moment as this
+        node, as two terminals or a launch file do) is waited for: configure is tried again
+        every `AUTOSTART_RETRY` s until it answers, the services answering meanwhile. Any
+        other configure failure (a drive that answers wrongly) stays as it is."""
+        # this thread runs configure and activate, then the executor. From the enable on, the
+        # bus's real-time threads feed and watch the drive, and they need the GIL this thread
+        # holds: at normal scheduling another process preempting it stalled them past the
+        # drive's RPDO deadline (priority inversion). So it runs as the interface's executor
+        # thread will (one below the loop) from here on.
+        priority = self.interface.settings.realtime_priority
+        if priority:
+            problem = set_fifo(max(1, priority - 1))
+            if problem:
+                self.get_logger().warning(f'realtime_priority {priority} not granted ({problem});'
+                                          f' configure and enable run at normal scheduling')
         if self.driver_settings.autostart:
-            if self.trigger_configure() == TransitionCallbackReturn.SUCCESS:
-                self.trigger_activate()
+            self._autostart()
+
+    #: s between two autostart configure attempts while no drive answers
+    AUTOSTART_RETRY = 0.5
+
+    def _autostart(self) -> None:
+        if self._retry_timer is not None:
+            self._retry_timer.cancel()
+            self.destroy_timer(self._retry_timer)
+            self._retry_timer = None
+        if self._state() != 'unconfigured':
+            return  # ~/enable got there first
+        if self.trigger_configure() == TransitionCallbackReturn.SUCCESS:
+            self.trigger_activate()
+        elif self._not_found:
+            if not self._waiting_logged:
+                self._waiting_logged = True
+                self.get_logger().info(f'autostart: waiting for the drive, trying again every '
+                                       f'{self.AUTOSTART_RETRY:g} s (further failures at debug '
+                                       f'level)')
+            self._retry_timer = self.create_timer(self.AUTOSTART_RETRY, self._autostart)
 
     def halt(self) -> None:
         """On a signal, at once: 0 V from the next control period on (the rest follows)."""
@@ -79,8 +118,13 @@ class DriverNode(LifecycleNode):
             self.backend.configure()
         except BackendError as error:
             self._last_error = f'configure failed: {reason(error)}'
-            self.get_logger().error(self._last_error)
+            # waiting for a drive: its first failure said why, the retries say it at debug
+            log = self.get_logger().debug if self._waiting_logged and isinstance(
+                error, DriveNotFound) else self.get_logger().error
+            log(self._last_error)
+            self._not_found = isinstance(error, DriveNotFound)
             return TransitionCallbackReturn.FAILURE
+        self._not_found = False
         self.get_logger().info(f'{self.backend.name} drive found on {self.backend.bus_config.interface}'
                                f' {self.backend.bus_config.channel}')
         return TransitionCallbackReturn.SUCCESS

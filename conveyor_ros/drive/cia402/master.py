@@ -61,7 +61,7 @@ from conveyor_ros.drive.cia402.state import (
     statusword_state,
 )
 from conveyor_ros.drive.protocol import DriveFeedback, DriveProtocol
-from conveyor_ros.hardware import BackendError
+from conveyor_ros.hardware import BackendError, DriveNotFound
 
 logger = logging.getLogger(__name__)
 
@@ -72,6 +72,10 @@ class _Expected:
 
     length: int
     check: typing.Callable[[bytes], bool] | None = None
+
+
+#: NMT states as a heartbeat carries them (CiA 301)
+NMT_OPERATIONAL_STATE, NMT_PRE_OPERATIONAL_STATE = 5, 127
 
 
 def _heartbeat_ok(data: bytes) -> bool:
@@ -85,6 +89,8 @@ class Cia402Protocol(DriveProtocol):
     config: Cia402Config
     #: SYNC period while waiting for a state change outside the control loop (s)
     STATE_SYNC_PERIOD = 0.002
+    #: configure again after a boot-up seen while configuring, at most this many times in all
+    CONFIGURE_ATTEMPTS = 3
 
     def __init__(self, config: Cia402Config):
         super().__init__(config)
@@ -111,6 +117,9 @@ class Cia402Protocol(DriveProtocol):
         self._enabled_confirmed = False
         self._emcy_faults: list[str] = []
         self._connected = False
+        self._boots = 0  # boot-up messages of the drive received
+        self._heartbeats = 0
+        self._heartbeat_state: int | None = None  # NMT state of the drive's last heartbeat
         self.consumer_heartbeat_supported: bool | None = None
         self._sync = config.feedback_mode == 'sync'
         self._sync_msg = can.Message(arbitration_id=config.sync_cob_id, is_extended_id=False,
@@ -217,11 +226,61 @@ class Cia402Protocol(DriveProtocol):
         node.sdo.MAX_RETRIES = 3  # canopen counts the first attempt: two retries
         self._expected = {0x080 + nid: _Expected(8), 0x580 + nid: _Expected(8),
                           0x700 + nid: _Expected(1, _heartbeat_ok)}
+        network.subscribe(0x700 + nid, self._on_heartbeat)  # beside canopen's own handler
         self.network, self.node = network, node
-        self._find(timeout)
-        self._configure_drive(timeout)
+        for attempt in range(self.CONFIGURE_ATTEMPTS):
+            # each attempt has the whole timeout to find and again to configure (as before
+            # boots were counted): after a boot the drive needs its start again
+            self._find(timeout)
+            boots = self._boots  # from here on a boot-up resets what is being written
+            try:
+                self._configure_drive(timeout)
+            except BackendError:
+                if self._boots == boots or attempt == self.CONFIGURE_ATTEMPTS - 1:
+                    raise
+            if self._boots == boots:
+                break
+            # it booted while being configured (started with this master, or power-cycled):
+            # its boot reset what was written, so wait for it to come up and start again
+            logger.warning('drive node %d booted while being configured: configuring it '
+                           'again after its boot', nid)
+        else:
+            raise BackendError(f'drive node {nid} on {self._where()} booted again while being '
+                               f'configured, {self.CONFIGURE_ATTEMPTS} times: check its power')
         self._connected = True
         self._start_keeper()
+
+    def _on_heartbeat(self, can_id, data, timestamp) -> None:
+        """Every heartbeat of the drive: a boot-up (state 0) is counted, so that a drive that
+        boots while being configured is configured again after its boot."""
+        state = data[0] & 0x7F
+        with self._lock:
+            self._heartbeat_state = state
+            self._heartbeats += 1
+            if state == 0:
+                self._boots += 1
+            self._status_update.notify_all()
+
+    def _confirm_operational(self, timeout: float) -> None:
+        """After NMT start: wait for a heartbeat that says OPERATIONAL. A heartbeat in flight
+        when the start went out (or one the drive's heartbeat thread sent late) still says
+        PRE-OPERATIONAL, and canopen takes it as the state until the next one: enabled then,
+        that read as a drive that rebooted. Only a drive that produces a heartbeat (0x1017,
+        written above) can confirm; a boot-up meanwhile is left to `connect`."""
+        with self._lock:
+            seen = self._heartbeats
+        self._wait_for(lambda: self._heartbeats != seen and self._heartbeat_state in (
+            NMT_OPERATIONAL_STATE, 0), timeout)
+        with self._lock:
+            state, confirmed = self._heartbeat_state, self._heartbeats != seen
+        if state == 0:
+            return  # booted: connect configures again
+        if not confirmed or state != NMT_OPERATIONAL_STATE:
+            names = {NMT_PRE_OPERATIONAL_STATE: 'PRE-OPERATIONAL', 4: 'STOPPED'}
+            raise BackendError(
+                f'drive node {self.config.node_id} on {self._where()} did not confirm NMT '
+                f'OPERATIONAL within {timeout:.3g} s (its heartbeat says '
+                f'{names.get(state, state) if confirmed else "nothing"})')
 
     def _find(self, timeout: float) -> None:
         cfg, node = self.config, self.node
@@ -239,7 +298,7 @@ class Cia402Protocol(DriveProtocol):
             except (SdoCommunicationError, can.CanError):
                 pass
         if not found:
-            raise BackendError(
+            raise DriveNotFound(
                 f'no CiA 402 drive found: node id {cfg.node_id} sent no heartbeat '
                 f'(0x{0x700 + cfg.node_id:X}) and no SDO reply to 0x1000 on {self._where()} '
                 f'within {timeout:g} s; check power, wiring, termination, bit rate and the '
@@ -291,6 +350,7 @@ class Cia402Protocol(DriveProtocol):
                     f'(TPDO 0x{self._status_cob_id:X}) within {timeout:g} s')
         if self._sync:  # and the first position, which may come only every N-th SYNC
             self._wait_for(lambda: 'position' in self._raw, timeout)
+        self._confirm_operational(timeout)
         # the drive starts disabled; command frames now carry the controlword
         self._controlword = State402.CW_DISABLE_VOLTAGE
         self.command_voltage(0.0)

@@ -59,8 +59,17 @@ class DriveEmulator(abc.ABC):
         self.last_command_volts: float | None = None
         self.last_command_time: float | None = None
         self.commands_received = 0
-        self.applied_voltage = 0.0  # V, what the plant got in the last step
+        self._applied_voltage = 0.0
+        #: monotonic times at which the power stage went from a voltage to none (the drive's
+        #: own account of when it stopped applying: a fault, a disable, a 0 V command)
+        self.stopped_applying: list[float] = []
         self.steps = 0
+        #: the drive's own account of its faults: dicts with ``time`` (monotonic), ``reason``,
+        #: and for a watchdog ``silent`` (s since what it watches last came), ``limit`` (s) and
+        #: ``lateness`` (s the supervising step came after its schedule: the machine's share)
+        self.fault_log: list[dict] = []
+        self._step_due: float | None = None  # monotonic time the running step was due
+        self._applied_range: list[float] | None = None  # [min, max] V since `take_report`
         #: malformed frames received, by kind: counted, logged once per kind (throttled)
         self.malformed: collections.Counter = collections.Counter()
         self._malformed_log = LogThrottle(logger)
@@ -85,6 +94,7 @@ class DriveEmulator(abc.ABC):
         def run():
             next_time = time.monotonic()
             while not self._stop.is_set():
+                self._step_due = next_time
                 self.step(period)
                 next_time += period
                 delay = next_time - time.monotonic()
@@ -120,11 +130,53 @@ class DriveEmulator(abc.ABC):
             self._supervise(time.monotonic())  # watchdogs act before the power stage
             volts = self._voltage()
             self.applied_voltage = volts
+            if self._applied_range is None:
+                self._applied_range = [volts, volts]
+            else:
+                self._applied_range = [min(self._applied_range[0], volts),
+                                       max(self._applied_range[1], volts)]
             plant_step = getattr(self.plant, 'step', dt) or dt
             self.plant.advance(volts, max(1, round(dt / plant_step)) * plant_step)
             self.steps += 1
             if self._status_enabled:
                 self._send_status(self.plant.time)
+
+    @property
+    def applied_voltage(self) -> float:
+        """V, what the power stage applies (the plant got it in the last step, or gets it from
+        the next one on where a command or state change took effect between steps)."""
+        return self._applied_voltage
+
+    @applied_voltage.setter
+    def applied_voltage(self, volts: float) -> None:
+        if volts == 0.0 and self._applied_voltage != 0.0:
+            self.stopped_applying.append(time.monotonic())
+        self._applied_voltage = volts
+
+    def _note_fault(self, reason: str, now: float | None = None, silent: float | None = None,
+                    limit: float | None = None) -> None:
+        """Into `fault_log`; a watchdog gives how long its input was silent and its limit."""
+        now = time.monotonic() if now is None else now
+        entry = {'time': now, 'reason': reason}
+        if silent is not None:
+            due = self._step_due
+            entry.update(silent=silent, limit=limit,
+                         lateness=max(0.0, now - due) if due is not None else 0.0)
+        self.fault_log.append(entry)
+
+    def take_report(self) -> dict:
+        """The drive's own account since the last call: applied voltage range (V), state,
+        commands received, faults (for `drive_emulator --report-period`)."""
+        with self._lock:
+            applied, self._applied_range = self._applied_range, None
+            return {'applied_min': applied[0] if applied else self.applied_voltage,
+                    'applied_max': applied[1] if applied else self.applied_voltage,
+                    'state': self.state_name(), 'commands': self.commands_received,
+                    'faults': len(self.fault_log)}
+
+    def state_name(self) -> str:
+        """The drive's state in its protocol's words."""
+        return ''
 
     def _record_command(self, volts: float) -> None:
         self.last_command_volts = volts

@@ -206,6 +206,11 @@ class Cia402DriveEmulator(DriveEmulator):
         self.node.nmt.send_command(0x81)  # INITIALISING: sends the boot-up message
         self.node.nmt.send_command(0x80)  # PRE-OPERATIONAL: starts the 0x1017 heartbeat
 
+    def reboot(self) -> None:
+        """A power cycle: every object back to its EDS value, boot-up message, PRE-OPERATIONAL
+        (as an NMT reset node does)."""
+        self._on_nmt(0x000, bytes([0x81, self.config.node_id]), time.monotonic())
+
     def _shutdown(self) -> None:
         self.node.nmt.stop_heartbeat()
         self.network.disconnect()
@@ -495,6 +500,7 @@ class Cia402DriveEmulator(DriveEmulator):
         """Enter FAULT REACTION ACTIVE (then FAULT) and send EMCY ``code``. A ``persistent``
         fault refuses fault resets until `clear_fault_cause`."""
         with self._lock:
+            self._note_fault(f'injected EMCY 0x{code:04X}')
             self._fault_persistent = persistent
             self._enter_fault(code, register)
 
@@ -546,6 +552,9 @@ class Cia402DriveEmulator(DriveEmulator):
     def error_register(self) -> int:
         return self._error_register
 
+    def state_name(self) -> str:
+        return self.state
+
     # plant loop
     def _voltage(self) -> float:
         if self.state == 'OPERATION ENABLED' and self.node.nmt.state == 'OPERATIONAL':
@@ -561,20 +570,27 @@ class Cia402DriveEmulator(DriveEmulator):
             return
         if self._consumer is not None and self._master_seen is not None \
                 and now - self._master_seen > self._consumer[1]:
-            logger.warning('emulated drive: master heartbeat lost, faulting')
+            silent = now - self._master_seen
+            logger.warning('emulated drive: master heartbeat lost (silent %.3f s, limit %g s), '
+                           'faulting', silent, self._consumer[1])
             self._master_seen = None
+            self._note_fault('master heartbeat lost', now, silent, self._consumer[1])
             self._enter_fault(EMCY_HEARTBEAT, ERR_COMMUNICATION)
         elif self.state == 'OPERATION ENABLED' and self._rpdo_deadline and \
                 self._last_rpdo is not None and now - self._last_rpdo > self._rpdo_deadline:
-            logger.warning('emulated drive: no command for %.3f s, faulting',
-                           now - self._last_rpdo)
+            silent = now - self._last_rpdo
+            logger.warning('emulated drive: no command for %.3f s (RPDO deadline %g s), '
+                           'faulting', silent, self._rpdo_deadline)
+            self._note_fault('RPDO deadline', now, silent, self._rpdo_deadline)
             self._enter_fault(EMCY_RPDO_TIMEOUT, ERR_COMMUNICATION)
         elif self.state == 'OPERATION ENABLED' and self._sync_used and self.config.sync_timeout \
                 and self._last_sync is not None \
                 and now - self._last_sync > self.config.sync_timeout:
-            logger.warning('emulated drive: no SYNC for %.3f s (sync loss), faulting',
-                           now - self._last_sync)
+            silent = now - self._last_sync
+            logger.warning('emulated drive: no SYNC for %.3f s (sync loss, limit %g s), '
+                           'faulting', silent, self.config.sync_timeout)
             self._last_sync = None
+            self._note_fault('sync loss', now, silent, self.config.sync_timeout)
             self._enter_fault(EMCY_SYNC_LOSS, ERR_COMMUNICATION)
 
     def _send_status(self, sim_time: float) -> None:

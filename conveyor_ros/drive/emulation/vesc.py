@@ -80,14 +80,19 @@ class VescEmulator(DriveEmulator):
                 self._record_command(0.0)
         return True
 
+    def state_name(self) -> str:
+        return self.mode
+
     def _voltage(self) -> float:
         return self.duty * self.bus_voltage if self.mode == 'duty' else 0.0
 
     def _supervise(self, now: float) -> None:
         if self.mode == 'duty' and self.command_timeout and self._last_command is not None \
                 and now - self._last_command > self.command_timeout:
-            logger.warning('emulated VESC: no command for %.3f s, releasing the motor',
-                           now - self._last_command)
+            silent = now - self._last_command
+            logger.warning('emulated VESC: no command for %.3f s (timeout %g s), releasing the '
+                           'motor', silent, self.command_timeout)
+            self._note_fault('command timeout', now, silent, self.command_timeout)
             self.mode, self.duty = 'timeout', 0.0
 
     def _due(self, sim_time: float) -> list[int]:

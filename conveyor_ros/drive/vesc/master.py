@@ -45,7 +45,7 @@ from conveyor_ros.drive.vesc.frames import (
     encode_duty,
     scalar_size,
 )
-from conveyor_ros.hardware import BackendError
+from conveyor_ros.hardware import BackendError, DriveNotFound
 
 logger = logging.getLogger(__name__)
 
@@ -216,7 +216,9 @@ class VescProtocol(DriveProtocol):
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
                     names = ' / '.join(Packet(packet).name for packet in missing)
-                    raise BackendError(
+                    # none at all: nothing there (yet); some: a VESC set up to send too little
+                    silent = len(missing) == len(cfg.status_periods())
+                    raise (DriveNotFound if silent else BackendError)(
                         f'no VESC found: controller id {cfg.controller_id} sent no {names} '
                         f'frame on {self._where()} within {timeout:g} s; check power, wiring, '
                         f'bit rate, the controller id and that the VESC sends {names} '
