@@ -6,6 +6,7 @@ the node (slider -> voltage_applied, reset, pause), the CSV download has rows; a
 WebSocket client beside it holds nothing up; killing the browser or the scope leaves the node
 as it was (a voltage the killed page held is released by the scope: 0 V)."""
 import base64
+import json
 import os
 import signal
 import socket
@@ -13,7 +14,9 @@ import subprocess
 import sys
 import threading
 import time
+import warnings
 
+import numpy as np
 import pytest
 from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
@@ -93,8 +96,12 @@ class ScopeRig:
     def _stalled_client(self):
         """A page that connects and never reads (nor answers pings): the scope drops its frames,
         then the page itself."""
-        sock = socket.create_connection(('127.0.0.1', self.port), timeout=10)
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)  # backpressure soon
+        sock = socket.socket()
+        # backpressure soon: a small receive window from the handshake on (set later, the
+        # window already offered stays, and the scope fills it in fits and starts)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+        sock.settimeout(10)
+        sock.connect(('127.0.0.1', self.port))
         key = base64.b64encode(os.urandom(16)).decode()
         sock.sendall(f'GET /ws HTTP/1.1\r\nHost: 127.0.0.1:{self.port}\r\nUpgrade: websocket\r\n'
                      f'Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\n'
@@ -129,10 +136,11 @@ class ScopeRig:
                             and abs(self.applied_now() - volts) < 1e-6, timeout,
                             f'voltage_applied {volts} V (last {self.applied_now()})', self.sim)
 
-    def set_parameter(self, name, value: float):
-        request = SetParameters.Request(parameters=[Parameter(
-            name=name, value=ParameterValue(type=ParameterType.PARAMETER_DOUBLE,
-                                            double_value=value))])
+    def set_parameter(self, name, value: float | str):
+        value = (ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=value)
+                 if isinstance(value, str) else
+                 ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=value))
+        request = SetParameters.Request(parameters=[Parameter(name=name, value=value)])
         response = self.probe.call(SetParameters, '/conveyor_simulator/set_parameters', request)
         assert response.results[0].successful, response.results[0].reason
 
@@ -182,25 +190,62 @@ def settle(get, what, quiet=0.5, timeout=20.0):
     raise AssertionError(f'timed out after {timeout} s waiting for {what}')
 
 
-class Commanding:
-    """The probe commands a voltage at 50 Hz in the background (a controller's part)."""
+class Commander:
+    """``conveyorctl voltage V`` in a process of its own (a controller's part): it re-sends the
+    voltage every 20 ms, away from this test process (Playwright and the probe keep it busy:
+    a commander thread here once let the node's 0.2 s watchdog trip on a loaded machine), and
+    sends 0 V when stopped (SIGINT)."""
 
-    def __init__(self, rig, volts):
-        self.publisher = rig.probe.publisher(Float64, '/voltage_cmd')
-        self.volts, self.running = volts, True
-        self.thread = threading.Thread(target=self._run, daemon=True)
-        self.thread.start()
-
-    def _run(self):
-        while self.running:
-            self.publisher.publish(Float64(data=self.volts))
-            time.sleep(0.02)
+    def __init__(self, rig, volts: float):
+        self.process = subprocess.Popen(
+            [sys.executable, '-m', 'conveyor_ros.ctl.cli', 'voltage', str(volts)],
+            env=ros_env(rig.domain), cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+            text=True)
+        self.output = []
+        self.reader = threading.Thread(target=lambda: self.output.extend(self.process.stdout),
+                                       daemon=True)
+        self.reader.start()
+        try:
+            rig.wait_applied(volts, 30.0)
+        except AssertionError as error:
+            self.stop()
+            raise AssertionError(f'{error}\nconveyorctl voltage said:\n'
+                                 + ''.join(self.output)) from None
 
     def stop(self):
-        self.running = False
-        self.thread.join()
-        for _ in range(3):
-            self.publisher.publish(Float64(data=0.0))
+        """0 V and exit; it says it held the voltage (exit status 0)."""
+        if self.process.poll() is None:
+            self.process.send_signal(signal.SIGINT)
+        try:
+            code = self.process.wait(15)
+        except subprocess.TimeoutExpired:
+            self.process.kill()
+            self.process.wait(5)
+            code = 'none (killed: no exit on SIGINT)'
+        self.reader.join(5)
+        assert code == 0, f'conveyorctl voltage exited {code}:\n' + ''.join(self.output)
+
+
+def _stop_recording(rig, path: str):
+    """The node closes its record_file; what it recorded, read as conveyorctl plot reads it."""
+    from conveyor_ros.ctl.runfile import load_run
+    rig.set_parameter('record_file', '')
+    return load_run(path)
+
+
+def _held_throughout(run, volts: float, seconds: float, what: str) -> None:
+    """The node's record: every control period applied ``volts``, for ``seconds`` at least,
+    and no period is missing from it."""
+    steps = np.diff(run.time)
+    period = float(np.median(steps))
+    gaps = run.voltage_cmd[0] if run.voltage_cmd is not None else np.array([])
+    gaps = np.diff(np.concatenate([[run.time[0]], gaps, [run.time[-1]]]))
+    facts = (f'{run.describe()}, applied {sorted(set(run.voltage_applied.tolist()))}, longest '
+             f'step between periods {steps.max():.4f} s, longest time without a command '
+             f'{gaps.max():.3f} s')
+    assert run.time[-1] - run.time[0] >= seconds, f'{what}: record too short: {facts}'
+    assert steps.max() <= 1.5 * period, f'{what}: periods missing from the record: {facts}'
+    assert np.all(run.voltage_applied == volts), f'{what}: {facts}'
 
 
 def test_page_loads_without_network_and_its_plots_advance(rig):
@@ -219,7 +264,69 @@ def test_page_loads_without_network_and_its_plots_advance(rig):
     assert later[0] > first[0] and later[1] > first[1] and later[2] > first[2], (first, later)
     # the plot's x range is the last 10 s and its data reach up to its right edge
     assert later[2] == pytest.approx(later[0], abs=0.5)
-    # the stalled client beside the page (connected before it) held nothing up
+    # A client that stalls beside the page holds nothing up. A fresh one, once it is backed
+    # up: the scope drops frames for it (its queue is full: its send waits on a connection
+    # nobody reads). For 3 s then, while the scope goes on dropping its frames, the page must
+    # still get frames at about their rate (30 a second) and its data keep up with the node's
+    # time: a scope that waited on the stalled client would send the page nothing.
+    stalled = rig._stalled_client()
+    try:
+        eventually(lambda: _dropped(page) > 0, 20, 'the scope dropping a stalled client\'s frames')
+        before, start = page.evaluate('[window.scope.frames, window.scope.tmax]'), time.monotonic()
+        lost = _dropped(page)
+        time.sleep(3.0)
+        after, wall = page.evaluate('[window.scope.frames, window.scope.tmax]'), \
+            time.monotonic() - start
+        time.sleep(1.1)  # the scope's next status
+        lost = _dropped(page) - lost
+    finally:
+        stalled.close()
+    frames, advanced = after[0] - before[0], after[1] - before[1]
+    assert frames >= 0.5 * 30 * wall and advanced >= 0.5 * wall, \
+        f'beside a stalled client the page got {frames} frames, {advanced:.2f} s of data ' \
+        f'in {wall:.2f} s'
+    assert lost >= 0.5 * 30 * wall, f'no client stalled throughout: {lost} frames lost'
+    assert rig.errors == [], rig.errors
+
+
+def _dropped(page) -> int:
+    """Frames the scope dropped for slow pages so far (its last status)."""
+    return (page.evaluate('window.scope.status') or {}).get('frames_dropped') or 0
+
+
+def _scope_holds(port: int, sock: socket.socket) -> bool:
+    """The scope's end of this connection is open (ESTABLISHED in /proc/net/tcp)."""
+    mine = sock.getsockname()[1]
+    with open('/proc/net/tcp') as table:  # sl local remote state ...
+        for line in table.readlines()[1:]:
+            fields = line.split()
+            if (int(fields[1].split(':')[1], 16) == port
+                    and int(fields[2].split(':')[1], 16) == mine):
+                return fields[3] == '01'
+    return False
+
+
+def test_a_page_that_stops_reading_is_dropped_and_its_voltage_ends(rig):
+    """A page that holds a voltage and then reads nothing more (a frozen tab, a dead network
+    with the connection still up): the scope drops it within seconds, and the voltage ends."""
+    stalled = rig._stalled_client()
+    try:
+        payload = json.dumps({'type': 'voltage', 'value': 1.0}).encode()
+        mask = os.urandom(4)
+        stalled.sendall(bytes([0x81, 0x80 | len(payload)]) + mask
+                        + bytes(b ^ mask[i % 4] for i, b in enumerate(payload)))
+        rig.wait_applied(1.0)  # held by the scope for that page (re-sent: no watchdog trip)
+        start = time.monotonic()
+        eventually(lambda: not _scope_holds(rig.port, stalled), 40,
+                   'the scope dropping the page that reads nothing')
+        rig.wait_applied(0.0, 10.0)
+        dropped_after = time.monotonic() - start
+    finally:
+        stalled.close()
+    assert dropped_after < 30, dropped_after
+    assert rig.scope.process.poll() is None and rig.errors == []
+    t = rig.tmax()
+    eventually(lambda: rig.tmax() > t + 0.5, 10, 'the page still advancing')
 
 
 def test_only_its_own_pages_may_command_through_the_scope(rig):
@@ -427,7 +534,7 @@ def _chromium_roots() -> set:
     return {pid for pid in chromium if parent.get(pid) not in chromium and ours(pid)}
 
 
-def test_killing_the_browser_changes_nothing_on_the_node(rig):
+def test_killing_the_browser_changes_nothing_on_the_node(rig, tmp_path):
     before = _chromium_roots()
     browser = rig.playwright.chromium.launch(executable_path=CHROMIUM, headless=True)
     page, _ = rig.open(browser)
@@ -443,17 +550,19 @@ def test_killing_the_browser_changes_nothing_on_the_node(rig):
         second = rig.playwright.chromium.launch(executable_path=CHROMIUM, headless=True)
         rig.open(second)
         pid, = _chromium_roots() - before
-        commanding = Commanding(rig, 1.5)
+        commander = Commander(rig, 1.5)
         try:
-            rig.wait_applied(1.5)
+            record = str(tmp_path / 'browser_killed.mcap')
+            rig.set_parameter('record_file', record)
             count = len(rig.applied)
             os.kill(pid, signal.SIGKILL)
             time.sleep(2.0)
             with rig.probe.lock:
                 since = [m.data for _, m in rig.applied[count:]]
             assert len(since) > 100 and set(since) == {1.5}, set(since)
+            _held_throughout(_stop_recording(rig, record), 1.5, 1.0, 'the browser killed')
         finally:
-            commanding.stop()
+            commander.stop()
         assert rig.sim.process.poll() is None and rig.scope.process.poll() is None
         t = rig.tmax()
         eventually(lambda: rig.tmax() > t + 0.5, 10, 'the other page still advancing')
@@ -466,12 +575,49 @@ def test_killing_the_browser_changes_nothing_on_the_node(rig):
                 pass
 
 
+def _new_scope_hears_the_node(rig, page, timeout: float) -> str | None:
+    """A scope just started (the last was killed): None once its data reach the page. If in
+    ``timeout`` s none came while the node published, and that is all that went wrong, why
+    (the symptom of eProsima/Fast-DDS#5053, see below); anything else fails at once."""
+    scope = rig.scope
+
+    def alive():
+        assert scope.process.poll() is None, \
+            f'the new scope exited ({scope.process.returncode}):\n' + ''.join(scope.output)
+        assert rig.errors == [], f'the page failed: {rig.errors}'
+    eventually(lambda: alive() or page.locator('#link').inner_text() == 'live', 30,
+               'the page back live')
+    page.evaluate('window.scope.status = null')  # from here on: the new scope's word only
+    published = len(rig.applied)
+    deadline = time.monotonic() + timeout
+    while rig.tmax() is None and time.monotonic() < deadline:
+        alive()
+        time.sleep(0.05)
+    if rig.tmax() is not None:
+        return None
+    alive()
+    status = page.evaluate('window.scope.status')
+    assert status is not None, 'the new scope sent the page no status in ' \
+        f'{timeout:g} s:\n' + ''.join(scope.output)
+    assert not status['state_rate'], (f'the new scope received states ({status}), yet the page '
+                                      f'shows none:\n' + ''.join(scope.output))
+    node_published = len(rig.applied) - published
+    assert node_published > 100 and rig.sim.process.poll() is None, \
+        f'the node published {node_published} voltage_applied meanwhile:\n{rig.sim.text}'
+    return (f'the new scope received no data in {timeout:g} s while the node published '
+            f'({node_published} voltage_applied reached this test; the scope '
+            f'{"found " + status["node"] if status["node"] else "found no node"}; its status '
+            f'{status["message"]!r}); its output:\n' + ''.join(scope.output))
+
+
 @pytest.mark.hands_over_children  # the new scope it starts is the rig's from then on
-def test_killing_the_scope_changes_nothing_on_the_node(rig):
+def test_killing_the_scope_changes_nothing_on_the_node(rig, tmp_path):
     page = rig.page
-    commanding = Commanding(rig, 1.5)
+    commander = Commander(rig, 1.5)
     try:
-        rig.wait_applied(1.5)
+        # the node's own account of every period from before the kill to after it
+        record = str(tmp_path / 'scope_killed.mcap')
+        rig.set_parameter('record_file', record)
         count = len(rig.applied)
         rig.scope.process.kill()
         rig.scope.process.wait(10)
@@ -481,31 +627,30 @@ def test_killing_the_scope_changes_nothing_on_the_node(rig):
         with rig.probe.lock:
             since = [m.data for _, m in rig.applied[count:]]
         assert len(since) > 100 and set(since) == {1.5}, set(since)
+        _held_throughout(_stop_recording(rig, record), 1.5, 1.0, 'the scope killed')
         answer = rig.probe.call(SetBool, '/conveyor_simulator/pause', SetBool.Request(data=False))
         assert answer.success and rig.sim.process.poll() is None
         assert diagnostic_values(rig.probe.latest('/diagnostics'))['_level'] in (0, 1)
     finally:
-        commanding.stop()
-    # a new scope on the same port: the page reconnects by itself
-    rig.scope = Scope(rig.domain, rig.port)
-    eventually(lambda: page.locator('#link').inner_text() == 'live', 30, 'the page back live')
-    # the new scope first has to discover the node again (DDS): room for a loaded machine.
-    # Fast DDS 2.14's shared-memory transport can leave a process restarted after kill -9
-    # unreached (eProsima/Fast-DDS#5053, seen once in CI: no data in 60 s), so one more scope
-    # may be started; a fault of the scope or the page would fail both.
-    tries = []
-    for attempt in range(2):
-        deadline = time.monotonic() + 40
-        while rig.tmax() is None and time.monotonic() < deadline:
-            time.sleep(0.05)
-        if rig.tmax() is not None:
-            break
-        tries.append(''.join(rig.scope.output))
-        if attempt:
-            break
-        rig.scope.stop()
+        commander.stop()
+    # A new scope on the same port: the page reconnects by itself, and the scope has to find
+    # the node again (DDS): room for a loaded machine. Fast DDS 2.14's shared-memory transport
+    # can leave a process restarted after kill -9 unreached (eProsima/Fast-DDS#5053, seen once
+    # in CI: no data in 60 s). That symptom alone (a live scope and page, the node publishing,
+    # the scope hearing nothing) starts one more scope, and the run says so in pytest's
+    # warnings summary; a scope that exits, a page error, a page that shows nothing of what
+    # the scope got fail at once.
+    causes = []
+    for attempt in (1, 2):
         rig.scope = Scope(rig.domain, rig.port)
-        eventually(lambda: page.locator('#link').inner_text() == 'live', 30, 'the page back live')
-    assert rig.tmax() is not None, 'no data from a new scope (two tries):\n' + '\n'.join(tries)
+        cause = _new_scope_hears_the_node(rig, page, 40.0)
+        if cause is None:
+            break
+        causes.append(f'scope {attempt}: {cause}')
+        if attempt == 2:
+            raise AssertionError('no data from a new scope (two tries):\n' + '\n'.join(causes))
+        warnings.warn(UserWarning(f'a second new scope started: {causes[-1]}'), stacklevel=1)
+        rig.scope.stop()
     t = rig.tmax()  # the new scope's time axis starts where it first heard the node
     eventually(lambda: rig.tmax() > t + 0.5, 30, 'the plots advancing again')
+    assert rig.errors == [], rig.errors

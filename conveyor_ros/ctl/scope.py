@@ -12,8 +12,9 @@ Two threads in one process:
   watchdog does not trip).
 - the asyncio thread serves the page's files, the CSV and one WebSocket per page (the
   ``websockets`` package). Each page has a short queue of its own: a slow page loses frames,
-  a closed one is dropped; neither can hold up the other pages, the ROS thread or the node (the
-  node publishes best effort to this reader and never waits for it).
+  one that reads nothing for ``SEND_TIMEOUT`` s or closes is dropped; neither can hold up the
+  other pages, the ROS thread or the node (the node publishes best effort to this reader and
+  never waits for it). The status counts the pages and the frames slow ones lost.
 
 Safety: a voltage a page holds ends (0 V, sent three times) when that page releases it, closes
 or drops, and when the scope stops. If the scope is killed outright, the node's command
@@ -31,6 +32,7 @@ import math
 import mimetypes
 import os
 import queue
+import socket
 import threading
 import time
 
@@ -67,6 +69,11 @@ DISPLAY_STEP = 0.005  # s of node time per point sent to a page (200 points/s)
 TICK = 1 / 30
 ZERO_REPEATS = 3  # 0 V is sent this often (the node subscribes best effort)
 CLIENT_QUEUE = 8  # frames waiting for one page before its oldest are dropped
+# bytes the kernel may hold unsent for one page (Linux doubles it): a page that stops reading
+# backs up within seconds, and then loses frames, instead of a send buffer grown to megabytes
+# (Linux's autotuning) taking minutes of frames that would reach it ever later
+PAGE_SEND_BUFFER = 16 * 1024
+SEND_TIMEOUT = 10.0  # s a send may wait on a page before the scope drops that page
 SIGNALS = ('x_m', 'setpoint', 'theta', 'voltage_cmd', 'voltage_applied', 'current')
 LOOPBACK = ('127.0.0.1', 'localhost', '::1', '[::1]')
 
@@ -340,6 +347,8 @@ class Bridge:
             'command_age': values.get('command_age'),
             'requested_voltage': _finite(number(values.get('requested_voltage'))),
             'state_rate': rate,
+            'pages': len(self.hub.clients),
+            'frames_dropped': self.hub.dropped,
             'holder': self.hold[0] if self.hold else None,
             'holding': self.hold[1] if self.hold else None,
         }))
@@ -476,6 +485,7 @@ class Client:
         if self.queue.full():
             self.queue.get_nowait()  # a slow page loses its oldest frame, nobody waits
             self.dropped += 1
+            self.hub.dropped += 1
         self.queue.put_nowait(text)
 
     def answer(self, name: str, success: bool, message: str) -> None:  # from any thread
@@ -491,6 +501,7 @@ class Hub:
         self.url = url_of(host, port)
         self.loop: asyncio.AbstractEventLoop | None = None
         self.clients: set[Client] = set()
+        self.dropped = 0  # frames slow pages lost, all pages since the start
         self.bridge: Bridge | None = None
         self.files = {}
         static = static_dir()
@@ -560,12 +571,11 @@ class Hub:
 
     # ------------------------------------------------------------------ WebSocket
     async def handler(self, connection) -> None:
+        sock = connection.transport.get_extra_info('socket')
+        if sock is not None:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, PAGE_SEND_BUFFER)
         client = Client(self, connection)
         self.clients.add(client)
-        await connection.send(json.dumps({**self.bridge.hello(), 'you': client.id}))
-        history = await asyncio.to_thread(self.bridge.history)
-        if history is not None:
-            await connection.send(history)
         sender = asyncio.create_task(self._send(client))
         try:
             async for text in connection:
@@ -585,9 +595,21 @@ class Hub:
             self.bridge.control(client, {'type': 'closed'})
 
     async def _send(self, client: Client) -> None:
+        """To one page: hello, the last window, then its queue. A send that waits SEND_TIMEOUT
+        on a page that reads nothing ends the page (websockets' ping timeout cannot: its ping
+        waits behind the frames), so the handler cleans up and a voltage it held ends."""
+        connection = client.connection
         try:
+            await asyncio.wait_for(connection.send(json.dumps(
+                {**self.bridge.hello(), 'you': client.id})), SEND_TIMEOUT)
+            history = await asyncio.to_thread(self.bridge.history)
+            if history is not None:
+                await asyncio.wait_for(connection.send(history), SEND_TIMEOUT)
             while True:
-                await client.connection.send(await client.queue.get())
+                text = await client.queue.get()
+                await asyncio.wait_for(connection.send(text), SEND_TIMEOUT)
+        except asyncio.TimeoutError:
+            connection.transport.abort()  # the handler's loop ends: it cleans up
         except Exception:  # noqa: BLE001 - closed: the handler cleans up
             pass
 

@@ -173,6 +173,7 @@
     $('overruns').textContent = `${s.overruns ?? '--'} / ${s.skipped_periods ?? '--'}`;
     $('age').textContent = s.command_age == null ? '--' : (s.command_age === 'never' ? 'never' : `${s.command_age} s`);
     $('rate').textContent = s.state_rate == null ? '--' : `${Math.round(s.state_rate)} /s`;
+    $('pages').textContent = `${s.pages ?? '--'} / ${s.frames_dropped ?? '--'}`; // to slow pages
     const holding = $('holding');
     if (s.holder == null) holding.textContent = 'this page commands nothing';
     else if (s.holder === state.you) holding.textContent = `this page holds ${s.holding.toFixed(2)} V (re-sent 30 times a second)`;
