@@ -131,6 +131,7 @@ class ForkServer:
         self.pid = pid
         self.started = time.monotonic()
         self.ready_after: float | None = None
+        self.import_times: dict[str, float] = {}  # s per preload module (and warm), as it took
         self._requests = os.fdopen(request_w, 'w', buffering=1)
         self._replies = os.fdopen(reply_r, 'r')
         self._cond = threading.Condition()
@@ -152,6 +153,7 @@ class ForkServer:
             with self._cond:
                 if kind == 'ready':
                     self.ready_after = time.monotonic() - self.started
+                    self.import_times = json.loads(rest[0]) if rest else {}
                 elif kind == 'started':
                     self._pids[int(rest[0])] = int(rest[1])
                 elif kind == 'exited':
@@ -202,13 +204,18 @@ class ForkServer:
 
 
 def _serve(request_fd: int, reply_fd: int, preload: list[str], warm: str | None) -> None:
+    times = {}  # where the server's start goes: s per module imported, and the warm call
     for module in preload:
+        began = time.monotonic()
         importlib.import_module(module)
+        times[module] = round(time.monotonic() - began, 2)
     if warm:
+        began = time.monotonic()
         module, _, function = warm.partition(':')
         getattr(importlib.import_module(module), function)()
+        times[warm] = round(time.monotonic() - began, 2)
     reply = os.fdopen(reply_fd, 'w', buffering=1)
-    reply.write('ready\n')
+    reply.write(f'ready {json.dumps(times, separators=(",", ":"))}\n')
     requests = os.fdopen(request_fd, 'r')
     open_requests = True
     running: set[int] = set()
