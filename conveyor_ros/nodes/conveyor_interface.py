@@ -171,6 +171,10 @@ class ConveyorNodeCore:
         self._fault_logged = ''  # the backend fault last logged (once per fault)
         self._paused = False
         self._watchdog_tripped = False
+        self._watchdog_trips = 0
+        #: the last trip: monotonic time, the command's age then, that period's lateness (s)
+        self.watchdog_trip: dict | None = None
+        self._cycle_lateness = 0.0
         self._lateness = collections.deque(maxlen=LATENESS_WINDOW)
         self._overruns = 0
         self._cycles = 0
@@ -312,6 +316,10 @@ class ConveyorNodeCore:
             tripped = timeout > 0.0 and age > timeout
             if tripped and not self._watchdog_tripped and self.command.count:
                 self._throttled('watchdog', f'no voltage command for {timeout:g} s: applying 0 V')
+                # its own account of how promptly it acted: the command's age at the first
+                # period that saw it too old, and how late that period ran (the machine's share)
+                self.watchdog_trip = {'time': now, 'age': age, 'lateness': self._cycle_lateness}
+                self._watchdog_trips += 1
             self._watchdog_tripped = tripped
             if tripped or self.command.count == 0:
                 return 0.0
@@ -465,6 +473,7 @@ class ConveyorNodeCore:
                     self._spin_margin = margin
                 continue
             lateness = max(0.0, now - deadline) if rtf > 0.0 else 0.0
+            self._cycle_lateness = lateness
             self._lateness.append(lateness)
             self._max_lateness = max(self._max_lateness, lateness)
             if lateness > self.period:
@@ -584,6 +593,7 @@ class ConveyorNodeCore:
             command = dataclasses.replace(self.command)
             timeout = self.settings.command_timeout
             tripped = self._watchdog_tripped
+            trip = self.watchdog_trip
             paused = self._paused
             cycles, stamp_ns = self._cycles, self._last_stamp_ns
         lateness = np.array(self._lateness) if self._lateness else np.zeros(1)
@@ -609,6 +619,11 @@ class ConveyorNodeCore:
             'command_source': command.source,
             'joint_commands_ignored': command.ignored,
             'watchdog': 'tripped' if tripped else 'disabled' if timeout == 0 else 'ok',
+            'watchdog_trips': self._watchdog_trips,
+            # the last trip: the command's age when the watchdog acted, and how late that
+            # period ran (age - lateness stays within command_timeout + one period)
+            'watchdog_trip_age': round(trip['age'], 6) if trip else -1.0,
+            'watchdog_trip_lateness': round(trip['lateness'], 6) if trip else -1.0,
             'lateness_p50': float(np.percentile(lateness, 50)),
             'lateness_p99': float(np.percentile(lateness, 99)),
             'lateness_max': self._max_lateness,
