@@ -28,6 +28,7 @@ are ok. Every child is killed in ``finally``. The environment must carry ROS_DOM
 """
 from __future__ import annotations
 
+import bisect
 import errno
 import os
 import shutil
@@ -38,11 +39,32 @@ import tempfile
 import threading
 import time
 
+# the guest's clock since its kernel started (no suspend here: CLOCK_BOOTTIME runs with the
+# monotonic clock): the phase table's time base, so boot and this Python's start count too
+STARTED_AT = time.clock_gettime(time.CLOCK_BOOTTIME)
+
+
+def calibration_workload() -> float:
+    """A fixed pure-Python workload (about 0.02 s on the host, 0.3 s in an idle guest), timed:
+    with the boot, the test's measure of how fast this guest runs now (its budget scales
+    with it)."""
+    began = time.monotonic()
+    total = 0
+    for i in range(300_000):
+        total += i * i % 7
+    return time.monotonic() - began
+
+
+# before anything else runs in the guest: one vCPU's speed as the host gives it now
+WORKLOAD = calibration_workload()
+print(f'CALIBRATION boot {STARTED_AT:.2f} s, workload {WORKLOAD:.3f} s', flush=True)
+
 import _paths  # noqa: E402, F401  (sys.path: the repository, test/helpers)
 
-# here, before the fork servers: they inherit it, and the first fault case does not spend ~10 s
-# of guest CPU importing it in the middle of the timing
-import can
+# here, before the fork servers: they inherit them (each costs seconds of guest CPU, once), and
+# the first fault case does not spend ~10 s of guest CPU importing can in the middle of the timing
+import can  # noqa: E402
+import numpy  # noqa: E402, F401
 from scenario_children import ForkServer, child_ros_env, ros_node  # noqa: E402
 
 CHANNEL = 'vcan0'
@@ -50,7 +72,7 @@ SETPOINT = 0.3
 TOLERANCE = 0.01
 SETTLED_FOR = 2.0
 SETTLE_TIMEOUT = 60.0  # after a driver's first load_position
-EMULATOR_TIMEOUT = 90.0  # until the emulators run (13-19 s in the guest, fork servers included)
+EMULATOR_TIMEOUT = 90.0  # until the emulators run (26-40 s after the guest boots)
 START_TIMEOUT = 60.0  # then until a driver's first load_position
 FAULT_TIMEOUT = 15.0
 RECOVER_TIMEOUT = 30.0
@@ -59,7 +81,12 @@ DRIVER_NAME = 'conveyor_driver'
 
 # The guest runs Python 15-20x slower than the host, on 2 vCPUs shared by 7 Python processes:
 # slow loops and generous timeouts, so that only the injected faults fault the drives.
-EMULATOR_RATE_HZ = '100'
+# plant steps of 25 ms (25 integration steps each): a VESC status every other step (50 ms); at
+# 100 Hz the two emulators took 0.35 of a vCPU each
+EMULATOR_RATE_HZ = '40'
+# and at normal scheduling, as the drivers (--no-realtime; drive_emulator's default is SCHED_FIFO
+# 60): at SCHED_FIFO a run saw both drivers starved at once for 6.65 s (heartbeat lost, VESC
+# stale) on the guest's two vCPUs
 RELAXED_DRIVER = {'rate_hz': 20.0, 'command_timeout': 2.0, 'diagnostics_period': 0.5,
                   'drive.connect_timeout': 60.0, 'drive.state_timeout': 5.0,
                   'bus.reopen_delay_max': 0.5,
@@ -73,15 +100,17 @@ RELAXED_DRIVE = {
                'drive.master_heartbeat_timeout': 5.0,
                'drive.drive_heartbeat_timeout': 5.0, 'drive.command_timeout': 2.0},
     # the emulator sends every 50 ms (drive file below); the driver expects 200 ms; stale (and
-    # decoded too late: a driver stall) after 1 s, as the CiA 402's: TCG stalls passed 0.6 s
+    # decoded too late: a driver stall) after 2 s, as the CiA 402's: TCG stalls passed 0.6 s, and
+    # 1.17 s on a loaded host (a stale fault before the PID started: no settle)
     'vesc': {'drive.status_period': 0.2, 'drive.status4_period': 0.2,
              'drive.status5_period': 0.2, 'drive.angle_source': 'pid_pos',
-             'drive.stale_min_time': 1.0},
+             'drive.stale_min_time': 2.0},
 }
 # The PID detuned from its defaults (kp 2, ki 1) for the guest's feedback delay (feedback every
 # 0.2 s, plus up to ~0.3 s of CPU stalls): on the nonlinear plant the defaults diverge with that
 # delay, these settle in about 9 s (a simulation of the loop with that sampling and delay).
-PID_PARAMS = {'setpoint': SETPOINT, 'kp': 1.0, 'ki': 0.5, 'rate_hz': 20.0}
+# 10 Hz, half the driver's rate: settles as fast in that simulation, at half the timer's CPU
+PID_PARAMS = {'setpoint': SETPOINT, 'kp': 1.0, 'ki': 0.5, 'rate_hz': 10.0}
 VESC_EMULATOR_FILE = """\
 protocol: vesc
 bus: {interface: socketcan, channel: vcan0}
@@ -96,6 +125,45 @@ drive: {sync_timeout: 2.0}
 """
 
 results: list[tuple[str, bool, str]] = []
+IMPORTED_AT = time.clock_gettime(time.CLOCK_BOOTTIME)
+# monotonic -> the phase table's clock (s since the guest's kernel started), and wall -> it (the
+# children's ROS log stamps)
+BOOT_OFFSET = time.clock_gettime(time.CLOCK_BOOTTIME) - time.monotonic()
+WALL_OFFSET = time.clock_gettime(time.CLOCK_BOOTTIME) - time.time()
+
+
+class Phases:
+    """Where the guest's time goes: named intervals, printed as ``PHASE <start> <duration>
+    <name>`` lines (s since the guest's kernel started), which the test shows as a table."""
+
+    def __init__(self):
+        self.rows: list[tuple[float, float, str]] = []
+
+    def add(self, name: str, start: float, end: float | None = None) -> None:
+        """``start``, ``end`` on the monotonic clock (``end`` None: now)."""
+        end = time.monotonic() if end is None else end
+        self.add_boot(name, start + BOOT_OFFSET, end + BOOT_OFFSET)
+
+    def add_boot(self, name: str, start: float, end: float) -> None:
+        """``start``, ``end`` on the table's clock. Printed at once: a run that times out
+        still shows where its time went."""
+        self.rows.append((start, end, name))
+        print(f'PHASE {start:7.1f} {end - start:6.1f} {name}', flush=True)
+
+
+phases = Phases()
+
+
+def log_stamp(child, text: str) -> float | None:
+    """The monotonic time of the child's first ROS log line containing ``text``; None."""
+    for line in child.lines:
+        if text in line and line.startswith('['):
+            try:
+                wall = float(line.split('] [', 2)[1])
+            except (IndexError, ValueError):
+                continue
+            return wall + WALL_OFFSET - BOOT_OFFSET
+    return None
 
 
 def result(name: str, ok: bool, why: str = '') -> bool:
@@ -162,7 +230,8 @@ class GuestProbe:
     def _spin(self):
         while self.spinning and self.context.ok():
             try:
-                self.executor.spin_once(timeout_sec=0.05)
+                # a long timeout: every wake-up of an idle executor costs ms of guest CPU
+                self.executor.spin_once(timeout_sec=0.5)
             except Exception:  # noqa: BLE001 - shutting down
                 return
 
@@ -195,8 +264,9 @@ class DriveView:
                                  qos_profile_sensor_data)
         self.cmd_pub = node.create_publisher(Float64, f'{ns}/voltage_cmd', 10)
         self.recover_client = node.create_client(Trigger, f'{ns}/{DRIVER_NAME}/recover')
-        self.command: float | None = None  # None: the probe does not command (the PID does)
-        node.create_timer(0.1, self._send_command)
+        self.node = node
+        self._command: float | None = None  # None: the probe does not command (the PID does)
+        self._timer = None  # made with the first command: a timer costs guest CPU even idle
         # the running command check: (volts, t0, start_x) or None
         self._check: tuple[float, float, float | None] | None = None
 
@@ -224,9 +294,19 @@ class DriveView:
         with self.lock:
             return dict(self.diag[-1][3]) if self.diag else {}
 
+    @property
+    def command(self) -> float | None:
+        return self._command
+
+    @command.setter
+    def command(self, volts: float | None) -> None:
+        self._command = volts
+        if volts is not None and self._timer is None:
+            self._timer = self.node.create_timer(0.1, self._send_command)
+
     def _send_command(self):
-        if self.command is not None:
-            self.cmd_pub.publish(self.Float64(data=float(self.command)))
+        if self._command is not None:
+            self.cmd_pub.publish(self.Float64(data=float(self._command)))
 
     def last_load(self):
         with self.lock:
@@ -295,9 +375,11 @@ class DriveView:
         """None while the check is undecided; '' once voltage_applied follows the command and
         the load moves that way; the reason when ``final`` and it has not."""
         volts, t0, start_x = self._check
-        with self.lock:
-            applied = [v for t, v in self.applied if t > t0 + 0.1]
-            load = [v for t, v in self.load if t > t0]
+        with self.lock:  # only the samples since t0 (the lists grow by 20 a second)
+            applied = [v for _, v in self.applied[bisect.bisect_right(
+                self.applied, t0 + 0.1, key=lambda e: e[0]):]]
+            load = [v for _, v in self.load[bisect.bisect_right(self.load, t0,
+                                                                key=lambda e: e[0]):]]
         applied_ok = len(applied) >= 3 and any(
             all(abs(v - volts) < 0.05 for v in applied[i:i + 3]) for i in range(len(applied) - 2))
         moved_ok = bool(load) and start_x is not None and (load[-1] - start_x) * volts > 0.002
@@ -380,7 +462,7 @@ def inject_linkdown(state):
 
 
 def remove_linkdown(state):
-    time.sleep(1.0)
+    time.sleep(0.3)  # the drivers saw ERROR already; a little while down, reopening
     sh('ip', 'link', 'set', CHANNEL, 'up')
 
 
@@ -389,7 +471,7 @@ def inject_recreate(state):
 
 
 def remove_recreate(state):
-    time.sleep(1.0)
+    time.sleep(0.3)
     sh('ip', 'link', 'add', 'dev', CHANNEL, 'type', 'vcan')
     sh('ip', 'link', 'set', CHANNEL, 'up')
 
@@ -416,6 +498,7 @@ def run_case(views: list[DriveView], children: dict, case: str, sign: float) -> 
     def stage(name: str) -> None:  # where a case's time goes, for the RESULT line
         now = time.monotonic()
         stages.append(f'{name} {now - mark[0]:.1f}')
+        phases.add(f'{case}: {name}', mark[0], now)
         mark[0] = now
 
     def verdict(protocol: str, ok: bool, why: str) -> None:
@@ -545,6 +628,9 @@ def settle(views: list[DriveView], children: dict, t0: float) -> list[DriveView]
                            f'{view.last_values().get("drive.feedback_mode")}')
                 else:
                     settled.append(view)
+                    phases.add(f'{protocol} settle: into the band', first[protocol],
+                               since[protocol])
+                    phases.add(f'{protocol} settle: hold {SETTLED_FOR:g} s', since[protocol], now)
                     result(f'{protocol}.settle', True,
                            f'load {value:.4f} m, first sample after {first[protocol] - t0:.1f} s,'
                            f' settled after {now - t0:.1f} s')
@@ -564,7 +650,8 @@ def settle(views: list[DriveView], children: dict, t0: float) -> list[DriveView]
 def cpu_report(children: dict) -> str:
     """CPU seconds used so far by each running child (where the guest's time goes)."""
     ticks = os.sysconf('SC_CLK_TCK')
-    parts = []
+    own = os.times()
+    parts = [f'scenario (probe) {own.user + own.system:.1f} s']
     for name, child in children.items():
         try:
             with open(f'/proc/{child.pid}/stat') as stream:
@@ -578,62 +665,99 @@ def cpu_report(children: dict) -> str:
 def run_all(probe: GuestProbe, servers: dict[str, ForkServer], env: dict, protocols: list[str],
             cases: list[str], tmpdir: str) -> None:
     children: dict = {}
+    started: dict[str, float] = {}  # child name -> when it was asked for
     t0 = time.monotonic()
 
     def start(name: str, command: list[str], server: str):
         # command: [python, -m, module, args...] as it would run on the rig
         log = os.path.join(tmpdir, name.replace(' ', '_') + '.log')
+        started[name] = time.monotonic()
         children[name] = servers[server].start(name, command[2], command[3:], env, log)
 
+    def driver_phases(protocol: str) -> None:
+        """The driver's start: configure (the drive found), activate, its first state here."""
+        name = f'{protocol} driver'
+        found = log_stamp(children[name], 'drive found')
+        running = log_stamp(children[name], 'control loop running')
+        with probe.drives[protocol].lock:
+            first = probe.drives[protocol].load[0][0] if probe.drives[protocol].load else None
+        if found is not None:
+            phases.add(f'{name}: start, configure (drive found)', started[name], found)
+            if running is not None:
+                phases.add(f'{name}: activate (control loop running)', found, running)
+                if first is not None:
+                    phases.add(f'{name}: first load_position here', running, first)
+
     try:
-        # emulators and drivers at once (each driver's configure waits up to
-        # drive.connect_timeout for its drive); the PIDs once the emulators run, so that fewer
-        # slow Python starts share the two CPUs
+        # drivers first, then the emulators: the nodes server is ready long before the
+        # emulators server has loaded numba and the plant (the critical path), so the drivers'
+        # slow rclpy starts overlap that (each driver's configure waits up to
+        # drive.connect_timeout for its drive); the PIDs once the emulators are forked, beside
+        # the drivers' configure (an idle rclpy node costs a third of a vCPU: started with the
+        # drivers, the PIDs slowed the emulators server down by more than their start takes)
+        for protocol in protocols:
+            params = {'protocol': protocol, 'bus.interface': 'socketcan', 'bus.channel': CHANNEL,
+                      **RELAXED_DRIVER, **RELAXED_DRIVE[protocol]}
+            start(f'{protocol} driver', ros_node('conveyor_ros.nodes.driver', params,
+                                                 namespace=f'/{protocol}'), 'nodes')
         for protocol in protocols:
             emulator = [sys.executable, '-m', 'conveyor_ros.drive.emulator_cli', '--protocol',
                         protocol, '--interface', 'socketcan', '--channel', CHANNEL, '--rate-hz',
-                        EMULATOR_RATE_HZ]
+                        EMULATOR_RATE_HZ, '--no-realtime']
             path = os.path.join(tmpdir, f'{protocol}_emulator.yaml')
             with open(path, 'w') as stream:
                 stream.write({'vesc': VESC_EMULATOR_FILE, 'cia402': CIA402_EMULATOR_FILE}[protocol])
             emulator += ['--drive-file', path]
             start(f'{protocol} emulator', emulator, 'emulators')
-            params = {'protocol': protocol, 'bus.interface': 'socketcan', 'bus.channel': CHANNEL,
-                      **RELAXED_DRIVER, **RELAXED_DRIVE[protocol]}
-            start(f'{protocol} driver', ros_node('conveyor_ros.nodes.driver', params,
-                                                 namespace=f'/{protocol}'), 'nodes')
+        for protocol in protocols:  # each PID integrates once its driver applies what it asks
+            start(f'{protocol} pid', ros_node('conveyor_ros.nodes.pid_controller', PID_PARAMS,
+                                              namespace=f'/{protocol}'), 'nodes')
         deadline = time.monotonic() + EMULATOR_TIMEOUT
         waiting = list(protocols)
         while waiting:
             for protocol in list(waiting):
                 child = children[f'{protocol} emulator']
-                if any(line.startswith('drive_emulator:') for line in child.lines):
+                first = next((line for line in child.lines
+                              if line.startswith('drive_emulator:')), None)
+                if first is not None:
                     waiting.remove(protocol)
-                    print(f'{protocol}: emulator up after {time.monotonic() - t0:.1f} s',
-                          flush=True)
+                    phases.add(f'{protocol} emulator: start (its first line)',
+                               started[f'{protocol} emulator'])
+                    print(f'{protocol}: emulator up after {time.monotonic() - t0:.1f} s: '
+                          f'{first.strip()}', flush=True)
                 elif not child.alive() or time.monotonic() > deadline:
                     for p in protocols:
                         result(f'{p}.settle', False, f'the {protocol} emulator did not start '
                                                      f'within {EMULATOR_TIMEOUT:g} s')
                     return
             time.sleep(0.1)
-        # one PID at a time: two closed loops at once overload the guest's two CPUs, and the
-        # delays make the loops oscillate
-        views = []
+        # the PIDs side by side, each settle checked on its own
+        views = settle([probe.drives[p] for p in protocols], children, t0)
+        print(f'CPU after the settles: {cpu_report(children)}', flush=True)
         for protocol in protocols:
-            view = probe.drives[protocol]
-            start(f'{protocol} pid', ros_node('conveyor_ros.nodes.pid_controller', PID_PARAMS,
-                                              namespace=f'/{protocol}'), 'nodes')
-            views += settle([view], children, t0)
-            print(f'CPU after {protocol}.settle: {cpu_report(children)}', flush=True)
-            stopping = time.monotonic()
-            rc = children[f'{protocol} pid'].stop(signal.SIGINT)
-            view.command = 0.0
+            pid_up = log_stamp(children[f'{protocol} pid'], 'PID on load_position')
+            if pid_up is not None:
+                phases.add(f'{protocol} pid: start (its first log line)',
+                           started[f'{protocol} pid'], pid_up)
+        stopping = time.monotonic()
+        for protocol in protocols:  # both at once, then wait for each
+            children[f'{protocol} pid'].send_signal(signal.SIGINT)
+            probe.drives[protocol].command = 0.0
+        for protocol in protocols:
+            child = children[f'{protocol} pid']
+            rc = child.wait(20.0)
+            if rc is None:
+                child.kill()
             print(f'{protocol} pid: SIGINT -> exit status {rc} in {time.monotonic() - stopping:.1f}'
                   f' s', flush=True)
+        phases.add('pids: SIGINT to exit', stopping)
+        for protocol in protocols:
+            driver_phases(protocol)
         # faults against the running drivers; the probe commands from here on
         for i, case in enumerate(cases):
+            began = time.monotonic()
             run_case(views, children, case, 1.0 if i % 2 == 0 else -1.0)
+            phases.add(f'{case} (the whole case)', began)
             alive = [v for v in views if children[f'{v.protocol} driver'].alive()
                      and children[f'{v.protocol} emulator'].alive()]
             for view in views:
@@ -647,8 +771,10 @@ def run_all(probe: GuestProbe, servers: dict[str, ForkServer], env: dict, protoc
             probe.drives[protocol].command = None
         for protocol in protocols:
             if any(name == f'{protocol}.settle' and ok for name, ok, _ in results):
+                stopping = time.monotonic()
                 driver_rc = children[f'{protocol} driver'].stop(signal.SIGTERM)
                 emulator_rc = children[f'{protocol} emulator'].stop(signal.SIGTERM)
+                phases.add(f'{protocol} shutdown (SIGTERM driver, emulator)', stopping)
                 result(f'{protocol}.shutdown', driver_rc == 0 and emulator_rc == 0,
                        f'driver rc={driver_rc} emulator rc={emulator_rc} (0 expected), after '
                        f'{time.monotonic() - t0:.1f} s')
@@ -668,13 +794,37 @@ def run_all(probe: GuestProbe, servers: dict[str, ForkServer], env: dict, protoc
                       flush=True)
 
 
+def enforce_budget(factor: float) -> None:
+    """The run's budget follows the machine: ``factor`` times the calibration (the boot and
+    the workload, both timed before anything else ran), on the guest's clock from its kernel's
+    start. Past it: a ``RESULT budget fail`` line and exit status 124 at once (the phase lines
+    so far show where the time went; every child dies with its fork server, every server
+    with this process)."""
+    budget = factor * (STARTED_AT + WORKLOAD)
+    print(f'BUDGET {budget:.1f} s ({factor:g} x (boot {STARTED_AT:.1f} s + workload '
+          f'{WORKLOAD:.2f} s))', flush=True)
+
+    def over(signum, frame):
+        print(f'RESULT budget fail: still running after {budget:.1f} s, the budget', flush=True)
+        os._exit(124)
+
+    signal.signal(signal.SIGALRM, over)
+    signal.setitimer(signal.ITIMER_REAL, max(0.1, budget - time.clock_gettime(
+        time.CLOCK_BOOTTIME)))
+
+
 def main() -> int:
-    # arguments: [PROTOCOL ...] [--cases CASE,CASE...]; none given: all of them
+    # arguments: [PROTOCOL ...] [--cases CASE,CASE...] [--budget-factor F]; none given: all
+    # protocols and cases, no budget
     args = sys.argv[1:]
     cases = list(CASES)
     if '--cases' in args:
         i = args.index('--cases')
         cases = [c for c in (args[i + 1] if i + 1 < len(args) else '').split(',') if c]
+        del args[i:i + 2]
+    if '--budget-factor' in args:
+        i = args.index('--budget-factor')
+        enforce_budget(float(args[i + 1]))
         del args[i:i + 2]
     protocols = args or list(RELAXED_DRIVE)
     bad = [p for p in protocols if p not in RELAXED_DRIVE] + [c for c in cases if c not in CASES]
@@ -694,6 +844,9 @@ def main() -> int:
     os.environ.update(ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
     os.environ.pop('ROS_LOCALHOST_ONLY', None)
     start = time.monotonic()
+    phases.add_boot('boot: kernel, init, Python start (to the scenario\'s first line)', 0.0,
+                    STARTED_AT)
+    phases.add_boot('scenario imports (can, rclpy-free helpers)', STARTED_AT, IMPORTED_AT)
     probe = None
     # before any thread exists: the servers are forks of this process. Two, so that both vCPUs
     # import at once (and this process imports rclpy for its probe beside them).
@@ -705,21 +858,30 @@ def main() -> int:
     }
     try:
         with tempfile.TemporaryDirectory() as tmpdir:
+            began = time.monotonic()
             probe = GuestProbe(int(domain_id), protocols)
+            phases.add('probe: rclpy import, init, node (beside the fork servers)', began)
             run_all(probe, servers, env, protocols, cases, tmpdir)
     except Exception as exc:  # noqa: BLE001
         result('setup', False, f'{type(exc).__name__}: {exc}')
     finally:
         if probe is not None:
             probe.close()
+        closing = time.monotonic()
         for name, server in servers.items():
             server.close()
             print(f'fork server {name}: imports done after {server.ready_after} s', flush=True)
+            if server.ready_after is not None:
+                phases.add(f'fork server {name}: imports ' + ', '.join(
+                    f'{module} {took:.1f}' for module, took in server.import_times.items()),
+                    server.started, server.started + server.ready_after)
+        phases.add('fork servers closed', closing)
         try:
             restore_link()
         except Exception:  # noqa: BLE001
             pass
         print(f'scenario took {time.monotonic() - start:.1f} s', flush=True)
+        phases.add('scenario (all of main)', start)
     failed = [name for name, ok, _ in results if not ok]
     print(f'SUMMARY {len(results) - len(failed)}/{len(results)} ok'
           + (f'; failed: {", ".join(failed)}' if failed else ''), flush=True)
