@@ -1,6 +1,7 @@
 """A drive and its driver started at the same moment, as two terminals or a launch file start
 them: the CiA 402 master waits for a drive that boots while it configures and configures it
 after its boot; a drive that reboots while enabled is a fault, as before."""
+import pathlib
 import threading
 import time
 
@@ -97,3 +98,38 @@ def test_waiting_for_a_drive_that_comes_up_later(request):
     finally:
         rig.close()
         late.close()
+
+
+def test_an_sdo_abort_at_configure_names_the_object_and_the_parameter(request, tmp_path):
+    """A CiA 402 drive without the vendor voltage object (0x2000 here): the error names the
+    object and the parameter that chose it, in one line."""
+    from conveyor_ros.drive.backend import make_backend
+    from conveyor_ros.drive.bus import BusConfig
+    from conveyor_ros.drive.emulation import make_emulator, make_plant
+    from conveyor_ros.drive.testing import unique_channel
+    from conveyor_ros.hardware import BackendError
+
+    eds = (pathlib.Path(__file__).resolve().parents[1] / 'config' / 'cia402_drive.eds').read_text()
+    start = eds.index('[2000]')
+    without = eds[:start] + eds[eds.index('[2001]'):]  # the drive lacks 0x2000
+    without = without.replace('\n1=0x2000\n', '\n1=0x2001\n', 1)
+    (tmp_path / 'no_voltage.eds').write_text(without)
+    bus = BusConfig(interface='virtual', channel=unique_channel(request.node.name))
+    # the emulated drive takes its voltage at 0x2002 (a drive of another make)
+    emulator = make_emulator('cia402', make_plant(), bus,
+                             cia402_test_config(eds_file=str(tmp_path / 'no_voltage.eds'),
+                                                voltage_index=0x2002))
+    emulator.open()
+    emulator.start(200.0)
+    backend = make_backend('cia402', bus, cia402_test_config(), period=0.005)
+    try:
+        with pytest.raises(BackendError) as info:
+            backend.configure()
+        message = str(info.value)
+        assert '\n' not in message
+        assert '0x2000:00' in message and 'drive.voltage_index' in message, message
+        assert 'does not exist' in message, message
+        assert emulator.applied_voltage == 0.0
+    finally:
+        backend.cleanup()
+        emulator.close()

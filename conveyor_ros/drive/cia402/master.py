@@ -337,7 +337,7 @@ class Cia402Protocol(DriveProtocol):
             self._configure_pdos()
             step = 'NMT start'
             node.nmt.send_command(NMT_START)
-        except (SdoAbortedError, SdoCommunicationError, can.CanError) as exc:
+        except (SdoAbortedError, SdoCommunicationError, can.CanError, BackendError) as exc:
             raise BackendError(f'configuring node {nid} on {self._where()} failed at {step}: '
                                f'{exc}') from exc
         with self._lock:
@@ -395,12 +395,26 @@ class Cia402Protocol(DriveProtocol):
                 if number in wanted:
                     for index, subindex in wanted[number]:
                         if pdo_map.add_variable(index, subindex) is None:
-                            raise BackendError(f'object 0x{index:04X}:{subindex:02X} is not in '
-                                               f'the EDS {cfg.eds!r}')
+                            raise BackendError(f'object 0x{index:04X}:{subindex:02X} '
+                                               f'({self._chosen_by(index, subindex)}) is not '
+                                               f'in the EDS {cfg.eds!r}')
                     # the RPDO deadline in both modes; the TPDO event timer in event mode only
                     if 5 in pdo_map.com_record.od and (maps is node.rpdo or not self._sync):
                         pdo_map.event_timer = round(timer * 1000)
-                pdo_map.save()
+                try:
+                    pdo_map.save()
+                except SdoAbortedError as exc:
+                    # the drive refused the mapping: say which objects, and who chose them
+                    kind = 'RPDO' if maps is node.rpdo else 'TPDO'
+                    objects = wanted.get(number, [])
+                    missing = [o for o in objects if self._missing_on_drive(*o)]
+                    named = ', '.join(f'0x{index:04X}:{subindex:02X} '
+                                      f'({self._chosen_by(index, subindex)})'
+                                      for index, subindex in (missing or objects))
+                    what = (f'object {named} does not exist on the drive' if missing else
+                            f'the drive refused {kind}{number} mapping {named}')
+                    raise BackendError(f'{what} (SDO abort {exc}); set the parameter to an '
+                                       f"object the drive's EDS or manual lists") from exc
         self._expected.update({tpdo.cob_id: _Expected(len(tpdo.data), self._tpdo_check(tpdo))
                                for number, tpdo in node.tpdo.map.items() if number in tpdos})
         decoders = {}
@@ -420,6 +434,23 @@ class Cia402Protocol(DriveProtocol):
         self._status_cob_id = next(node.tpdo.map[n].cob_id for n, m in tpdos.items()
                                    if (0x6041, 0) in m)
         self.sync_periods = cfg.tpdo1_sync_every if self._sync else None
+
+    def _missing_on_drive(self, index: int, subindex: int) -> bool:
+        """The drive answers an SDO upload of the object with 'does not exist'."""
+        try:
+            self.node.sdo.upload(index, subindex)
+        except SdoAbortedError as exc:
+            return exc.code in (0x06020000, 0x06090011)  # object / subindex does not exist
+        except (SdoCommunicationError, can.CanError):
+            return False
+        return False
+
+    def _chosen_by(self, index: int, subindex: int) -> str:
+        """Which parameter put object index:subindex into a PDO (or what it is)."""
+        for name, (i, sub, _) in self.config.objects().items():
+            if (i, sub) == (index, subindex):
+                return f'drive.{name}_index / drive.{name}_subindex'
+        return {0x6040: 'controlword', 0x6041: 'statusword'}.get(index, 'fixed')
 
     @staticmethod
     def _tpdo_check(tpdo):

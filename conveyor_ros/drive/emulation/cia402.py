@@ -100,6 +100,8 @@ ERR_GENERIC, ERR_CURRENT, ERR_COMMUNICATION = 0x01, 0x02, 0x10
 #: SDO abort: "data cannot be transferred or stored to the application because of the present
 #: device state" (CiA 301)
 ABORT_DEVICE_STATE = 0x08000022
+ABORT_NO_OBJECT = 0x06020000  # object does not exist in the object dictionary
+ABORT_NOT_MAPPABLE = 0x06040041  # object cannot be mapped to the PDO
 #: CiA 301 communication profile area: what an NMT reset communication restores
 COMMUNICATION_AREA = range(0x1000, 0x2000)
 #: states a controlword may not command outside NMT OPERATIONAL (the power stage is off there)
@@ -274,7 +276,25 @@ class Cia402DriveEmulator(DriveEmulator):
             elif index == 0x1017:
                 self._heartbeat_time_ms = struct.unpack('<H', bytes(data)[:2])[0]
             elif 0x1400 <= index <= 0x1BFF:
+                if (0x1600 <= index <= 0x17FF or 0x1A00 <= index <= 0x1BFF) and subindex:
+                    self._check_mapping(od.decode_raw(data))
                 self._pdo_dirty = True
+
+    def _check_mapping(self, entry: int) -> None:
+        """A PDO mapping entry (index << 16 | subindex << 8 | bits) for an object this drive
+        lacks, or cannot map, is refused as a drive refuses it (CiA 301 abort codes)."""
+        index, subindex = entry >> 16, (entry >> 8) & 0xFF
+        if not entry or index < 0x1000:  # 0: unused entry; below 0x1000: dummy mapping
+            return
+        dictionary = self.node.object_dictionary
+        try:
+            var = dictionary[index]
+            if not isinstance(var, canopen.objectdictionary.ODVariable):
+                var = var[subindex]
+        except KeyError:
+            raise SdoAbortedError(ABORT_NO_OBJECT) from None
+        if not var.pdo_mappable:
+            raise SdoAbortedError(ABORT_NOT_MAPPABLE)
 
     def _on_master_heartbeat(self, can_id, data, timestamp) -> None:
         with self._lock:
