@@ -1,6 +1,7 @@
 """Start-up errors of every node are one line ``error: ...`` and exit status 2 (issue 8, item 7),
 and command-line values override a params file with their own type."""
 import os
+import time
 
 import pytest
 from diagnostic_msgs.msg import DiagnosticArray
@@ -163,3 +164,43 @@ def test_keyboard_interrupt_during_configure_is_not_a_configure_failure(domain_i
     with pytest.raises(KeyboardInterrupt):
         backend.configure()
     assert backend.bus is None  # nothing left open
+
+
+def _warning_for(process, name) -> str:
+    """The one warning line about ``name`` (the node keeps running)."""
+    end = time.monotonic() + STARTUP
+    while time.monotonic() < end:
+        lines = [line for line in process.output if f"parameter '{name}'" in line]
+        if lines:
+            return lines[0]
+        assert process.process.poll() is None, process.text
+        time.sleep(0.1)
+    raise AssertionError(f'no warning about {name!r}:\n{process.text}')
+
+
+def test_a_misspelt_parameter_is_named_with_the_nearest_known_one(launch, probe):
+    """`-p secitons:=3` used to run N = 1 in silence."""
+    diagnostics = probe.record(DiagnosticArray, '/diagnostics')
+    sim = launch(SIM, params_file=SIM_CONFIG, params={'secitons': 3})
+    line = _warning_for(sim, 'secitons')
+    assert 'WARN' in line and "did you mean 'sections'?" in line, line
+    probe.wait_for(lambda: len(diagnostics) > 0, STARTUP, 'diagnostics', sim)
+    values = diagnostic_values(probe.latest('/diagnostics'))
+    assert str(values.get('sections')) == '1', values  # ignored, as the warning says
+
+
+def test_a_misspelt_driver_parameter_is_named_too(launch):
+    driver = launch(DRIVER, params_file=CIA402_CONFIG,
+                    params={'drive.comand_timeout': 0.2, 'autostart': False})
+    line = _warning_for(driver, 'drive.comand_timeout')
+    assert "did you mean 'drive.command_timeout'?" in line, line
+
+
+@pytest.mark.parametrize('module', [SIM, DRIVER])
+def test_strict_parameters_makes_an_unknown_parameter_an_error(launch, module):
+    params_file = SIM_CONFIG if module == SIM else CIA402_CONFIG
+    line = one_error_line(launch(module, params_file=params_file,
+                                 params={'secitons': 3, 'strict_parameters': True,
+                                         'autostart': False} if module == DRIVER else
+                                 {'secitons': 3, 'strict_parameters': True}))
+    assert "'secitons'" in line and 'strict_parameters' in line, line

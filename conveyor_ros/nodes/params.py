@@ -250,3 +250,20 @@ def command_line_overrides(argv: list[str], node_name: str | None = None) -> lis
         elif token in _VALUE_FLAGS:
             index += 1
     return [Parameter(name, value=value) for name, value in values.items()]
+
+
+def unknown_parameters(node) -> list[str]:
+    """One line per parameter that a params file or ``-p`` gave this node but that it does not
+    declare (a misspelt name is otherwise ignored in silence), with the nearest known name.
+    Call it once the node has declared everything it reads."""
+    import difflib
+    declared = set(node._parameters)
+    given = getattr(node, '_parameter_overrides', {}) or {}
+    lines = []
+    for name in sorted(given):
+        if name in declared or name.startswith('qos_overrides.'):
+            continue  # QoS overrides are declared with their publisher, later
+        near = difflib.get_close_matches(name, sorted(declared), n=1, cutoff=0.6)
+        lines.append(f'parameter {name!r} is not a parameter of {node.get_name()} (ignored)'
+                     + (f'; did you mean {near[0]!r}?' if near else ''))
+    return lines

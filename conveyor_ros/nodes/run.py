@@ -172,6 +172,27 @@ def _init(argv: list[str]) -> None:
         os.write(2, text)
 
 
+#: a node started with this parameter true refuses an unknown parameter (exit status 2)
+STRICT_PARAMETERS = 'strict_parameters'
+
+
+def _check_unknown_parameters(node) -> None:
+    """Every parameter given that the node does not know: a warning line each, naming the
+    nearest known name; an error (exit status 2) with ``strict_parameters: true``."""
+    from rcl_interfaces.msg import ParameterDescriptor
+
+    from .params import unknown_parameters
+    if not node.has_parameter(STRICT_PARAMETERS):
+        node.declare_parameter(STRICT_PARAMETERS, False, ParameterDescriptor(
+            description='an unknown parameter (misspelt, or another node\'s) stops the node '
+                        'at start (exit status 2) instead of a warning', read_only=True))
+    lines = unknown_parameters(node)
+    if lines and node.get_parameter(STRICT_PARAMETERS).value is True:
+        raise StartupError(f'{lines[0].replace(" (ignored)", "")} (strict_parameters: true)')
+    for line in lines:
+        node.get_logger().warning(line)
+
+
 def run(make_node, args=None, on_exit=None, on_signal=None, start=None,
         stop_on: tuple = (), node_name: str | None = None) -> int:
     """Init, ``node = make_node()``, ``start(node)``, spin until SIGINT or SIGTERM (or one of
@@ -198,6 +219,7 @@ def run(make_node, args=None, on_exit=None, on_signal=None, start=None,
         else:
             node = make_node(parameter_overrides=command_line_overrides(argv, node_name))
         watch.node, watch.on_signal = node, on_signal
+        _check_unknown_parameters(node)
         if watch.received is not None and on_signal is not None:
             on_signal(node)  # a signal while it was being built
         executor.add_node(node)
