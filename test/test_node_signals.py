@@ -230,3 +230,57 @@ def test_a_signal_that_lands_inside_rclpy_is_still_a_clean_stop(domain_id):
     assert result.returncode == 0, result.stdout
     assert 'ON_EXIT' in result.stdout and 'RUN_EXIT=0' in result.stdout, result.stdout
     assert 'Traceback' not in result.stdout, result.stdout
+
+
+LATE_WATCHER = r'''
+import os, signal, sys, threading, time
+import rclpy
+from std_msgs.msg import Float64
+from conveyor_ros.nodes import run as runmod
+
+destroyed = threading.Event()
+calls = []
+original_watch = runmod._SignalWatch._watch
+
+
+def late_watch(self):
+    destroyed.wait(10)  # the watcher reads the signal only once the node is gone
+    original_watch(self)
+
+
+runmod._SignalWatch._watch = late_watch
+
+
+def make_node(**kwargs):
+    node = rclpy.create_node('late_watcher')
+    publisher = node.create_publisher(Float64, 'voltage_cmd', 10)
+    node.zero = lambda: publisher.publish(Float64(data=0.0))
+    original = node.destroy_node
+    node.destroy_node = lambda: (original(), destroyed.set())
+    threading.Timer(1.0, lambda: os.kill(os.getpid(), signal.SIGINT)).start()
+    return node
+
+
+def on_signal(node):
+    calls.append(1)
+    node.zero()  # on a destroyed node: InvalidHandle
+
+
+status = runmod.run(make_node, args=['late_watcher'], on_signal=on_signal,
+                    on_exit=lambda node: node.zero())
+time.sleep(0.5)  # the watcher has read the signal by now
+print(f'ON_SIGNAL_CALLS={len(calls)} STATUS={status}', flush=True)
+'''
+
+
+def test_a_signal_read_after_the_node_is_destroyed_changes_nothing(domain_id):
+    """`make run` sends the PID a second SIGINT on its way out; the watcher thread could read
+    the first one only after the main thread's handler had ended the spin and the node was
+    being destroyed, and then zeroed a destroyed node: "on_signal failed: InvalidHandle(...)".
+    A signal read after on_exit (which zeroed the output) finds no node to act on."""
+    done = subprocess.run([sys.executable, '-c', LATE_WATCHER], env=ros_env(domain_id),
+                          cwd=ROOT, capture_output=True, text=True, timeout=60)
+    text = done.stdout + done.stderr
+    assert 'on_signal failed' not in text, text
+    assert 'ON_SIGNAL_CALLS=0 STATUS=0' in text, text
+    assert done.returncode == 0, text

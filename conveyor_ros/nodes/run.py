@@ -56,6 +56,7 @@ class _SignalWatch:
         self.node = None
         self.executor = None
         self.on_signal = None
+        self.node_lock = threading.Lock()
         self.received: int | None = None
         self._armed = True  # the handler raises KeyboardInterrupt once, while armed
         self.spinning = False  # in the spin loop: the handler flags instead of raising
@@ -95,12 +96,13 @@ class _SignalWatch:
                     self._act(signum)
 
     def _act(self, signum: int) -> None:
-        node, on_signal, executor = self.node, self.on_signal, self.executor
-        if node is not None and on_signal is not None:
-            try:
-                on_signal(node)  # first: zero volts, before anything slow
-            except Exception as error:  # noqa: BLE001 - the watcher must go on
-                print(f'on_signal failed: {error!r}', file=sys.stderr)
+        with self.node_lock:  # never beside or after the node's destruction (`release`)
+            node, on_signal, executor = self.node, self.on_signal, self.executor
+            if node is not None and on_signal is not None:
+                try:
+                    on_signal(node)  # first: zero volts, before anything slow
+                except Exception as error:  # noqa: BLE001 - the watcher must go on
+                    print(f'on_signal failed: {error!r}', file=sys.stderr)
         if executor is not None:
             try:
                 executor.wake()
@@ -118,6 +120,13 @@ class _SignalWatch:
     def signalled(self) -> bool:
         """A stop signal arrived (seen by the watcher or by the main thread's handler)."""
         return self.received is not None or self._interrupted
+
+    def release(self) -> None:
+        """Before the node is destroyed: a signal from now on finds no node to act on (the
+        main thread's on_exit has zeroed it; ``make run`` sends a second SIGINT on its way out,
+        which the watcher could read after the main thread's handler had ended the spin)."""
+        with self.node_lock:
+            self.node = None
 
     def disarm(self) -> None:
         """From now on signals change nothing but on_signal: cleanup must run to its end."""
@@ -242,6 +251,7 @@ def run(make_node, args=None, on_exit=None, on_signal=None, start=None,
         if node is not None:
             if on_exit is not None:
                 on_exit(node)
+            watch.release()
             node.destroy_node()
         rclpy.try_shutdown()
         watch.close()
