@@ -32,8 +32,10 @@ STEPS = ['settle', 'busoff', 'enobufs', 'linkdown', 'recreate', 'shutdown']
 # of two cores; the run slows down with it): the scenario times the guest's boot (kernel start
 # to its first line, all CPU under TCG) and a fixed Python workload before anything else runs,
 # and exits 124 once BUDGET_FACTOR times their sum has passed (on the guest's clock, boot
-# included). 22 x about 8 s on an idle host gives the 172 s the run had as a constant.
+# included), never less than BUDGET_MIN (the boot alone varies, 3-8 s at the same load).
+# 22 x about 8 s gives the 172 s the run had as a constant.
 BUDGET_FACTOR = 22
+BUDGET_MIN = 172
 GUEST_CAP = 620  # s: qemu's own limit, for a guest that hangs before it could time itself
 # numba's cache, built on the host for a generic CPU so that the guest (another CPU model)
 # can load it instead of compiling the plant kernels under TCG (minutes)
@@ -78,8 +80,9 @@ def test_driver_emulator_pid_and_socketcan_faults_in_guest(capsys):
     started = time.monotonic()
     _warm_numba_cache({**os.environ, **env})
     warmed = time.monotonic()
-    done = run_in_guest([sys.executable, SCENARIO, *PLAN, '--budget-factor', str(BUDGET_FACTOR)],
-                        workdir=str(ROOT), env=env, timeout=GUEST_CAP)
+    done = run_in_guest([sys.executable, SCENARIO, *PLAN, '--budget-factor', str(BUDGET_FACTOR),
+                         '--budget-min', str(BUDGET_MIN)], workdir=str(ROOT), env=env,
+                        timeout=GUEST_CAP)
     took = time.monotonic() - started
     budget = re.search(r'^BUDGET ([0-9.]+) s', done.stdout, re.MULTILINE)
     budget = float(budget.group(1)) if budget else None

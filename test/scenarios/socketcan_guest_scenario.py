@@ -794,15 +794,16 @@ def run_all(probe: GuestProbe, servers: dict[str, ForkServer], env: dict, protoc
                       flush=True)
 
 
-def enforce_budget(factor: float) -> None:
+def enforce_budget(factor: float, minimum: float = 0.0) -> None:
     """The run's budget follows the machine: ``factor`` times the calibration (the boot and
     the workload, both timed before anything else ran), on the guest's clock from its kernel's
     start. Past it: a ``RESULT budget fail`` line and exit status 124 at once (the phase lines
     so far show where the time went; every child dies with its fork server, every server
-    with this process)."""
-    budget = factor * (STARTED_AT + WORKLOAD)
-    print(f'BUDGET {budget:.1f} s ({factor:g} x (boot {STARTED_AT:.1f} s + workload '
-          f'{WORKLOAD:.2f} s))', flush=True)
+    with this process). Never below ``minimum``: the boot alone varies (3-8 s at the same
+    load), so the calibration only lets a slow machine have more."""
+    budget = max(minimum, factor * (STARTED_AT + WORKLOAD))
+    print(f'BUDGET {budget:.1f} s (the larger of {minimum:g} and {factor:g} x (boot '
+          f'{STARTED_AT:.1f} s + workload {WORKLOAD:.2f} s))', flush=True)
 
     def over(signum, frame):
         print(f'RESULT budget fail: still running after {budget:.1f} s, the budget', flush=True)
@@ -814,17 +815,22 @@ def enforce_budget(factor: float) -> None:
 
 
 def main() -> int:
-    # arguments: [PROTOCOL ...] [--cases CASE,CASE...] [--budget-factor F]; none given: all
-    # protocols and cases, no budget
+    # arguments: [PROTOCOL ...] [--cases CASE,CASE...] [--budget-factor F] [--budget-min S];
+    # none given: all protocols and cases, no budget
     args = sys.argv[1:]
     cases = list(CASES)
     if '--cases' in args:
         i = args.index('--cases')
         cases = [c for c in (args[i + 1] if i + 1 < len(args) else '').split(',') if c]
         del args[i:i + 2]
+    minimum = 0.0
+    if '--budget-min' in args:
+        i = args.index('--budget-min')
+        minimum = float(args[i + 1])
+        del args[i:i + 2]
     if '--budget-factor' in args:
         i = args.index('--budget-factor')
-        enforce_budget(float(args[i + 1]))
+        enforce_budget(float(args[i + 1]), minimum)
         del args[i:i + 2]
     protocols = args or list(RELAXED_DRIVE)
     bad = [p for p in protocols if p not in RELAXED_DRIVE] + [c for c in cases if c not in CASES]
