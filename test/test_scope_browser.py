@@ -206,6 +206,10 @@ class Commander:
                                        daemon=True)
         self.reader.start()
         try:
+            # it holds the voltage, and the node applies it: a voltage no earlier test held
+            # (the probe's voltage_applied may lag seconds behind on a loaded machine)
+            eventually(lambda: any(line.startswith('holding') for line in self.output), 30,
+                       'conveyorctl holding the voltage')
             rig.wait_applied(volts, 30.0)
         except AssertionError as error:
             self.stop()
@@ -613,7 +617,7 @@ def _new_scope_hears_the_node(rig, page, timeout: float) -> str | None:
 @pytest.mark.hands_over_children  # the new scope it starts is the rig's from then on
 def test_killing_the_scope_changes_nothing_on_the_node(rig, tmp_path):
     page = rig.page
-    commander = Commander(rig, 1.5)
+    commander = Commander(rig, 1.25)
     try:
         # the node's own account of every period from before the kill to after it
         record = str(tmp_path / 'scope_killed.mcap')
@@ -626,8 +630,8 @@ def test_killing_the_scope_changes_nothing_on_the_node(rig, tmp_path):
         time.sleep(1.5)
         with rig.probe.lock:
             since = [m.data for _, m in rig.applied[count:]]
-        assert len(since) > 100 and set(since) == {1.5}, set(since)
-        _held_throughout(_stop_recording(rig, record), 1.5, 1.0, 'the scope killed')
+        assert len(since) > 100 and set(since) == {1.25}, set(since)
+        _held_throughout(_stop_recording(rig, record), 1.25, 1.0, 'the scope killed')
         answer = rig.probe.call(SetBool, '/conveyor_simulator/pause', SetBool.Request(data=False))
         assert answer.success and rig.sim.process.poll() is None
         assert diagnostic_values(rig.probe.latest('/diagnostics'))['_level'] in (0, 1)
