@@ -314,7 +314,11 @@ def test_a_missing_eds_file_is_one_line_naming_drive_eds_file():
 # 12. malformed frames at the CiA 402 emulator --------------------------------------------------
 def test_malformed_frames_at_the_cia402_emulator_are_counted_and_logged_throttled(request,
                                                                                   caplog):
-    rig = active_rig('cia402', request)
+    # not a timing test: limits of seconds, so a stall of this loaded process faults nothing
+    # (a fault's log lines would be counted against the throttle below)
+    slack = dict(drive_heartbeat_timeout=5.0, master_heartbeat_timeout=5.0, stale_min_time=5.0,
+                 command_timeout=5.0, sync_timeout=5.0)
+    rig = active_rig('cia402', request, drive_config=cia402_test_config(**slack))
     peer = can.Bus(interface='virtual', channel=rig.emulator.bus.config.channel)
     nid = rig.emulator.config.node_id
     garbage = {
@@ -342,7 +346,8 @@ def test_malformed_frames_at_the_cia402_emulator_are_counted_and_logged_throttle
         # the drive answers each of the 3 malformed SDO requests of a round with an abort
         aborts, deadline = 0, time.monotonic() + 20.0
         while aborts < 3 * rounds and time.monotonic() < deadline:
-            reply = peer.recv(0.1)
+            rig.tick(3.0)  # the control loop goes on meanwhile, as a node's does
+            reply = peer.recv(0.01)
             if reply is not None and reply.arbitration_id == 0x580 + nid and reply.data[0] == 0x80:
                 aborts += 1
         assert aborts == 3 * rounds
