@@ -18,7 +18,12 @@ from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
 from rcl_interfaces.srv import GetParameters, SetParameters
 from ros_helpers import ROOT, NodeProcess, Probe, diagnostic_values, new_domain_id, ros_env
 from std_msgs.msg import Float64
-from test_driver_node import rig_factory  # noqa: F401 - the driver rig's fixture
+from test_driver_node import (
+    assert_drive_told_zero,
+    rig_factory,  # noqa: F401 - the driver rig's fixture
+)
+
+from conveyor_ros.drive.cia402.state import FAULT_STATES
 
 SIM = 'conveyor_ros.nodes.simulator'
 CTL = [sys.executable, '-m', 'conveyor_ros.ctl.cli']
@@ -453,6 +458,7 @@ def test_status_voltage_and_recover_on_the_driver(rig_factory, probe, domain_id)
     assert snap['health'] == 'ERROR' and snap['fault'], snap
     refused = ctl(domain_id, 'voltage', '2', '--for', '0.5')
     one_line_error(refused, 1, 'voltage_applied never reached 2 V while holding (node: fault')
+    assert_drive_told_zero(rig)  # the drive's own account: told 0 V, power stage off
     early = ctl(domain_id, 'recover')
     one_line_error(early, 1, 'recover refused by /conveyor_driver: cannot recover')
     rig.inject('resume_status')
@@ -474,6 +480,10 @@ def test_status_voltage_and_recover_on_the_driver(rig_factory, probe, domain_id)
     refused = ctl(domain_id, 'voltage', '2', '--for', '0.5')
     assert refused.returncode == 1, refused.stdout + refused.stderr
     assert abs(probe.latest('/voltage_applied').data) < 0.01
+    # the drive's own account: told 0 V, power stage off, disabled by the driver (which waits
+    # for the drive to confirm it), not in FAULT: its own watchdogs did not have to stop it
+    report = assert_drive_told_zero(rig, settled=False)
+    assert report['state'] not in FAULT_STATES, report
     enabled = ctl(domain_id, 'enable')
     assert enabled.returncode == 0 and enabled.stdout.startswith('enable: '), \
         enabled.stdout + enabled.stderr

@@ -18,11 +18,14 @@ from std_srvs.srv import Trigger
 
 from conveyor_ros.control.design import DesignOptions, design
 from conveyor_ros.control.law import write_params_file
+from conveyor_ros.drive.cia402.state import OFF_STATES
 from conveyor_ros.plant.parameters import PlantParameters
 
 PID = 'conveyor_ros.nodes.pid_controller'
 STATE_FEEDBACK = 'conveyor_ros.nodes.state_feedback_controller'
 PROTOCOLS = ['cia402', 'vesc']
+#: the emulated VESC's modes without a duty (drive_rig.py reports its mode as its state)
+VESC_OFF_MODES = ('released', 'brake', 'timeout')
 
 
 class DriverRig:
@@ -53,6 +56,26 @@ class DriverRig:
         """The volts of the last command frame the emulated drive received."""
         lines = [line for line in self.output if line.startswith('LAST_COMMAND_VOLTS=')]
         return float(lines[-1].split('=')[1]) if lines else None
+
+    def drive_report(self, settled=False, timeout=10.0):
+        """The emulated drive's own account (the rig's `last` report, or with ``settled`` its
+        `report`: once the drive has taken in the frames sent before): ``last_command`` (volts
+        of the last command frame it received, None before any), ``applied`` (what its power
+        stage applies) and ``state`` (CiA 402 state, VESC mode)."""
+        mark = len(self.output)
+        self.inject('report' if settled else 'last')
+        deadline = time.monotonic() + timeout
+        while not any(line.startswith('EMULATOR_STATE=') for line in self.output[mark:]):
+            if self.process.poll() is not None or time.monotonic() > deadline:
+                raise AssertionError(f'no drive report from the rig:\n{self.text}')
+            time.sleep(0.02)
+        values = {}
+        for line in self.output[mark:]:
+            key, _, value = line.strip().partition('=')
+            values.setdefault(key, value)  # this report's, not a later one's
+        last = values['LAST_COMMAND_VOLTS']
+        return {'last_command': None if last == 'None' else float(last),
+                'applied': float(values['EMULATOR_APPLIED']), 'state': values['EMULATOR_STATE']}
 
     def stop(self, sig=signal.SIGINT, timeout=20.0):
         if self.process.poll() is None:
@@ -105,6 +128,36 @@ def near(value, volts):
 def diagnostics_now(probe):
     message = probe.latest('/diagnostics')
     return {} if message is None else diagnostic_values(message)
+
+
+def power_stage_off(report):
+    """The emulated drive's power stage is off by its own account: CiA 402 in a state that
+    applies no voltage (disabled or fault), a VESC in any mode but duty; and it applies 0 V."""
+    return report['state'] in OFF_STATES + VESC_OFF_MODES and report['applied'] == 0.0
+
+
+def assert_drive_told_zero(rig, settled=True):
+    """The emulated drive's own account (not the driver's voltage_applied, which is 0 by
+    construction once faulted or disabled): the last command frame it received was 0 V and
+    its power stage is off at 0 V. ``settled``: once it has taken in the frames the driver
+    sent before (the driver still sends); else as it is now."""
+    report = rig.drive_report(settled=settled)
+    assert power_stage_off(report) and report['last_command'] == 0.0, \
+        f'the drive was told or applies a voltage: {report}'
+    return report
+
+
+def wait_drive_stops_by_itself(rig, timeout=15.0):
+    """Where no frame gets out to the drive: its own watchdogs (command timeout, RPDO
+    deadline, heartbeat consumer) turn its power stage off; polled, as that takes their time."""
+    deadline = time.monotonic() + timeout
+    while True:
+        report = rig.drive_report()
+        if power_stage_off(report):
+            return report
+        if time.monotonic() > deadline:
+            raise AssertionError(f'the drive still applies a voltage: {report}')
+        time.sleep(0.2)
 
 
 def drive_until_applied(probe, volts, timeout=10.0):
@@ -164,6 +217,7 @@ def test_stale_feedback_faults_to_zero_volts_and_recover_brings_it_back(rig_fact
     assert 'fault' in diagnostics_now(probe)['_message']
     drive(probe, 4.0, 0.3)
     probe.wait_for(lambda: near(applied_now(probe), 0.0), 5.0, '0 V while faulted')
+    assert_drive_told_zero(rig)  # and the drive, told 0 V, applies 0 V by its own account
     refused = probe.call(Trigger, '/conveyor_driver/recover', Trigger.Request())
     assert not refused.success  # the cause is still there
     rig.inject('resume_status')
@@ -267,6 +321,12 @@ def test_injected_fault_gives_zero_volts_error_and_recover_brings_it_back(
                    f'ERROR diagnostics after {inject}')
     drive(probe, 4.0, 0.3)
     probe.wait_for(lambda: near(applied_now(probe), 0.0), 5.0, '0 V while faulted')
+    # and the drive applies 0 V by its own account: told so by the driver, or where no frame
+    # gets out (tx_full), stopped by its own watchdogs
+    if inject == 'tx_full':
+        wait_drive_stops_by_itself(rig)
+    else:
+        assert_drive_told_zero(rig)
     if inject == 'drive_fault':  # a persistent drive fault refuses the reset
         assert not probe.call(Trigger, '/conveyor_driver/recover', Trigger.Request()).success
     rig.inject(clear)
@@ -326,10 +386,10 @@ DRIVER_RATE = 200.0  # Hz: what driver and emulated drive sharing one process ho
 #: feedback every control period: CiA 402 TPDOs on every SYNC (the master sends one after each
 #: command), VESC status frames every period (and its encoder position: see the PID test)
 FEEDBACK_EVERY_PERIOD = {
+    # (the emulated drive's own SYNC watchdog has room for this shared process's stalls from
+    # the rig itself, drive_rig.py: sync_timeout is the emulator's setting, not the driver's)
     'cia402': ('-p', 'drive.feedback_mode:=sync', '-p', 'drive.tpdo1_sync_every:=1',
-               '-p', 'drive.tpdo2_sync_every:=1',
-               # room for this shared process's stalls, as the rig gives every other limit
-               '-p', 'drive.sync_timeout:=1.0'),
+               '-p', 'drive.tpdo2_sync_every:=1'),
     # the encoder position (pid_pos) comes in STATUS_4: every period too (at its default 10 ms,
     # every other period, the loop hunted +-1.5 cm and held within 1 cm for 2 s after 40-140 s)
     'vesc': ('-p', f'drive.status_period:={1.0 / DRIVER_RATE}', '-p', 'drive.angle_source:=pid_pos',

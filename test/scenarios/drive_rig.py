@@ -9,7 +9,11 @@ The emulator runs the simulated plant in real time. Lines on stdin inject faults
 (`COMMANDS_RECEIVED=<n> AT=<monotonic>`: command frames the drive has received),
 and for CiA 402 `stop_heartbeat`, `resume_heartbeat`, `emcy`, `clear_emcy`, `drive_fault`,
 `clear_drive_fault`. `last` and the exit print `LAST_COMMAND_VOLTS=<volts>` so tests can see
-what the drive was told last.
+what the drive was told last, then `EMULATOR_APPLIED=<volts>` (what its power stage applies)
+and, last, `EMULATOR_STATE=<state>` (CiA 402: its state machine's state; VESC: its mode,
+`duty`, `released`, `brake` or `timeout`). `report` prints the same once the drive has taken
+in every frame sent before it was asked (two more command frames received: the bus keeps their
+order), or after 3 s without them (no frame gets out).
 """
 import sys
 import threading
@@ -44,6 +48,20 @@ class RigDriver(driver.DriverNode):
 def report(emulator):
     print(f'LAST_COMMAND_VOLTS={emulator.last_command_volts}', flush=True)
     print(f'EMULATOR_APPLIED={emulator.applied_voltage}', flush=True)
+    state = emulator.state if hasattr(emulator, 'state') else emulator.mode
+    print(f'EMULATOR_STATE={state}', flush=True)  # last: the report is complete
+
+
+def settled_report(emulator, frames=2, timeout=3.0):
+    """`report`: what the drive says once it has received ``frames`` more command frames, so
+    every frame the driver sent before the request has been taken in (however far behind the
+    drive's receive thread was: the bus keeps their order); after ``timeout`` s without them
+    (the driver sends none), what it says then."""
+    start = emulator.commands_received
+    deadline = time.monotonic() + timeout
+    while emulator.commands_received < start + frames and time.monotonic() < deadline:
+        time.sleep(0.005)
+    report(emulator)
 
 
 def commands(emulator):
@@ -52,6 +70,7 @@ def commands(emulator):
         'garbage': lambda: [emulator.send_garbage(), emulator.send_wrong_length(),
                             emulator.send_unknown_id()],
         'last': lambda: report(emulator),
+        'report': lambda: settled_report(emulator),
         'bus_off': lambda: emulator.send_error_frame(bus_off=True),
         'bus_restarted': lambda: emulator.send_error_frame(restarted=True),
         'tx_full': lambda: setattr(INJECTOR, 'tx_full', True),
