@@ -6,7 +6,7 @@ import pytest
 
 from conveyor_ros.drive.backend import make_backend
 from conveyor_ros.drive.bus import BusConfig
-from conveyor_ros.drive.emulation import EMCY_CURRENT, EMCY_HEARTBEAT
+from conveyor_ros.drive.emulation import EMCY_CURRENT, EMCY_HEARTBEAT, ERR_COMMUNICATION
 from conveyor_ros.drive.testing import (
     PERIOD,
     cia402_test_config,
@@ -319,16 +319,26 @@ def assert_fault_reaction_without_frames(rig, text):
 
 def test_interface_vanishes_and_comes_back(active):
     rig = active
+    rig.run(0.3, 5.0)
+    assert rig.emulator.applied_voltage == pytest.approx(5.0, abs=0.01)
     rig.injector.vanish()
     assert_fault_reaction_without_frames(rig, 'vanished')
+    # while we are gone no frame reaches the drive: its own supervision of the master (heartbeat
+    # consumer, RPDO deadline, SYNC watchdog, as configure set them) stops the motor: FAULT with
+    # a communication error, 0 V, and not one command frame since
+    received = rig.emulator.commands_received
+    wait_until(lambda: rig.emulator.state == 'FAULT')
+    assert rig.emulator.error_register & ERR_COMMUNICATION, hex(rig.emulator.error_register)
+    assert rig.emulator.applied_voltage == 0.0
     wait_until(lambda: rig.backend.status().values['reopen_attempts'] >= 3)
     assert not rig.backend.recover()[0]
+    assert rig.emulator.commands_received == received
+    assert rig.emulator.state == 'FAULT' and rig.emulator.applied_voltage == 0.0
     rig.injector.restore()
     rig.wait(lambda: rig.backend.status().values['reopens'] == 1)
-    recover(rig)
+    recover(rig)  # resets the drive's fault too
+    assert rig.emulator.error_register & ERR_COMMUNICATION == 0
     assert_drives_again(rig)
-    # and the emulator saw 0 V while we were gone (its own consumer stopped the motor)
-    assert rig.emulator.commands_received > 0
 
 
 def test_recover_without_fault_and_activate_refused_while_faulted(rig):
