@@ -42,6 +42,8 @@ conveyor_simulator:
     rate_hz: 1000.0           # Hz
     voltage_limit: 24.0       # V
     command_timeout: 0.2      # s, 0 disables the watchdog
+    load_position_min: -1.0e+9  # m, travel limit (end stop): below it 0 V and a fault; -1e9 = off
+    load_position_max: 1.0e+9   # m, travel limit (end stop): above it 0 V and a fault; 1e9 = off
     diagnostics_period: 1.0   # s
     realtime_priority: 50     # SCHED_FIFO priority of the loop thread, 0 = normal (needs rtprio)
     motor_joint_name: motor

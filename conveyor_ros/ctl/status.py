@@ -96,8 +96,14 @@ def snapshot(session: Session, watcher: StateWatcher, torque_constant: float | N
         'health': HEALTH.get(level, 'NONE') if level is not None else 'NONE',
         'level': level,
         'message': status.message if status is not None else 'no diagnostics yet',
-        'fault': values.get('fault_reasons') or (status.message if level == 2 else ''),
+        # the interface's travel-limit fault first: a drive's own fault_reasons do not hold it
+        'fault': '; '.join(filter(None, (values.get('travel_limit_fault'),
+                                         values.get('fault_reasons'))))
+        or (status.message if level == 2 else ''),
         'watchdog': values.get('watchdog'),
+        'travel_limit': values.get('travel_limit'),  # off, ok or tripped
+        'travel_limits': values.get('travel_limits'),  # e.g. (-inf, 0.5] m
+        'travel_limit_faults': _int(values.get('travel_limit_faults')),
         'paused': values.get('paused') == 'True',
         'motor_angle': theta,
         'motor_velocity': omega,
@@ -155,7 +161,7 @@ def render(snap: dict, colour: bool = False) -> list[str]:
         f'{_f(snap["motor_velocity"], 3, "rad/s")}   {current}   torque '
         f'{_f(snap["motor_torque"], 3, "N m")}',
         f'load      x_m {_f(snap["load_position"], 4, "m")}   v_m '
-        f'{_f(snap["load_velocity"], 4, "m/s")}',
+        f'{_f(snap["load_velocity"], 4, "m/s")}' + _travel(snap),
         f'voltage   commanded {_f(snap["voltage_commanded"], 3, "V")}   applied '
         f'{_f(snap["voltage_applied"], 3, "V")}',
         f'timing    lateness p99 {"--" if lateness is None else f"{lateness * 1e3:.3f} ms"}   '
@@ -166,6 +172,16 @@ def render(snap: dict, colour: bool = False) -> list[str]:
         + f'   cycles {_dash(snap["cycles"])}',
     ]
     return lines
+
+
+def _travel(snap: dict) -> str:
+    """The travel limits on the load line, unless they are off (or unknown)."""
+    state = snap.get('travel_limit')
+    if state in (None, 'off'):
+        return ''
+    faults = snap.get('travel_limit_faults')
+    return (f'   limits {snap.get("travel_limits")} {"TRIPPED" if state == "tripped" else state}'
+            + (f' ({faults} faults)' if faults else ''))
 
 
 def _dash(value):

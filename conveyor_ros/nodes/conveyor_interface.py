@@ -4,8 +4,9 @@ It owns everything a controller sees: the ``voltage_cmd`` and ``joint_commands``
 joint's effort, as topic_based_ros2_control publishes it) subscriptions, the published
 ``joint_states``, ``motor_angle``, ``load_position``, ``voltage_applied``, ``/diagnostics``
 (and ``/clock`` in simulation), the ``~/reset`` and ``~/pause`` services, voltage limits, the
-command watchdog and real-time pacing. The plant behind it is a ``ConveyorBackend``
-(``conveyor_ros.hardware``): swap the backend, keep the controller.
+command watchdog, travel limits (end stops on the load position) and real-time pacing. The
+plant behind it is a ``ConveyorBackend`` (``conveyor_ros.hardware``): swap the backend, keep
+the controller.
 
 Timing: a dedicated thread runs the control loop against ``time.monotonic``. Deadlines advance
 by exactly one period (divided by ``real_time_factor``), so a late wake-up is caught up by
@@ -37,6 +38,9 @@ from ..hardware import ConveyorBackend, Feedback, Health
 from .params import bind, declare_settings
 from .recorder import LoopRecorder
 
+#: m: load_position_min at -this, load_position_max at +this (their defaults) is no limit
+TRAVEL_OFF = 1e9
+
 
 def _name(default: str, description: str):
     return setting(default, description)
@@ -52,6 +56,13 @@ class InterfaceSettings(Settings):
                                    min=0.0, max=1000.0, min_inclusive=False)
     command_timeout: float = setting(0.2, 'no command for this long: 0 V (0 disables)',
                                      unit='s', min=0.0, max=3600.0)
+    # end stops: finite, as every float setting is; the range's end (the default) is off
+    load_position_min: float = setting(-TRAVEL_OFF, 'travel limit: a load position below it is '
+                                       'a fault at 0 V (-1e+09: off)', unit='m',
+                                       min=-TRAVEL_OFF, max=TRAVEL_OFF)
+    load_position_max: float = setting(TRAVEL_OFF, 'travel limit: a load position above it is '
+                                       'a fault at 0 V (1e+09: off)', unit='m',
+                                       min=-TRAVEL_OFF, max=TRAVEL_OFF)
     diagnostics_period: float = setting(1.0, 'period of /diagnostics', unit='s', min=0.05,
                                         max=60.0)
     # 50 as ros2_control's controller_manager asks for its loop; without the right to it the
@@ -72,6 +83,41 @@ class InterfaceSettings(Settings):
         if self.motor_joint_name == self.load_joint_name:
             raise ParameterError('load_joint_name', self.load_joint_name,
                                  f'a name other than motor_joint_name ({self.motor_joint_name!r})')
+        if not self.load_position_min < self.load_position_max:
+            raise self.travel_limit_error('load_position_max', self.load_position_min,
+                                          self.load_position_max)
+
+    @staticmethod
+    def travel_limit_error(name: str, low: float, high: float) -> ParameterError:
+        """load_position_min ``low`` >= load_position_max ``high``, blamed on ``name``."""
+        if name == 'load_position_min':
+            return ParameterError(name, low, f'[-1e+09, {high:g}) m: below load_position_max '
+                                             f'({high:g} m)')
+        return ParameterError(name, high, f'({low:g}, 1e+09] m: above load_position_min '
+                                          f'({low:g} m)')
+
+    def travel_limits(self) -> str:
+        """The limits as diagnostics show them, e.g. ``[-0.1, 0.5] m``, ``(-inf, 0.5] m``,
+        ``off``."""
+        low, high = self.load_position_min, self.load_position_max
+        if low == -TRAVEL_OFF and high == TRAVEL_OFF:
+            return 'off'
+        return (f'{"(-inf" if low == -TRAVEL_OFF else f"[{low:g}"}, '
+                f'{"inf)" if high == TRAVEL_OFF else f"{high:g}]"} m')
+
+    def travel_outside(self, position: float) -> str:
+        """'' while ``position`` (m) is within the travel limits that are on, else why not
+        (the limit and the position). Not a number is outside while a limit is on."""
+        low, high = self.load_position_min, self.load_position_max
+        if high != TRAVEL_OFF and not position <= high:
+            if position != position:
+                return f'load_position is not a number (limits {self.travel_limits()})'
+            return f'load_position {position:.4g} m above load_position_max {high:g} m'
+        if low != -TRAVEL_OFF and not position >= low:
+            if position != position:
+                return f'load_position is not a number (limits {self.travel_limits()})'
+            return f'load_position {position:.4g} m below load_position_min {low:g} m'
+        return ''
 
 
 @dataclasses.dataclass(frozen=True)
@@ -146,11 +192,16 @@ class Outlet:
 class ConveyorNodeCore:
     """Wires one backend to the shared topics, services and parameters of ``node``."""
 
-    def __init__(self, node, make_backend):
+    def __init__(self, node, make_backend, *, travel_limit_clears_inside: bool = False):
         """Declare the shared parameters, then build the backend with
         ``make_backend(period)`` (it may declare its own parameters and raise ParameterError);
-        a backend that can freeze time gets the simulated-time parameters too."""
+        a backend that can freeze time gets the simulated-time parameters too.
+
+        A travel-limit fault (the load outside ``load_position_min``/``max``) holds 0 V until
+        `recover` (the driver's ``~/recover``) or a ``~/reset`` that succeeds; with
+        ``travel_limit_clears_inside`` (the simulator) also as soon as the load is back inside."""
         self.node = node
+        self._travel_clears_inside = travel_limit_clears_inside
         self._lock = threading.RLock()  # cycle() holds it while reading the command
         self.settings = declare_settings(node, InterfaceSettings)
         self._diag_timer = None
@@ -160,8 +211,7 @@ class ConveyorNodeCore:
         self.simulated_clock = self.backend.can_freeze_time
         self.time_settings = (declare_settings(node, SimulatedTimeSettings)
                               if self.simulated_clock else SimulatedTimeSettings())
-        bind(node, specs(InterfaceSettings), self._apply_settings,
-             check=lambda changes: self.settings.replace(**changes))
+        bind(node, specs(InterfaceSettings), self._apply_settings, check=self._check_settings)
         if self.simulated_clock:
             bind(node, specs(SimulatedTimeSettings), self._apply_time_settings)
         self.command = CommandState()
@@ -172,6 +222,10 @@ class ConveyorNodeCore:
         self._paused = False
         self._watchdog_tripped = False
         self._watchdog_trips = 0
+        self._travel_fault = ''  # why the travel limit holds 0 V ('' while it does not)
+        self._travel_faults = 0
+        self._travel_trip_position = math.nan  # m: the load position that tripped it last
+        self._travel_logged = ''
         #: the last trip: monotonic time, the command's age then, that period's lateness (s)
         self.watchdog_trip: dict | None = None
         self._cycle_lateness = 0.0
@@ -226,6 +280,19 @@ class ConveyorNodeCore:
         node.create_service(SetBool, '~/pause', self._on_pause)
 
     # ------------------------------------------------------------------ parameters
+    def _check_settings(self, changes: dict) -> None:
+        """A runtime change, refused (ParameterError) unless the settings it makes are valid;
+        min >= max is blamed on the travel limit the change set."""
+        try:
+            self.settings.replace(**changes)
+        except ParameterError as error:
+            if error.name == 'load_position_max' and 'load_position_max' not in changes \
+                    and 'load_position_min' in changes:
+                raise InterfaceSettings.travel_limit_error(
+                    'load_position_min', changes['load_position_min'],
+                    self.settings.load_position_max) from None
+            raise
+
     def _apply_settings(self, changes: dict) -> None:
         """An accepted change (post-set): the new settings, then their side effects."""
         with self._lock:
@@ -321,7 +388,7 @@ class ConveyorNodeCore:
                 self.watchdog_trip = {'time': now, 'age': age, 'lateness': self._cycle_lateness}
                 self._watchdog_trips += 1
             self._watchdog_tripped = tripped
-            if tripped or self.command.count == 0:
+            if tripped or self.command.count == 0 or self._travel_fault:
                 return 0.0
             # the limit as it is now, every period: lowering it also limits the command held
             limit = self.settings.voltage_limit
@@ -335,6 +402,48 @@ class ConveyorNodeCore:
                     f'(voltage_limit now {limit:g} V)')
             return voltage
 
+    def _judge_travel(self, position: float) -> None:
+        """The period's load position (measured, or a drive's r * theta estimate) against the
+        travel limits as they are now (under the lock, after the feedback is read): outside
+        latches the fault, 0 V first (this period's voltage_applied says 0, the next command
+        frame is 0 V); back inside clears it only where ``travel_limit_clears_inside``."""
+        outside = self.settings.travel_outside(position)
+        if outside:
+            if not self._travel_fault:
+                self.backend.write(0.0)  # 0 V first: before anything else is done about it
+                until = ('~/reset or the load back inside' if self._travel_clears_inside
+                         else '~/recover')
+                self._travel_fault = f'travel limit: {outside}: holding 0 V until {until}'
+                self._travel_faults += 1
+                self._travel_trip_position = position
+        elif self._travel_fault and self._travel_clears_inside:
+            self._travel_fault = ''
+
+    def recover(self) -> tuple[bool, str]:
+        """``~/recover`` (the driver's): clear a travel-limit fault, refused while the load is
+        still outside the limits as they are now (move it back, or widen the limit at runtime),
+        then the backend's own faults (``ConveyorBackend.recover``); success only once every
+        cause is gone."""
+        with self._lock:
+            travel = self._travel_fault
+            outside = self.settings.travel_outside(self.backend.read().load_position) \
+                if travel else ''
+        if outside:
+            return False, (f'cannot recover: {outside} (move the load back inside, or widen the '
+                           f'limit: ros2 param set)')
+        # not under the lock: the drive's recover can wait for it, and the loop must go on
+        ok, message = self.backend.recover()
+        if not ok or not travel:
+            return ok, message
+        with self._lock:
+            outside = self.settings.travel_outside(self.backend.read().load_position)
+            if outside:  # it left again meanwhile
+                return False, f'cannot recover: {outside}'
+            self._travel_fault = ''
+        previous = travel.split(': holding 0 V', 1)[0]
+        return True, f'recovered from: {previous}' + (
+            '' if message == 'nothing to recover' else f'; {message}')
+
     def halt(self) -> None:
         """0 V from the next period on, for good (a signal: the node is going down). Called
         from any thread; the loop keeps running until ``stop``."""
@@ -345,6 +454,8 @@ class ConveyorNodeCore:
     def _on_reset(self, request, response):
         with self._lock:
             ok, message = self.backend.reset()
+            if ok:
+                self._travel_fault = ''  # the next period judges the position afresh
             if ok and self._recorder is not None:  # one continuous run per file
                 self._recorder.next_file()
                 message += f'; recording goes on in the next file after {self._recorder.path}'
@@ -515,8 +626,10 @@ class ConveyorNodeCore:
             self.backend.write(voltage)
             self.backend.update(self.period)
             feedback = self.backend.read()
-            applied = self.backend.applied_voltage()
+            self._judge_travel(feedback.load_position)
+            applied = 0.0 if self._travel_fault else self.backend.applied_voltage()
             fault = self.backend.fault()
+            travel = self._travel_fault
             self._cycles += 1
             # the stamp of this period's state, with the count (diagnostics read both together)
             stamp_ns = self.stamp_ns(feedback)
@@ -531,6 +644,13 @@ class ConveyorNodeCore:
             if fault:
                 self.node.get_logger().error(fault)
             self._fault_logged = fault
+        if travel != self._travel_logged:
+            if travel:
+                self.node.get_logger().error(travel)
+            else:
+                self.node.get_logger().info(f'travel limit fault cleared: load back within '
+                                            f'{self.settings.travel_limits()}')
+            self._travel_logged = travel
         self.publish_state(feedback, applied, stamp_ns, period_ns)
         if fresh:  # a command that arrived since the last cycle: its way to the published state
             self._command_path.append(time.monotonic() - received)
@@ -596,10 +716,16 @@ class ConveyorNodeCore:
             trip = self.watchdog_trip
             paused = self._paused
             cycles, stamp_ns = self._cycles, self._last_stamp_ns
+            travel, travel_faults = self._travel_fault, self._travel_faults
+            trip_position = self._travel_trip_position
+            limits = self.settings
         lateness = np.array(self._lateness) if self._lateness else np.zeros(1)
         path = np.array(self._command_path) if self._command_path else np.zeros(1)
         level = int(status.health)
         messages = [status.message]
+        if travel:
+            level = max(level, int(Health.ERROR))
+            messages.insert(0, travel)
         if tripped or (timeout > 0 and command.count == 0):
             level = max(level, int(Health.WARN))
             messages.append(f'watchdog: no command for > {timeout:g} s, holding 0 V')
@@ -636,6 +762,12 @@ class ConveyorNodeCore:
             'drift_min': self._drift[0],
             'drift_max': self._drift[1],
             'paused': paused,
+            'travel_limit': ('tripped' if travel else 'off' if limits.travel_limits() == 'off'
+                             else 'ok'),
+            'travel_limits': limits.travel_limits(),
+            'travel_limit_fault': travel,
+            'travel_limit_faults': travel_faults,
+            'travel_limit_trip_position': trip_position,
             **status.values,
         }
         recorder = self._recorder

@@ -203,7 +203,8 @@ class DriverNode(LifecycleNode):
         return response
 
     def _on_recover(self, request, response):
-        response.success, response.message = self.backend.recover()
+        # the interface's travel-limit fault (refused while the load is outside), then the drive's
+        response.success, response.message = self.interface.recover()
         return response
 
 

@@ -22,7 +22,10 @@ class SimulatorNode(Node):
 
     def __init__(self, **node_options):
         super().__init__(self.NODE_NAME, **node_options)
-        self.interface = ConveyorNodeCore(self, self._make_backend)
+        # a travel-limit fault ends once the load is back inside (the belt's springs, a
+        # ~/reset): the simulator has no ~/recover
+        self.interface = ConveyorNodeCore(self, self._make_backend,
+                                          travel_limit_clears_inside=True)
 
     def start(self) -> None:
         """Run the plant (after construction, so that a signal meanwhile finds a whole node)."""
