@@ -17,6 +17,7 @@ from __future__ import annotations
 import abc
 import collections
 import logging
+import math
 import threading
 import time
 import typing
@@ -43,6 +44,56 @@ def make_plant(params_file: str | None = None, step: float = 1e-3, model: str = 
     return plant
 
 
+class CurrentLoop:
+    """A drive's current loop: a PI on the armature current whose output is the armature
+    voltage, limited to +-``voltage_limit`` (the supply), with anti-windup.
+
+    Tuned as drives tune theirs, by pole-zero cancellation on the motor's R and L, here exactly
+    for the zero-order hold of one step of ``h`` s (the voltage is held over each step): the
+    PI's zero cancels the armature's pole a = exp(-R h / L), and the closed loop from target
+    to current is first order with its pole at exp(-2 pi ``bandwidth`` h), so the current
+    follows a step of the target with the time constant 1 / (2 pi ``bandwidth``) and no
+    overshoot, at any step length. The back-emf K_b omega is a disturbance the integrator
+    takes up. While the voltage is at its limit the integrator holds where integrating would
+    push it further (conditional integration)."""
+
+    def __init__(self, resistance: float, inductance: float, bandwidth: float,
+                 voltage_limit: float):
+        for name, value in (('resistance', resistance), ('inductance', inductance),
+                            ('bandwidth', bandwidth), ('voltage_limit', voltage_limit)):
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f'current loop: {name} {value!r} must be positive and finite')
+        self.resistance, self.inductance = resistance, inductance
+        self.bandwidth, self.voltage_limit = bandwidth, voltage_limit
+        self._gains: dict[float, tuple[float, float]] = {}
+        self.integral = 0.0  # V
+
+    def gains(self, h: float) -> tuple[float, float]:
+        """(proportional gain V/A, integral gain V/A per step) for steps of ``h`` s."""
+        gains = self._gains.get(h)
+        if gains is None:
+            a = math.exp(-self.resistance * h / self.inductance)
+            p = math.exp(-2.0 * math.pi * self.bandwidth * h)
+            gains = self._gains[h] = (self.resistance * (1.0 - p) / (1.0 - a),
+                                      self.resistance * (1.0 - p))
+        return gains
+
+    def reset(self) -> None:
+        self.integral = 0.0
+
+    def update(self, target: float, current: float, h: float) -> float:
+        """The voltage to hold over the next ``h`` s for the ``target`` current (A), from the
+        measured ``current`` (A)."""
+        kp, ki = self.gains(h)
+        error = target - current
+        wanted = kp * error + self.integral
+        limit = self.voltage_limit
+        volts = min(max(wanted, -limit), limit)
+        if volts == wanted or (wanted > limit) != (error > 0):
+            self.integral = min(max(self.integral + ki * error, -limit), limit)
+        return volts
+
+
 class DriveEmulator(abc.ABC):
     """Shared by both emulators: bus, plant, real-time thread, command record, frame injection."""
 
@@ -57,6 +108,8 @@ class DriveEmulator(abc.ABC):
         self._status_enabled = True
         #: decoded volts of the last command frame received, its monotonic time, and count
         self.last_command_volts: float | None = None
+        #: N m of the last torque command received (a drive in a torque mode), None before one
+        self.last_command_torque: float | None = None
         self.last_command_time: float | None = None
         self.commands_received = 0
         self._applied_voltage = 0.0
@@ -128,15 +181,16 @@ class DriveEmulator(abc.ABC):
         drive applies, then send the status frames that are due."""
         with self._lock:
             self._supervise(time.monotonic())  # watchdogs act before the power stage
-            volts = self._voltage()
+            plant_step = getattr(self.plant, 'step', dt) or dt
+            duration = max(1, round(dt / plant_step)) * plant_step
+            volts = self._power_stage(duration)
             self.applied_voltage = volts
             if self._applied_range is None:
                 self._applied_range = [volts, volts]
             else:
                 self._applied_range = [min(self._applied_range[0], volts),
                                        max(self._applied_range[1], volts)]
-            plant_step = getattr(self.plant, 'step', dt) or dt
-            self.plant.advance(volts, max(1, round(dt / plant_step)) * plant_step)
+            self.plant.advance(volts, duration)
             self.steps += 1
             if self._status_enabled:
                 self._send_status(self.plant.time)
@@ -185,6 +239,12 @@ class DriveEmulator(abc.ABC):
         for listener in self.command_listeners:
             listener(volts)
 
+    def _record_torque_command(self, torque: float) -> None:
+        """A torque command (N m) received: counted with the voltage commands."""
+        self.last_command_torque = torque
+        self.last_command_time = time.monotonic()
+        self.commands_received += 1
+
     def _send(self, msg: can.Message) -> bool:
         return self.bus.send(msg)
 
@@ -219,6 +279,11 @@ class DriveEmulator(abc.ABC):
     @abc.abstractmethod
     def _voltage(self) -> float:
         """The voltage the power stage applies now."""
+
+    def _power_stage(self, duration: float) -> float:
+        """The voltage the power stage applies over the plant's next ``duration`` s (one
+        `step`): `_voltage` unless the drive runs a loop of its own there (a current loop)."""
+        return self._voltage()
 
     @abc.abstractmethod
     def _supervise(self, now: float) -> None:
