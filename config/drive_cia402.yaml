@@ -36,6 +36,7 @@
       tpdo1_sync_every: 1  # Sync mode: TPDO1 (position + velocity) is sent after every N-th SYNC (transmission type N) (1..240)
       tpdo2_sync_every: 2  # Sync mode: TPDO2 (statusword + current) is sent after every N-th SYNC (transmission type N) (1..240)
       sync_timeout: 0.1  # Sync mode: the emulated drive faults (sync loss, 0 V, EMCY) when SYNC is silent this long while enabled; a real drive's own setting is in its manual; 0 = off [s] (0.0..60.0)
+      current_loop_bandwidth: 100.0  # Torque mode (CST): bandwidth of the emulated drive's current loop, which turns the target torque into the armature voltage; a real drive's is in its tuning [Hz] (1.0..1000.0)
       tpdo_period: 0.005  # Event mode: event timer of the feedback TPDOs [s] (0.001..1.0)
       command_timeout: 0.1  # RPDO deadline set in the drive (0x1400:05): it faults when no command arrives this long while enabled; 0 = off [s] (0.0..60.0)
       voltage_index: 8192  # 0x2000: Object the voltage command is written to (vendor specific for brushed DC drives) (0..65535)

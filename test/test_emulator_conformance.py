@@ -7,6 +7,8 @@ through its `state` setter, with the controlword and statusword by SDO (nothing 
 PDO (RPDO1 = controlword + voltage command, TPDO1 = statusword + position, TPDO2 = velocity +
 current): one object dictionary must be behind both, with the statusword true at every moment,
 NMT transitions included (docs/drive-setup.md, "The emulated drive's object dictionary").
+In cyclic synchronous torque (CST) it sets the mode through its `op_mode` and commands the
+target torque by a synchronous RPDO under its own SYNC producer.
 """
 import math
 
@@ -17,12 +19,16 @@ from canopen.sdo.exceptions import SdoAbortedError, SdoCommunicationError
 
 from conveyor_ros.drive.bus import BusConfig
 from conveyor_ros.drive.cia402.config import Cia402Config
+from conveyor_ros.drive.cia402.state import MODE_CST, MODE_VOLTAGE
 from conveyor_ros.drive.emulation import EMCY_CURRENT, Cia402DriveEmulator, make_plant
 from conveyor_ros.drive.testing import unique_channel, wait_until
 
 pytestmark = pytest.mark.timeout(60)
 
 CONFIG = Cia402Config()  # the emulated drive's defaults: node 1, 1000 counts per volt
+#: for the tests under canopen's SYNC producer: a thread of this loaded machine's, which may
+#: fall silent for longer than the default 0.1 s sync loss limit; nothing here tests that limit
+SYNC_CONFIG = Cia402Config(sync_timeout=5.0)
 NODE = CONFIG.node_id
 ACCESS = ['sdo', 'pdo']  # how the controlword, statusword, command and feedback travel
 #: statusword of each state as the drive sends it: canopen's state bits, bit 9 (remote), and
@@ -39,9 +45,11 @@ def plant():
 
 @pytest.fixture
 def drive(plant, request):
+    """The emulated drive (config: CONFIG, or the test's indirect parameter)."""
     plant.reset()
     channel = unique_channel(request.node.name)
-    emulator = Cia402DriveEmulator(plant, BusConfig(interface='virtual', channel=channel), CONFIG)
+    config = getattr(request, 'param', CONFIG)
+    emulator = Cia402DriveEmulator(plant, BusConfig(interface='virtual', channel=channel), config)
     emulator.open()
     emulator.start(500.0)
     emulator.channel = channel
@@ -66,6 +74,7 @@ def master(network):
     node.TIMEOUT_SWITCH_STATE_SINGLE = 2.0
     node.TIMEOUT_SWITCH_STATE_FINAL = 4.0
     node.TIMEOUT_CHECK_TPDO = 1.0
+    node.TIMEOUT_SWITCH_OP_MODE = 2.0
     return node
 
 
@@ -78,15 +87,7 @@ def map_pdos(node: BaseNode402, access: str) -> None:
     wanted = {'pdo': [(node.tpdo, {1: [0x6041, 0x6064], 2: [0x606C, 0x6078]}),
                       (node.rpdo, {1: [0x6040, 0x2000]})],
               'sdo': [(node.tpdo, {}), (node.rpdo, {})]}[access]
-    for maps, numbers in wanted:
-        for number, pdo_map in maps.map.items():
-            pdo_map.clear()
-            pdo_map.enabled = number in numbers
-            pdo_map.trans_type = 255
-            pdo_map.event_timer = 10 if maps is node.tpdo else 0
-            for index in numbers.get(number, []):
-                pdo_map.add_variable(index)
-        maps.save()
+    save_pdos(node, wanted, 255)
     node.setup_402_state_machine()  # reads the PDO configuration back over SDO
     if access == 'pdo':
         assert 0x6040 in node.rpdo_pointers and 0x6041 in node.tpdo_values
@@ -94,6 +95,20 @@ def map_pdos(node: BaseNode402, access: str) -> None:
         assert not node.rpdo_pointers and not node.tpdo_values
     node.nmt.state = 'OPERATIONAL'
     wait_for_state(node, access, 'SWITCH ON DISABLED')
+
+
+def save_pdos(node: BaseNode402, wanted, trans_type: int) -> None:
+    """Map ``wanted`` ([(maps, {number: [index, ...]})]) over SDO, every other PDO disabled:
+    transmission type ``trans_type``, TPDO event timer 10 ms where not synchronous."""
+    for maps, numbers in wanted:
+        for number, pdo_map in maps.map.items():
+            pdo_map.clear()
+            pdo_map.enabled = number in numbers
+            pdo_map.trans_type = trans_type
+            pdo_map.event_timer = 10 if maps is node.tpdo and trans_type > 240 else 0
+            for index in numbers.get(number, []):
+                pdo_map.add_variable(index)
+        maps.save()
 
 
 def master_state(node: BaseNode402, access: str) -> str:
@@ -319,3 +334,91 @@ def test_fault_and_fault_reset(drive, master, access):
     assert node.sdo[0x2000].raw == 0 and drive.applied_voltage == 0.0  # the fault cleared it
     command(node, access, 6.0)
     wait_for_volts(drive, 6.0)
+
+
+# modes of operation: cyclic synchronous torque -------------------------------------------------
+SYNC_PERIOD = 0.01  # s, canopen's SYNC producer and the periodic RPDO
+
+
+def applied_torques(drive) -> set:
+    """The target torques (per mille) the drive applied at a SYNC so far."""
+    with drive._lock:  # a snapshot: the drive's receive thread appends under it
+        return {entry['target_torque'] for entry in drive.sync_log}
+
+
+@pytest.mark.parametrize('drive', [SYNC_CONFIG], indirect=True, ids=['sync'])
+def test_cst_by_op_mode_and_a_synchronous_rpdo_under_canopens_sync(drive, network, master):
+    """CST through canopen's own op_mode; the target torque by a synchronous RPDO (type 1)
+    applied at canopen's SYNC: the torque actual follows it and the motor turns its way."""
+    node = master
+    node.nmt.state = 'PRE-OPERATIONAL'
+    node.tpdo.read()
+    node.rpdo.read()
+    save_pdos(node, [(node.tpdo, {1: [0x6041, 0x6077], 2: [0x606C, 0x6078]}),
+                     (node.rpdo, {1: [0x6040, 0x6071]})], 1)
+    node.setup_402_state_machine()
+    rpdo = node.rpdo_pointers[0x6071].pdo_parent
+    assert rpdo.is_periodic  # synchronous: canopen leaves its transmission to us
+    network.sync.start(SYNC_PERIOD)
+    rpdo.start(SYNC_PERIOD)
+    try:
+        node.nmt.state = 'OPERATIONAL'
+        wait_for_state(node, 'pdo', 'SWITCH ON DISABLED')
+        assert node.sdo[0x6061].raw == MODE_VOLTAGE  # the power-up mode
+        assert node.is_op_mode_supported('CYCLIC SYNCHRONOUS TORQUE')
+        node.op_mode = 'CYCLIC SYNCHRONOUS TORQUE'  # 0x6060 by SDO, 0x6061 read back
+        assert node.op_mode == 'CYCLIC SYNCHRONOUS TORQUE'
+        assert node.sdo[0x6060].raw == node.sdo[0x6061].raw == MODE_CST
+        node.state = 'OPERATION ENABLED'
+        assert_true_statusword(node, drive, 'OPERATION ENABLED')
+        rated = node.sdo[0x6076].raw / 1000.0  # N m
+        assert rated > 0 and node.sdo[0x6072].raw >= 200
+        for target, sign in ((200, 1), (-200, -1)):  # per mille of the rated torque
+            node.rpdo_pointers[0x6071].raw = target  # the periodic RPDO carries it from now
+            wait_until(lambda target=target: abs(node.tpdo_values[0x6077] - target) <= 10, 10.0)
+            wait_until(lambda sign=sign: sign * node.tpdo_values[0x606C] > 1000, 10.0)
+            assert sign * drive.plant.motor_velocity > 0
+            # applied at a SYNC (the RPDO is synchronous), and the drive's torque is K_m i_a
+            assert target in applied_torques(drive)
+            assert drive.last_command_torque == pytest.approx(target / 1000.0 * rated)
+            torque = drive.plant.motor_torque / rated * 1000.0
+            assert abs(torque - target) <= 10, torque
+        node.state = 'SWITCHED ON'  # leaving OPERATION ENABLED clears the target torque
+        assert_true_statusword(node, drive, 'SWITCHED ON')
+        wait_for_volts(drive, 0.0)
+        assert node.sdo[0x6071].raw == 0
+    finally:
+        rpdo.stop()
+        network.sync.stop()
+
+
+def test_mode_changes_by_sdo(drive, master):
+    """0x6502 advertises the two modes and canopen refuses the others itself; the drive
+    refuses an unsupported 0x6060 and changes mode at once, in any state, commands at 0."""
+    node = master
+    map_pdos(node, 'sdo')
+    assert node.sdo[0x6502].raw == 0x00010200  # bit 9 CST, bit 16 the voltage mode
+    with pytest.raises(TypeError):
+        node.op_mode = 'PROFILED POSITION'
+    with pytest.raises(SdoAbortedError) as refused:
+        node.sdo[0x6060].raw = 1  # profile position: not this drive's
+    assert refused.value.code == 0x06090030
+    assert node.sdo[0x6060].raw == node.sdo[0x6061].raw == MODE_VOLTAGE
+    enable(node, drive, 'sdo')
+    node.sdo[0x2000].raw = 6000
+    wait_for_volts(drive, 6.0)
+    node.sdo[0x6060].raw = MODE_CST  # enabled: at once, with 0 torque
+    assert node.sdo[0x6061].raw == MODE_CST and node.sdo[0x2000].raw == 0
+    assert node.sdo[0x6071].raw == 0
+    node.sdo[0x2000].raw = 6000  # not this mode's command: stored, not applied
+    wait_until(lambda: abs(drive.plant.armature_current) < 0.01, 10.0)
+    assert abs(node.sdo[0x6077].raw) <= 10
+    node.sdo[0x6071].raw = 500
+    wait_until(lambda: abs(node.sdo[0x6077].raw - 500) <= 10, 10.0)
+    node.sdo[0x6060].raw = MODE_VOLTAGE  # and back: 0 V until a new voltage command
+    wait_for_volts(drive, 0.0)
+    assert node.sdo[0x6071].raw == 0 and drive.state == 'OPERATION ENABLED'
+    node.sdo[0x6060].raw = MODE_CST
+    node.nmt.state = 'RESET'  # every object back to its EDS value: the power-up mode
+    wait_until(lambda: drive.node.nmt.state == 'PRE-OPERATIONAL', 5.0)
+    assert node.sdo[0x6061].raw == MODE_VOLTAGE

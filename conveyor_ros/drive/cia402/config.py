@@ -102,6 +102,11 @@ class Cia402Config(DriveConfig):
                                 'EMCY) when SYNC is silent this long while enabled; a real '
                                 "drive's own setting is in its manual; 0 = off", unit='s',
                                 min=0.0, max=60.0)
+    current_loop_bandwidth: float = param(100.0, 'Torque mode (CST): bandwidth of the '
+                                          "emulated drive's current loop, which turns "
+                                          'the target torque into the armature voltage; '
+                                          "a real drive's is in its tuning", unit='Hz',
+                                          min=1.0, max=1000.0)
     tpdo_period: float = param(0.005, 'Event mode: event timer of the feedback TPDOs', unit='s',
                                min=0.001, max=1.0)
     command_timeout: float = param(0.1, 'RPDO deadline set in the drive (0x1400:05): it faults '

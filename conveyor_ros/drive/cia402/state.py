@@ -11,7 +11,7 @@ statusword a drive sends in each state. No ROS imports.
 from __future__ import annotations
 
 from canopen.nmt import NMT_COMMANDS
-from canopen.profiles.p402 import State402
+from canopen.profiles.p402 import OperationMode, State402
 
 #: bit 7: fault reset (transition 15; canopen names the code CW_SWITCH_ON_DISABLED)
 CW_FAULT_RESET = State402.CW_SWITCH_ON_DISABLED
@@ -81,3 +81,15 @@ def _device_transitions() -> dict[tuple[str, str], str]:
 #: (state, command) -> next state: transitions 2-12 and 16 (1, 13, 14 happen by themselves,
 #: 15 is the fault reset)
 TRANSITIONS = _device_transitions()
+
+
+# modes of operation (0x6060 / 0x6061) and supported drive modes (0x6502) ----------------------
+#: cyclic synchronous torque (CiA 402 mode 10): target torque 0x6071 applied at each SYNC
+MODE_CST = OperationMode.CYCLIC_SYNCHRONOUS_TORQUE
+#: the emulated drive's voltage mode (manufacturer specific, a negative mode number): the
+#: vendor voltage command (0x2000 in the shipped EDS) at the armature; its power-up mode
+MODE_VOLTAGE = -1
+#: 0x6502 bits: CST as CiA 402 (and canopen's ``BaseNode402.is_op_mode_supported``) has it,
+#: bit 9; the voltage mode in the manufacturer specific bits 16-31, bit 16
+SUPPORTED_CST = OperationMode.SUPPORTED['CYCLIC SYNCHRONOUS TORQUE']
+SUPPORTED_VOLTAGE = 1 << 16

@@ -3,10 +3,16 @@
 state modules, never the master. No ROS imports.
 
 One object dictionary is behind SDO and PDO access, as in a real drive: the live objects
-(statusword, controlword, error code and register, the voltage command and the actual values)
-are read through the LocalNode's SDO read callback, which the TPDOs use too, and every write,
-by SDO or by RPDO, goes through its write callback. What the drive does on NMT transitions is
-described in docs/drive-setup.md ("The emulated drive's object dictionary").
+(statusword, controlword, error code and register, the mode of operation, the voltage and
+torque commands and the actual values) are read through the LocalNode's SDO read callback,
+which the TPDOs use too, and every write, by SDO or by RPDO, goes through its write callback.
+
+Two modes of operation (0x6060 / 0x6061, advertised in 0x6502): the voltage mode (-1,
+manufacturer specific, the power-up mode), where the power stage applies the vendor voltage
+command (0x2000), and cyclic synchronous torque (CST, 10), where a current loop turns the
+target torque 0x6071 into the armature voltage. What the drive does on mode changes and NMT
+transitions, and its scaling, is described in docs/drive-setup.md ("The emulated drive's
+object dictionary").
 """
 from __future__ import annotations
 
@@ -33,12 +39,14 @@ from conveyor_ros.drive.cia402.network import BusNetwork
 from conveyor_ros.drive.cia402.state import (
     CW_FAULT_RESET,
     FAULT_STATES,
+    MODE_CST,
+    MODE_VOLTAGE,
     STATUSWORDS,
     SW_REMOTE,
     TRANSITIONS,
     controlword_command,
 )
-from conveyor_ros.drive.emulation.base import DriveEmulator
+from conveyor_ros.drive.emulation.base import CurrentLoop, DriveEmulator
 
 logger = logging.getLogger(__name__)
 
@@ -102,6 +110,13 @@ ERR_GENERIC, ERR_CURRENT, ERR_COMMUNICATION = 0x01, 0x02, 0x10
 ABORT_DEVICE_STATE = 0x08000022
 ABORT_NO_OBJECT = 0x06020000  # object does not exist in the object dictionary
 ABORT_NOT_MAPPABLE = 0x06040041  # object cannot be mapped to the PDO
+ABORT_VALUE_RANGE = 0x06090030  # value range of parameter exceeded (an unsupported mode)
+#: the modes of operation this drive has (0x6502 advertises them: bit 16 and bit 9)
+MODES = (MODE_VOLTAGE, MODE_CST)
+#: objects of the torque mode (CiA 402): target torque, max torque, rated torque, torque actual
+TARGET_TORQUE, MAX_TORQUE, RATED_TORQUE, TORQUE_ACTUAL = 0x6071, 0x6072, 0x6076, 0x6077
+MODES_OF_OPERATION, MODES_DISPLAY = 0x6060, 0x6061
+SUPPLY_VOLTAGE = 24.0  # V, the power stage's supply: the current loop's voltage limit
 #: CiA 301 communication profile area: what an NMT reset communication restores
 COMMUNICATION_AREA = range(0x1000, 0x2000)
 #: states a controlword may not command outside NMT OPERATIONAL (the power stage is off there)
@@ -117,14 +132,27 @@ class Cia402DriveEmulator(DriveEmulator):
     loss; RPDO deadline (0x1400:05) likewise; EMCY on every fault; TPDOs as mapped by the master;
     the voltage command object written by SDO or RPDO; one object dictionary behind both.
 
+    Modes of operation 0x6060 (by SDO or RPDO; 0x6061 shows the mode in effect): -1, the
+    voltage mode, at power-up: the power stage applies the voltage command; 10, CST: a
+    `CurrentLoop` (bandwidth ``config.current_loop_bandwidth``, voltage limit
+    ``supply_voltage``) drives the armature current to target torque 0x6071 / K_m (the
+    plant's torque constant), 0x6071 and the torque actual 0x6077 in per mille of the rated
+    torque 0x6076, limited by the max torque 0x6072. A mode change takes effect at once in any
+    state, both commands at 0; a mode the drive lacks is refused (SDO abort 0x06090030).
+
     Synchronous PDOs (transmission type 0..240) as CiA 301 has them: a synchronous RPDO is held
     and applied at the next SYNC (COB-ID 0x1005), a TPDO of type N is sampled and sent right
     after every N-th SYNC. While such PDOs are in use and the drive is enabled, SYNC silent
     longer than ``config.sync_timeout`` is a sync loss: 0 V, FAULT, EMCY 0x8100.
     """
 
-    def __init__(self, plant, bus_config: BusConfig, config: Cia402Config | None = None):
+    def __init__(self, plant, bus_config: BusConfig, config: Cia402Config | None = None,
+                 supply_voltage: float = SUPPLY_VOLTAGE):
         self.config = config = config or Cia402Config()
+        params = plant.params  # the motor the drive is tuned for: R, L, K_m of Table 1
+        self._loop = CurrentLoop(params.resistance, params.inductance,
+                                 config.current_loop_bandwidth, supply_voltage)
+        self._torque_constant = params.torque_constant
         nid = config.node_id
         filters = [{'can_id': cob, 'can_mask': 0x7FF, 'extended': False}
                    for cob in (0x000, 0x600 + nid, 0x200 + nid, 0x300 + nid, 0x400 + nid,
@@ -144,6 +172,11 @@ class Cia402DriveEmulator(DriveEmulator):
         self.state = 'NOT READY TO SWITCH ON'
         self._controlword = 0
         self._command_volts = 0.0
+        self._mode = MODE_VOLTAGE  # 0x6060 and 0x6061: a change takes effect at once
+        self._target_torque = 0  # 0x6071, per mille of the rated torque
+        self._max_torque = 0  # 0x6072, per mille of the rated torque
+        self._rated_torque = 0.0  # N m, 0x6076
+        self._loop_volts = 0.0  # what the current loop applies (CST)
         self._fault_persistent = False
         self._fault_code = 0
         self._error_register = 0
@@ -166,8 +199,38 @@ class Cia402DriveEmulator(DriveEmulator):
         self._sync_count = 0
         self._last_sync: float | None = None
         #: one record per SYNC received (tests and tools watch): its receive time, whether a
-        #: command was applied at it (and the volts), the actual values sampled right after it
+        #: command was applied at it (and the volts and the target torque in per mille then),
+        #: the actual values sampled right after it
         self.sync_log: collections.deque = collections.deque(maxlen=10000)
+        #: the live objects at sub-index 0 that are no configured object: their readers
+        self._live = {0x6041: self._statusword, 0x6040: lambda: self._controlword,
+                      0x603F: lambda: self._fault_code, 0x1001: lambda: self._error_register,
+                      MODES_OF_OPERATION: lambda: self._mode, MODES_DISPLAY: lambda: self._mode,
+                      TARGET_TORQUE: lambda: self._target_torque,
+                      TORQUE_ACTUAL: self._torque_actual}
+        self._load_parameters()
+
+    def _stored(self, index: int, fallback):
+        """An object's value in the data store, else in the EDS; ``fallback`` where the EDS
+        lacks it (not the live value `_on_read` gives)."""
+        try:
+            obj = self.node.object_dictionary[index]
+        except KeyError:
+            return fallback
+        raw = self.node.data_store.get(index, {}).get(0)
+        if raw is not None:
+            return obj.decode_raw(raw)
+        value = obj.value if obj.value is not None else obj.default
+        return fallback if value is None else value
+
+    def _load_parameters(self) -> None:
+        """The mode and the torque scaling from the object dictionary: at power-up and after
+        a reset node (every object back to its EDS value)."""
+        mode = self._stored(MODES_OF_OPERATION, MODE_VOLTAGE)
+        self._mode = mode if mode in MODES else MODE_VOLTAGE
+        self._max_torque = self._stored(MAX_TORQUE, 0)
+        self._rated_torque = self._stored(RATED_TORQUE, 0) / 1000.0  # mN m -> N m
+        self._zero_commands()
 
     # the object dictionary: live objects
     def _statusword(self) -> int:
@@ -187,13 +250,20 @@ class Cia402DriveEmulator(DriveEmulator):
             return plant.armature_current / cfg.current_amps_per_count
         return plant.load_position / cfg.load_metres_per_count  # 'load'
 
+    def _torque_actual(self) -> int:
+        """0x6077: K_m i_a in per mille of the rated torque (INTEGER16)."""
+        if not self._rated_torque:
+            return 0
+        value = self._torque_constant * self.plant.armature_current / self._rated_torque * 1e3
+        return int(min(max(round(value), -0x8000), 0x7FFF))
+
     def _on_read(self, index, subindex, od):
         """SDO read callback (SDO uploads and the TPDOs): the live objects, None for the rest
         (canopen then answers from its data store or the EDS default)."""
         with self._lock:
-            if subindex == 0 and index in (0x6041, 0x6040, 0x603F, 0x1001):
-                return {0x6041: self._statusword(), 0x6040: self._controlword,
-                        0x603F: self._fault_code, 0x1001: self._error_register}[index]
+            reader = self._live.get(index) if subindex == 0 else None
+            if reader is not None:
+                return reader()
             name = self._keys.get((index, subindex))
             if name is None:
                 return None
@@ -204,7 +274,7 @@ class Cia402DriveEmulator(DriveEmulator):
         with self._lock:
             if self.state == 'NOT READY TO SWITCH ON':
                 self.state = 'SWITCH ON DISABLED'  # transition 1 happens by itself
-            self._command_volts = 0.0
+            self._zero_commands()
         self.node.nmt.send_command(0x81)  # INITIALISING: sends the boot-up message
         self.node.nmt.send_command(0x80)  # PRE-OPERATIONAL: starts the 0x1017 heartbeat
 
@@ -236,6 +306,7 @@ class Cia402DriveEmulator(DriveEmulator):
                 self._pdo_dirty = True
                 if command == 0x81:  # every object back to its EDS value, the fault cleared
                     self.node.data_store.clear()
+                    self._load_parameters()  # the power-up mode, the EDS max torque
                     if self.state in FAULT_STATES and self._fault_persistent:
                         refault = (self._fault_code, self._error_register)  # cause persists
                     self._fault_code = self._error_register = 0
@@ -252,7 +323,7 @@ class Cia402DriveEmulator(DriveEmulator):
     def _leave_operational(self) -> None:
         if self.state in _SWITCHED_ON_STATES:
             self._set_state('SWITCH ON DISABLED')
-        self._command_volts = 0.0
+        self._zero_commands()
         self._tpdos = []
         self._sync_tpdos = []
         self._sync_rpdo, self._last_sync = None, None
@@ -268,6 +339,13 @@ class Cia402DriveEmulator(DriveEmulator):
                 volts = od.decode_raw(data) / self.config.voltage_counts_per_volt
                 self._command_volts = volts
                 self._record_command(volts)
+            elif index == MODES_OF_OPERATION and subindex == 0:
+                self._set_mode(od.decode_raw(data))
+            elif index == TARGET_TORQUE and subindex == 0:
+                self._target_torque = od.decode_raw(data)
+                self._record_torque_command(self._target_torque / 1e3 * self._rated_torque)
+            elif index == MAX_TORQUE and subindex == 0:
+                self._max_torque = od.decode_raw(data)
             elif index == 0x1016 and subindex == 1:
                 value = struct.unpack('<I', bytes(data).ljust(4, b'\0'))[0]
                 node, ms = (value >> 16) & 0x7F, value & 0xFFFF
@@ -379,13 +457,34 @@ class Cia402DriveEmulator(DriveEmulator):
                 return False
         return True
 
+    def _set_mode(self, mode: int) -> None:
+        """0x6060 written: a mode this drive has takes effect at once, in any state, with
+        both commands at 0 (enabled, the power stage applies 0 V, or holds 0 torque, until
+        the master commands in the new mode); any other is refused."""
+        if mode not in MODES:
+            raise SdoAbortedError(ABORT_VALUE_RANGE)
+        if mode != self._mode:
+            self._mode = mode
+            self._zero_commands()
+            self.applied_voltage = self._voltage()
+
+    def _zero_commands(self) -> None:
+        """Both modes' commands to 0 and the current loop reset (an exit from OPERATION
+        ENABLED, a fault, a mode change)."""
+        self._command_volts = 0.0
+        self._target_torque = 0
+        self._loop.reset()
+        self._loop_volts = 0.0
+
     def _on_rpdo(self, pdo_map) -> None:
         """An RPDO writes its objects into the object dictionary as SDO downloads would, the
-        controlword last: a frame that disables the drive leaves the command at 0."""
+        mode of operation first and the controlword last: a frame that disables the drive
+        leaves the command at 0, and a frame that changes the mode commands in the new one."""
         with self._lock:
             if self.node.nmt.state != 'OPERATIONAL':
                 return
-            variables = sorted(pdo_map, key=lambda var: (var.index, var.subindex) == (0x6040, 0))
+            order = {(MODES_OF_OPERATION, 0): -1, (0x6040, 0): 1}
+            variables = sorted(pdo_map, key=lambda var: order.get((var.index, var.subindex), 0))
             writes = [(var.index, var.subindex, bytes(var.get_data())) for var in variables]
             self._last_rpdo = time.monotonic()
             if pdo_map.trans_type in SYNC_TYPES:
@@ -423,6 +522,7 @@ class Cia402DriveEmulator(DriveEmulator):
             self.sync_log.append({
                 'time': timestamp, 'count': self._sync_count,
                 'applied_volts': None if writes is None else self._command_volts,
+                'target_torque': None if writes is None else self._target_torque,
                 'motor_angle': plant.motor_angle, 'motor_velocity': plant.motor_velocity,
                 'armature_current': plant.armature_current})
             if not self._status_enabled:
@@ -442,13 +542,11 @@ class Cia402DriveEmulator(DriveEmulator):
         packer = pdo_struct(pdo_map)
         if packer is None:
             return None
-        fixed = {0x6041: self._statusword, 0x6040: lambda: self._controlword,
-                 0x603F: lambda: self._fault_code, 0x1001: lambda: self._error_register}
         readers = []
         for var in pdo_map:
             name = self._keys.get((var.index, var.subindex))
-            if var.subindex == 0 and var.index in fixed:
-                readers.append(fixed[var.index])
+            if var.subindex == 0 and var.index in self._live:
+                readers.append(self._live[var.index])
             elif name is not None:
                 codec = CountCodec(var.od)
                 readers.append(lambda codec=codec, name=name: codec.encode(self._counts(name)))
@@ -509,7 +607,7 @@ class Cia402DriveEmulator(DriveEmulator):
         0 V unless the master writes a new command."""
         if state != 'OPERATION ENABLED':
             if self.state == 'OPERATION ENABLED' or state in FAULT_STATES:
-                self._command_volts = 0.0
+                self._zero_commands()
             # the power stage is off from this moment, not from the next plant step
             self.applied_voltage = 0.0
         self.state = state
@@ -531,7 +629,7 @@ class Cia402DriveEmulator(DriveEmulator):
     def _enter_fault(self, code: int, register: int) -> None:
         if self.state not in FAULT_STATES:
             self._set_state('FAULT REACTION ACTIVE')
-        self._command_volts = 0.0
+        self._zero_commands()
         self._fault_code = code
         self._error_register |= register | ERR_GENERIC
         try:
@@ -576,10 +674,28 @@ class Cia402DriveEmulator(DriveEmulator):
         return self.state
 
     # plant loop
+    def _enabled(self) -> bool:
+        return self.state == 'OPERATION ENABLED' and self.node.nmt.state == 'OPERATIONAL'
+
     def _voltage(self) -> float:
-        if self.state == 'OPERATION ENABLED' and self.node.nmt.state == 'OPERATIONAL':
-            return self._command_volts
-        return 0.0
+        if not self._enabled():
+            return 0.0
+        return self._loop_volts if self._mode == MODE_CST else self._command_volts
+
+    def _power_stage(self, duration: float) -> float:
+        """CST: the current loop's voltage for the next ``duration`` s, for the target torque
+        (limited by 0x6072) over K_m, from the armature current the plant has now."""
+        if self._mode != MODE_CST:
+            return self._voltage()
+        if not self._enabled():
+            self._loop.reset()
+            self._loop_volts = 0.0
+            return 0.0
+        limit = self._max_torque
+        torque = min(max(self._target_torque, -limit), limit) / 1e3 * self._rated_torque
+        self._loop_volts = self._loop.update(torque / self._torque_constant,
+                                             self.plant.armature_current, duration)
+        return self._loop_volts
 
     def _supervise(self, now: float) -> None:
         if self._pdo_dirty and self.node.nmt.state == 'OPERATIONAL':
