@@ -217,8 +217,9 @@ def _driver_detected_in_time(rig, loop, limit, words):
     # late (gap > one period) moves the detection by as much: the loop's own account
     assert silence is not None and silence > limit - PERIOD, loop.fault_at  # not early
     assert silence <= limit + max(PERIOD, gap) + EPS, loop.fault_at
-    stops = [t for t in rig.emulator.stopped_applying if t >= detected - limit]
-    assert stops, ('the emulated drive never stopped applying', loop.fault_at)
+    # the 0 V, disabled frame is on its way: give the drive (its receive thread) time to act
+    stops = wait_until(lambda: [t for t in rig.emulator.stopped_applying
+                                if t >= detected - limit], timeout=2.0)
     # the update that detected it sent the 0 V, disabled frame before it returned (sent_by);
     # the drive acts on it at once (at the SYNC right after it, in sync mode)
     waited, _ = rig.emulator.bus.lateness()
