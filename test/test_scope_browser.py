@@ -448,6 +448,21 @@ def _axes(page) -> dict:
     return page.evaluate(AXES)
 
 
+def _check_settled_axes(page, state: str, timeout: float = 20.0) -> None:
+    """`_check_axes` on a settled signal, once what the plots show has settled too: the plots'
+    own time range can still hold samples from before the signal came to rest (on a loaded
+    machine the page redraws late), which are not the settled signal stretched. A page that
+    stretches a settled signal fails every look until the timeout."""
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            return _check_axes(_axes(page), state, settled=True)
+        except AssertionError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.5)
+
+
 def _check_axes(axes: dict, state: str, settled: bool) -> None:
     """Every plot's tick labels differ and fit; a settled signal is drawn flat in the middle."""
     assert len(axes) == 4, axes
@@ -498,7 +513,7 @@ def test_axes_label_each_tick_distinctly_and_show_a_settled_signal_flat(rig):
     eventually(lambda: page.locator('#answer').inner_text() ==
                'reset: plant back to its initial state', 10, 'the reset answer')
     _wait_settled(page, 'the plant at rest after its reset')
-    _check_axes(_axes(page), 'at rest, 0 V', settled=True)
+    _check_settled_axes(page, 'at rest, 0 V')
 
     rig.set_parameter('command_timeout', 0.0)  # only the page's release ends the step
     try:
@@ -512,7 +527,7 @@ def test_axes_label_each_tick_distinctly_and_show_a_settled_signal_flat(rig):
         rig.set_parameter('command_timeout', 0.2)
     _wait_settled(page, 'the load at rest after the step')
     assert abs(page.evaluate('window.scope.data.x_m[window.scope.data.x_m.length - 1]')) > 0.05
-    _check_axes(_axes(page), 'settled away from 0 after the step, 0 V', settled=True)
+    _check_settled_axes(page, 'settled away from 0 after the step, 0 V')
     assert rig.errors == [], rig.errors
 
 
