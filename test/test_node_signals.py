@@ -249,6 +249,17 @@ def late_watch(self):
 
 
 runmod._SignalWatch._watch = late_watch
+late_wakes = []
+original_wake = runmod.SingleThreadedExecutor.wake
+
+
+def wake(self):
+    if destroyed.is_set() and threading.current_thread().name == 'signal-watch':
+        late_wakes.append(1)  # the watcher wakes an executor whose context is shutting down
+    original_wake(self)
+
+
+runmod.SingleThreadedExecutor.wake = wake
 
 
 def make_node(**kwargs):
@@ -269,7 +280,8 @@ def on_signal(node):
 status = runmod.run(make_node, args=['late_watcher'], on_signal=on_signal,
                     on_exit=lambda node: node.zero())
 time.sleep(0.5)  # the watcher has read the signal by now
-print(f'ON_SIGNAL_CALLS={len(calls)} STATUS={status}', flush=True)
+print(f'ON_SIGNAL_CALLS={len(calls)} LATE_WAKES={len(late_wakes)} STATUS={status}',
+      flush=True)
 '''
 
 
@@ -277,10 +289,13 @@ def test_a_signal_read_after_the_node_is_destroyed_changes_nothing(domain_id):
     """`make run` sends the PID a second SIGINT on its way out; the watcher thread could read
     the first one only after the main thread's handler had ended the spin and the node was
     being destroyed, and then zeroed a destroyed node: "on_signal failed: InvalidHandle(...)".
-    A signal read after on_exit (which zeroed the output) finds no node to act on."""
+    A signal read after on_exit (which zeroed the output) finds no node to act on and no
+    executor to wake: waking one whose context rclpy.try_shutdown is freeing touches native
+    memory (a heap corruption at a driver's SIGTERM was seen once, "malloc_consolidate():
+    unaligned fastbin chunk detected", exit -6)."""
     done = subprocess.run([sys.executable, '-c', LATE_WATCHER], env=ros_env(domain_id),
                           cwd=ROOT, capture_output=True, text=True, timeout=60)
     text = done.stdout + done.stderr
     assert 'on_signal failed' not in text, text
-    assert 'ON_SIGNAL_CALLS=0 STATUS=0' in text, text
+    assert 'ON_SIGNAL_CALLS=0 LATE_WAKES=0 STATUS=0' in text, text
     assert done.returncode == 0, text

@@ -103,11 +103,13 @@ class _SignalWatch:
                     on_signal(node)  # first: zero volts, before anything slow
                 except Exception as error:  # noqa: BLE001 - the watcher must go on
                     print(f'on_signal failed: {error!r}', file=sys.stderr)
-        if executor is not None:
-            try:
-                executor.wake()
-            except Exception:  # noqa: BLE001 - already shut down
-                pass
+            # under the lock too: a wake-up of an executor whose context is being shut down
+            # touches rcl objects being freed (native memory, no Python exception to catch)
+            if executor is not None:
+                try:
+                    executor.wake()
+                except Exception:  # noqa: BLE001 - already shut down
+                    pass
         if self._armed:
             # the signal may have gone to another thread, leaving the main thread in a wait that
             # does not return for it (a lock, a sleep, an SDO reply): send it there too
@@ -122,11 +124,12 @@ class _SignalWatch:
         return self.received is not None or self._interrupted
 
     def release(self) -> None:
-        """Before the node is destroyed: a signal from now on finds no node to act on (the
-        main thread's on_exit has zeroed it; ``make run`` sends a second SIGINT on its way out,
-        which the watcher could read after the main thread's handler had ended the spin)."""
+        """Before the node is destroyed: a signal from now on finds no node to act on and no
+        executor to wake (the main thread's on_exit has zeroed it; ``make run`` sends a second
+        SIGINT on its way out, which the watcher could read after the main thread's handler had
+        ended the spin, and then act on rcl objects being freed)."""
         with self.node_lock:
-            self.node = None
+            self.node = self.executor = None
 
     def disarm(self) -> None:
         """From now on signals change nothing but on_signal: cleanup must run to its end."""
@@ -248,10 +251,10 @@ def run(make_node, args=None, on_exit=None, on_signal=None, start=None,
             raise
     finally:
         watch.disarm()
+        if node is not None and on_exit is not None:
+            on_exit(node)
+        watch.release()  # from here the watcher touches no rcl object
         if node is not None:
-            if on_exit is not None:
-                on_exit(node)
-            watch.release()
             node.destroy_node()
         rclpy.try_shutdown()
         watch.close()
