@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/cli_start.py [--runs 5]
 
 Each command runs ``--runs`` times, interleaved with the baseline (so a busy machine slows
-both alike); the table gives the median wall times and their ratio. The target (issue 20):
+both alike); the table gives the median wall times and their ratio. The target:
 ``conveyor-model --help`` and ``conveyor-model eig`` within 1.5x of the baseline, the imports a
 model's numbers need at all. The node has no ``--help``: its earliest exit is a params file
 that does not exist (after its imports, before rclpy.init).

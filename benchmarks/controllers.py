@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""PID vs state feedback on the nonlinear plant (issue 11, section 3): one table, one figure.
+"""PID vs state feedback on the nonlinear plant: one table, one figure.
 
 0.5 m step of the load from rest, N = 1, 24 V, 1 kHz. The state feedback is the default
 ``conveyor-model design --model linear`` (designed on the nominal N = 1 model; the N = 5 case

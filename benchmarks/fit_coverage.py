@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""How often the fit's 95 % intervals cover the truth (issue 10, section 3: "a 95 % interval").
+"""How often the fit's 95 % intervals cover the truth (what "a 95 % interval" must mean).
 
 The six-parameter recovery of test/test_twin_fit.py (the "true" conveyor far from Table 1,
 N = 1, PRBS +-4 V, a 4096-count encoder, 0.1 mm load noise, white noise on omega and current

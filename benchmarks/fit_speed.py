@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Identification speed (issue 10, section 5): the six-parameter fit on 20 s of 1 kHz data.
+"""Identification speed: the six-parameter fit on 20 s of 1 kHz data.
 
 A synthetic record of the "true" conveyor (Table 1 with spring_k x1.3, spring_b x0.6,
 coulomb_per_kg x1.5, lugre_sigma1 x0.7, viscous_friction x1.4, resistance x1.2; N = 1; PRBS

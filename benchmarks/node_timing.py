@@ -16,11 +16,11 @@ process, commands it and listens. Printed:
   carrying it (median, p99): the node's path plus DDS both ways plus this process's own
   scheduling;
 - CPU use of the node process.
-Floors (issue 3): drift within two periods, lateness p99 within 1.5x the bare loop's,
+Floors: drift within two periods, lateness p99 within 1.5x the bare loop's,
 command-to-state latency median under 2 ms. The bare loop runs at the node's SCHED_FIFO priority
 when the machine grants it (as the node's loop does), else with normal scheduling (printed).
 
-Then as fast as possible (issue 12): N = 1, ``real_time_factor: 0``, ``publish_clock: true``,
+Then as fast as possible: N = 1, ``real_time_factor: 0``, ``publish_clock: true``,
 normal scheduling (a loop that never sleeps must not hold a core at SCHED_FIFO): the simulated
 seconds the node advances per wall second, with nobody subscribed to its state topics and with
 a /clock listener (as a use_sim_time node is), beside the plant stepper alone (one

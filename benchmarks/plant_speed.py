@@ -3,7 +3,7 @@
 
 For N = 1, 10, 50 at the simulator node's step (1 ms), over the 10 s pulse scenario
 (12 V, 0.5 s wide at t = 0.5 s): stepping one step per call, as the node does, versus
-solve_ivp (LSODA, rtol 1e-6) simulating the same 10 s. Floors (issue 2): real-time factor
+solve_ivp (LSODA, rtol 1e-6) simulating the same 10 s. Floors: real-time factor
 >= 20 at N = 1 and >= 2 at N = 50, and faster than solve_ivp at every N.
 
     .venv/bin/python benchmarks/plant_speed.py      (or: make benchmark)

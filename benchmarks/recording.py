@@ -10,7 +10,7 @@ the node's CPU with recording beside the same run without it (same machine, same
 lives in wall time and skips the periods a stall costs it (``skipped_periods``), so the file
 holds the periods it ran: ``cycles``.
 
-Floor (issue 10): 0 dropped records in a 60 s run at 1 kHz.
+Floor: 0 dropped records in a 60 s run at 1 kHz.
 """
 import os
 import sys

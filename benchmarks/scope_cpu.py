@@ -10,7 +10,7 @@ the scope must drop its frames, not wait), or with ``--browser`` one real headle
 held through the scope meanwhile, so the held-voltage path runs too.
 
 Printed: scope CPU in % of one core, states per second the scope took in (its status), frames
-and points per second a reading page got, the stalled page's fate. Target (issue 13): under 15 %.
+and points per second a reading page got, the stalled page's fate. Target: under 15 %.
 
     .venv/bin/python benchmarks/scope_cpu.py [DURATION] [--clients N] [--browser]
 """

@@ -93,7 +93,7 @@ def test_share_holds_package_xml_and_config(workspace):
 
 
 def test_installed_cia402_driver_and_emulator_find_the_eds(workspace):
-    """Issue 8 item 6: the installed copy finds config/cia402_drive.eds in its share folder
+    """The installed copy finds config/cia402_drive.eds in its share folder
     (through the ament index), for the driver's protocol and for the emulator alike."""
     script = ('from conveyor_ros.drive.bus import BusConfig; '
               'from conveyor_ros.drive.cia402 import Cia402Config, Cia402Protocol, '

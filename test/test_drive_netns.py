@@ -14,13 +14,13 @@ SCENARIOS = pathlib.Path(__file__).resolve().parent / 'scenarios' / 'netns_drive
 
 
 def test_undecodable_datagrams_do_not_hold_back_the_frames_behind_them():
-    """Issue 8 item 13: 50 garbage datagrams/s faulted the CiA 402 driver (10 ms each)."""
+    """50 garbage datagrams/s faulted the CiA 402 driver (10 ms each)."""
     run_in_netns(SCENARIOS, 'garbage')
 
 
 @pytest.mark.parametrize('protocol', ['cia402', 'vesc'])
 def test_a_driver_stopped_for_a_second_faults_and_waits_for_recover(protocol):
-    """Issue 8 item 1: SIGSTOP 1 s, SIGCONT: 0 V until ~/recover, whatever the backlog says.
+    """SIGSTOP 1 s, SIGCONT: 0 V until ~/recover, whatever the backlog says.
     Faults before the stall are recovered only as load effects, each with its cause, which
     the run's warnings summary lists; a fault of the product fails the scenario itself."""
     result = run_in_netns(SCENARIOS, 'stall', protocol)

@@ -1,4 +1,4 @@
-"""Drive layer safety (issue 8): feedback times from the frames' receive stamps, a stalled driver
+"""Drive layer safety: feedback times from the frames' receive stamps, a stalled driver
 faults whatever its backlog says, the stale limit's floor in time, an implausible VESC bus
 voltage never reaches a duty, the EDS found (or a one-line error naming drive.eds_file),
 malformed frames at the CiA 402 emulator counted and logged throttled, and an open error that
@@ -121,7 +121,7 @@ def test_a_stalled_driver_faults_whatever_its_backlog_says(request, protocol):
 @pytest.mark.parametrize('protocol', PROTOCOLS)
 def test_a_stalled_control_loop_faults_before_its_next_frame_even_with_fresh_feedback(
         request, protocol):
-    """Issue 8 item 1, the other order: after SIGCONT the receive thread may drain the backlog
+    """The other order: after SIGCONT the receive thread may drain the backlog
     (or only fresh frames may be waiting) before the control loop runs again, so no frame looks
     old or late. The loop's own gap still says the drive went unsupervised: 0 V first."""
     rig = stall_rig(protocol, request)
@@ -147,7 +147,7 @@ def test_a_stalled_control_loop_faults_before_its_next_frame_even_with_fresh_fee
 
 @pytest.mark.parametrize('protocol', PROTOCOLS)
 def test_stale_limit_has_a_floor_in_time(protocol):
-    """Issue 8 item 19: max(stale_periods periods, stale_min_time)."""
+    """The stale limit is max(stale_periods periods, stale_min_time)."""
     fast = {'cia402': {'tpdo_period': 0.005}, 'vesc': {'status_period': 0.01}}[protocol]
     backend = make_backend(protocol, BusConfig(interface='virtual', channel='floor'), fast)
     backend._period = 0.001

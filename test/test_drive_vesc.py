@@ -29,7 +29,7 @@ pytestmark = pytest.mark.timeout(120)
 
 
 # the rig's status periods (s), each frame at its own as the VESC's two CAN status rates set
-# them (issue 12): all at 100 Hz; STATUS at 1 kHz with STATUS_4 / STATUS_5 at their 100 Hz
+# them: all at 100 Hz; STATUS at 1 kHz with STATUS_4 / STATUS_5 at their 100 Hz
 # defaults; STATUS at 1 kHz with STATUS_4 and STATUS_5 at 250 Hz. The emulator then steps at
 # 1 kHz so it can send STATUS every millisecond.
 STATUS_RATES = {
@@ -280,7 +280,7 @@ def test_vesc_timeout_stops_the_motor_when_commands_stop(active):
     wait_until(lambda: rig.emulator.mode == 'timeout', timeout=5.0)  # no update() meanwhile
     assert rig.emulator.applied_voltage == 0.0
     # a control loop that stopped this long (beyond the 0.5 s stale limit) is a fault of the
-    # driver too (issue 8 item 1): commands again find it at 0 V until recover
+    # driver too: commands again find it at 0 V until recover
     time.sleep(0.2)
     rig.run(0.3, 6.0)
     status = rig.backend.status()

@@ -359,7 +359,7 @@ def test_exception_in_a_callback_leaves_last_frame_at_zero_volts(rig_factory, pr
 
 @pytest.mark.parametrize('protocol', PROTOCOLS)
 def test_enable_and_disable_are_the_lifecycle_transitions(rig_factory, probe, protocol):
-    """Issue 9: ~/disable deactivates (0 V, lifecycle 'inactive'), ~/enable activates again
+    """~/disable deactivates (0 V, lifecycle 'inactive'), ~/enable activates again
     (lifecycle 'active'), so get_state always says whether the drive is enabled."""
     from lifecycle_msgs.srv import GetState
 

@@ -1,5 +1,5 @@
-"""SIGINT/SIGTERM end every node promptly, whatever it is doing, zero volts first (issue 8,
-items 2 and 3). Each node is a separate process; the bound on the exit time is generous (a
+"""SIGINT/SIGTERM end every node promptly, whatever it is doing, zero volts first. Each
+node is a separate process; the bound on the exit time is generous (a
 noisy shared machine): what it catches is a node that does not react at all."""
 import signal
 import subprocess

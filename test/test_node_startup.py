@@ -1,4 +1,4 @@
-"""Start-up errors of every node are one line ``error: ...`` and exit status 2 (issue 8, item 7),
+"""Start-up errors of every node are one line ``error: ...`` and exit status 2,
 and command-line values override a params file with their own type."""
 import os
 import time

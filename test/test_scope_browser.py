@@ -505,7 +505,7 @@ def _wait_settled(page, what: str, timeout: float = 60.0) -> None:
 
 
 def test_axes_label_each_tick_distinctly_and_show_a_settled_signal_flat(rig):
-    """The y axes (issue 20): at rest, after a voltage step and settled away from 0, every
+    """The y axes: at rest, after a voltage step and settled away from 0, every
     plot's tick labels differ (a settled x_m once read "0.5" four times), and a settled signal
     is flat in the middle of its plot, not its noise stretched over the full height."""
     page = rig.page

@@ -1,4 +1,4 @@
-"""One way to declare, check and apply a setting (issue 9): every group of settings is a
+"""One way to declare, check and apply a setting: every group of settings is a
 Settings dataclass, the files in config/ cannot drift from them, and a bad value gets the one
 message format wherever it is refused."""
 import dataclasses

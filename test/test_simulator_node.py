@@ -374,7 +374,7 @@ def topic_based_system_command(effort: float) -> JointState:
 
 
 def test_joint_commands_from_topic_based_system_drive_it_like_voltage_cmd(launch, probe):
-    """Issue 11: the motor joint's effort on joint_commands is the voltage command, under the
+    """The motor joint's effort on joint_commands is the voltage command, under the
     same limit, watchdog and counters; the later of the two topics wins; diagnostics say
     which one is in use."""
     import threading
@@ -431,7 +431,7 @@ def clock_seconds(message) -> float:
 @pytest.mark.parametrize('real_time_factor', [1.0, 0.0], ids=['real_time', 'afap'])
 def test_state_topics_reach_subscribers_that_join_late_or_come_back(launch, domain_id, probe,
                                                                    real_time_factor):
-    """Issue 12: the node sends nothing on a topic nobody subscribes to, so each one must start
+    """The node sends nothing on a topic nobody subscribes to, so each one must start
     again as soon as somebody does, and again after everybody left; /clock stays the stamps of
     the published states (one per period, in step with joint_states)."""
     from ros_helpers import Probe

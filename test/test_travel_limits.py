@@ -1,4 +1,4 @@
-"""Travel limits (issue 19, item 6): ``load_position_min``/``load_position_max`` on both nodes,
+"""Travel limits: ``load_position_min``/``load_position_max`` on both nodes,
 in the shared interface core. Outside them: 0 V first, diagnostics ERROR naming the limit and
 the position, a counter, ``voltage_applied`` 0; the simulator until ``~/reset`` or the load is
 back inside, the driver until ``~/recover`` (refused while the load is outside).

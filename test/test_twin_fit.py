@@ -1,4 +1,4 @@
-"""Identification on synthetic records (issue 10, section 4): a "true" conveyor far from
+"""Identification on synthetic records: a "true" conveyor far from
 Table 1 is recorded with encoder quantization and noise (on the load position, the motor
 speed and the current), the fit starts from Table 1.
 
@@ -126,7 +126,7 @@ def test_parameters_the_record_cannot_see_are_flagged_not_reported_as_found(tmp_
 
 
 def test_section_mass_from_a_slow_record_is_flagged_and_its_interval_covers_it(tmp_path):
-    """Issue 10's example: section_mass from a slow record (a 0.1 Hz sine, theta and x_m).
+    """A weakly identified parameter: section_mass from a slow record (a 0.1 Hz sine, theta and x_m).
     The record barely shows it (a section's mass moves the outputs only through its
     inertia and its Coulomb level, coulomb_per_kg x mass): a 30 % change moves the NRMSE by
     1e-4. It was reported found, 0.0129356 in [0.0129226, 0.0129487], the truth 0.013

@@ -1,4 +1,5 @@
-"""Model-based control of the conveyor (layer 1: numpy/scipy and ``conveyor_ros.plant`` only).
+"""Model-based control of the conveyor, on top of layer 1 (numpy/scipy and ``conveyor_ros.plant``
+only: no ROS, no CAN).
 
 - ``law``: the discrete control laws as they run in a node (state feedback with a steady-state
   Kalman filter and an integrator; the example PID), and the state-feedback node's settings.

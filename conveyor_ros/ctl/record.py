@@ -5,7 +5,7 @@ The topics are read best effort (the node never waits for this reader) in batche
 ``conveyor_ros.twin.record_format`` (rosbag2's: profile ``ros2``, ``ros2msg`` schemas, CDR
 messages; ``joint_states`` logged at its header stamp and each ``voltage_applied`` at the stamp
 of the state published with it, everything else at its arrival on the node's clock; metadata
-``conveyor_ros`` with the node's parameters), so ``conveyor-twin fit`` reads it as it reads the
+``conveyor_ros`` with the node's parameters), so ``conveyor-model fit`` reads it as it reads the
 nodes' own records. A CSV gets one row per state (``samples``).
 
 Recording starts at the first state received and lasts ``duration`` seconds of wall time.

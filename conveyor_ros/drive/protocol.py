@@ -1,6 +1,6 @@
 """One small interface for motor-drive protocols on CAN, and generic, self-describing configs.
 
-In the spirit of python-can's ``BusABC``: `CanDriveBackend` (layer 3) talks to any drive through
+In the spirit of python-can's ``BusABC``: `CanDriveBackend` (this layer's backend) talks to any drive through
 `DriveProtocol`; `cia402.Cia402Protocol` and `vesc.VescProtocol` are the back ends. The bus
 (`bus.DriveBus`) owns the socket, the receive thread and error handling; a protocol only encodes
 and decodes frames and keeps the drive's state.

@@ -1,8 +1,8 @@
-"""The digital twin: record a run, fit the plant model to it, prove the fit (issue 10).
+"""The digital twin: record a run, fit the plant model to it, prove the fit.
 
-Layer 1.5: uses ``conveyor_ros.plant`` and plain Python packages (numpy, scipy, mcap,
-mcap-ros2-support, PyYAML, matplotlib), never ROS itself nor the drive and node layers, so a
-record can be fitted on any machine.
+On top of layer 1, beside ``conveyor_ros.control``: uses ``conveyor_ros.plant`` and plain
+Python packages (numpy, scipy, mcap, mcap-ros2-support, PyYAML, matplotlib), never ROS itself
+nor the drive and node layers, so a record can be fitted on any machine.
 
 - ``record_format``: the MCAP layout the recorders write (topics, schemas, metadata) and a
   ROS-free writer for it;

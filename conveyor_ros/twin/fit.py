@@ -631,7 +631,7 @@ def _nrmse_warnings(before: dict, after: dict) -> list:
     if not total_after < 0.99 * total_before:
         return [f'the fit did not improve the NRMSE ({listed}): these free parameters do not '
                 f'explain what the start leaves unexplained']
-    # what issue 10 asks of a validation: fit >= 95 % on theta, >= 90 % on x_m
+    # what a validation must show: fit >= 95 % on theta, >= 90 % on x_m
     missed = [n for n, limit in (('theta', 0.05), ('x_m', 0.10))
               if n in after and not after[n] <= limit]
     if missed:

@@ -11,7 +11,7 @@ from conveyor_ros.twin import excitation, synthetic
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-# Far from Table 1, as issue 10 asks: the fit starts from Table 1 and must find these.
+# Far from Table 1, the fit starts from Table 1 and must find these.
 TRUE_FACTORS = {'spring_k': 1.3, 'spring_b': 0.6, 'coulomb_per_kg': 1.5, 'lugre_sigma1': 0.7,
                 'viscous_friction': 1.4, 'resistance': 1.2}
 SIX = list(TRUE_FACTORS)

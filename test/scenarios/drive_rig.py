@@ -133,7 +133,7 @@ def main(argv=None, on_emulator=None, on_exit=None):
     # mode): the default 0.5 s state_timeout has no room left on a loaded machine.
     args += ['-p', 'drive.state_timeout:=3.0', '-p', 'drive.stale_min_time:=0.6']
     if protocol == 'vesc':
-        # every status frame expected at 0.2 s (each has its own period since issue 12)
+        # every status frame expected at 0.2 s (each has its own period)
         args += ['-p', 'drive.status_period:=0.2', '-p', 'drive.status4_period:=0.2',
                  '-p', 'drive.status5_period:=0.2']
     else:
