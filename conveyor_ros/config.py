@@ -19,6 +19,8 @@ import math
 import typing
 from typing import Any, Mapping
 
+from conveyor_ros.errors import ConveyorError
+
 INF = math.inf
 
 #: the value types a setting can have (its dataclass annotation, as a string or a type)
@@ -27,7 +29,7 @@ KINDS = {'float': float, 'int': int, 'bool': bool, 'str': str, 'tuple[float, ...
          float: float, int: int, bool: bool, str: str, tuple: tuple}
 
 
-class ParameterError(ValueError):
+class ParameterError(ConveyorError, ValueError):
     """A setting has a value outside what is allowed; the message names it and the range."""
 
     def __init__(self, name: str, value: Any, allowed: str):

@@ -20,8 +20,10 @@ import abc
 import dataclasses
 import enum
 
+from conveyor_ros.errors import ConveyorError
 
-class BackendError(RuntimeError):
+
+class BackendError(ConveyorError, RuntimeError):
     """A backend could not do what was asked (open the bus, find the drive, ...).
 
     The message is meant for the operator: it names what was tried (interface, channel,

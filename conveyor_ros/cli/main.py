@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from ..errors import ConveyorError
 from . import control, model, twin
 from .common import PROG, OneLineErrors
 
@@ -31,7 +32,9 @@ def main(argv=None) -> int:
         args.model = args.default_models
     try:
         return args.func(args)
-    except ValueError as error:  # the handlers' CliError, ParameterError, DataError, ...
+    # the package's own errors (CliError, ParameterError, DataError, ... all ConveyorError), and
+    # the ValueErrors of numpy and scipy on bad numbers
+    except (ConveyorError, ValueError) as error:
         print(f'{PROG}: error: {error}', file=sys.stderr)
         return 2
 

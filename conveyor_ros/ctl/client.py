@@ -39,6 +39,8 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64
 from std_srvs.srv import SetBool, Trigger
 
+from conveyor_ros.errors import ConveyorError
+
 #: the node's services conveyorctl calls, by short name (~/NAME)
 SERVICES = {'reset': Trigger, 'pause': SetBool, 'recover': Trigger, 'enable': Trigger,
             'disable': Trigger}
@@ -54,7 +56,7 @@ HEALTH = {0: 'OK', 1: 'WARN', 2: 'ERROR', 3: 'STALE'}
 ABSOLUTE = ('/diagnostics', '/clock')  # the interface's names outside the namespace
 
 
-class CtlError(Exception):
+class CtlError(ConveyorError):
     """Something the user must hear about, as one line; ``status`` is the exit status."""
 
     def __init__(self, message: str, status: int = 2):

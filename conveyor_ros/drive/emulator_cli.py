@@ -26,6 +26,7 @@ from conveyor_ros.drive.backend import PROTOCOLS, load_drive_config
 from conveyor_ros.drive.bus import BusConfig
 from conveyor_ros.drive.emulation import make_emulator, make_plant
 from conveyor_ros.drive.protocol import config_from_dict
+from conveyor_ros.errors import ConveyorError
 from conveyor_ros.realtime import set_fifo
 
 #: SCHED_FIFO priority of the emulated drive: above the driver's loop (realtime_priority 50)
@@ -104,7 +105,7 @@ def main(argv: list[str] | None = None) -> int:
         extra = {'bus_voltage': args.bus_voltage} if args.protocol == 'vesc' else {}
         # a missing or unusable EDS is a ValueError (EdsError) naming drive.eds_file
         emulator = make_emulator(args.protocol, plant, bus_config, drive_config, **extra)
-    except (ValueError, OSError) as exc:
+    except (ConveyorError, ValueError, OSError) as exc:
         print(f'drive_emulator: {exc}', file=sys.stderr)
         return 2
 

@@ -29,17 +29,16 @@ import rclpy
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
 
-from ..config import ParameterError
-from ..hardware import BackendError
+from ..errors import ConveyorError
 from .params import command_line_overrides
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 #: what a node's construction or start raises for bad configuration: one line, exit status 2
 #: (any other exception is a bug and keeps its traceback)
-STARTUP_ERRORS = (ParameterError, BackendError)
+STARTUP_ERRORS = (ConveyorError,)  # ParameterError, BackendError, StartupError, ...
 
 
-class StartupError(Exception):
+class StartupError(ConveyorError):
     """rclpy could not start with these arguments (the message says why)."""
 
 

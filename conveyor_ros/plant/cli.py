@@ -15,6 +15,7 @@ import sys
 
 import numpy as np
 
+from ..errors import ConveyorError
 from . import inputs
 from .models import MODEL_NAMES, NonlinearModel, equilibrium, make_model
 from .parameters import PlantParameters
@@ -25,7 +26,7 @@ PAPER_INITIAL = InitialState(load_position=0.1, motor_angle=math.pi / 4)
 PAPER_PULSE = dict(amplitude=12.0, start=0.5, width=0.5)
 
 
-class CliError(ValueError):
+class CliError(ConveyorError, ValueError):
     """A usage problem a handler finds (a ValueError: main prints it as one line, exit 2)."""
 
 

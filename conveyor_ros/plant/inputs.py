@@ -7,8 +7,10 @@ import math
 
 import numpy as np
 
+from conveyor_ros.errors import ConveyorError
 
-class InputError(ValueError):
+
+class InputError(ConveyorError, ValueError):
     pass
 
 

@@ -18,12 +18,14 @@ import math
 import os
 import sys
 
+from conveyor_ros.errors import ConveyorError
+
 from ..plant.models import MODEL_NAMES
 
 PROG = 'conveyor-model'
 
 
-class TwinError(ValueError):
+class TwinError(ConveyorError, ValueError):
     """A usage problem found by a handler (one line, exit status 2)."""
 
 

@@ -28,6 +28,7 @@ import os
 
 import numpy as np
 
+from ..errors import ConveyorError
 from . import record_format as rf
 
 SIGNALS = ('theta', 'omega', 'current', 'x_m')
@@ -40,7 +41,7 @@ CSV_ALIASES = {'i_a': 'current', 'v': 'voltage', 't': 'time'}
 MCAP_MAGIC = b'\x89MCAP'
 
 
-class DataError(ValueError):
+class DataError(ConveyorError, ValueError):
     """A record cannot be used; the message is one line."""
 
 

@@ -31,10 +31,12 @@ import math
 
 import numpy as np
 
+from conveyor_ros.errors import ConveyorError
+
 KINDS = ('prbs', 'chirp', 'steps')
 
 
-class ExcitationError(ValueError):
+class ExcitationError(ConveyorError, ValueError):
     pass
 
 

@@ -67,6 +67,7 @@ import time as _time
 import numpy as np
 
 from ..config import specs
+from ..errors import ConveyorError
 from ..plant.models import StateLayout
 from ..plant.parameters import PlantParameters
 from . import record_format as rf
@@ -98,7 +99,7 @@ def plant_metadata() -> dict:
     return {spec.name: spec.meta for spec in specs(PlantParameters)}
 
 
-class FitError(ValueError):
+class FitError(ConveyorError, ValueError):
     """Bad fit input (exit status 2); the message is one line."""
 
 
