@@ -301,10 +301,18 @@ def test_lowering_voltage_limit_limits_the_command_already_held(launch, probe):
 def test_diagnostics_period_changes_at_runtime(launch, probe):
     start_sim(launch, probe)
     assert set_parameter(probe, 'diagnostics_period', 0.1).successful
-    time.sleep(0.5)  # the new timer is running
-    before = probe.count('/diagnostics')
-    time.sleep(2.0)
-    assert probe.count('/diagnostics') - before >= 10  # 1 s period: 2 or 3
+    changed = time.time()
+
+    # judged by the node's own stamps, not by when this (busy) process took the messages in:
+    # on a loaded machine they arrive late and bunched, and a few may be dropped (depth 10)
+    def stamps():
+        with probe.lock:
+            messages = list(probe.messages.get('/diagnostics') or [])
+        out = [m.header.stamp.sec + m.header.stamp.nanosec * 1e-9 for _, m in messages]
+        return [t for t in out if t > changed + 0.3]  # the new timer is running
+    probe.wait_for(lambda: len(stamps()) >= 12, 30.0, '12 diagnostics after the change')
+    gaps = sorted(b - a for a, b in zip(stamps(), stamps()[1:]))
+    assert gaps[len(gaps) // 2] <= 0.15, gaps  # every 0.1 s (before: every 1 s)
     assert set_parameter(probe, 'diagnostics_period', 0.01).successful is False  # range checked
 
 

@@ -24,6 +24,7 @@ import socket
 import sys
 import tempfile
 import threading
+import typing
 
 import rclpy
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
@@ -208,7 +209,8 @@ def run(make_node, args=None, on_exit=None, on_signal=None, start=None,
         stop_on: tuple = (), node_name: str | None = None) -> int:
     """Init, ``node = make_node()``, ``start(node)``, spin until SIGINT or SIGTERM (or one of
     the exceptions ``stop_on`` out of a callback: a node that has finished), then
-    ``on_exit(node)``, destroy, shutdown. Returns the exit status: 0, or 2 after a start-up error.
+    ``on_exit(node)``, destroy, shutdown. Returns the exit status: 0, or 2 after a start-up error;
+    with ``args`` None (the process is this node) the process ends with it (`end_process`).
 
     ``on_signal(node)`` runs on the watcher thread the moment a signal arrives (keep it short:
     command zero volts). A ``make_node`` with a ``NODE_NAME`` (the node classes here) gets the
@@ -257,4 +259,21 @@ def run(make_node, args=None, on_exit=None, on_signal=None, start=None,
             node.destroy_node()
         rclpy.try_shutdown()
         watch.close()
+    if args is None:  # this process is the node (ros2 run, python -m): end it here
+        end_process(status)
     return status
+
+
+def end_process(status: int) -> typing.NoReturn:
+    """End a node's process once its own shutdown is done (0 V sent, the drive disabled, the
+    bus closed, the node destroyed, rclpy shut down), without the interpreter's teardown: at
+    exit Fast DDS's native destructors race its own threads, and here a driver aborted there 1
+    time in about 10 after a clean shutdown ('malloc_consolidate(): unaligned fastbin chunk
+    detected', exit -6, with no Python frame left to blame). Nothing of ours is left for that
+    teardown to do; output is flushed first."""
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    os._exit(status)
