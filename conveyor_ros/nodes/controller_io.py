@@ -17,6 +17,7 @@ from rclpy.duration import Duration
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64
 
+from ..realtime import set_fifo
 from .run import run
 
 STOP_ACK_TIMEOUT = 0.2  # s: the last 0 V is waited for this long at most
@@ -144,14 +145,13 @@ def raise_priority(node, priority: int) -> str:
     granted: a warning, and it runs on. Returns what it got (for the log)."""
     if not priority:
         return 'normal scheduling (realtime_priority 0)'
-    try:
-        for thread in os.listdir('/proc/self/task'):
-            os.sched_setscheduler(int(thread), os.SCHED_FIFO, os.sched_param(priority))
-    except (PermissionError, OSError) as error:
-        node.get_logger().warning(f'realtime_priority {priority} not granted ({error}); '
-                                  f'running with normal scheduling: on a loaded machine the '
-                                  f'controller may miss periods')
-        return f'normal scheduling (SCHED_FIFO {priority} not granted)'
+    for thread in os.listdir('/proc/self/task'):
+        problem = set_fifo(priority, int(thread))
+        if problem:
+            node.get_logger().warning(f'realtime_priority {priority} not granted ({problem}); '
+                                      f'running with normal scheduling: on a loaded machine the '
+                                      f'controller may miss periods')
+            return f'normal scheduling (SCHED_FIFO {priority} not granted)'
     return f'SCHED_FIFO {priority}'
 
 
