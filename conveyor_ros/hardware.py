@@ -45,6 +45,17 @@ class Health(enum.IntEnum):
 
 
 @dataclasses.dataclass(frozen=True)
+class MotorConstants:
+    """The DC motor's armature (the paper's L di/dt = V - R i - K_b omega, torque K_m i);
+    defaults are Table 1's."""
+
+    resistance: float = 1.0  # ohm, R
+    inductance: float = 0.5  # H, L
+    back_emf_constant: float = 0.1  # V s/rad, K_b
+    torque_constant: float = 2.0  # N m/A, K_m
+
+
+@dataclasses.dataclass(frozen=True)
 class Feedback:
     """One measurement of the conveyor, as a controller sees it."""
 
@@ -93,9 +104,28 @@ class ConveyorBackend(abc.ABC):
     def cleanup(self) -> None:
         """Release resources (close the bus). Calls deactivate first if still active."""
 
+    #: what the plant takes natively: 'voltage' (V at the motor terminals) or 'torque' (N m
+    #: at the motor shaft, a torque drive). The node turns the other kind into it
+    #: (`conveyor_ros.actuation.Actuator`), so a controller never needs to know which.
+    command_interface: str = 'voltage'
+
     @abc.abstractmethod
     def write(self, voltage: float) -> None:
-        """Set the voltage held over the next period (V). Already within limits."""
+        """Set the voltage held over the next period (V). Already within limits. A torque
+        backend only gets 0 here (its way of stopping); commands go to `write_torque`."""
+
+    def write_torque(self, torque: float) -> None:
+        """Torque backends: set the motor torque held over the next period (N m)."""
+        raise NotImplementedError(f'{self.name} takes {self.command_interface}, not torque')
+
+    def applied_torque(self) -> float:
+        """Torque backends: the torque the drive was last told to apply (0 while faulted or
+        disabled)."""
+        return 0.0
+
+    def motor_constants(self) -> 'MotorConstants':
+        """The motor's electrical constants, for turning one kind of command into the other."""
+        return MotorConstants()
 
     @abc.abstractmethod
     def update(self, period: float) -> None:

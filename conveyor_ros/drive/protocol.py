@@ -97,6 +97,8 @@ class DriveFeedback:
     motor_current: float  # A
     load_position: float | None = None  # m, None when the rig has no load sensor
     load_time: float | None = None  # s, receive time of load_position (monotonic clock)
+    #: N m, the torque the drive itself reports (CiA 402 0x6077); None: torque_constant * current
+    motor_torque: float | None = None
 
 
 class DriveProtocol(abc.ABC):
@@ -108,6 +110,10 @@ class DriveProtocol(abc.ABC):
 
     #: short name: 'cia402', 'vesc'
     name: str = 'drive'
+    #: what the drive's command frame carries: 'voltage' (V at the motor terminals: CiA 402
+    #: vendor voltage object, VESC duty) or 'torque' (N m at the shaft: CiA 402 CST target
+    #: torque, VESC current). A protocol with a ``command_mode`` setting sets it per instance.
+    command_interface: str = 'voltage'
 
     def __init__(self, config: DriveConfig):
         config.validate()
@@ -152,6 +158,19 @@ class DriveProtocol(abc.ABC):
         Returns the voltage the frame commands (after drive limits, 0 when disabled),
         or None when the frame could not be sent.
         """
+
+    def command_torque(self, newton_metres: float) -> float | None:
+        """Torque drives: send exactly one command frame, ``newton_metres`` when enabled, else
+        the disabled command. Returns the torque the frame commands (after the drive's limits,
+        0 when disabled), or None when the frame could not be sent."""
+        raise BackendError(f'{self.name}: this drive takes {self.command_interface}, not torque')
+
+    def command_zero(self) -> float | None:
+        """One command frame of zero (0 V or 0 N m, whichever the drive takes): what every way
+        out sends. Returns as `command_voltage` / `command_torque` do."""
+        if self.command_interface == 'torque':
+            return self.command_torque(0.0)
+        return self.command_voltage(0.0)
 
     @abc.abstractmethod
     def handle(self, msg: can.Message, stamp: float | None = None) -> bool:
