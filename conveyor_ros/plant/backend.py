@@ -11,7 +11,7 @@ import math
 import numpy as np
 
 from ..config import INF, ParameterError, Settings, setting
-from ..hardware import ConveyorBackend, Feedback, Health, Status
+from ..hardware import ConveyorBackend, Feedback, Health, MotorConstants, Status
 from .parameters import PlantParameters
 from .simulation import InitialState, Plant, steps_in
 
@@ -98,6 +98,11 @@ class SimulatedConveyor(ConveyorBackend):
 
     def fault(self) -> str:
         return self._fault
+
+    def motor_constants(self) -> MotorConstants:
+        params = self.plant.params
+        return MotorConstants(params.resistance, params.inductance, params.back_emf_constant,
+                              params.torque_constant)
 
     def _non_finite(self) -> str:
         """The fault's reason: when, and the largest component of the last finite state (the

@@ -17,7 +17,6 @@ from __future__ import annotations
 import abc
 import collections
 import logging
-import math
 import threading
 import time
 import typing
@@ -42,56 +41,6 @@ def make_plant(params_file: str | None = None, step: float = 1e-3, model: str = 
     plant.advance(0.0, step)
     plant.reset()
     return plant
-
-
-class CurrentLoop:
-    """A drive's current loop: a PI on the armature current whose output is the armature
-    voltage, limited to +-``voltage_limit`` (the supply), with anti-windup.
-
-    Tuned as drives tune theirs, by pole-zero cancellation on the motor's R and L, here exactly
-    for the zero-order hold of one step of ``h`` s (the voltage is held over each step): the
-    PI's zero cancels the armature's pole a = exp(-R h / L), and the closed loop from target
-    to current is first order with its pole at exp(-2 pi ``bandwidth`` h), so the current
-    follows a step of the target with the time constant 1 / (2 pi ``bandwidth``) and no
-    overshoot, at any step length. The back-emf K_b omega is a disturbance the integrator
-    takes up. While the voltage is at its limit the integrator holds where integrating would
-    push it further (conditional integration)."""
-
-    def __init__(self, resistance: float, inductance: float, bandwidth: float,
-                 voltage_limit: float):
-        for name, value in (('resistance', resistance), ('inductance', inductance),
-                            ('bandwidth', bandwidth), ('voltage_limit', voltage_limit)):
-            if not (math.isfinite(value) and value > 0):
-                raise ValueError(f'current loop: {name} {value!r} must be positive and finite')
-        self.resistance, self.inductance = resistance, inductance
-        self.bandwidth, self.voltage_limit = bandwidth, voltage_limit
-        self._gains: dict[float, tuple[float, float]] = {}
-        self.integral = 0.0  # V
-
-    def gains(self, h: float) -> tuple[float, float]:
-        """(proportional gain V/A, integral gain V/A per step) for steps of ``h`` s."""
-        gains = self._gains.get(h)
-        if gains is None:
-            a = math.exp(-self.resistance * h / self.inductance)
-            p = math.exp(-2.0 * math.pi * self.bandwidth * h)
-            gains = self._gains[h] = (self.resistance * (1.0 - p) / (1.0 - a),
-                                      self.resistance * (1.0 - p))
-        return gains
-
-    def reset(self) -> None:
-        self.integral = 0.0
-
-    def update(self, target: float, current: float, h: float) -> float:
-        """The voltage to hold over the next ``h`` s for the ``target`` current (A), from the
-        measured ``current`` (A)."""
-        kp, ki = self.gains(h)
-        error = target - current
-        wanted = kp * error + self.integral
-        limit = self.voltage_limit
-        volts = min(max(wanted, -limit), limit)
-        if volts == wanted or (wanted > limit) != (error > 0):
-            self.integral = min(max(self.integral + ki * error, -limit), limit)
-        return volts
 
 
 class DriveEmulator(abc.ABC):

@@ -46,7 +46,8 @@ from conveyor_ros.drive.cia402.state import (
     TRANSITIONS,
     controlword_command,
 )
-from conveyor_ros.drive.emulation.base import CurrentLoop, DriveEmulator
+from conveyor_ros.drive.emulation.base import DriveEmulator
+from conveyor_ros.plant.armature import CurrentLoop
 
 logger = logging.getLogger(__name__)
 
