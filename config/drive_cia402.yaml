@@ -19,6 +19,9 @@
     drive:
       motor_radius: 0.1  # Radius r of the motor pulley driving the belt; the load position estimate is r * motor_angle when there is no load sensor [m] (0.0001..10.0)
       torque_constant: 2.0  # Motor torque constant K_m used for motor_torque = K_m * motor_current [N m/A] (0.0..100.0)
+      resistance: 1.0  # Armature resistance R of the motor [ohm] (1e-06..10000.0)
+      inductance: 0.5  # Armature inductance L of the motor [H] (1e-09..1000.0)
+      back_emf_constant: 0.1  # Back-emf constant K_b of the motor [V s/rad] (0.0..100.0)
       connect_timeout: 2.0  # How long configure waits to find the drive (heartbeat or first status frame) [s] (0.01..60.0)
       state_timeout: 0.5  # How long enable, disable and recover wait for the drive to confirm a state change [s] (0.01..10.0)
       stale_periods: 3.0  # Feedback is stale (a fault) after this many feedback periods (or control periods, if longer) without a status frame, but never sooner than stale_min_time (1.0..1000.0)

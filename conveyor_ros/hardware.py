@@ -19,6 +19,7 @@ from __future__ import annotations
 import abc
 import dataclasses
 import enum
+import math
 
 from conveyor_ros.errors import ConveyorError
 
@@ -122,6 +123,15 @@ class ConveyorBackend(abc.ABC):
         """Torque backends: the torque the drive was last told to apply (0 while faulted or
         disabled)."""
         return 0.0
+
+    def torque_limit(self) -> float:
+        """Torque backends: the largest torque the drive applies (N m; its own limit, e.g.
+        CiA 402 0x6072), inf when it has none."""
+        return math.inf
+
+    def applying(self) -> bool:
+        """The plant takes commands now (enabled, not faulted)."""
+        return not self.fault()
 
     def motor_constants(self) -> 'MotorConstants':
         """The motor's electrical constants, for turning one kind of command into the other."""

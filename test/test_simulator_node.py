@@ -381,16 +381,18 @@ def topic_based_system_command(effort: float) -> JointState:
     return message
 
 
-def test_joint_commands_from_topic_based_system_drive_it_like_voltage_cmd(launch, probe):
-    """The motor joint's effort on joint_commands is the voltage command, under the
-    same limit, watchdog and counters; the later of the two topics wins; diagnostics say
-    which one is in use."""
+def test_joint_commands_effort_is_motor_torque_in_newton_metres(launch, probe):
+    """The motor joint's effort on joint_commands is a motor torque in N m, the unit of
+    joint_states' effort: 0.02 N m shows as a motor effort of 0.02 N m (within 25 %) after
+    0.5 s; under effort_limit, the watchdog and the counters; the later of the two topics
+    wins; diagnostics say which one is in use and in what unit."""
     import threading
 
-    sim, _, _ = start_sim(launch, probe, voltage_limit=10.0)
+    sim, joints, _ = start_sim(launch, probe, joint_states=True, voltage_limit=10.0,
+                               effort_limit=0.05)
     commands = probe.publisher(JointState, '/joint_commands')
     volts = probe.publisher(Float64, '/voltage_cmd')
-    sending = {'topic': 'joint_commands', 'value': 4.0}
+    sending = {'topic': 'joint_commands', 'value': 0.02}
     done = threading.Event()
 
     def keep_sending():  # as a controller does: every 5 ms, whatever the test waits for
@@ -407,19 +409,35 @@ def test_joint_commands_from_topic_based_system_drive_it_like_voltage_cmd(launch
 
     def source():
         return (diagnostics_now(probe) or {}).get('command_source')
+
+    def motor_effort_settles_at(torque, what):
+        """Every motor effort published over 0.2 s (by the node's own stamps), once the
+        command is 0.5 s old, within 25 % of ``torque``."""
+        started = stamp(joints[-1][1]) if joints else -math.inf
+
+        def held():
+            recent = [m for _, m in list(joints)[-2000:] if stamp(m) - started >= 0.5]
+            if len(recent) < 2 or stamp(recent[-1]) - stamp(recent[0]) < 0.2:
+                return False
+            window = [m.effort[0] for m in recent if stamp(recent[-1]) - stamp(m) <= 0.2]
+            return all(abs(e - torque) <= 0.25 * abs(torque) for e in window)
+        probe.wait_for(held, 10.0, f'{what}: motor effort {torque} N m (last: '
+                                   f'{joints[-1][1].effort[0] if joints else None})')
     try:
-        eventually(probe, lambda: applied_now(probe), 4.0)
+        motor_effort_settles_at(0.02, 'joint_commands effort 0.02 N m')
         eventually(probe, source, 'joint_commands', timeout=5.0)
-        sending['value'] = 50.0  # beyond voltage_limit: clamped and counted
-        eventually(probe, lambda: applied_now(probe), 10.0)
+        values = diagnostics_now(probe)
+        assert values['command_kind'] == 'torque' and float(values['requested_effort']) == 0.02
+        sending['value'] = 1.0  # beyond effort_limit: clamped and counted
+        motor_effort_settles_at(0.05, 'clamped to effort_limit 0.05 N m')
         # rejected and counted; it does not feed the watchdog either: 0 V after command_timeout
         sending['value'] = math.nan
         eventually(probe, lambda: applied_now(probe), 0.0)
-        sending.update(topic='voltage_cmd', value=-3.0)  # the later command wins
+        sending.update(topic='voltage_cmd', value=-3.0)  # the later command wins, in volts
         eventually(probe, lambda: applied_now(probe), -3.0)
         eventually(probe, source, 'voltage_cmd', timeout=5.0)
-        sending.update(topic='joint_commands', value=2.0)
-        eventually(probe, lambda: applied_now(probe), 2.0)
+        sending.update(topic='joint_commands', value=-0.02)
+        motor_effort_settles_at(-0.02, 'joint_commands after voltage_cmd')
         sending['topic'] = 'wrong joint'  # nothing valid comes: the watchdog ends the command
         eventually(probe, lambda: applied_now(probe), 0.0)
         probe.wait_for(lambda: int(diagnostics_now(probe)['joint_commands_ignored']) >= 20, 5.0,
@@ -430,6 +448,7 @@ def test_joint_commands_from_topic_based_system_drive_it_like_voltage_cmd(launch
     values = diagnostics_now(probe)
     assert int(values['commands_clamped']) >= 1 and int(values['commands_rejected']) >= 10
     assert 'joint_commands without an effort' in sim.text
+    assert 'torque command 1 N m on joint_commands clamped to 0.05 N m (effort_limit)' in sim.text
 
 
 def clock_seconds(message) -> float:

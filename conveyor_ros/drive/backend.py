@@ -32,7 +32,7 @@ from conveyor_ros.drive.bus import BusConfig, BusFactory, DriveBus
 from conveyor_ros.drive.cia402 import Cia402Config, Cia402Protocol
 from conveyor_ros.drive.protocol import DriveConfig, DriveProtocol, config_from_dict
 from conveyor_ros.drive.vesc import VescConfig, VescProtocol
-from conveyor_ros.hardware import BackendError, ConveyorBackend, Feedback, Health, Status
+from conveyor_ros.hardware import BackendError, ConveyorBackend, Feedback, Health, MotorConstants, Status
 
 logger = logging.getLogger(__name__)
 
@@ -57,8 +57,9 @@ class CanDriveBackend(ConveyorBackend):
         self._lock = threading.RLock()
         self._configured = False
         self._active = False
-        self._voltage = 0.0  # V, what the node asked for
-        self._applied = 0.0  # V, what the last frame commanded the drive to apply
+        self._voltage = 0.0  # V, what the node asked for (a voltage drive)
+        self._torque = 0.0  # N m, what the node asked for (a torque drive)
+        self._applied = 0.0  # V or N m, what the last frame commanded the drive to apply
         self._period = 0.0
         self._last_update: float | None = None  # monotonic time of the last update while active
         self._fault = ''
@@ -69,6 +70,22 @@ class CanDriveBackend(ConveyorBackend):
         #: SCHED_FIFO priority of the bus's threads (receive, heartbeat, the master's own SYNC),
         #: 0 for normal scheduling: the owner's control loop priority (the driver node sets it)
         self.realtime_priority = 0
+
+    @property
+    def command_interface(self) -> str:
+        """The drive's: voltage or torque (CiA 402 drive.command_mode, VESC duty or current)."""
+        return self.protocol.command_interface
+
+    def motor_constants(self) -> MotorConstants:
+        config = self.protocol.config
+        return MotorConstants(config.resistance, config.inductance, config.back_emf_constant,
+                              config.torque_constant)
+
+    def torque_limit(self) -> float:
+        return self.protocol.torque_limit()
+
+    def applying(self) -> bool:
+        return self._active and not self._fault and self.protocol.enabled
 
     # lifecycle -------------------------------------------------------------------------------
     def configure(self) -> None:
@@ -104,7 +121,7 @@ class CanDriveBackend(ConveyorBackend):
             causes = self._causes()
             if causes:
                 raise BackendError(f'{self.name}: cannot activate: {causes[0]}')
-            self._voltage = 0.0
+            self._voltage = self._torque = 0.0
             # a stall while the drive was disabled endangered nothing; from now on it counts
             self.bus.reset_lateness()
             self._last_update = None
@@ -113,14 +130,14 @@ class CanDriveBackend(ConveyorBackend):
 
     def deactivate(self) -> None:
         with self._lock:
-            self._voltage = 0.0
+            self._voltage = self._torque = 0.0
             self._applied = 0.0
             if not self._configured:
                 self._active = False
                 return
             try:
                 if self.protocol.enabled:
-                    self.protocol.command_voltage(0.0)
+                    self.protocol.command_zero()
                 if not self.protocol.disable(wait=True):
                     logger.warning('%s: drive did not confirm disable', self.name)
             except Exception:  # must not raise: log and carry on
@@ -134,7 +151,7 @@ class CanDriveBackend(ConveyorBackend):
             if self._configured:
                 try:
                     self.protocol.disable(wait=False)
-                    self.protocol.command_voltage(0.0)  # last frame: 0 V, disabled
+                    self.protocol.command_zero()  # last frame: zero, disabled
                     self.protocol.close()
                 except Exception:
                     logger.exception('%s: cleanup failed', self.name)
@@ -146,6 +163,13 @@ class CanDriveBackend(ConveyorBackend):
     def write(self, voltage: float) -> None:
         voltage = float(voltage)
         self._voltage = voltage if math.isfinite(voltage) else 0.0
+        # a torque drive is given a voltage only to stop: its zero
+        self._torque = 0.0
+
+    def write_torque(self, torque: float) -> None:
+        torque = float(torque)
+        self._torque = torque if math.isfinite(torque) else 0.0
+        self._voltage = 0.0
 
     def update(self, period: float) -> None:
         with self._lock:
@@ -161,7 +185,10 @@ class CanDriveBackend(ConveyorBackend):
                     self._enter_fault(causes)
             self._last_update = time.monotonic() if self._active else None
             drive = self._active and not self._fault
-            applied = self.protocol.command_voltage(self._voltage if drive else 0.0)
+            if self.protocol.command_interface == 'torque':
+                applied = self.protocol.command_torque(self._torque if drive else 0.0)
+            else:
+                applied = self.protocol.command_voltage(self._voltage if drive else 0.0)
             if applied is None and not self._fault:
                 # the frame did not go out: the bus says why (ENOBUFS, vanished)
                 causes = self._causes() or [f'could not send the command frame on '
@@ -258,12 +285,22 @@ class CanDriveBackend(ConveyorBackend):
             return Feedback(time=feedback.time, motor_angle=feedback.motor_angle,
                             motor_velocity=feedback.motor_velocity,
                             motor_current=feedback.motor_current,
-                            motor_torque=config.torque_constant * feedback.motor_current,
+                            motor_torque=(config.torque_constant * feedback.motor_current
+                                          if feedback.motor_torque is None
+                                          else feedback.motor_torque),
                             load_position=load_position, load_velocity=load_velocity,
                             load_is_estimate=estimate)
 
     def applied_voltage(self) -> float:
         with self._lock:
+            if self.protocol.command_interface == 'torque':
+                return 0.0  # a torque drive's voltage is its own (the node models it)
+            return self._applied if (self._active and not self._fault) else 0.0
+
+    def applied_torque(self) -> float:
+        with self._lock:
+            if self.protocol.command_interface != 'torque':
+                return 0.0
             return self._applied if (self._active and not self._fault) else 0.0
 
     # supervision -----------------------------------------------------------------------------
@@ -272,7 +309,9 @@ class CanDriveBackend(ConveyorBackend):
             values: dict[str, typing.Any] = {
                 'protocol': self.name, 'interface': self.bus_config.interface,
                 'channel': self.bus_config.channel, 'active': self._active,
+                'command_interface': self.protocol.command_interface,
                 'commanded_voltage': self._voltage, 'applied_voltage': self.applied_voltage(),
+                'commanded_torque': self._torque, 'applied_torque': self.applied_torque(),
                 'faults_total': self._fault_count,
             }
             if self.bus is not None:

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import abc
 import dataclasses
+import math
 import typing
 
 import can
@@ -69,6 +70,14 @@ class DriveConfig(ConfigBase):
                                 unit='m', min=1e-4, max=10.0)
     torque_constant: float = param(2.0, 'Motor torque constant K_m used for motor_torque = '
                                    'K_m * motor_current', unit='N m/A', min=0.0, max=100.0)
+    # the armature (Table 1 defaults): how a voltage command becomes a torque on a torque drive
+    # and a torque command a voltage on a voltage drive (conveyor_ros.actuation)
+    resistance: float = param(1.0, 'Armature resistance R of the motor', unit='ohm', min=1e-6,
+                              max=1e4)
+    inductance: float = param(0.5, 'Armature inductance L of the motor', unit='H', min=1e-9,
+                              max=1e3)
+    back_emf_constant: float = param(0.1, 'Back-emf constant K_b of the motor', unit='V s/rad',
+                                     min=0.0, max=100.0)
     connect_timeout: float = param(2.0, 'How long configure waits to find the drive (heartbeat '
                                    'or first status frame)', unit='s', min=0.01, max=60.0)
     state_timeout: float = param(0.5, 'How long enable, disable and recover wait for the drive '
@@ -164,6 +173,11 @@ class DriveProtocol(abc.ABC):
         the disabled command. Returns the torque the frame commands (after the drive's limits,
         0 when disabled), or None when the frame could not be sent."""
         raise BackendError(f'{self.name}: this drive takes {self.command_interface}, not torque')
+
+    def torque_limit(self) -> float:
+        """Torque drives: the most torque the drive applies (N m; e.g. CiA 402 0x6072), inf
+        when it has no limit of its own."""
+        return math.inf
 
     def command_zero(self) -> float | None:
         """One command frame of zero (0 V or 0 N m, whichever the drive takes): what every way

@@ -1,12 +1,13 @@
 """The one ROS interface of the conveyor, shared by the simulator and the CAN driver.
 
-It owns everything a controller sees: the ``voltage_cmd`` and ``joint_commands`` (the motor
-joint's effort, as topic_based_ros2_control publishes it) subscriptions, the published
+It owns everything a controller sees: the ``voltage_cmd`` (V) and ``joint_commands`` (the motor
+joint's effort in N m, as topic_based_ros2_control publishes it) subscriptions, the published
 ``joint_states``, ``motor_angle``, ``load_position``, ``voltage_applied``, ``/diagnostics``
 (and ``/clock`` in simulation), the ``~/reset`` and ``~/pause`` services, voltage limits, the
 command watchdog, travel limits (end stops on the load position) and real-time pacing. The
 plant behind it is a ``ConveyorBackend`` (``conveyor_ros.hardware``): swap the backend, keep
-the controller.
+the controller. Whichever of volts and newton metres the backend takes, the other is turned
+into it by ``conveyor_ros.actuation.Actuator``.
 
 Timing: a dedicated thread runs the control loop against ``time.monotonic``. Deadlines advance
 by exactly one period (divided by ``real_time_factor``), so a late wake-up is caught up by
@@ -33,6 +34,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64
 from std_srvs.srv import SetBool, Trigger
 
+from ..actuation import TORQUE, VOLTAGE, Actuator
 from ..config import ParameterError, Settings, setting, specs
 from ..hardware import ConveyorBackend, Feedback, Health
 from .params import bind, declare_settings
@@ -52,8 +54,16 @@ class InterfaceSettings(Settings):
 
     rate_hz: float = setting(1000.0, 'control rate: one command and one state per period',
                              unit='Hz', min=1.0, max=10000.0, read_only=True)
-    voltage_limit: float = setting(24.0, 'commands beyond +-limit are clamped', unit='V',
-                                   min=0.0, max=1000.0, min_inclusive=False)
+    voltage_limit: float = setting(24.0, 'voltage commands beyond +-limit are clamped; also the '
+                                   'most the current loop of a torque command applies',
+                                   unit='V', min=0.0, max=1000.0, min_inclusive=False)
+    effort_limit: float = setting(10.0, 'motor torque commands (joint_commands effort) beyond '
+                                  '+-limit are clamped', unit='N m', min=0.0, max=1e4,
+                                  min_inclusive=False)
+    current_loop_bandwidth: float = setting(50.0, 'bandwidth of the current loop that makes a '
+                                            'voltage-taking plant produce a commanded torque '
+                                            '(at most rate_hz / 10)', unit='Hz', min=0.1,
+                                            max=1000.0, read_only=True)
     command_timeout: float = setting(0.2, 'no command for this long: 0 V (0 disables)',
                                      unit='s', min=0.0, max=3600.0)
     # end stops: finite, as every float setting is; the range's end (the default) is off
@@ -148,7 +158,8 @@ SENSOR_QOS = 10
 class CommandState:
     """The latest command as received, and what the limits did to it."""
 
-    requested: float = 0.0  # V, after clamping
+    requested: float = 0.0  # V or N m (by kind), after clamping
+    kind: str = VOLTAGE  # voltage (voltage_cmd) or torque (joint_commands)
     received_at: float = -math.inf  # monotonic s
     count: int = 0
     clamped: int = 0
@@ -208,6 +219,8 @@ class ConveyorNodeCore:
         self._running = threading.Event()  # the loop runs (the callbacks below ask)
         self.period = 1.0 / self.settings.rate_hz
         self.backend: ConveyorBackend = make_backend(self.period)
+        self.actuator = Actuator(self.backend, self.period, self.settings.current_loop_bandwidth)
+        self._feedback: Feedback | None = None  # the last period's measurement
         self.simulated_clock = self.backend.can_freeze_time
         self.time_settings = (declare_settings(node, SimulatedTimeSettings)
                               if self.simulated_clock else SimulatedTimeSettings())
@@ -257,7 +270,7 @@ class ConveyorNodeCore:
                                  reliability=ReliabilityPolicy.BEST_EFFORT)
         node.create_subscription(Float64, 'voltage_cmd', self._on_command, command_qos)
         # what topic_based_ros2_control's TopicBasedSystem publishes: the motor joint's effort
-        # is the voltage command (same limits, watchdog and counters; the later command wins)
+        # is a torque command in N m (same watchdog and counters; the later command wins)
         node.create_subscription(JointState, 'joint_commands', self._on_joint_command,
                                  command_qos)
         self._joint_pub = Outlet(node, JointState, 'joint_states', SENSOR_QOS)
@@ -320,11 +333,12 @@ class ConveyorNodeCore:
             self.node.get_logger().warning(message)
 
     def _on_command(self, message: Float64) -> None:
-        self._accept(message.data, 'voltage_cmd')
+        self._accept(message.data, 'voltage_cmd', VOLTAGE)
 
     def _on_joint_command(self, message: JointState) -> None:
-        """The effort of the motor joint (by ``motor_joint_name``) as the voltage command;
-        positions and velocities (TopicBasedSystem sends them empty) are not commands here."""
+        """The effort of the motor joint (by ``motor_joint_name``) as its torque command (N m,
+        the unit of joint_states' effort); positions and velocities (TopicBasedSystem sends
+        them empty) are not commands here."""
         joint = self.settings.motor_joint_name
         names, efforts = list(message.name), list(message.effort)
         effort = None
@@ -343,64 +357,75 @@ class ConveyorNodeCore:
                                        f'(names {names}, {len(efforts)} efforts): ignored '
                                        f'({ignored} so far)')
             return
-        self._accept(float(effort), 'joint_commands')
+        self._accept(float(effort), 'joint_commands', TORQUE)
 
-    def _accept(self, requested: float, source: str) -> None:
-        """One voltage command from either topic: recorded as received, then limited."""
+    def _limit(self, kind: str) -> tuple[float, str, str]:
+        """(limit, unit, the setting's name) for commands of ``kind``."""
+        if kind == TORQUE:
+            return self.settings.effort_limit, 'N m', 'effort_limit'
+        return self.settings.voltage_limit, 'V', 'voltage_limit'
+
+    def _accept(self, requested: float, source: str, kind: str) -> None:
+        """One command from either topic (``kind`` voltage: V, torque: N m): recorded as
+        received, then limited."""
         value = requested
         recorder = self._recorder
-        if recorder is not None:  # as received, before any limit; at its arrival
+        if recorder is not None and kind == VOLTAGE:  # as received, before any limit
             recorder.command(self._now_ns(), value)
         with self._lock:
             command = self.command
+            limit, unit, limit_name = self._limit(kind)
             if not math.isfinite(value):
                 command.rejected += 1
                 rejected = command.rejected
             else:
-                limit = self.settings.voltage_limit
                 if abs(value) > limit:
                     command.clamped += 1
                     value = math.copysign(limit, value)
                 command.requested = value
+                command.kind = kind
                 command.received_at = time.monotonic()
                 command.count += 1
                 command.source = source
                 rejected = None
         if rejected is not None:
-            self._throttled('rejected', f'rejected non-finite voltage command {requested!r} on '
+            self._throttled('rejected', f'rejected non-finite {kind} command {requested!r} on '
                                         f'{source} ({rejected} so far); holding the previous '
                                         f'command')
         elif value != requested:
-            self._throttled('clamped', f'voltage command {requested:g} V on {source} clamped to '
-                                       f'{value:g} V (voltage_limit)')
+            self._throttled('clamped', f'{kind} command {requested:g} {unit} on {source} '
+                                       f'clamped to {value:g} {unit} ({limit_name})')
 
-    def _voltage_to_apply(self, now: float) -> float:
+    def _command_to_apply(self, now: float) -> tuple[str, float] | None:
+        """(kind, value) for this period, within the limits as they are now; None: stop (no
+        command yet, watchdog, travel limit, a signal)."""
         with self._lock:
             if self._halted:
-                return 0.0
+                return None
             timeout = self.settings.command_timeout
             age = now - self.command.received_at
             tripped = timeout > 0.0 and age > timeout
             if tripped and not self._watchdog_tripped and self.command.count:
-                self._throttled('watchdog', f'no voltage command for {timeout:g} s: applying 0 V')
+                self._throttled('watchdog', f'no command for {timeout:g} s: applying 0 V')
                 # its own account of how promptly it acted: the command's age at the first
                 # period that saw it too old, and how late that period ran (the machine's share)
                 self.watchdog_trip = {'time': now, 'age': age, 'lateness': self._cycle_lateness}
                 self._watchdog_trips += 1
             self._watchdog_tripped = tripped
             if tripped or self.command.count == 0 or self._travel_fault:
-                return 0.0
+                return None
             # the limit as it is now, every period: lowering it also limits the command held
-            limit = self.settings.voltage_limit
-            voltage = max(-limit, min(limit, self.command.requested))
-            if voltage == self.command.requested:
+            kind = self.command.kind
+            limit, unit, limit_name = self._limit(kind)
+            value = max(-limit, min(limit, self.command.requested))
+            if value == self.command.requested:
                 self._limited_at = None
-            elif self._limited_at != limit:  # once per limit that cuts the held command
-                self._limited_at = limit
+            elif self._limited_at != (kind, limit):  # once per limit that cuts the command
+                self._limited_at = (kind, limit)
                 self.node.get_logger().warning(
-                    f'held command {self.command.requested:g} V limited to {voltage:g} V '
-                    f'(voltage_limit now {limit:g} V)')
-            return voltage
+                    f'held command {self.command.requested:g} {unit} limited to {value:g} '
+                    f'{unit} ({limit_name} now {limit:g} {unit})')
+            return kind, value
 
     def _judge_travel(self, position: float) -> None:
         """The period's load position (measured, or a drive's r * theta estimate) against the
@@ -410,7 +435,7 @@ class ConveyorNodeCore:
         outside = self.settings.travel_outside(position)
         if outside:
             if not self._travel_fault:
-                self.backend.write(0.0)  # 0 V first: before anything else is done about it
+                self.actuator.stop()  # 0 V first: before anything else is done about it
                 until = ('~/reset or the load back inside' if self._travel_clears_inside
                          else '~/recover')
                 self._travel_fault = f'travel limit: {outside}: holding 0 V until {until}'
@@ -448,7 +473,7 @@ class ConveyorNodeCore:
         """0 V from the next period on, for good (a signal: the node is going down). Called
         from any thread; the loop keeps running until ``stop``."""
         self._halted = True
-        self.backend.write(0.0)
+        self.actuator.stop()
 
     # ------------------------------------------------------------------ services
     def _on_reset(self, request, response):
@@ -524,7 +549,7 @@ class ConveyorNodeCore:
             self.node.destroy_timer(self._diag_timer)
             self._diag_timer = None
         with self._lock:
-            self.backend.write(0.0)
+            self.actuator.stop()
         self._applied = 0.0
         self._stop_recording()
 
@@ -594,7 +619,7 @@ class ConveyorNodeCore:
             except Exception as error:  # noqa: BLE001 - never leave the plant powered
                 self.node.get_logger().error(f'control cycle failed: {error!r}; applying 0 V')
                 with self._lock:
-                    self.backend.write(0.0)
+                    self.actuator.stop()
                 self._applied = 0.0
             if rtf > 0.0:
                 deadline += self.period / rtf
@@ -622,12 +647,18 @@ class ConveyorNodeCore:
         with self._lock:
             if self._paused and getattr(self.backend, 'can_freeze_time', False):
                 return
-            voltage = 0.0 if self._paused else self._voltage_to_apply(now)
-            self.backend.write(voltage)
+            command = None if self._paused else self._command_to_apply(now)
+            if command is None:
+                self.actuator.stop()
+            else:
+                if self._feedback is None:
+                    self._feedback = self.backend.read()
+                self.actuator.write(command[0], command[1], self._feedback,
+                                    self.settings.voltage_limit)
             self.backend.update(self.period)
-            feedback = self.backend.read()
+            feedback = self._feedback = self.backend.read()
             self._judge_travel(feedback.load_position)
-            applied = 0.0 if self._travel_fault else self.backend.applied_voltage()
+            applied = 0.0 if self._travel_fault else self.actuator.applied_voltage()
             fault = self.backend.fault()
             travel = self._travel_fault
             self._cycles += 1
@@ -737,7 +768,12 @@ class ConveyorNodeCore:
             'period': self.period,
             'cycles': cycles,
             'applied_voltage': self._applied,
-            'requested_voltage': command.requested,
+            # the latest command as limited: V (voltage_cmd) or N m (joint_commands)
+            'requested_voltage': command.requested if command.kind == VOLTAGE else math.nan,
+            'requested_effort': command.requested if command.kind == TORQUE else math.nan,
+            'command_kind': command.kind,
+            'command_interface': self.backend.command_interface,
+            'current_loop_bandwidth': self.actuator.bandwidth,
             'command_age': round(age, 4) if math.isfinite(age) else 'never',
             'commands_received': command.count,
             'commands_rejected': command.rejected,

@@ -1,0 +1,110 @@
+"""Between a controller's command and what the plant takes: volts or newton metres, either way.
+
+A controller commands the motor with a voltage (``voltage_cmd``, V at the motor terminals) or a
+torque (the motor joint's effort on ``joint_commands``, N m at the shaft, REP 103). A backend
+takes one of the two natively (`ConveyorBackend.command_interface`); `Actuator` turns the other
+into it, each control period, with the motor's own constants (`ConveyorBackend.motor_constants`):
+
+* a torque on a voltage-taking plant (the simulator, a CiA 402 drive in voltage mode, a VESC in
+  duty mode): a current loop on the measured armature current to torque / K_m
+  (`plant.armature.CurrentLoop`), its voltage within the node's ``voltage_limit``;
+* a voltage on a torque-taking drive (CiA 402 CST, a VESC in current mode): the paper's armature
+  equation integrated from that voltage and the measured speed (`plant.armature.ArmatureModel`),
+  K_m times its current commanded as the torque.
+
+A stop (no command yet, watchdog, travel limit, a signal) is the zero of the plant's own
+interface: 0 V, or 0 N m (a torque drive's safe state). No ROS imports.
+"""
+from __future__ import annotations
+
+import math
+
+from .hardware import ConveyorBackend, Feedback
+from .plant.armature import ArmatureModel, CurrentLoop
+
+#: the two kinds of command, by the quantity they carry
+VOLTAGE, TORQUE = 'voltage', 'torque'
+KINDS = (VOLTAGE, TORQUE)
+
+
+class Actuator:
+    """One backend's commands, whichever kind the controller sends."""
+
+    def __init__(self, backend: ConveyorBackend, period: float,
+                 current_loop_bandwidth: float):
+        """``current_loop_bandwidth`` (Hz): of the node's current loop for torque commands on
+        a voltage-taking plant; at most a tenth of the control rate (a sampled loop is only
+        as fast as it samples; above that it rings on its one-period lag)."""
+        if backend.command_interface not in KINDS:
+            raise ValueError(f'{backend.name}: command_interface '
+                             f'{backend.command_interface!r} is not one of {KINDS}')
+        self.backend = backend
+        self.period = period
+        motor = backend.motor_constants()
+        self.torque_constant = motor.torque_constant
+        self.bandwidth = min(current_loop_bandwidth, 0.1 / period)
+        self._loop = CurrentLoop(motor.resistance, motor.inductance, self.bandwidth, 1.0)
+        self._model = ArmatureModel(motor.resistance, motor.inductance, motor.back_emf_constant)
+        self._kind = VOLTAGE  # the kind of the last command written
+        self._voltage = 0.0  # V: the voltage over the period written last (what the node said)
+
+    @property
+    def native(self) -> str:
+        return self.backend.command_interface
+
+    def stop(self) -> None:
+        """The zero of the plant's own interface, now: 0 V, or 0 N m. Forgets the loop's and
+        the model's state (the power stage is off: no current is left to follow)."""
+        if self.native == TORQUE:
+            self.backend.write_torque(0.0)
+        else:
+            self.backend.write(0.0)
+        self._loop.reset()
+        self._model.reset()
+        self._voltage = 0.0
+
+    def write(self, kind: str, value: float, feedback: Feedback, voltage_limit: float) -> None:
+        """This period's command: ``value`` in V (``kind`` voltage) or N m (torque), already
+        within the node's limits; ``feedback`` is the latest measurement (speed, current)."""
+        backend, period = self.backend, self.period
+        if not self.applying():  # disabled or faulted: nothing flows, start afresh after
+            self._loop.reset()
+            self._model.reset()
+        if kind == TORQUE and self._kind != TORQUE:
+            # bumpless: the loop starts from the voltage the plant had
+            self._loop.integral = max(-voltage_limit, min(voltage_limit, self._voltage))
+        self._kind = kind
+        if self.native == VOLTAGE:
+            if kind == VOLTAGE:
+                voltage = value
+            else:
+                self._loop.voltage_limit = voltage_limit if voltage_limit > 0 else 1e-9
+                voltage = self._loop.update(value / self.torque_constant,
+                                            feedback.motor_current, period)
+            self._voltage = voltage
+            backend.write(voltage)
+            return
+        limit = self.current_limit()
+        if kind == VOLTAGE:
+            current = self._model.step(value, feedback.motor_velocity, period, limit)
+            self._voltage = value
+        else:
+            current = max(-limit, min(limit, value / self.torque_constant))
+            self._voltage = self._model.voltage_for(current, feedback.motor_velocity, period)
+        backend.write_torque(self.torque_constant * current)
+
+    def current_limit(self) -> float:
+        """A: the torque drive's own torque limit as armature current (inf when it has none)."""
+        limit = self.backend.torque_limit()
+        return limit / self.torque_constant if self.torque_constant > 0 else math.inf
+
+    def applying(self) -> bool:
+        return self.backend.applying()
+
+    def applied_voltage(self) -> float:
+        """The voltage over the period the plant just ran (after ``update``): the plant's own
+        on a voltage-taking plant; the armature model's on a torque drive (the voltage that
+        the torque it was given stands for, or that would produce the torque commanded)."""
+        if self.native == VOLTAGE:
+            return self.backend.applied_voltage()
+        return self._voltage if self.applying() else 0.0
