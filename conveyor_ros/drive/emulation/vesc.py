@@ -22,6 +22,7 @@ from conveyor_ros.drive.vesc.frames import (
     encode_status_4,
     encode_status_5,
 )
+from conveyor_ros.plant.armature import CurrentLoop
 
 logger = logging.getLogger(__name__)
 
@@ -29,9 +30,18 @@ logger = logging.getLogger(__name__)
 class VescEmulator(DriveEmulator):
     """A VESC: SET_DUTY / SET_CURRENT / SET_CURRENT_BRAKE in, STATUS / STATUS_4 / STATUS_5 out,
     each at its own period as the config sets them (the firmware's two CAN status rates), and
-    its own command timeout (app config ``timeout_msec``) that drops the duty to 0.
+    its own command timeout (app config ``timeout_msec``) that releases the motor.
+
+    SET_CURRENT as a VESC takes it: a non-zero current is held by a `CurrentLoop` in the power
+    stage (tuned on the plant's R and L, bandwidth ``config.current_loop_bandwidth``, voltage
+    limit the supply times the VESC's maximum duty 0.95), which turns it into the armature
+    voltage; exactly 0 releases the motor (no voltage), as SET_CURRENT_BRAKE also applies none
+    here. STATUS reports the plant's armature current and the duty the power stage applies.
 
     ``status_period``, if given, sends every status frame at that period instead."""
+
+    #: the VESC's own l_max_duty: neither SET_DUTY nor the current loop gets more
+    MAX_DUTY = 0.95
 
     def __init__(self, plant, bus_config: BusConfig, config: VescConfig | None = None,
                  bus_voltage: float = 24.0, command_timeout: float = 0.5,
@@ -47,8 +57,19 @@ class VescEmulator(DriveEmulator):
             packet: status_period or period for packet, period in config.status_periods().items()}
         #: status packets held back (fault injection: one frame falls silent, the others go on)
         self.muted: set[int] = set()
-        self.mode = 'released'  # 'duty', 'released', 'brake', 'timeout'
+        self.mode = 'released'  # 'duty', 'current', 'released', 'brake', 'timeout'
+        #: the duty the power stage applies (in current mode: the current loop's voltage over
+        #: the supply), as STATUS reports it
         self.duty = 0.0
+        #: A, the current SET_CURRENT asks for (current mode), and the last one received
+        self.target_current = 0.0
+        self.last_command_current: float | None = None
+        params = plant.params  # the motor the VESC is tuned for (FOC detection): R, L, K_m
+        # its voltage limit follows the supply at every step (tests change bus_voltage)
+        self._loop = CurrentLoop(params.resistance, params.inductance,
+                                 config.current_loop_bandwidth,
+                                 self.MAX_DUTY * bus_voltage if bus_voltage > 0 else 1.0)
+        self._torque_constant = params.torque_constant
         self._last_command = None
         self._last_status: dict[int, float] = {}  # packet -> plant time it was last sent
         self.last_command_packet: Packet | None = None
@@ -69,14 +90,22 @@ class VescEmulator(DriveEmulator):
             self.last_command_packet = Packet(packet)
             if packet == Packet.SET_DUTY:
                 duty = decode_int32_command(data, 1e5)
-                self.duty = max(-0.95, min(0.95, duty))  # the VESC's own l_max_duty
+                self.duty = max(-self.MAX_DUTY, min(self.MAX_DUTY, duty))
                 self.mode = 'duty'
                 self._record_command(self.duty * self.bus_voltage)
-            elif packet == Packet.SET_CURRENT and decode_int32_command(data, 1e3) == 0.0:
-                self.duty, self.mode = 0.0, 'released'
-                self._record_command(0.0)
-            else:  # brake, or a current command we treat as "no voltage"
-                self.duty, self.mode = 0.0, 'brake'
+            elif packet == Packet.SET_CURRENT:
+                amps = decode_int32_command(data, 1e3)
+                self.last_command_current = amps
+                if amps == 0.0:  # releases the motor: no voltage, not a loop holding 0 A
+                    self.duty, self.mode, self.target_current = 0.0, 'released', 0.0
+                    self._record_command(0.0)
+                else:
+                    if self.mode != 'current':
+                        self._loop.reset()  # the loop starts from a released motor
+                    self.mode, self.target_current = 'current', amps
+                    self._record_torque_command(self._torque_constant * amps)
+            else:  # brake: no voltage here
+                self.duty, self.mode, self.target_current = 0.0, 'brake', 0.0
                 self._record_command(0.0)
         return True
 
@@ -84,16 +113,32 @@ class VescEmulator(DriveEmulator):
         return self.mode
 
     def _voltage(self) -> float:
-        return self.duty * self.bus_voltage if self.mode == 'duty' else 0.0
+        # current mode: duty is what the loop applied in the last step
+        return self.duty * self.bus_voltage if self.mode in ('duty', 'current') else 0.0
+
+    def _power_stage(self, duration: float) -> float:
+        """Current mode: the current loop's voltage over the next ``duration`` s for the
+        target current, from the armature current the plant has now."""
+        if self.mode != 'current':
+            return self._voltage()
+        supply = self.bus_voltage
+        if not supply > 0.0:  # no supply, no voltage (CurrentLoop needs a positive limit)
+            self.duty = 0.0
+            return 0.0
+        self._loop.voltage_limit = self.MAX_DUTY * supply
+        volts = self._loop.update(self.target_current, self.plant.armature_current, duration)
+        self.duty = volts / supply
+        return volts
 
     def _supervise(self, now: float) -> None:
-        if self.mode == 'duty' and self.command_timeout and self._last_command is not None \
+        if self.mode in ('duty', 'current') and self.command_timeout \
+                and self._last_command is not None \
                 and now - self._last_command > self.command_timeout:
             silent = now - self._last_command
             logger.warning('emulated VESC: no command for %.3f s (timeout %g s), releasing the '
                            'motor', silent, self.command_timeout)
             self._note_fault('command timeout', now, silent, self.command_timeout)
-            self.mode, self.duty = 'timeout', 0.0
+            self.mode, self.duty, self.target_current = 'timeout', 0.0, 0.0
 
     def _due(self, sim_time: float) -> list[int]:
         """The status packets whose period has passed since they were last sent (each on its

@@ -1,5 +1,6 @@
-"""VESC settings: controller id, motor scaling, duty limit, status timing per frame, optional
-load sensor. Shared by the master and the emulated VESC. No ROS imports."""
+"""VESC settings: controller id, motor scaling, command mode (duty or current) and its limits,
+status timing per frame, optional load sensor. Shared by the master and the emulated VESC. No
+ROS imports."""
 from __future__ import annotations
 
 import dataclasses
@@ -14,7 +15,8 @@ from conveyor_ros.drive.vesc.frames import SCALAR_TYPES, Packet, scalar_size
 
 @dataclasses.dataclass(frozen=True)
 class VescConfig(DriveConfig):
-    """A VESC: controller id, motor scaling, duty limit, status timing, optional load sensor."""
+    """A VESC: controller id, motor scaling, command mode and limits, status timing, optional
+    load sensor."""
 
     controller_id: int = param(1, 'VESC controller id (App settings > General)', min=0, max=254)
     pole_pairs: int = param(1, 'Motor pole pairs (ERPM = RPM * pole pairs; 1 for a brushed DC '
@@ -26,6 +28,21 @@ class VescConfig(DriveConfig):
     angle_source: str = param('tachometer', 'motor_angle from the STATUS_5 tachometer, or '
                               'unwrapped from the STATUS_4 PID position (needs an encoder, '
                               'finer)', choices=['tachometer', 'pid_pos'])
+    command_mode: str = param('duty', 'What the command frame carries: duty (SET_DUTY, a '
+                              'voltage: duty = voltage / bus voltage) or current (SET_CURRENT, '
+                              'a torque: current = torque / torque_constant, held by the '
+                              "VESC's current controller)", choices=['duty', 'current'])
+    max_current: float = param(10.0, 'Current mode: largest current commanded, either sign: '
+                               "the VESC's motor current limit (VESC Tool, Motor Settings > "
+                               'General > Current: the smaller of Motor Current Max and the '
+                               'magnitude of Motor Current Max Brake); the torque is clamped '
+                               'to max_current * torque_constant', unit='A', min=0.001,
+                               max=500.0)
+    current_loop_bandwidth: float = param(100.0, "Current mode: bandwidth of the emulated VESC's "
+                                          'current loop, which turns the commanded current '
+                                          "into the armature voltage; a real VESC's is set by "
+                                          'its FOC current controller tuning', unit='Hz',
+                                          min=1.0, max=1000.0)
     max_duty: float = param(0.95, 'Largest duty cycle commanded; duty = voltage / bus voltage',
                             min=0.0, max=0.95)
     min_bus_voltage: float = param(18.0, 'Fault below this VESC input voltage: the lower end '
@@ -87,6 +104,10 @@ class VescConfig(DriveConfig):
                                          + ', '.join(f'{p:g} s' for p in sorted(rates))
                                          + '): the VESC has CAN Status Rate 1 and 2 only')
                 rates.add(period)
+        if self.command_mode == 'current' and not self.torque_constant > 0.0:
+            raise ParameterError('torque_constant', self.torque_constant,
+                                 'more than 0 with command_mode current (current = torque / '
+                                 'torque_constant)')
         if self.max_bus_voltage <= self.min_bus_voltage:
             raise ParameterError('max_bus_voltage', self.max_bus_voltage,
                                  f'more than min_bus_voltage ({self.min_bus_voltage})')

@@ -2,8 +2,14 @@
 frames are in `conveyor_ros.drive.vesc.frames`.
 
 The VESC stops the motor by itself when no command arrives within its app timeout, so the node
-must call `command_voltage` every period (the backend's `update` does): the resent command is
-the watchdog.
+must send a command every period (the backend's `update` does): the resent command is the
+watchdog.
+
+Two command modes (`VescConfig.command_mode`): ``duty`` takes a voltage (`command_voltage`,
+SET_DUTY, duty = V / V_bus); ``current`` takes a torque (`command_torque`, SET_CURRENT with
+i = torque / torque_constant within +-max_current: the VESC's current controller holds i, so the
+motor gives K_m i). SET_CURRENT 0 releases the motor (no voltage at all): it is both the
+disabled command and the zero command of current mode.
 
 The bus voltage decides the duty, so a wrong STATUS_5 (a faulty reading, or another node sending
 with this controller id) would change the voltage the motor gets: 6.5 V reported on a 24 V bus
@@ -11,7 +17,8 @@ would turn a 6 V command into 22 V. A reading is used only while it is plausible
 [min_bus_voltage, max_bus_voltage] and within max_bus_voltage_rate of the previous one. Anything
 else is a fault (0 V, motor released, before the reading can reach a duty frame) that stays
 until `recover` sees plausible readings again. The voltage reported as applied is duty times the
-plausible bus voltage.
+plausible bus voltage. In current mode the bus voltage scales nothing, but the same supervision
+stays a fault: a VESC on a sagging or implausible supply cannot deliver the current asked for.
 
 Status frames come each at its own period (`VescConfig.status_periods`; the VESC has two
 status rates): `feedback` is as old as the older of STATUS and the angle frame, which the backend
@@ -80,7 +87,11 @@ class VescProtocol(DriveProtocol):
         self._pid_angle = None  # unwrapped PID position, rotor rad
         self._load = None
         self._load_time = None
-        self._mode = 'released'  # 'duty' (enabled), 'released' (disabled), 'brake'
+        # 'duty' or 'current' (enabled: the command mode), 'released' (disabled), 'brake'
+        self._mode = 'released'
+        self._commanded_current = 0.0  # A, what the last SET_CURRENT frame carried
+        if config.command_mode == 'current':
+            self.command_interface = 'torque'
 
     def filters(self) -> list[dict]:
         cfg = self.config
@@ -237,7 +248,7 @@ class VescProtocol(DriveProtocol):
 
     @property
     def enabled(self) -> bool:
-        return self._mode == 'duty'
+        return self._mode == self.config.command_mode
 
     def enable(self) -> None:
         v_in = self.bus_voltage
@@ -246,8 +257,8 @@ class VescProtocol(DriveProtocol):
             reason = problems[0] if problems else 'no plausible input voltage reported yet'
             raise BackendError(f'VESC {self.config.controller_id} on {self._where()}: {reason}; '
                                f'cannot enable')
-        self._mode = 'duty'
-        if self.command_voltage(0.0) is None:
+        self._mode = self.config.command_mode
+        if self.command_zero() is None:
             self._mode = 'released'
             raise BackendError(f'VESC {self.config.controller_id}: could not send on '
                                f'{self._where()}')
@@ -255,13 +266,13 @@ class VescProtocol(DriveProtocol):
     def disable(self, wait: bool = True) -> bool:
         self._mode = 'released'
         if wait and self.bus is not None:
-            return self.command_voltage(0.0) is not None
+            return self.command_zero() is not None
         return True
 
     def quick_stop(self) -> None:
         self._mode = 'brake'
         if self.bus is not None:
-            self.command_voltage(0.0)
+            self.command_zero()
 
     def recover(self) -> tuple[bool, str]:
         with self._lock:
@@ -273,6 +284,13 @@ class VescProtocol(DriveProtocol):
         return True, f'VESC {self.config.controller_id} ok'
 
     def command_voltage(self, volts: float) -> float | None:
+        if self.command_interface == 'torque':
+            # current mode: the old 0 V paths (the backend's disabled and fault frames) send
+            # the mode's zero; a voltage would need a model of the motor this layer has not
+            if volts == 0.0:
+                return self.command_zero()
+            raise BackendError(f'VESC {self.config.controller_id}: command_mode current takes '
+                               f'a torque (command_torque), not {volts!r} V')
         if self.bus is None:
             return None
         mode = self._mode
@@ -283,12 +301,56 @@ class VescProtocol(DriveProtocol):
             duty = max(-limit, min(limit, volts / v_in))
             duty = round(duty * 1e5) / 1e5  # what the frame can carry
             return duty * v_in if self._send(Packet.SET_DUTY, encode_duty(duty)) else None
+        return self._send_stop(mode)
+
+    def _send_stop(self, mode: str) -> float | None:
+        """The frame of a drive not driven: the brake after a quick stop, else release."""
         if mode == 'brake':
             ok = self._send(Packet.SET_CURRENT_BRAKE,
                             encode_current(self.config.quick_stop_brake_current))
         else:
             ok = self._send(Packet.SET_CURRENT, encode_current(0.0))  # release the motor
+        if ok:
+            self._commanded_current = 0.0
         return 0.0 if ok else None
+
+    def command_torque(self, newton_metres: float) -> float | None:
+        """Current mode: one SET_CURRENT frame of ``newton_metres`` / torque_constant within
+        +-max_current (enabled, supply plausible), else the disabled frame (release, or the
+        brake after a quick stop). Returns the torque the frame commands (its current times
+        torque_constant), 0 when disabled, None when it could not be sent.
+
+        A non-finite torque raises BackendError after sending the release frame, so a
+        caller's bug stops the motor in this very period instead of leaving the last current
+        on until the VESC's app timeout."""
+        cfg = self.config
+        if self.command_interface != 'torque':
+            raise BackendError(f'VESC {cfg.controller_id}: command_mode {cfg.command_mode} '
+                               f'takes a voltage (command_voltage), not a torque')
+        if self.bus is None:
+            return None
+        mode = self._mode
+        if not math.isfinite(newton_metres):
+            self._send_stop(mode)  # release (or brake on), never a current
+            raise BackendError(f'VESC {cfg.controller_id}: torque {newton_metres!r} N m is not '
+                               f'finite; motor released')
+        # no current while the supply is in doubt: it could not be delivered as asked
+        if mode == 'current' and self.bus_voltage is not None \
+                and not self._bus_voltage_problems():
+            amps = newton_metres / cfg.torque_constant
+            amps = max(-cfg.max_current, min(cfg.max_current, amps))
+            amps = round(amps * 1e3) / 1e3  # what the frame can carry (mA)
+            if not self._send(Packet.SET_CURRENT, encode_current(amps)):
+                return None
+            self._commanded_current = amps
+            return amps * cfg.torque_constant
+        return self._send_stop(mode)
+
+    def torque_limit(self) -> float:
+        """Current mode: max_current * torque_constant, the most torque a frame commands."""
+        if self.command_interface != 'torque':
+            return math.inf
+        return self.config.max_current * self.config.torque_constant
 
     def faults(self) -> list[str]:
         return self._bus_voltage_problems() + self._stale_frames()
@@ -353,7 +415,8 @@ class VescProtocol(DriveProtocol):
                    'bus_voltage': self._v_in if self._v_in is not None else -1.0,
                    'bus_voltage_reported': (self._v_in_reported
                                             if self._v_in_reported is not None else -1.0),
-                   'duty': self._duty}
+                   'duty': self._duty, 'command_mode': self.config.command_mode,
+                   'commanded_current': self._commanded_current}
             if self._status4 is not None:
                 out['temp_fet'], out['temp_motor'], out['current_in'] = self._status4[:3]
             return out
