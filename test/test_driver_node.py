@@ -24,6 +24,10 @@ from conveyor_ros.plant.parameters import PlantParameters
 PID = 'conveyor_ros.nodes.pid_controller'
 STATE_FEEDBACK = 'conveyor_ros.nodes.state_feedback_controller'
 PROTOCOLS = ['cia402', 'vesc']
+#: every protocol and command mode the driver offers -> its ros args: the voltage paths
+#: (CiA 402 vendor voltage object, VESC duty) and the torque ones (CiA 402 CST, VESC current)
+MODES = {'cia402': (), 'cia402-torque': ('-p', 'drive.command_mode:=torque'),
+         'vesc': (), 'vesc-current': ('-p', 'drive.command_mode:=current')}
 #: the emulated VESC's modes without a duty (drive_rig.py reports its mode as its state)
 VESC_OFF_MODES = ('released', 'brake', 'timeout')
 
@@ -191,20 +195,52 @@ def held_at(probe, loads, target, band=0.01, hold=2.0):
     return max(abs(x - target) for x in tail) < band
 
 
-@pytest.mark.parametrize('protocol', PROTOCOLS)
-def test_pid_controller_unchanged_brings_load_to_setpoint(rig_factory, launch, probe, protocol):
+@pytest.mark.parametrize('mode', MODES)
+def test_pid_controller_unchanged_brings_load_to_setpoint(rig_factory, launch, probe, mode):
+    """The example PID commands volts; on a torque drive the driver makes them a torque (the
+    armature model): the same controller reaches the same target in every mode."""
+    protocol = mode.split('-')[0]
     loads = probe.record(Float64, '/load_position')
     # a stock VESC tachometer counts 6 steps per electrical turn (1 rad on a brushed motor):
     # position control needs its encoder position (STATUS_4 PID position) instead
     finer = ('-p', 'drive.angle_source:=pid_pos') if protocol == 'vesc' else ()
-    rig = start(rig_factory, probe, protocol, *finer)
+    rig = start(rig_factory, probe, protocol, *finer, *MODES[mode])
     launch(PID, params={'setpoint': 0.3})
     probe.wait_for(lambda: held_at(probe, loads, 0.3), 90.0,
                    'the load held within 1 cm of 0.3 m for 2 s')
     values = diagnostics_now(probe)
     assert values['_level'] == 0, values
     assert values['backend'] == protocol
+    assert values['command_interface'] == ('torque' if MODES[mode] else 'voltage'), values
     assert rig.process.poll() is None
+
+
+@pytest.mark.parametrize('mode, effort', [('cia402-torque', 0.02), ('vesc-current', 0.4)])
+def test_joint_commands_effort_shows_as_the_motor_effort_on_a_torque_drive(
+        rig_factory, probe, mode, effort):
+    """A joint_commands effort (N m) is the torque the drive applies: the joint state's effort
+    (the drive's own torque reading) shows it within 25 % after 0.5 s. The VESC reports its
+    current in steps of 0.1 A (0.2 N m here), so it is asked for 0.4 N m, not 0.02."""
+    from sensor_msgs.msg import JointState
+    protocol = mode.split('-')[0]
+    joints = probe.record(JointState, '/joint_states')
+    start(rig_factory, probe, protocol, *MODES[mode])
+    commands = probe.publisher(JointState, '/joint_commands')
+    started = time.monotonic()
+
+    def shown():
+        commands.publish(JointState(name=['motor', 'load'], effort=[effort]))
+        time.sleep(0.01)
+        with probe.lock:
+            recent = [m.effort[0] for t, m in joints[-50:] if t > started + 0.5]
+        return len(recent) >= 10 and all(abs(e - effort) <= 0.25 * effort for e in recent)
+    probe.wait_for(shown, 20.0, f'a motor effort of {effort} N m (last: '
+                                f'{joints[-1][1].effort[0] if joints else None})')
+    probe.wait_for(lambda: diagnostics_now(probe).get('command_kind') == 'torque', 10.0,
+                   'diagnostics of the torque command')
+    values = diagnostics_now(probe)
+    assert values['command_interface'] == 'torque', values
+    assert abs(float(values['applied_torque']) - effort) <= 0.01 * effort, values
 
 
 @pytest.mark.parametrize('protocol', PROTOCOLS)
@@ -428,12 +464,13 @@ def driver_controller_yaml(tmp_path_factory):
     return for_protocol
 
 
-@pytest.mark.parametrize('protocol', PROTOCOLS)
+@pytest.mark.parametrize('mode', MODES)
 def test_state_feedback_controller_through_the_driver_settles(rig_factory, launch, probe,
-                                                              driver_controller_yaml, protocol):
+                                                              driver_controller_yaml, mode):
+    protocol = mode.split('-')[0]
     loads = probe.record(Float64, '/load_position')
     rig = start(rig_factory, probe, protocol, '-p', f'rate_hz:={DRIVER_RATE}',
-                *FEEDBACK_EVERY_PERIOD[protocol])
+                *FEEDBACK_EVERY_PERIOD[protocol], *MODES[mode])
     controller = launch(STATE_FEEDBACK, params_file=driver_controller_yaml(protocol))
     try:
         probe.wait_for(lambda: held_at(probe, loads, 0.3), 150.0,

@@ -774,6 +774,9 @@ class ConveyorNodeCore:
             'command_kind': command.kind,
             'command_interface': self.backend.command_interface,
             'current_loop_bandwidth': self.actuator.bandwidth,
+            # the armature the conversions between volts and newton metres use
+            **{f'motor.{name}': value for name, value in
+               dataclasses.asdict(self.backend.motor_constants()).items()},
             'command_age': round(age, 4) if math.isfinite(age) else 'never',
             'commands_received': command.count,
             'commands_rejected': command.rejected,

@@ -17,7 +17,7 @@ import sys
 from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from std_srvs.srv import Trigger
 
-from ..config import Settings, setting, specs
+from ..config import ParameterError, Settings, setting, specs
 from ..drive.backend import PROTOCOLS, make_backend
 from ..drive.bus import BusConfig, BusFactory
 from ..hardware import BackendError, DriveNotFound
@@ -35,6 +35,31 @@ class DriverSettings(Settings):
     protocol: str = setting('cia402', 'drive protocol', choices=sorted(PROTOCOLS),
                             read_only=True)
     autostart: bool = setting(True, 'configure and activate at start', read_only=True)
+    motor_file: str = setting('', "a simulator params file (conveyor-model fit's fitted.yaml, "
+                              'config/conveyor.yaml) whose resistance, inductance, '
+                              'back_emf_constant and torque_constant are the motor\'s: they '
+                              'replace drive.resistance, drive.inductance, '
+                              'drive.back_emf_constant and drive.torque_constant (empty: those)',
+                              read_only=True)
+
+
+#: the plant parameters that are the motor's armature: the same names as drive.* fields
+MOTOR_CONSTANTS = ('resistance', 'inductance', 'back_emf_constant', 'torque_constant')
+
+
+def motor_constants_from(path: str) -> dict:
+    """The motor constants of a simulator params file ('' : none), checked as the plant's;
+    ParameterError (naming motor_file) when the file cannot be read."""
+    if not path:
+        return {}
+    from ..plant.parameters import PlantParameters
+    from ..twin.paramfile import read_simulator_parameters
+    try:
+        params = PlantParameters.from_mapping(read_simulator_parameters(path))
+    except ParameterError as error:
+        raise ParameterError('motor_file', path, f'a simulator params file with valid motor '
+                                                 f'constants ({error})') from None
+    return {name: getattr(params, name) for name in MOTOR_CONSTANTS}
 
 
 class DriverNode(LifecycleNode):
@@ -110,6 +135,7 @@ class DriverNode(LifecycleNode):
         values = declare(self, specs(BusConfig, 'bus.') + specs(PROTOCOLS[protocol][1], 'drive.'))
         bus = {k[len('bus.'):]: v for k, v in values.items() if k.startswith('bus.')}
         drive = {k[len('drive.'):]: v for k, v in values.items() if k.startswith('drive.')}
+        drive.update(motor_constants_from(self.driver_settings.motor_file))
         return make_backend(protocol, bus, drive, self._bus_factory, period)
 
     # --- lifecycle ---

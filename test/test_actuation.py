@@ -1,0 +1,152 @@
+"""Volts or newton metres, whichever the plant takes (conveyor_ros.actuation), without ROS: a
+torque makes a voltage-taking plant produce it, and a voltage on a torque drive moves the
+conveyor as that voltage at the motor's terminals would."""
+import math
+
+import pytest
+
+from conveyor_ros.actuation import TORQUE, VOLTAGE, Actuator
+from conveyor_ros.config import ParameterError
+from conveyor_ros.hardware import ConveyorBackend
+from conveyor_ros.nodes.driver import motor_constants_from
+from conveyor_ros.plant.armature import CurrentLoop
+from conveyor_ros.plant.backend import SimulatedConveyor
+from conveyor_ros.plant.parameters import PlantParameters
+
+PERIOD = 1e-3
+
+
+class TorqueDrive(ConveyorBackend):
+    """A torque drive on the simulated plant: its own current loop (as the emulated drives',
+    250 Hz) turns the torque it is given into the voltage its plant gets."""
+
+    name = 'torque drive'
+    command_interface = 'torque'
+
+    def __init__(self, params: PlantParameters, max_torque: float = math.inf):
+        self.plant = SimulatedConveyor(params, period=PERIOD)
+        self.plant.activate()
+        self._loop = CurrentLoop(params.resistance, params.inductance, 250.0, 24.0)
+        self._km = params.torque_constant
+        self._max = max_torque
+        self.torques: list[float] = []
+
+    def configure(self): pass
+    def activate(self): pass
+    def deactivate(self): pass
+    def cleanup(self): pass
+
+    def write(self, voltage):
+        assert voltage == 0.0, 'a torque drive is only given 0 V (its stop)'
+        self.torques.append(0.0)
+
+    def write_torque(self, torque):
+        self.torques.append(max(-self._max, min(self._max, torque)))
+
+    def update(self, period):
+        volts = self._loop.update(self.torques[-1] / self._km, self.read().motor_current,
+                                  period)
+        self.plant.write(volts)
+        self.plant.update(period)
+
+    def read(self):
+        return self.plant.read()
+
+    def status(self):
+        return self.plant.status()
+
+    def torque_limit(self):
+        return self._max
+
+    def motor_constants(self):
+        return self.plant.motor_constants()
+
+
+def run(actuator, backend, kind, value, seconds):
+    """Command ``value`` of ``kind`` for ``seconds`` at 1 kHz; the feedback of each period."""
+    out = []
+    feedback = backend.read()
+    for _ in range(int(round(seconds / PERIOD))):
+        actuator.write(kind, value, feedback, 24.0)
+        backend.update(PERIOD)
+        feedback = backend.read()
+        out.append(feedback)
+    return out
+
+
+@pytest.mark.parametrize('torque', [0.02, -0.3])
+def test_a_torque_on_the_voltage_taking_plant_is_the_motor_torque(torque):
+    plant = SimulatedConveyor(PlantParameters(), period=PERIOD)
+    plant.activate()
+    actuator = Actuator(plant, PERIOD, 50.0)
+    states = run(actuator, plant, TORQUE, torque, 0.6)
+    tail = [s.motor_torque for s in states[500:]]
+    assert all(abs(t - torque) <= 0.25 * abs(torque) for t in tail), tail[::20]
+    # the loop's voltage is what the plant got, within the node's limit
+    assert abs(actuator.applied_voltage()) <= 24.0
+
+
+def test_a_voltage_on_a_torque_drive_moves_the_conveyor_as_that_voltage_would():
+    """6 V for 2 s, then 0 V: straight at the plant's terminals, and through the armature
+    model to a torque drive. The load follows the same path (within 0.2 % of its 12 m; the
+    drive's current loop lags by its own time constant, 0.6 ms)."""
+    params = PlantParameters()
+    direct = SimulatedConveyor(params, period=PERIOD)
+    direct.activate()
+    direct_actuator = Actuator(direct, PERIOD, 50.0)
+    drive = TorqueDrive(params)
+    drive_actuator = Actuator(drive, PERIOD, 50.0)
+    paths = []
+    for actuator, backend in ((direct_actuator, direct), (drive_actuator, drive)):
+        paths.append(run(actuator, backend, VOLTAGE, 6.0, 2.0)
+                     + run(actuator, backend, VOLTAGE, 0.0, 1.0))
+    moved = max(abs(s.load_position) for s in paths[0])
+    assert moved > 1.0, 'the step moves the load'
+    gap = max(abs(a.load_position - b.load_position) for a, b in zip(*paths))
+    assert gap < 0.002 * moved, (gap, moved)
+    # what the driver publishes as voltage_applied: the voltage the torque stood for
+    assert drive_actuator.applied_voltage() == 0.0
+    assert drive.torques[1500] == pytest.approx(paths[1][1499].motor_torque, rel=0.2, abs=0.01)
+
+
+def test_the_torque_drive_limit_saturates_the_model_current():
+    drive = TorqueDrive(PlantParameters(), max_torque=0.5)
+    actuator = Actuator(drive, PERIOD, 50.0)
+    run(actuator, drive, VOLTAGE, 24.0, 0.3)
+    assert max(drive.torques) == pytest.approx(0.5)
+    assert actuator._model.current <= 0.5 / 2.0 + 1e-12
+
+
+def test_a_torque_on_a_torque_drive_goes_through_and_stop_is_its_zero():
+    drive = TorqueDrive(PlantParameters())
+    actuator = Actuator(drive, PERIOD, 50.0)
+    run(actuator, drive, TORQUE, 0.2, 0.1)
+    assert drive.torques[-1] == pytest.approx(0.2)
+    # the voltage it stood for: at least the resistive drop R i (0.1 A at 1 ohm)
+    assert actuator.applied_voltage() > 0.09
+    actuator.stop()
+    assert drive.torques[-1] == 0.0
+
+
+def test_the_current_loop_is_at_most_a_tenth_of_the_control_rate():
+    plant = SimulatedConveyor(PlantParameters(), period=5e-3)
+    assert Actuator(plant, 5e-3, 50.0).bandwidth == pytest.approx(20.0)
+    assert Actuator(plant, 5e-3, 5.0).bandwidth == 5.0
+
+
+def test_motor_file_gives_the_driver_the_fitted_motor_constants(tmp_path):
+    fitted = tmp_path / 'fitted.yaml'
+    fitted.write_text('conveyor_simulator:\n  ros__parameters:\n    resistance: 1.7\n'
+                      '    inductance: 0.002\n    back_emf_constant: 0.05\n'
+                      '    torque_constant: 0.05\n    load_mass: 0.7\n')
+    assert motor_constants_from(str(fitted)) == {
+        'resistance': 1.7, 'inductance': 0.002, 'back_emf_constant': 0.05,
+        'torque_constant': 0.05}
+    assert motor_constants_from('') == {}
+    bad = tmp_path / 'bad.yaml'
+    bad.write_text('conveyor_simulator:\n  ros__parameters:\n    resistance: -1.0\n')
+    with pytest.raises(ParameterError) as error:
+        motor_constants_from(str(bad))
+    assert error.value.name == 'motor_file' and 'resistance' in str(error.value)
+    with pytest.raises(ParameterError, match='motor_file'):
+        motor_constants_from(str(tmp_path / 'missing.yaml'))
