@@ -2,7 +2,8 @@
 #   ros2 run conveyor_ros driver --ros-args --params-file config/drive_cia402.yaml
 # and by ROS-free tools (conveyor_ros.drive.backend.load_drive_config). One ROS parameter per
 # field: bus.<name> (BusConfig) and drive.<name> (Cia402Config). Units SI; ranges are checked.
-# The defaults match the emulated drive (config/cia402_drive.eds, drive_emulator).
+# The defaults match the emulated drive (config/cia402_drive.eds, drive_emulator), commanded
+# in its voltage mode; a drive in cyclic synchronous torque: config/drive_cia402_cst.yaml.
 /**:
   ros__parameters:
     protocol: 'cia402'
@@ -63,3 +64,31 @@
       load_subindex: 0  # Subindex of the load position object (0..255)
       load_data_type: 'INTEGER32'  # Data type of the load position object (INTEGER8 | INTEGER16 | INTEGER32 | UNSIGNED8 | UNSIGNED16 | UNSIGNED32 | REAL32)
       load_metres_per_count: 1.0e-06  # Load position per count [m] (1e-15..1000000.0)
+      command_mode: 'voltage'  # What the command RPDO carries: voltage = the voltage command object (voltage_index) in the drive's power-up mode; torque = cyclic synchronous torque (CiA 402 mode 10): the master sets mode_index to 10 and maps target_torque_index, in per mille of the rated torque, and the mode display and torque actual into the statusword's TPDOs (voltage | torque)
+      target_torque_index: 24689  # 0x6071: Torque mode: target torque object (CiA 402 0x6071, per mille of the rated torque), mapped in the command RPDO (0..65535)
+      target_torque_subindex: 0  # Subindex of the target torque object (0..255)
+      target_torque_data_type: 'INTEGER16'  # Data type of the target torque object (INTEGER8 | INTEGER16 | INTEGER32 | UNSIGNED8 | UNSIGNED16 | UNSIGNED32 | REAL32)
+      torque_index: 24695  # 0x6077: Torque mode: torque actual object (CiA 402 0x6077, per mille of the rated torque), mapped beside the current; 0 = not mapped, motor_torque is torque_constant * current (0..65535)
+      torque_subindex: 0  # Subindex of the torque actual object (0..255)
+      torque_data_type: 'INTEGER16'  # Data type of the torque actual object (INTEGER8 | INTEGER16 | INTEGER32 | UNSIGNED8 | UNSIGNED16 | UNSIGNED32 | REAL32)
+      mode_index: 24672  # 0x6060: Torque mode: modes of operation object (CiA 402 0x6060), written with 10 (CST) at configure (0..65535)
+      mode_subindex: 0  # Subindex of the modes of operation object (0..255)
+      mode_data_type: 'INTEGER8'  # Data type of the modes of operation object (INTEGER8 | INTEGER16 | INTEGER32 | UNSIGNED8 | UNSIGNED16 | UNSIGNED32 | REAL32)
+      mode_display_index: 24673  # 0x6061: Torque mode: modes of operation display object (CiA 402 0x6061), mapped beside the statusword: enabling waits for 10, any other value while enabled is a fault (0..65535)
+      mode_display_subindex: 0  # Subindex of the modes of operation display object (0..255)
+      mode_display_data_type: 'INTEGER8'  # Data type of the modes of operation display object (INTEGER8 | INTEGER16 | INTEGER32 | UNSIGNED8 | UNSIGNED16 | UNSIGNED32 | REAL32)
+      supported_modes_index: 25858  # 0x6502: Torque mode: supported drive modes object (CiA 402 0x6502), read at configure: bit 9 must be set (CST); 0 or a drive without it = not checked (0..65535)
+      supported_modes_subindex: 0  # Subindex of the supported drive modes object (0..255)
+      supported_modes_data_type: 'UNSIGNED32'  # Data type of the supported drive modes object (INTEGER8 | INTEGER16 | INTEGER32 | UNSIGNED8 | UNSIGNED16 | UNSIGNED32 | REAL32)
+      rated_torque_index: 24694  # 0x6076: Torque mode: motor rated torque object (CiA 402 0x6076, mN m), read at configure when rated_torque is 0 (0..65535)
+      rated_torque_subindex: 0  # Subindex of the motor rated torque object (0..255)
+      rated_torque_data_type: 'UNSIGNED32'  # Data type of the motor rated torque object (INTEGER8 | INTEGER16 | INTEGER32 | UNSIGNED8 | UNSIGNED16 | UNSIGNED32 | REAL32)
+      rated_torque: 0.0  # Torque mode: the rated torque the target torque and torque actual are per mille of (torque per count = rated_torque / 1000); 0 = read rated_torque_index from the drive [N m] (0.0..1000000.0)
+      max_torque_index: 24690  # 0x6072: Torque mode: max torque object (CiA 402 0x6072, per mille of the rated torque): read at configure, or written with max_torque; 0 = the drive has none (0..65535)
+      max_torque_subindex: 0  # Subindex of the max torque object (0..255)
+      max_torque_data_type: 'UNSIGNED16'  # Data type of the max torque object (INTEGER8 | INTEGER16 | INTEGER32 | UNSIGNED8 | UNSIGNED16 | UNSIGNED32 | REAL32)
+      max_torque: 0  # Torque mode: the largest target torque, in per mille of the rated torque, written to max_torque_index at configure (the master limits its commands to it too); 0 = the drive's own, read from max_torque_index (none without the object) (0..65535)
+      rated_current_index: 24693  # 0x6075: Torque mode: motor rated current object (CiA 402 0x6075, mA) the current actual is per mille of, read at configure when rated_current is 0; 0 or a drive without it = current_amps_per_count scales the current (0..65535)
+      rated_current_subindex: 0  # Subindex of the motor rated current object (0..255)
+      rated_current_data_type: 'UNSIGNED32'  # Data type of the motor rated current object (INTEGER8 | INTEGER16 | INTEGER32 | UNSIGNED8 | UNSIGNED16 | UNSIGNED32 | REAL32)
+      rated_current: 0.0  # Torque mode: the rated current the current actual is per mille of (current per count = rated_current / 1000, in place of current_amps_per_count); 0 = read rated_current_index from the drive [A] (0.0..1000000.0)

@@ -422,3 +422,35 @@ def test_mode_changes_by_sdo(drive, master):
     node.nmt.state = 'RESET'  # every object back to its EDS value: the power-up mode
     wait_until(lambda: drive.node.nmt.state == 'PRE-OPERATIONAL', 5.0)
     assert node.sdo[0x6061].raw == MODE_VOLTAGE
+
+
+def test_the_options_for_other_drives_as_canopens_master_sees_them(plant, request):
+    """The emulated drive's options for the master's bad-input tests (off by default, as
+    test_mode_changes_by_sdo sees it), through canopen's BaseNode402: 0x6502 without the CST
+    bit (canopen's own check refuses the mode), a 0x6060 that is stored but never takes
+    effect (0x6061 keeps the mode in effect), a rated torque 0x6076 of 0."""
+    plant.reset()
+    channel = unique_channel(request.node.name)
+    drive = Cia402DriveEmulator(plant, BusConfig(interface='virtual', channel=channel), CONFIG,
+                                supported_modes=0x00010000, mode_confirms=False,
+                                rated_torque=0.0)
+    drive.open()
+    drive.start(500.0)
+    network = canopen.Network()
+    network.connect(interface='virtual', channel=channel)
+    try:
+        node = BaseNode402(NODE, CONFIG.eds)
+        network.add_node(node)
+        node.sdo.RESPONSE_TIMEOUT = 1.0
+        assert node.sdo[0x6502].raw == 0x00010000
+        assert not node.is_op_mode_supported('CYCLIC SYNCHRONOUS TORQUE')
+        with pytest.raises(TypeError):
+            node.op_mode = 'CYCLIC SYNCHRONOUS TORQUE'
+        node.sdo[0x6060].raw = MODE_CST  # accepted (the drive has the mode), never in effect
+        assert node.sdo[0x6060].raw == MODE_CST and node.sdo[0x6061].raw == MODE_VOLTAGE
+        assert node.sdo[0x6076].raw == 0
+        drive.change_mode(MODE_CST)  # the drive's own change: in effect, and shown
+        assert node.sdo[0x6061].raw == MODE_CST
+    finally:
+        network.disconnect()
+        drive.close()

@@ -21,6 +21,8 @@ DATA_TYPES = {
 
 
 EDS_NAME = 'cia402_drive.eds'
+#: what the command RPDO carries (drive.command_mode)
+COMMAND_MODES = ('voltage', 'torque')
 PACKAGE = 'conveyor_ros'
 
 
@@ -143,6 +145,68 @@ class Cia402Config(DriveConfig):
     load_data_type: str = _type('Data type of the load position object', 'INTEGER32')
     load_metres_per_count: float = param(1e-6, 'Load position per count', unit='m', min=1e-15,
                                          max=1e6)
+    # torque mode (cyclic synchronous torque, CiA 402 mode 10): the objects and their scaling
+    command_mode: str = param('voltage', 'What the command RPDO carries: voltage = the voltage '
+                              'command object (voltage_index) in the drive\'s power-up mode; '
+                              'torque = cyclic synchronous torque (CiA 402 mode 10): the master '
+                              'sets mode_index to 10 and maps target_torque_index, in per mille '
+                              'of the rated torque, and the mode display and torque actual '
+                              'into the statusword\'s TPDOs', choices=list(COMMAND_MODES))
+    target_torque_index: int = _index('Torque mode: target torque object (CiA 402 0x6071, per '
+                                      'mille of the rated torque), mapped in the command RPDO',
+                                      0x6071)
+    target_torque_subindex: int = _subindex('Subindex of the target torque object')
+    target_torque_data_type: str = _type('Data type of the target torque object', 'INTEGER16')
+    torque_index: int = _index('Torque mode: torque actual object (CiA 402 0x6077, per mille of '
+                               'the rated torque), mapped beside the current; 0 = not mapped, '
+                               'motor_torque is torque_constant * current', 0x6077)
+    torque_subindex: int = _subindex('Subindex of the torque actual object')
+    torque_data_type: str = _type('Data type of the torque actual object', 'INTEGER16')
+    mode_index: int = _index('Torque mode: modes of operation object (CiA 402 0x6060), written '
+                             'with 10 (CST) at configure', 0x6060)
+    mode_subindex: int = _subindex('Subindex of the modes of operation object')
+    mode_data_type: str = _type('Data type of the modes of operation object', 'INTEGER8')
+    mode_display_index: int = _index('Torque mode: modes of operation display object (CiA 402 '
+                                     '0x6061), mapped beside the statusword: enabling waits for '
+                                     '10, any other value while enabled is a fault', 0x6061)
+    mode_display_subindex: int = _subindex('Subindex of the modes of operation display object')
+    mode_display_data_type: str = _type('Data type of the modes of operation display object',
+                                        'INTEGER8')
+    supported_modes_index: int = _index('Torque mode: supported drive modes object (CiA 402 '
+                                        '0x6502), read at configure: bit 9 must be set (CST); '
+                                        '0 or a drive without it = not checked', 0x6502)
+    supported_modes_subindex: int = _subindex('Subindex of the supported drive modes object')
+    supported_modes_data_type: str = _type('Data type of the supported drive modes object',
+                                           'UNSIGNED32')
+    rated_torque_index: int = _index('Torque mode: motor rated torque object (CiA 402 0x6076, '
+                                     'mN m), read at configure when rated_torque is 0', 0x6076)
+    rated_torque_subindex: int = _subindex('Subindex of the motor rated torque object')
+    rated_torque_data_type: str = _type('Data type of the motor rated torque object',
+                                        'UNSIGNED32')
+    rated_torque: float = param(0.0, 'Torque mode: the rated torque the target torque and torque '
+                                'actual are per mille of (torque per count = rated_torque / '
+                                '1000); 0 = read rated_torque_index from the drive', unit='N m',
+                                min=0.0, max=1e6)
+    max_torque_index: int = _index('Torque mode: max torque object (CiA 402 0x6072, per mille '
+                                   'of the rated torque): read at configure, or written with '
+                                   'max_torque; 0 = the drive has none', 0x6072)
+    max_torque_subindex: int = _subindex('Subindex of the max torque object')
+    max_torque_data_type: str = _type('Data type of the max torque object', 'UNSIGNED16')
+    max_torque: int = param(0, 'Torque mode: the largest target torque, in per mille of the '
+                            'rated torque, written to max_torque_index at configure (the master '
+                            'limits its commands to it too); 0 = the drive\'s own, read from '
+                            'max_torque_index (none without the object)', min=0, max=65535)
+    rated_current_index: int = _index('Torque mode: motor rated current object (CiA 402 0x6075, '
+                                      'mA) the current actual is per mille of, read at configure '
+                                      'when rated_current is 0; 0 or a drive without it = '
+                                      'current_amps_per_count scales the current', 0x6075)
+    rated_current_subindex: int = _subindex('Subindex of the motor rated current object')
+    rated_current_data_type: str = _type('Data type of the motor rated current object',
+                                         'UNSIGNED32')
+    rated_current: float = param(0.0, 'Torque mode: the rated current the current actual is per '
+                                 'mille of (current per count = rated_current / 1000, in place '
+                                 'of current_amps_per_count); 0 = read rated_current_index from '
+                                 'the drive', unit='A', min=0.0, max=1e6)
 
     def check_fields(self) -> None:
         if self.master_node_id == self.node_id:
@@ -156,19 +220,37 @@ class Cia402Config(DriveConfig):
             raise ParameterError('master_heartbeat_timeout', self.master_heartbeat_timeout,
                                  f'more than master_heartbeat_period '
                                  f'({self.master_heartbeat_period})')
-        for name in ('voltage', 'position', 'velocity', 'current'):
+        required = ('voltage',) if self.command_mode == 'voltage' else (
+            'target_torque', 'mode', 'mode_display')
+        for name in required + ('position', 'velocity', 'current'):
             if getattr(self, f'{name}_index') == 0:
                 raise ParameterError(f'{name}_index', 0, 'an object index in [1, 0xFFFF]')
+        if self.command_mode == 'torque' and not self.rated_torque and not self.rated_torque_index:
+            # the torque scaling is per mille of the rated torque: it must come from somewhere
+            raise ParameterError('rated_torque', self.rated_torque,
+                                 'more than 0 where rated_torque_index is 0 (no object to read '
+                                 'it from)')
 
     @property
     def eds(self) -> str:
         return self.eds_file or default_eds_path()
 
     def objects(self) -> dict[str, tuple[int, int, str]]:
-        """name -> (index, subindex, data type) of every configurable object in use."""
+        """name -> (index, subindex, data type) of every configurable object in use (in the
+        command mode's PDOs, or read or written over SDO at configure)."""
+        if self.command_mode == 'voltage':
+            names = ['voltage', 'position', 'velocity', 'current']
+        else:
+            names = ['target_torque', 'position', 'velocity', 'current', 'mode', 'mode_display']
+            # the optional ones only where they are in use: an object the drive lacks must not
+            # make the EDS check fail
+            names += [name for name, used in (
+                ('torque', True), ('supported_modes', True), ('max_torque', True),
+                ('rated_torque', not self.rated_torque),
+                ('rated_current', not self.rated_current)) if used and getattr(self, f'{name}_index')]
         out = {name: (getattr(self, f'{name}_index'), getattr(self, f'{name}_subindex'),
                       getattr(self, f'{name}_data_type'))
-               for name in ('voltage', 'position', 'velocity', 'current')}
+               for name in names}
         if self.load_index:
             out['load'] = (self.load_index, self.load_subindex, self.load_data_type)
         return out

@@ -13,16 +13,22 @@ from conveyor_ros.drive.cia402.config import DATA_TYPES, Cia402Config, EdsError
 _TYPE_NAMES = {code: name for name, code in DATA_TYPES.items()}
 
 
-def load_dictionary(config: Cia402Config) -> tuple[od.ObjectDictionary,
-                                                   dict[str, od.ODVariable]]:
-    """The drive's object dictionary from its EDS, with every configured object (added where the
-    EDS lacks it). Raises EdsError, one line naming drive.eds_file, never a traceback."""
+#: configured objects a master writes (the rest it reads)
+_WRITTEN = ('voltage', 'target_torque', 'mode', 'max_torque')
+
+
+def load_dictionary(config: Cia402Config, objects: dict | None = None
+                    ) -> tuple[od.ObjectDictionary, dict[str, od.ODVariable]]:
+    """The drive's object dictionary from its EDS, with every configured object (``objects``,
+    default ``config.objects()``; added where the EDS lacks it). Raises EdsError, one line
+    naming drive.eds_file, never a traceback."""
     path = config.eds  # EdsError when the default is missing
+    wanted = config.objects() if objects is None else objects
     try:
         dictionary = canopen.import_od(path, config.node_id)
         objects = {name: ensure_object(dictionary, index, sub, dtype, f'{name} (config)',
-                                       'rw' if name == 'voltage' else 'ro')
-                   for name, (index, sub, dtype) in config.objects().items()}
+                                       'rw' if name in _WRITTEN else 'ro')
+                   for name, (index, sub, dtype) in wanted.items()}
     except Exception as exc:  # noqa: BLE001 - canopen's parsers raise anything on a bad file
         detail = exc.strerror if isinstance(exc, OSError) and exc.strerror else exc
         raise EdsError(f'cannot use EDS {path!r} (drive.eds_file) for node {config.node_id}: '
@@ -98,6 +104,12 @@ def encode_count(var: od.ODVariable, value: float) -> int | float:
 #: struct codes of the object data types a PDO of ours may map
 _STRUCT_CODES = {od.INTEGER8: 'b', od.INTEGER16: 'h', od.INTEGER32: 'i', od.UNSIGNED8: 'B',
                  od.UNSIGNED16: 'H', od.UNSIGNED32: 'I', od.REAL32: 'f'}
+
+
+def struct_format(data_type: str) -> str:
+    """The little-endian struct format of a configurable data type ('INTEGER16' -> '<h'): an
+    object read or written over SDO as raw bytes."""
+    return '<' + _STRUCT_CODES[DATA_TYPES[data_type]]
 
 
 def pdo_struct(pdo_map) -> struct.Struct | None:

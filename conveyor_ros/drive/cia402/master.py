@@ -21,7 +21,19 @@ What the master does at connect (nothing is left to the drive's defaults):
    * every other PDO disabled;
 3. start the master's heartbeat, NMT operational, wait for the first statusword.
 
-In sync mode every command frame is followed by one SYNC (`command_voltage`: RPDO, then SYNC),
+``drive.command_mode: torque`` (cyclic synchronous torque, CiA 402 mode 10), before the PDOs,
+over SDO: the supported drive modes 0x6502 must have bit 9 (where the drive has the object);
+the rated torque 0x6076, the max torque 0x6072 and the rated current 0x6075 for the scaling
+(unless ``drive.rated_torque`` / ``max_torque`` / ``rated_current`` give them; max_torque is
+then written to the drive); 0x6060 = 10, and 0x6061 must show 10 within ``state_timeout``.
+RPDO1 then carries the target torque 0x6071 in place of the voltage (per mille of the rated
+torque), TPDO2 the torque actual 0x6077 beside the current, and the statusword's TPDO the mode
+display 0x6061: a drive that leaves CST is a fault (`faults`) at the control rate. Every index,
+subindex and data type is a ``drive.*`` parameter. The zero command (the keeper's, every way
+out's) is then 0 torque.
+
+In sync mode every command frame is followed by one SYNC (`command_voltage` or `command_torque`:
+RPDO, then SYNC),
 so the SYNC rate is the control rate and the feedback of each period is sampled at its SYNC.
 
 The CiA 402 state machine (controlword / statusword, transition tables from
@@ -49,15 +61,22 @@ from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
 from conveyor_ros.drive.bus import DriveBus, PeriodicSender
 from conveyor_ros.drive.cia402.config import Cia402Config
-from conveyor_ros.drive.cia402.dictionary import CountCodec, load_dictionary, pdo_struct
+from conveyor_ros.drive.cia402.dictionary import (
+    CountCodec,
+    load_dictionary,
+    pdo_struct,
+    struct_format,
+)
 from conveyor_ros.drive.cia402.network import BusNetwork
 from conveyor_ros.drive.cia402.state import (
     CW_FAULT_RESET,
     EMCY_ERROR_RESET_MASK,
     FAULT_STATES,
+    MODE_CST,
     NMT_PRE_OPERATIONAL,
     NMT_START,
     OFF_STATES,
+    SUPPORTED_CST,
     statusword_state,
 )
 from conveyor_ros.drive.protocol import DriveFeedback, DriveProtocol
@@ -76,6 +95,18 @@ class _Expected:
 
 #: NMT states as a heartbeat carries them (CiA 301)
 NMT_OPERATIONAL_STATE, NMT_PRE_OPERATIONAL_STATE = 5, 127
+#: SDO aborts that mean the drive has no such object (CiA 301): object, sub-index
+ABORT_NO_OBJECT = (0x06020000, 0x06090011)
+#: the CiA 402 names of the torque mode's objects, for operator messages
+OBJECT_NAMES = {'supported_modes': 'supported drive modes', 'mode': 'modes of operation',
+                'mode_display': 'modes of operation display', 'rated_torque': 'motor rated torque',
+                'max_torque': 'max torque', 'rated_current': 'motor rated current',
+                'target_torque': 'target torque', 'torque': 'torque actual'}
+
+
+class _TorqueSetupError(BackendError):
+    """A torque-mode setup step failed; the message already names the object, the value and the
+    parameter (not wrapped in 'configuring ... failed at')."""
 
 
 def _heartbeat_ok(data: bytes) -> bool:
@@ -131,8 +162,23 @@ class Cia402Protocol(DriveProtocol):
         self._last_feed = -math.inf  # monotonic time of the last command frame sent
         #: SYNC periods between two position feedbacks in sync mode (None: event mode)
         self.sync_periods: int | None = None
-        self._voltage_codec = CountCodec(self._vars['voltage'])
-        self._rpdo_packer: struct.Struct | None = None  # RPDO1 (controlword, voltage)
+        #: 'voltage' or 'torque' (drive.command_mode): what the command RPDO carries
+        self.command_interface = config.command_mode
+        self._torque = config.command_mode == 'torque'
+        # the command object's codec and counts per unit (V, or N m: per mille of the rated
+        # torque, known once it is read at configure unless drive.rated_torque gives it)
+        command = 'target_torque' if self._torque else 'voltage'
+        self._command_codec = CountCodec(self._vars[command])
+        self._rated_torque = config.rated_torque  # N m, 0 until known
+        self._max_torque: float | None = None  # N m, None: no limit but the data type's
+        self._max_torque_permille: int | None = None
+        self._command_scale = (config.voltage_counts_per_volt if not self._torque else
+                               (1000.0 / config.rated_torque if config.rated_torque else 0.0))
+        #: A per count of the current actual: per mille of the rated current where torque mode
+        #: knows it (drive.rated_current or its object), else drive.current_amps_per_count
+        self._amps_per_count = config.current_amps_per_count
+        self._current_scaling = 'current_amps_per_count'
+        self._rpdo_packer: struct.Struct | None = None  # RPDO1 (controlword, command)
         self._rpdo_cob_id = 0
         #: COB-ID -> (struct, names of its fields: 'statusword' or a configured object's):
         #: the TPDOs decoded in the receive thread without canopen's PDO machinery
@@ -317,6 +363,7 @@ class Cia402Protocol(DriveProtocol):
 
     def _configure_drive(self, timeout: float) -> None:
         cfg, node, nid = self.config, self.node, self.config.node_id
+        self._check_pdo_sizes(*self.pdo_layout())  # a config error: before the drive is touched
         step = 'NMT pre-operational'
         try:
             node.nmt.send_command(NMT_PRE_OPERATIONAL)
@@ -333,10 +380,18 @@ class Cia402Protocol(DriveProtocol):
                 self.consumer_heartbeat_supported = False
                 logger.warning('node %d refused heartbeat consumer 0x1016:01 (%s): the drive '
                                'will not stop by itself if this master dies', nid, exc)
+            if self._torque:  # before the PDOs: the mode and the scaling they carry
+                step = 'cyclic synchronous torque'
+                self._setup_torque_mode()
             step = 'PDO configuration'
             self._configure_pdos()
             step = 'NMT start'
             node.nmt.send_command(NMT_START)
+        except _TorqueSetupError:
+            # the drive stays as it was, disabled: it must not fault on this master's silence
+            # once the configure fails (its consumer was armed above)
+            self._release_consumer()
+            raise  # already one line naming the object, the value and the parameter
         except (SdoAbortedError, SdoCommunicationError, can.CanError, BackendError) as exc:
             raise BackendError(f'configuring node {nid} on {self._where()} failed at {step}: '
                                f'{exc}') from exc
@@ -353,13 +408,166 @@ class Cia402Protocol(DriveProtocol):
         self._confirm_operational(timeout)
         # the drive starts disabled; command frames now carry the controlword
         self._controlword = State402.CW_DISABLE_VOLTAGE
-        self.command_voltage(0.0)
+        self.command_zero()
+
+    # torque mode (cyclic synchronous torque) ------------------------------------------------
+    def _object_name(self, name: str) -> str:
+        """'0x6502 supported drive modes' for a configured object (its index as configured)."""
+        index = getattr(self.config, f'{name}_index')
+        subindex = getattr(self.config, f'{name}_subindex')
+        where = f'0x{index:04X}' + (f':{subindex:02X}' if subindex else '')
+        return f'{where} {OBJECT_NAMES.get(name, name)}'
+
+    def _drive_name(self) -> str:
+        """'drive node 1 on interface X channel Y', for configure's one-line errors."""
+        return f'drive node {self.config.node_id} on {self._where()}'
+
+    def _read_object(self, name: str) -> int | float | None:
+        """A configured object's value over SDO, in its data type; None where the drive has no
+        such object (its SDO abort says so). Raises _TorqueSetupError naming it otherwise."""
+        cfg = self.config
+        fmt = struct_format(getattr(cfg, f'{name}_data_type'))
+        size = struct.calcsize(fmt)
+        try:
+            data = self.node.sdo.upload(getattr(cfg, f'{name}_index'),
+                                        getattr(cfg, f'{name}_subindex'))
+        except SdoAbortedError as exc:
+            if exc.code in ABORT_NO_OBJECT:
+                return None
+            raise _TorqueSetupError(f'{self._drive_name()} refused reading {self._object_name(name)} '
+                                    f'(drive.{name}_index): SDO abort {exc}') from exc
+        except (SdoCommunicationError, can.CanError) as exc:
+            raise _TorqueSetupError(f'{self._drive_name()} did not answer reading '
+                                    f'{self._object_name(name)} (drive.{name}_index): '
+                                    f'{exc}') from exc
+        return struct.unpack(fmt, bytes(data[:size]).ljust(size, b'\0'))[0]
+
+    def _write_object(self, name: str, value: int) -> bool:
+        """Write a configured object over SDO; False where the drive has no such object.
+        Raises _TorqueSetupError naming it, the value and the parameter otherwise."""
+        cfg = self.config
+        data = struct.pack(struct_format(getattr(cfg, f'{name}_data_type')), value)
+        try:
+            self.node.sdo.download(getattr(cfg, f'{name}_index'),
+                                   getattr(cfg, f'{name}_subindex'), data)
+        except SdoAbortedError as exc:
+            if exc.code in ABORT_NO_OBJECT:
+                return False
+            raise _TorqueSetupError(f'{self._drive_name()} refused {self._object_name(name)} = '
+                                    f'{value} (drive.{name}_index): SDO abort {exc}') from exc
+        except (SdoCommunicationError, can.CanError) as exc:
+            raise _TorqueSetupError(f'{self._drive_name()} did not answer writing '
+                                    f'{self._object_name(name)} = {value} '
+                                    f'(drive.{name}_index): {exc}') from exc
+        return True
+
+    def _setup_torque_mode(self) -> None:
+        """Torque mode at configure, over SDO, before the PDOs: CST advertised (where the drive
+        has the supported drive modes object), the scaling (rated torque, max torque, rated
+        current: parameters, else the drive's objects), then the mode 10 written and its
+        display awaited (drive.state_timeout). Each failure is one line naming the object,
+        its value and the parameter to set."""
+        cfg, nid = self.config, self.config.node_id
+        if cfg.supported_modes_index:
+            modes = self._read_object('supported_modes')
+            if modes is None:  # an optional object in CiA 402: nothing to check against
+                logger.info('node %d has no %s: cyclic synchronous torque is not checked', nid,
+                            self._object_name('supported_modes'))
+            elif not int(modes) & SUPPORTED_CST:
+                raise _TorqueSetupError(
+                    f'{self._drive_name()} does not support cyclic synchronous torque: '
+                    f"{self._object_name('supported_modes')} = 0x{int(modes):08X} lacks bit 9 "
+                    f'(CST); set drive.command_mode: voltage')
+        rated = cfg.rated_torque
+        if not rated:
+            raw = self._read_object('rated_torque')  # an index is there (check_fields)
+            if not raw:
+                name = self._object_name('rated_torque')
+                what = f'has no {name}' if raw is None else f'reports {name} = {raw}'
+                raise _TorqueSetupError(
+                    f'{self._drive_name()} {what}: the target torque is per mille of it; set '
+                    f"drive.rated_torque (N m, from the motor's data sheet)")
+            rated = raw / 1000.0  # mN m
+        limit = None  # per mille
+        if cfg.max_torque:
+            limit = cfg.max_torque
+            # the drive enforces it too, so what a frame commands is what it applies
+            if cfg.max_torque_index and not self._write_object('max_torque', limit):
+                logger.info('node %d has no %s: drive.max_torque limits the commands only',
+                            nid, self._object_name('max_torque'))
+        elif cfg.max_torque_index:
+            limit = self._read_object('max_torque')  # None: no limit of the drive's own
+            if limit == 0:
+                raise _TorqueSetupError(
+                    f"{self._drive_name()} reports {self._object_name('max_torque')} = 0: it would "
+                    f'apply no torque; set drive.max_torque (per mille of the rated torque)')
+        amps, scaling = cfg.current_amps_per_count, 'drive.current_amps_per_count'
+        if cfg.rated_current:
+            amps, scaling = cfg.rated_current / 1000.0, 'drive.rated_current'
+        elif cfg.rated_current_index:
+            raw = self._read_object('rated_current')
+            if raw == 0:
+                raise _TorqueSetupError(
+                    f"{self._drive_name()} reports {self._object_name('rated_current')} = 0: the "
+                    f'current actual is per mille of it; set drive.rated_current (A), or '
+                    f'drive.rated_current_index: 0 to scale by drive.current_amps_per_count')
+            if raw is not None:
+                amps, scaling = raw / 1e6, self._object_name('rated_current')  # mA, per mille
+        if not self._write_object('mode', MODE_CST):
+            raise _TorqueSetupError(f"{self._drive_name()} has no {self._object_name('mode')}: "
+                                    f'set drive.mode_index, or drive.command_mode: voltage')
+        # a drive takes the new mode in its own time: 0x6061 says when it is in effect
+        deadline = time.monotonic() + cfg.state_timeout
+        while True:
+            shown = self._read_object('mode_display')
+            if shown == MODE_CST:
+                break
+            if shown is None or time.monotonic() >= deadline:
+                display = self._object_name('mode_display')
+                raise _TorqueSetupError(
+                    f'{self._drive_name()} has no {display}: set drive.mode_display_index'
+                    if shown is None else
+                    f'{self._drive_name()} did not confirm cyclic synchronous torque within '
+                    f'{cfg.state_timeout:g} s (drive.state_timeout): {display} = {shown} '
+                    f"after {self._object_name('mode')} = {MODE_CST}")
+            time.sleep(0.01)
+        with self._lock:
+            self._rated_torque = rated
+            self._command_scale = 1000.0 / rated
+            self._max_torque_permille = limit
+            self._max_torque = None if limit is None else limit * rated / 1000.0
+            self._amps_per_count, self._current_scaling = amps, scaling
+
+    def torque_limit(self) -> float:
+        """Torque mode: the most torque a command frame asks for (N m): the max torque, else
+        what the target torque's data type holds; inf in voltage mode or before configure."""
+        if not self._torque or not self._command_scale:
+            return math.inf
+        if self._max_torque is not None:
+            return self._max_torque
+        codec = self._command_codec
+        return math.inf if codec.real else min(-codec.lo, codec.hi) / self._command_scale
+
+    def _mode_fault(self) -> str:
+        """Torque mode: the mode display (beside the statusword) shows another mode than CST."""
+        if not self._torque:
+            return ''
+        shown = self._raw.get('mode_display')
+        if shown is None or shown == MODE_CST:
+            return ''
+        return (f'drive node {self.config.node_id} left cyclic synchronous torque: '
+                f"{self._object_name('mode_display')} = {shown}, expected {MODE_CST}")
 
     def pdo_layout(self) -> tuple[dict, dict]:
         """(RPDO number -> [(index, subindex)], TPDO number -> [(index, subindex)]) of the
-        mode: in sync mode position + velocity share TPDO1 where they fit in 8 bytes."""
+        mode: in sync mode position + velocity share TPDO1 where they fit in 8 bytes. Torque
+        mode: the target torque in place of the voltage; the torque actual (where mapped)
+        beside the current, and the mode display beside the statusword, so a drive leaving CST
+        shows at the control rate, without SDO polling."""
         cfg, v = self.config, self._vars
-        rpdos = {1: [(0x6040, 0), (cfg.voltage_index, cfg.voltage_subindex)]}
+        command = ((cfg.target_torque_index, cfg.target_torque_subindex) if self._torque
+                   else (cfg.voltage_index, cfg.voltage_subindex))
+        rpdos = {1: [(0x6040, 0), command]}
         position = (cfg.position_index, cfg.position_subindex)
         velocity = (cfg.velocity_index, cfg.velocity_subindex)
         current = (cfg.current_index, cfg.current_subindex)
@@ -368,9 +576,31 @@ class Cia402Protocol(DriveProtocol):
             tpdos = {1: [position, velocity], 2: [(0x6041, 0), current]}
         else:
             tpdos = {1: [(0x6041, 0), position], 2: [velocity, current]}
+        if self._torque:
+            if 'torque' in v:
+                tpdos[2].append((cfg.torque_index, cfg.torque_subindex))
+            status = next(n for n, objects in tpdos.items() if (0x6041, 0) in objects)
+            tpdos[status].append((cfg.mode_display_index, cfg.mode_display_subindex))
         if 'load' in v:
             tpdos[3] = [(cfg.load_index, cfg.load_subindex)]
         return rpdos, tpdos
+
+    def _check_pdo_sizes(self, rpdos: dict, tpdos: dict) -> None:
+        """Every PDO fits in one CAN frame (8 bytes), or a one-line error naming its objects
+        (torque mode adds objects, and a drive's wider data types may not fit)."""
+        by_key = {(var.index, var.subindex): var for var in self._vars.values()}
+        for kind, layout in (('RPDO', rpdos), ('TPDO', tpdos)):
+            for number, objects in layout.items():
+                # controlword and statusword: 16 bits (UNSIGNED16 in CiA 402)
+                bits = [len(by_key[o]) if o in by_key else 16 for o in objects]
+                if sum(bits) > 64:
+                    named = ', '.join(f'0x{index:04X}:{subindex:02X} '
+                                      f'({self._chosen_by(index, subindex)}, {size // 8} bytes)'
+                                      for (index, subindex), size in zip(objects, bits))
+                    raise BackendError(
+                        f'{self._drive_name()}: {kind}{number} would carry {sum(bits) // 8} '
+                        f'bytes, more than a CAN frame holds (8): {named}; choose smaller data '
+                        f'types' + (' or drive.torque_index: 0' if self._torque else ''))
 
     def _configure_pdos(self) -> None:
         cfg, node = self.config, self.node
@@ -488,11 +718,18 @@ class Cia402Protocol(DriveProtocol):
     def enabled(self) -> bool:
         return self._enabled
 
-    def _send_command(self, volts: float) -> float | None:
+    def _send_command(self, value: float) -> float | None:
+        """One command RPDO (the controlword and ``value``: V, or N m in torque mode, 0 while
+        disabled), in sync mode with its SYNC; returns what it commands (after the max torque
+        and the object's range), None if not sent."""
+        if not self._command_scale:
+            return None  # torque mode before the rated torque is known: nothing to scale by
         with self._lock:
             cw = self._controlword
-            volts = volts if self._enabled else 0.0
-            counts = self._voltage_codec.encode(volts * self.config.voltage_counts_per_volt)
+            value = value if self._enabled else 0.0
+            if self._max_torque is not None:  # the drive's own limit: say what it applies
+                value = min(max(value, -self._max_torque), self._max_torque)
+            counts = self._command_codec.encode(value * self._command_scale)
             if self._rpdo_packer is not None:
                 data = self._rpdo_packer.pack(cw, counts)
             else:
@@ -505,7 +742,7 @@ class Cia402Protocol(DriveProtocol):
         if self._sync and ok:
             # right after the command: the drive applies it and samples its feedback now
             ok = self._send_sync()
-        return counts / self.config.voltage_counts_per_volt if ok else None
+        return counts / self._command_scale if ok else None
 
     def _send_paced(self) -> None:
         """0 V with the current controlword, outside the control loop: in sync mode its SYNC
@@ -515,12 +752,31 @@ class Cia402Protocol(DriveProtocol):
         self._send_command(0.0)
 
     def command_voltage(self, volts: float) -> float | None:
+        if self._torque:
+            # old paths stop the drive with 0 V: in torque mode that is 0 torque
+            if volts == 0.0:
+                return self.command_torque(0.0)
+            raise BackendError(f'cia402 drive node {self.config.node_id} runs cyclic synchronous '
+                               f'torque (drive.command_mode: torque): it takes a torque, not '
+                               f'{volts:g} V')
         if self.network is None or self.bus is None:
             return None
         if not self._commanding:  # the loop takes over from the keeper: never both at once
             with self._feed_lock:
                 self._commanding = True
         return self._send_command(volts)
+
+    def command_torque(self, newton_metres: float) -> float | None:
+        if not self._torque:
+            return super().command_torque(newton_metres)
+        if self.network is None or self.bus is None:
+            return None
+        if not math.isfinite(newton_metres):  # never a garbage command: stop instead
+            newton_metres = 0.0
+        if not self._commanding:  # the loop takes over from the keeper: never both at once
+            with self._feed_lock:
+                self._commanding = True
+        return self._send_command(newton_metres)
 
     def _wait_status(self, seq: int, timeout: float) -> None:
         """Wait for a statusword newer than ``seq``."""
@@ -584,10 +840,11 @@ class Cia402Protocol(DriveProtocol):
         thread (as real-time as the bus's):
 
         * drive enabled, the loop not commanding yet (from the enable to the loop's first
-          command, also after a recover): the 0 V command, in sync mode with its SYNC, once per
-          control period. On a loaded machine the loop's first period can come hundreds of
-          milliseconds after the enable; until then the drive must see what the loop will
-          send, or its RPDO deadline (and sync watchdog) trips.
+          command, also after a recover): the zero command (0 V, or 0 torque in torque mode), in
+          sync mode with its SYNC, once per control period. On a loaded machine the loop's
+          first period can come hundreds of milliseconds after the enable; until then the
+          drive must see what the loop will send, or its RPDO deadline (and sync watchdog)
+          trips.
         * sync mode, drive not enabled: feedback comes only after SYNC, and the loop sends SYNC
           only while it runs; configured but not active (a lifecycle node's inactive state,
           after a fault) the drive would fall silent, its feedback go stale and activate and
@@ -664,6 +921,9 @@ class Cia402Protocol(DriveProtocol):
 
         with self._lock:
             self._enabled = False
+            mode = self._mode_fault()
+        if mode:  # the drive would not apply the target torque: never enable it so
+            raise BackendError(f'{mode} before enabling; call recover')
         state = self._drive_to(done, controlword_for, self.config.state_timeout)
         if state in FAULT_STATES:
             raise BackendError(f'drive node {nid} on {self._where()} is in {state} '
@@ -726,6 +986,17 @@ class Cia402Protocol(DriveProtocol):
             if state in FAULT_STATES:
                 return False, (f'fault reset refused: drive node {nid} still in {state} '
                                f'(statusword 0x{self._statusword or 0:04X}); its cause persists')
+        with self._lock:
+            left = self._mode_fault()
+        if left:  # the drive left CST by itself: select it again, as configure does
+            try:
+                self._setup_torque_mode()
+            except BackendError as exc:
+                return False, str(exc)
+            with self._lock:
+                seq = self._status_seq
+            # the next statusword carries the mode display: faults() reads it
+            self._wait_status(seq, self._status_wait)
         try:
             register = self.node.sdo.upload(0x1001, 0)[0]
         except (SdoAbortedError, SdoCommunicationError, can.CanError, IndexError) as exc:
@@ -765,6 +1036,10 @@ class Cia402Protocol(DriveProtocol):
             out.append(f'drive in CiA 402 {state} (statusword 0x{statusword:04X})')
         elif enabled and state != 'OPERATION ENABLED':
             out.append(f'drive left OPERATION ENABLED by itself (now {state})')
+        with self._lock:
+            mode = self._mode_fault()
+        if mode:  # enabled, it no longer applies the target torque; disabled, it would not
+            out.append(mode)
         return out
 
     def feedback(self) -> DriveFeedback | None:
@@ -783,9 +1058,11 @@ class Cia402Protocol(DriveProtocol):
             motor_angle=raw['position'] * two_pi / cfg.position_counts_per_rev,
             motor_velocity=raw.get('velocity', 0.0) * two_pi / (cfg.velocity_counts_per_rev
                                                                 * cfg.velocity_time_unit),
-            motor_current=raw.get('current', 0.0) * cfg.current_amps_per_count,
+            motor_current=raw.get('current', 0.0) * self._amps_per_count,
             load_position=None if load is None else load * cfg.load_metres_per_count,
-            load_time=stamp.get('load'))
+            load_time=stamp.get('load'),
+            motor_torque=(raw['torque'] * self._rated_torque / 1000.0 if 'torque' in raw
+                          else None))
 
     @property
     def feedback_period(self) -> float:
@@ -809,7 +1086,35 @@ class Cia402Protocol(DriveProtocol):
                                          False: 'refused by drive'}[
                 self.consumer_heartbeat_supported],
             'emcy_received': len(self.node.emcy.log) if self.node is not None else 0,
+            'command_mode': self.config.command_mode,
+            **(self._torque_diagnostics() if self._torque else {}),
         }
+
+    def _torque_diagnostics(self) -> dict:
+        with self._lock:
+            shown = self._raw.get('mode_display')
+            torque = self._raw.get('torque')
+        return {
+            'mode_display': 'unknown' if shown is None else int(shown),
+            'rated_torque': self._rated_torque,
+            'max_torque': self._max_torque if self._max_torque is not None else 'none',
+            'max_torque_per_mille': (self._max_torque_permille
+                                     if self._max_torque_permille is not None else 'none'),
+            'current_scaling': f'{self._amps_per_count:g} A per count ({self._current_scaling})',
+            'torque_actual': (torque * self._rated_torque / 1000.0 if torque is not None
+                              else 'unknown' if 'torque' in self._vars else 'not mapped'),
+        }
+
+    def _release_consumer(self) -> None:
+        """The drive's heartbeat consumer of this master off (best effort: a configure that
+        fails must not leave a drive that faults when this master goes)."""
+        if not self.consumer_heartbeat_supported:
+            return
+        try:
+            self._sdo_write(0x1016, 1, '<I', 0)
+        except (SdoAbortedError, SdoCommunicationError, can.CanError) as exc:
+            logger.info('could not switch node %d\'s heartbeat consumer off: %s',
+                        self.config.node_id, exc)
 
     def close(self) -> None:
         """Leave the drive quiet: consumer off (so it does not fault), pre-operational."""

@@ -117,6 +117,10 @@ MODES = (MODE_VOLTAGE, MODE_CST)
 #: objects of the torque mode (CiA 402): target torque, max torque, rated torque, torque actual
 TARGET_TORQUE, MAX_TORQUE, RATED_TORQUE, TORQUE_ACTUAL = 0x6071, 0x6072, 0x6076, 0x6077
 MODES_OF_OPERATION, MODES_DISPLAY = 0x6060, 0x6061
+SUPPORTED_MODES = 0x6502
+#: the configured objects this drive computes from the plant (`_counts`); the torque mode's
+#: objects are its own fixed ones above
+_COUNTED = ('voltage', 'position', 'velocity', 'current', 'load')
 SUPPLY_VOLTAGE = 24.0  # V, the power stage's supply: the current loop's voltage limit
 #: CiA 301 communication profile area: what an NMT reset communication restores
 COMMUNICATION_AREA = range(0x1000, 0x2000)
@@ -145,11 +149,22 @@ class Cia402DriveEmulator(DriveEmulator):
     and applied at the next SYNC (COB-ID 0x1005), a TPDO of type N is sampled and sent right
     after every N-th SYNC. While such PDOs are in use and the drive is enabled, SYNC silent
     longer than ``config.sync_timeout`` is a sync loss: 0 V, FAULT, EMCY 0x8100.
+
+    Drives of other makes, for the master's bad-input tests (all off by default):
+    ``supported_modes`` is what 0x6502 reads (e.g. 0x00010000: no CST bit; the drive still has
+    both modes); ``mode_confirms=False``: a written 0x6060 is stored but never takes effect, so
+    0x6061 keeps the mode in effect; ``rated_torque`` (N m) is what 0x6076 reads (e.g. 0: a drive
+    that does not know its motor) and scales 0x6071 and 0x6077. `change_mode` is the drive
+    leaving a mode by itself.
     """
 
     def __init__(self, plant, bus_config: BusConfig, config: Cia402Config | None = None,
-                 supply_voltage: float = SUPPLY_VOLTAGE):
+                 supply_voltage: float = SUPPLY_VOLTAGE, supported_modes: int | None = None,
+                 mode_confirms: bool = True, rated_torque: float | None = None):
         self.config = config = config or Cia402Config()
+        self._supported_modes = supported_modes
+        self._mode_confirms = mode_confirms
+        self._rated_torque_override = rated_torque
         params = plant.params  # the motor the drive is tuned for: R, L, K_m of Table 1
         self._loop = CurrentLoop(params.resistance, params.inductance,
                                  config.current_loop_bandwidth, supply_voltage)
@@ -160,8 +175,14 @@ class Cia402DriveEmulator(DriveEmulator):
                                0x500 + nid, 0x700 + config.master_node_id,
                                config.sync_cob_id)]
         super().__init__(plant, bus_config, filters, 'cia402')
-        dictionary, _objects = load_dictionary(config)  # EdsError: one line
-        self._keys = {(index, sub): name for name, (index, sub, _) in config.objects().items()}
+        # the objects this drive computes, where the config puts them; the voltage object
+        # whatever the master's command mode (a master in either mode finds it where the
+        # config says); the torque mode's objects only as its EDS has them, never added
+        objects = {name: entry for name, entry in config.objects().items() if name in _COUNTED}
+        objects['voltage'] = (config.voltage_index, config.voltage_subindex,
+                              config.voltage_data_type)
+        dictionary, _objects = load_dictionary(config, objects)  # EdsError: one line
+        self._keys = {(index, sub): name for name, (index, sub, _) in objects.items()}
         self.network = BusNetwork(self.bus)
         self.node = canopen.LocalNode(nid, dictionary)
         self.network.add_node(self.node)
@@ -173,7 +194,8 @@ class Cia402DriveEmulator(DriveEmulator):
         self.state = 'NOT READY TO SWITCH ON'
         self._controlword = 0
         self._command_volts = 0.0
-        self._mode = MODE_VOLTAGE  # 0x6060 and 0x6061: a change takes effect at once
+        self._mode = MODE_VOLTAGE  # 0x6061, the mode in effect: a change takes effect at once
+        self._requested_mode = MODE_VOLTAGE  # 0x6060 as written (the same unless mode_confirms)
         self._target_torque = 0  # 0x6071, per mille of the rated torque
         self._max_torque = 0  # 0x6072, per mille of the rated torque
         self._rated_torque = 0.0  # N m, 0x6076
@@ -206,9 +228,14 @@ class Cia402DriveEmulator(DriveEmulator):
         #: the live objects at sub-index 0 that are no configured object: their readers
         self._live = {0x6041: self._statusword, 0x6040: lambda: self._controlword,
                       0x603F: lambda: self._fault_code, 0x1001: lambda: self._error_register,
-                      MODES_OF_OPERATION: lambda: self._mode, MODES_DISPLAY: lambda: self._mode,
+                      MODES_OF_OPERATION: lambda: self._requested_mode,
+                      MODES_DISPLAY: lambda: self._mode,
                       TARGET_TORQUE: lambda: self._target_torque,
                       TORQUE_ACTUAL: self._torque_actual}
+        if supported_modes is not None:
+            self._live[SUPPORTED_MODES] = lambda: self._supported_modes
+        if rated_torque is not None:
+            self._live[RATED_TORQUE] = lambda: round(self._rated_torque * 1000.0)  # mN m
         self._load_parameters()
 
     def _stored(self, index: int, fallback):
@@ -228,9 +255,11 @@ class Cia402DriveEmulator(DriveEmulator):
         """The mode and the torque scaling from the object dictionary: at power-up and after
         a reset node (every object back to its EDS value)."""
         mode = self._stored(MODES_OF_OPERATION, MODE_VOLTAGE)
-        self._mode = mode if mode in MODES else MODE_VOLTAGE
+        self._mode = self._requested_mode = mode if mode in MODES else MODE_VOLTAGE
         self._max_torque = self._stored(MAX_TORQUE, 0)
-        self._rated_torque = self._stored(RATED_TORQUE, 0) / 1000.0  # mN m -> N m
+        self._rated_torque = (self._stored(RATED_TORQUE, 0) / 1000.0  # mN m -> N m
+                              if self._rated_torque_override is None
+                              else self._rated_torque_override)
         self._zero_commands()
 
     # the object dictionary: live objects
@@ -458,16 +487,26 @@ class Cia402DriveEmulator(DriveEmulator):
                 return False
         return True
 
-    def _set_mode(self, mode: int) -> None:
+    def _set_mode(self, mode: int, confirm: bool | None = None) -> None:
         """0x6060 written: a mode this drive has takes effect at once, in any state, with
         both commands at 0 (enabled, the power stage applies 0 V, or holds 0 torque, until
-        the master commands in the new mode); any other is refused."""
+        the master commands in the new mode); any other is refused. Without ``confirm``
+        (``mode_confirms``) it is only stored."""
         if mode not in MODES:
             raise SdoAbortedError(ABORT_VALUE_RANGE)
+        self._requested_mode = mode
+        if not (self._mode_confirms if confirm is None else confirm):
+            return
         if mode != self._mode:
             self._mode = mode
             self._zero_commands()
             self.applied_voltage = self._voltage()
+
+    def change_mode(self, mode: int) -> None:
+        """The drive changes its mode of operation by itself (a local panel, its own reaction
+        to an event): 0x6060 and 0x6061 show ``mode``, both commands at 0, as `_set_mode`."""
+        with self._lock:
+            self._set_mode(mode, confirm=True)
 
     def _zero_commands(self) -> None:
         """Both modes' commands to 0 and the current loop reset (an exit from OPERATION
