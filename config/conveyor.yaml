@@ -26,6 +26,7 @@ conveyor_simulator:
     integration_step: 0.001   # s, a whole fraction of 1/rate_hz
     linearization_alpha: 0.0  # m, equilibrium of the linearized model (eq. 15)
     linearization_q: 0.5      # generalized Jacobian weight
+    actuation_delay: 0        # periods from a command to the plant (a rig's: conveyor-model fit)
     initial_load_position: 0.0   # m
     initial_motor_angle: 0.0     # rad
     initial_load_velocity: 0.0   # m/s

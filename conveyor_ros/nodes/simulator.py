@@ -42,10 +42,12 @@ class SimulatorNode(Node):
         sensors = declare_settings(self, SensorModel)
         initial = simulation.initial_state()
         initial.vector(params.sections, 3 * params.sections + 6)  # validates the lengths
-        self.backend_summary = f'{simulation.model} plant, N = {params.sections}'
+        self.backend_summary = f'{simulation.model} plant, N = {params.sections}' + (
+            f', actuation_delay {simulation.actuation_delay} periods'
+            if simulation.actuation_delay else '')
         return SimulatedConveyor(params, simulation.model, simulation.integration_step, period,
                                  initial, sensors, simulation.linearization_alpha,
-                                 simulation.linearization_q)
+                                 simulation.linearization_q, simulation.actuation_delay)
 
 
 def _shutdown(node: SimulatorNode) -> None:

@@ -1,6 +1,9 @@
 """The simulated conveyor as a backend of the shared ROS interface (no ROS here).
 
-Sensor realism lives here, not in the node: a real drive's sensors are what they are.
+Sensor realism lives here, not in the node: a real drive's sensors are what they are. So does
+a rig's actuation delay (``actuation_delay``): a real drive applies a command one or more
+control periods after the node took it, and a twin fitted to it (``conveyor-model fit``) says
+how many.
 """
 from __future__ import annotations
 
@@ -10,10 +13,13 @@ import math
 
 import numpy as np
 
-from ..config import INF, ParameterError, Settings, setting
+from ..config import INF, ParameterError, Settings, setting, specs
 from ..hardware import ConveyorBackend, Feedback, Health, MotorConstants, Status
 from .parameters import PlantParameters
-from .simulation import InitialState, Plant, steps_in
+from .simulation import InitialState, Plant, SimulationSettings, steps_in
+
+#: the check of SimulationSettings.actuation_delay, for a backend built without the node
+_ACTUATION_DELAY = next(s for s in specs(SimulationSettings) if s.name == 'actuation_delay')
 
 
 @dataclasses.dataclass(frozen=True)
@@ -33,14 +39,27 @@ class SensorModel(Settings):
 
 
 class SimulatedConveyor(ConveyorBackend):
-    """The paper's plant stepped in fixed steps; one ``update`` = one control period."""
+    """The paper's plant stepped in fixed steps; one ``update`` = one control period.
+
+    ``actuation_delay`` d (whole periods): the command written in period k drives the plant in
+    period k + d, through a FIFO of the last d + 1 commands (zeros after activate, deactivate
+    and reset). ``applied_voltage()`` is what the plant really gets over the period: between a
+    period's ``write`` and its ``update`` the voltage it is about to run on, after the
+    ``update`` the one it ran on (the same value). Never delayed, "zero volts first": a fault
+    and ``deactivate`` (0 V at once, the FIFO emptied), and a second write of 0 V within one
+    period, which is how the shared interface stops on top of the period's command (travel
+    limit, a signal, a failed cycle: ``Actuator.stop``); a command of 0 V, the one write of its
+    period, is delayed like any other.
+    """
 
     name = 'simulator'
     can_freeze_time = True
 
     def __init__(self, params: PlantParameters, model: str = 'nonlinear', step: float = 1e-3,
                  period: float = 1e-3, initial: InitialState = InitialState(),
-                 sensors: SensorModel = SensorModel(), alpha: float = 0.0, q: float = 0.5):
+                 sensors: SensorModel = SensorModel(), alpha: float = 0.0, q: float = 0.5,
+                 actuation_delay: int = 0):
+        self.actuation_delay = _ACTUATION_DELAY.check(actuation_delay)
         self.plant = Plant(params, model, step, initial, alpha, q)
         try:
             self.steps_per_period = steps_in(period, step)
@@ -57,7 +76,10 @@ class SimulatedConveyor(ConveyorBackend):
                              layout.load_position, layout.load_velocity)
         self._torque_constant = params.torque_constant
         self._delay_periods = int(round(sensors.measurement_delay / period))
-        self._voltage = 0.0
+        # the commands of periods k - d .. k, oldest first; the plant runs on the oldest
+        self._commands = collections.deque([0.0] * (self.actuation_delay + 1),
+                                           maxlen=self.actuation_delay + 1)
+        self._stepped = True  # the plant stepped since the last write: a write opens a period
         self._active = False
         self.cycles = 0  # never reset, so the simulation clock only moves forward
         self._fault = ''
@@ -68,11 +90,11 @@ class SimulatedConveyor(ConveyorBackend):
         pass
 
     def activate(self) -> None:
-        self._voltage = 0.0
+        self._zero_commands()
         self._active = True
 
     def deactivate(self) -> None:
-        self._voltage = 0.0
+        self._zero_commands()  # 0 V at once, not after the commands still on their way
         self._active = False
 
     def cleanup(self) -> None:
@@ -80,21 +102,37 @@ class SimulatedConveyor(ConveyorBackend):
 
     # --- cycle ---
     def write(self, voltage: float) -> None:
-        self._voltage = voltage if self._active else 0.0
+        voltage = voltage if self._active else 0.0
+        if self._stepped:  # the period's command: it enters the FIFO, the oldest leaves
+            self._commands.append(voltage)
+            self._stepped = False
+        elif voltage == 0.0:
+            # 0 V on top of the period's command: the interface stopping (travel limit, a
+            # signal, a failed cycle), which must not wait behind the commands on their way
+            self._zero_commands()
+        else:  # a later command of the same period replaces it
+            self._commands[-1] = voltage
 
     def update(self, period: float) -> None:
         self.cycles += 1
+        if self._stepped:  # nothing written this period: the last command is held
+            self._commands.append(self._commands[-1])
+        self._stepped = True
         voltage = self.applied_voltage()
         if not self._fault:
             if not self.plant.advance_steps(voltage, self.steps_per_period):
                 self._fault = self._non_finite()
+                self._zero_commands()
         self._history.append(self._measure())
 
     def read(self) -> Feedback:
         return self._history[0]
 
     def applied_voltage(self) -> float:
-        return 0.0 if (self._fault or not self._active) else self._voltage
+        return 0.0 if (self._fault or not self._active) else self._commands[0]
+
+    def _zero_commands(self) -> None:
+        self._commands.extend([0.0] * self._commands.maxlen)
 
     def fault(self) -> str:
         return self._fault
@@ -116,7 +154,8 @@ class SimulatedConveyor(ConveyorBackend):
 
     def status(self) -> Status:
         values = {'model': self.plant.model_name, 'sections': self.plant.params.sections,
-                  'integration_step': self.plant.step, 'plant_time': round(self.plant.time, 6)}
+                  'integration_step': self.plant.step, 'actuation_delay': self.actuation_delay,
+                  'plant_time': round(self.plant.time, 6)}
         if self._fault:
             return Status(Health.ERROR, self._fault, values, fault=self._fault)
         return Status(Health.OK, f'{self.plant.model_name} plant running', values)
@@ -124,6 +163,7 @@ class SimulatedConveyor(ConveyorBackend):
     def reset(self) -> tuple[bool, str]:
         self.plant.reset()
         self._fault = ''
+        self._zero_commands()  # the commands on their way were for the old run
         self._rng = np.random.default_rng(self.sensors.noise_seed)
         first = self._measure()
         self._history = collections.deque([first] * (self._delay_periods + 1),

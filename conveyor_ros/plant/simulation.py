@@ -12,6 +12,7 @@ from .parameters import PlantParameters
 
 DEFAULT_STEP = 1e-3  # s; the simulator node's default integration step (one per 1 kHz period)
 _BIG = 1e9  # bounds of initial values: any finite value a user means
+MAX_ACTUATION_DELAY = 50  # control periods: far beyond any rig's (a few), still a short FIFO
 
 
 def _initial(unit: str, description: str):
@@ -31,6 +32,10 @@ class SimulationSettings(Settings):
                                          '(eq. 15)', unit='m', min=-1e6, max=1e6, read_only=True)
     linearization_q: float = setting(0.5, 'generalized Jacobian weight q', min=0.0, max=1.0,
                                      read_only=True)
+    actuation_delay: int = setting(0, 'a command written in period k is applied to the plant '
+                                   'in period k + this (a rig\'s timing, from conveyor-model '
+                                   'fit); faults and stops act at once', unit='periods', min=0,
+                                   max=MAX_ACTUATION_DELAY, read_only=True)
     initial_load_position: float = _initial('m', 'x_m at start and after ~/reset')
     initial_motor_angle: float = _initial('rad', 'theta at start and after ~/reset')
     initial_load_velocity: float = _initial('m/s', 'v_m at start')
