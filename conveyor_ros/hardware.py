@@ -12,6 +12,12 @@ The node calls, once per control period, in this order::
     backend.update(period)   # simulator: advance the plant; drive: send, receive, supervise
     feedback = backend.read()
 
+The contract both keep (docs/interface.md, "Timing"): a `Feedback` is stamped with the time its
+values were sampled and names (``period``) the update whose period ended at that sample; the
+node publishes with it the voltage applied over that period. `actuation_delay` says how many
+updates after its write a command is first applied (a simulated rig's delay; a drive applies
+the command its update sends).
+
 Units are SI throughout: volts, seconds, radians, metres, amperes, newton metres.
 """
 from __future__ import annotations
@@ -60,7 +66,7 @@ class MotorConstants:
 class Feedback:
     """One measurement of the conveyor, as a controller sees it."""
 
-    time: float  # s; simulation time for the simulator, monotonic receive time for a drive
+    time: float  # s, when the values were sampled: simulation time, or (a drive) monotonic time
     motor_angle: float  # rad
     motor_velocity: float  # rad/s
     motor_current: float  # A (armature)
@@ -68,6 +74,9 @@ class Feedback:
     load_position: float  # m
     load_velocity: float  # m/s
     load_is_estimate: bool = False  # True when load_position is r * motor_angle, not a sensor
+    #: the backend's `update_count` of the update whose period ended at this sample (the
+    #: voltage published with it is that period's); None: the latest update's
+    period: int | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -104,6 +113,11 @@ class ConveyorBackend(abc.ABC):
     @abc.abstractmethod
     def cleanup(self) -> None:
         """Release resources (close the bus). Calls deactivate first if still active."""
+
+    #: number of `update` calls so far (the periods `Feedback.period` counts in)
+    update_count: int = 0
+    #: updates between a `write` and the first period that applies it (0: that update's)
+    actuation_delay: int = 0
 
     #: what the plant takes natively: 'voltage' (V at the motor terminals) or 'torque' (N m
     #: at the motor shaft, a torque drive). The node turns the other kind into it

@@ -249,8 +249,11 @@ def test_stale_feedback_faults_to_zero_volts_and_recover_brings_it_back(rig_fact
     rig = start(rig_factory, probe, protocol, '-p', 'command_timeout:=5.0')
     drive_until_applied(probe, 4.0)
     rig.inject('stop_status')
-    probe.wait_for(lambda: diagnostics_now(probe).get('_level') == 2, 10.0, 'ERROR diagnostics')
-    assert 'fault' in diagnostics_now(probe)['_message']
+    # ERROR as soon as the cause shows ('not ready: feedback stale'), then the fault the loop
+    # latches on its next period: a diagnostics message can fall in between
+    probe.wait_for(lambda: diagnostics_now(probe).get('_level') == 2
+                   and 'fault' in diagnostics_now(probe)['_message'], 10.0,
+                   'ERROR diagnostics with the latched fault')
     drive(probe, 4.0, 0.3)
     probe.wait_for(lambda: near(applied_now(probe), 0.0), 5.0, '0 V while faulted')
     assert_drive_told_zero(rig)  # and the drive, told 0 V, applies 0 V by its own account
@@ -445,7 +448,8 @@ def driver_controller_yaml(tmp_path_factory):
     """The default design at the driver's rate, on what the driver measures (no load sensor:
     its load_position is r theta; `MEASURED`), for the driver's timing: its state is sampled a
     period before the cycle that publishes it, and the command goes out in the cycle after
-    (input delay 2); its voltage_applied is the command of the period after the state's.
+    (input delay 2, the driver's io_delay); its voltage_applied, as the simulator's, is the
+    voltage of the period that ended at the state.
     Gentler than the simulator's default (voltage weight 10, a tenth of the load force noise):
     driver and emulated drive share one process here, whose loop skips periods and stalls
     (seen: 16 % of the periods skipped, 0.33 s late at worst); this design's delay margin is
@@ -456,7 +460,7 @@ def driver_controller_yaml(tmp_path_factory):
     def for_protocol(protocol: str) -> str:
         path = folder / f'controller_{protocol}.yaml'
         d = design(PlantParameters(), DesignOptions(
-            model='linear', rate_hz=DRIVER_RATE, input_delay=2, applied_offset=1,
+            model='linear', rate_hz=DRIVER_RATE, input_delay=2,
             measurements=MEASURED[protocol], process_noise={'force': 0.3},
             weights={'voltage': 10.0}))
         write_params_file(str(path), d.settings.replace(setpoint=0.3), ['test design'])
@@ -481,5 +485,8 @@ def test_state_feedback_controller_through_the_driver_settles(rig_factory, launc
     values = diagnostics_now(probe)
     assert values['_level'] == 0, values
     assert values['backend'] == protocol
+    # the state is a period or two old when it is published, the command goes out at the
+    # next cycle: the io delay the design above was made for (its margin takes the spread)
+    assert 1 <= int(values['io_delay']) <= 3, values
     assert rig.process.poll() is None, rig.text
     assert 'Traceback' not in controller.text

@@ -18,6 +18,7 @@ cause gone (and, for CiA 402, the drive accepted a fault reset). No ROS imports.
 """
 from __future__ import annotations
 
+import collections
 import logging
 import math
 import pathlib
@@ -67,6 +68,10 @@ class CanDriveBackend(ConveyorBackend):
         self._fault_count = 0
         self._load_prev: tuple[float, float] | None = None  # (time, position) of the sensor
         self._load_velocity = 0.0
+        self.update_count = 0
+        # (update_count, monotonic time its command frame (and SYNC) went out), newest last:
+        # which update's period a feedback sample ends (the timing contract, hardware.py)
+        self._sent = collections.deque(maxlen=256)
         #: SCHED_FIFO priority of the bus's threads (receive, heartbeat, the master's own SYNC),
         #: 0 for normal scheduling: the owner's control loop priority (the driver node sets it)
         self.realtime_priority = 0
@@ -175,6 +180,7 @@ class CanDriveBackend(ConveyorBackend):
         with self._lock:
             if not self._configured:
                 return
+            self.update_count += 1
             self._period = period
             if not self._fault:
                 causes = self._causes()
@@ -196,6 +202,7 @@ class CanDriveBackend(ConveyorBackend):
                 self._enter_fault(causes)
             self._applied = applied if (applied is not None and drive
                                         and self.protocol.enabled) else 0.0
+            self._sent.append((self.update_count, time.monotonic()))
 
     def _causes(self) -> list[str]:
         """Every reason not to drive now, bus first."""
@@ -260,6 +267,25 @@ class CanDriveBackend(ConveyorBackend):
         self._applied = 0.0
         logger.error('%s fault: %s', self.name, '; '.join(reasons))
 
+    def _sample(self, received: float) -> tuple[float, int | None]:
+        """(sample time, the update whose period ended at it) of feedback received at
+        ``received`` (monotonic s). CiA 402 sync mode: the drive samples at the SYNC, which
+        goes out right after the update's command; the command of that update starts the next
+        period, so the period that ends at the SYNC is the update before's. Otherwise (event
+        mode, the VESC) the drive samples as it sends: the receive time, in the period of the
+        last command it had then (the one before, if the newest was sent under half a period
+        before: most of the period was still the older one's)."""
+        sent = self._sent
+        for i in range(len(sent) - 1, -1, -1):
+            count, at = sent[i]
+            if at < received:
+                if getattr(self.protocol, 'sync_periods', None):
+                    return at, count - 1
+                if received - at < 0.5 * self._period:
+                    return received, count - 1
+                return received, count
+        return received, None
+
     def read(self) -> Feedback:
         with self._lock:
             feedback = self.protocol.feedback()
@@ -282,7 +308,8 @@ class CanDriveBackend(ConveyorBackend):
                 if stamp is not None and (self._load_prev is None or stamp > self._load_prev[0]):
                     self._load_prev = (stamp, load_position)
                 load_velocity = self._load_velocity
-            return Feedback(time=feedback.time, motor_angle=feedback.motor_angle,
+            sampled, period = self._sample(feedback.time)
+            return Feedback(time=sampled, period=period, motor_angle=feedback.motor_angle,
                             motor_velocity=feedback.motor_velocity,
                             motor_current=feedback.motor_current,
                             motor_torque=(config.torque_constant * feedback.motor_current

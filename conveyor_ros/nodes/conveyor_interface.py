@@ -27,6 +27,7 @@ import time
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.event_handler import PublisherEventCallbacks, UnsupportedEventTypeError
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
@@ -152,6 +153,7 @@ SPIN_QUANTILE = 0.98
 SPIN_STEP = 2e-6  # s: the margin's step towards that quantile (a stochastic-approximation step)
 LATENESS_WINDOW = 2000  # cycles kept for the lateness percentiles in diagnostics
 SENSOR_QOS = 10
+APPLIED_LOG = 256  # periods of applied voltage kept for pairing with older feedback
 
 
 @dataclasses.dataclass
@@ -221,6 +223,21 @@ class ConveyorNodeCore:
         self.backend: ConveyorBackend = make_backend(self.period)
         self.actuator = Actuator(self.backend, self.period, self.settings.current_loop_bandwidth)
         self._feedback: Feedback | None = None  # the last period's measurement
+        # (update_count, voltage applied over that update's period): the voltage published with
+        # a state is the one of the period that ended at its sample, which a drive's feedback
+        # names some periods back (VESC status every 10 ms at 1 kHz: ten)
+        self._applied_log = collections.deque(maxlen=APPLIED_LOG)
+        self._published_period: int | None = None  # Feedback.period of the last state out
+        # per period: periods from the newest published state's sample to the first period a
+        # command answering it can drive (what a model-based design calls its input delay)
+        self._io_delays = collections.deque(maxlen=LATENESS_WINDOW)
+        self._io_delay_reported = -1
+        # measured, not set: read-only, and the measurement replaces any value given
+        node.declare_parameter('io_delay', -1, ParameterDescriptor(
+            description='measured, periods from the sample of the newest joint state to the '
+                        'first period a command answering it drives (the median of the last '
+                        f'{LATENESS_WINDOW} periods; -1 until measured): the input delay a '
+                        'model-based design needs', read_only=True))
         self.simulated_clock = self.backend.can_freeze_time
         self.time_settings = (declare_settings(node, SimulatedTimeSettings)
                               if self.simulated_clock else SimulatedTimeSettings())
@@ -655,10 +672,19 @@ class ConveyorNodeCore:
                     self._feedback = self.backend.read()
                 self.actuator.write(command[0], command[1], self._feedback,
                                     self.settings.voltage_limit)
-            self.backend.update(self.period)
-            feedback = self._feedback = self.backend.read()
+            backend = self.backend
+            if self._published_period is not None:
+                # a command answering the newest published state is written in this update
+                self._io_delays.append(backend.update_count + backend.actuation_delay
+                                       - self._published_period)
+            backend.update(self.period)
+            count = backend.update_count
+            self._applied_log.append((count, self.actuator.applied_voltage()))
+            feedback = self._feedback = backend.read()
             self._judge_travel(feedback.load_position)
-            applied = 0.0 if self._travel_fault else self.actuator.applied_voltage()
+            period = count if feedback.period is None else feedback.period
+            self._published_period = period
+            applied = 0.0 if self._travel_fault else self._applied_over(period)
             fault = self.backend.fault()
             travel = self._travel_fault
             self._cycles += 1
@@ -685,6 +711,32 @@ class ConveyorNodeCore:
         self.publish_state(feedback, applied, stamp_ns, period_ns)
         if fresh:  # a command that arrived since the last cycle: its way to the published state
             self._command_path.append(time.monotonic() - received)
+
+    def _applied_over(self, period: int) -> float:
+        """The voltage applied over update ``period`` (0 when it is older than the log)."""
+        for count, voltage in reversed(self._applied_log):
+            if count == period:
+                return voltage
+            if count < period:
+                break
+        return 0.0
+
+    def io_delay(self) -> tuple[int, int, int]:
+        """(median, min, max) of the measured io delay in periods; -1s before any."""
+        if not self._io_delays:
+            return -1, -1, -1
+        delays = sorted(self._io_delays)
+        return delays[len(delays) // 2], delays[0], delays[-1]
+
+    def _report_io_delay(self, delay: int) -> None:
+        """The read-only io_delay parameter follows the measurement. A read-only parameter
+        cannot be set through set_parameters, even by its node: the value is replaced in
+        rclpy's table (what get_parameters and ros2 param get read)."""
+        if delay == self._io_delay_reported:
+            return
+        from rclpy.parameter import Parameter
+        self._io_delay_reported = delay
+        self.node._parameters['io_delay'] = Parameter('io_delay', Parameter.Type.INTEGER, delay)
 
     # ------------------------------------------------------------------ output
     def stamp_ns(self, feedback: Feedback) -> int:
@@ -750,6 +802,8 @@ class ConveyorNodeCore:
             travel, travel_faults = self._travel_fault, self._travel_faults
             trip_position = self._travel_trip_position
             limits = self.settings
+        io_delay, io_delay_min, io_delay_max = self.io_delay()
+        self._report_io_delay(io_delay)
         lateness = np.array(self._lateness) if self._lateness else np.zeros(1)
         path = np.array(self._command_path) if self._command_path else np.zeros(1)
         level = int(status.health)
@@ -793,6 +847,10 @@ class ConveyorNodeCore:
             'lateness_p99': float(np.percentile(lateness, 99)),
             'lateness_max': self._max_lateness,
             'overruns': self._overruns,
+            'io_delay': io_delay,
+            'io_delay_min': io_delay_min,
+            'io_delay_max': io_delay_max,
+            'actuation_delay': self.backend.actuation_delay,
             'command_to_state_p99': float(np.percentile(path, 99)),
             'command_to_state_max': float(path.max()),
             'scheduling': self._scheduling,
