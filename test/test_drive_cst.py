@@ -319,6 +319,31 @@ def test_the_drive_leaving_cst_while_enabled_is_a_fault_with_the_zero_torque(req
         rig.close()
 
 
+def test_a_drive_that_reboots_comes_back_in_its_power_up_mode_and_recover_selects_cst(request):
+    """A reset node brings the drive's power-up (voltage) mode back: a fault while enabled,
+    and recover configures it again, CST included, before it enables."""
+    rig = make_rig('cia402', torque_config(feedback_mode='event'), name=request.node.name)
+    try:
+        backend, emulator = rig.backend, rig.emulator
+        backend.activate()
+        hold(rig, 0.5, lambda: emulator.last_command_torque == pytest.approx(0.5))
+        emulator.reboot()
+        rig.wait(lambda: backend.status().health == Health.ERROR)
+        wait_until(lambda: emulator.node.nmt.state == 'PRE-OPERATIONAL')
+        assert emulator.node.sdo[0x6061].raw == MODE_VOLTAGE and emulator.applied_voltage == 0.0
+        result = {}
+
+        def recovered():
+            result['value'] = backend.recover()
+            return result['value'][0]
+        rig.wait(recovered, timeout=20.0)
+        assert emulator.node.sdo[0x6061].raw == MODE_CST
+        assert emulator.state == 'OPERATION ENABLED'
+        hold(rig, 0.5, lambda: abs(torque_actual(emulator) - 0.5) <= 0.05)
+    finally:
+        rig.close()
+
+
 # the shipped file ---------------------------------------------------------------------------
 def test_the_cst_file_lists_every_setting_and_differs_from_the_defaults_in_command_mode_only():
     with open(CST_FILE) as stream:

@@ -323,7 +323,9 @@ class Cia402DriveEmulator(DriveEmulator):
         command = data[0]
         refault = None
         with self._lock:
-            if self.node.nmt.state == 'OPERATIONAL':
+            # a reset leaves OPERATIONAL whatever canopen's state says yet (`reboot` calls this
+            # directly, before canopen's NMT handler has seen the command)
+            if self.node.nmt.state == 'OPERATIONAL' and command not in (0x81, 0x82):
                 self._apply_pdo_config()
             else:
                 # PDOs stop outside OPERATIONAL: the drive can no longer be commanded, so it
