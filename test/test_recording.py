@@ -207,3 +207,54 @@ def test_driver_file_reads_up_to_its_last_chunk_after_kill_9(tmp_path, rig_facto
     count = states_readable_after_kill_9(path)
     assert count >= written - chunk_periods, \
         f'only {count} states readable after kill -9; {written} were written before it'
+
+
+# --- the timing contract both nodes keep (docs/interface.md, "Timing") -------------------------
+def first_response(states, applied, volts):
+    """Index k of the first period whose recorded voltage_applied is ``volts``, and the
+    motor effort's change over that period and over the one before (N m)."""
+    values = [m.data for _, m in applied]
+    effort = [m.effort[0] for _, m in states]
+    k = next(i for i, v in enumerate(values) if abs(v - volts) < 0.01 and i >= 2)
+    return k, effort[k] - effort[k - 1], effort[k - 1] - effort[k - 2]
+
+
+def assert_voltage_paired_with_the_period_it_drove(path, volts):
+    """Each recorded state comes with the voltage applied over the period that ended at its
+    sample: the first state recorded with the step's voltage already shows the armature
+    current rising (L di/dt = V: 6 V over 5 ms at 0.5 H is 0.06 A, 0.12 N m), the one before
+    it does not (the plant had no voltage yet)."""
+    topics, _, _ = read_all(path)
+    states, applied = topics['/joint_states'], topics['/voltage_applied']
+    assert len(states) == len(applied), 'one state and one voltage per period'
+    k, rise, before = first_response(states, applied, volts)
+    assert rise > 0.05 and abs(before) < 0.02, (
+        f'state {k}, the first with {volts} V: effort change over its period {rise:.4f} N m, '
+        f'over the period before {before:.4f} N m')
+
+
+def test_simulator_records_each_state_with_the_voltage_of_its_period(tmp_path, launch, probe):
+    path = tmp_path / 'sim.mcap'
+    probe.record(Float64, '/voltage_applied')
+    sim = launch(SIMULATOR, params={'record_file': str(path), 'rate_hz': 200.0})
+    publisher = probe.publisher(Float64, '/voltage_cmd')
+    for volts, seconds in ((0.0, 1.0), (6.0, 0.5)):
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            publisher.publish(Float64(data=volts))
+            time.sleep(0.005)
+    sim.stop()
+    assert_voltage_paired_with_the_period_it_drove(path, 6.0)
+
+
+def test_driver_records_each_state_with_the_voltage_of_its_period(tmp_path, rig_factory, probe):
+    """CiA 402 in sync mode: the state answers a SYNC, the voltage is the command held up to
+    that SYNC (the one of the update before), not the command sent with it. The current comes
+    with every SYNC here (TPDO2 every SYNC), so each state's effort is of its own sample."""
+    path = tmp_path / 'drive.mcap'
+    rig = start(rig_factory, probe, 'cia402', '-p', f'record_file:={path}', '-p',
+                'command_timeout:=5.0', '-p', 'drive.tpdo2_sync_every:=1')
+    drive(probe, 0.0, 1.0)
+    drive(probe, 6.0, 0.5)
+    assert rig.stop(signal.SIGTERM) == 0, rig.text
+    assert_voltage_paired_with_the_period_it_drove(path, 6.0)
