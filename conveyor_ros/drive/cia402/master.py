@@ -446,7 +446,12 @@ class Cia402Protocol(DriveProtocol):
         """Write a configured object over SDO; False where the drive has no such object.
         Raises _TorqueSetupError naming it, the value and the parameter otherwise."""
         cfg = self.config
-        data = struct.pack(struct_format(getattr(cfg, f'{name}_data_type')), value)
+        data_type = getattr(cfg, f'{name}_data_type')
+        try:
+            data = struct.pack(struct_format(data_type), value)
+        except struct.error:  # e.g. drive.max_torque beyond an INTEGER16 object's range
+            raise _TorqueSetupError(f'{value} does not fit {self._object_name(name)} '
+                                    f'({data_type}, drive.{name}_data_type)') from None
         try:
             self.node.sdo.download(getattr(cfg, f'{name}_index'),
                                    getattr(cfg, f'{name}_subindex'), data)
