@@ -1,6 +1,8 @@
 """``conveyor-model excite | fit | validate``: the digital twin (handlers in ``twin/cli.py``)."""
 from __future__ import annotations
 
+import argparse
+
 from ..plant.argtypes import non_negative_float, positive_float, positive_int
 from .common import MODEL_NAMES, handler
 
@@ -8,6 +10,21 @@ from .common import MODEL_NAMES, handler
 #: (test_plant_cli.py checks the two agree)
 KINDS = ('prbs', 'chirp', 'steps')
 HANDLERS = 'conveyor_ros.twin.cli'
+#: ``plant.simulation.MAX_ACTUATION_DELAY``: the simulator's actuation_delay range, periods
+#: (here so that building the parser loads no plant; test_twin_delay.py checks they agree)
+MAX_ACTUATION_DELAY = 50
+
+
+def delay_periods(text: str) -> int:
+    """A delay in whole control periods, 0..MAX_ACTUATION_DELAY."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f'{text!r} is not an integer') from None
+    if not 0 <= value <= MAX_ACTUATION_DELAY:
+        raise argparse.ArgumentTypeError(f'{value} is invalid: allowed integer in '
+                                         f'[0, {MAX_ACTUATION_DELAY}] periods')
+    return value
 
 
 def add_subcommands(subparsers) -> None:
@@ -50,6 +67,12 @@ def add_subcommands(subparsers) -> None:
                    help='segment length of the segment-wise stage, s (0 skips it; default 1)')
     p.add_argument('--max-evaluations', type=positive_int, default=40,
                    help='least_squares evaluations per stage before giving up (default 40)')
+    p.add_argument('--delay', type=delay_periods, default=None, metavar='N',
+                   help='the rig\'s actuation delay, control periods from a recorded voltage '
+                        'to the plant, as given (default: estimated, 0..--max-delay); written '
+                        'to the out file as actuation_delay')
+    p.add_argument('--max-delay', type=delay_periods, default=20, metavar='D',
+                   help='the estimated delay is one of 0..D periods (default 20)')
     p.set_defaults(func=handler(HANDLERS, 'cmd_fit'))
 
     p = subparsers.add_parser('validate', help='replay records through a parameter set',
@@ -66,4 +89,7 @@ def add_subcommands(subparsers) -> None:
     p.add_argument('--json', action='store_true')
     p.add_argument('--min-fit', type=float, default=None, metavar='PERCENT',
                    help='exit status 1 when a signal fits worse than this')
+    p.add_argument('--delay', type=delay_periods, default=None, metavar='N',
+                   help='replay with this actuation delay, periods (default: the params '
+                        'file\'s actuation_delay, else 0)')
     p.set_defaults(func=handler(HANDLERS, 'cmd_validate'))

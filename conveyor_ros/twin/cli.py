@@ -2,8 +2,10 @@
 
     conveyor-model excite --kind prbs --amplitude 4 --duration 20 --seed 1 --out prbs.csv
     conveyor-model fit --data run.mcap [--data run2.csv] --model nonlinear [--sections N] \\
-        [--params base.yaml] --free spring_k,coulomb_per_kg --out fitted.yaml [--plot fit.png]
-    conveyor-model validate --data check.mcap --params fitted.yaml [--plot cmp.png] [--json]
+        [--params base.yaml] --free spring_k,coulomb_per_kg --out fitted.yaml [--plot fit.png] \\
+        [--delay N | --max-delay D]
+    conveyor-model validate --data check.mcap --params fitted.yaml [--plot cmp.png] [--json] \\
+        [--delay N]
 
 These are their handlers; their arguments are in ``conveyor_ros/cli/twin.py``, which imports
 this module only when one of them runs. Errors are one line and exit status 2 (``cli/main.py``
@@ -23,6 +25,9 @@ from conveyor_ros.errors import ConveyorError
 from ..plant.models import MODEL_NAMES
 
 PROG = 'conveyor-model'
+#: the simulator's rate_hz where a params file has none (InterfaceSettings' default;
+#: test_twin_delay.py checks they agree): the unit of its actuation_delay
+DEFAULT_RATE_HZ = 1000.0
 
 
 class TwinError(ConveyorError, ValueError):
@@ -97,9 +102,13 @@ def cmd_fit(args) -> int:
     print(f'fitting {", ".join(free)} of the {model} model (N = {base.sections}) to '
           f'{len(records)} record(s)...', file=sys.stderr, flush=True)
     options = fit.Options(model=model, step=args.step, segment=args.segment,
-                          max_nfev=args.max_evaluations)
+                          max_nfev=args.max_evaluations, delay=args.delay,
+                          max_delay=args.max_delay)
     result = fit.run(records, base, free, options)
     units = {name: meta['unit'] for name, meta in fit.plant_metadata().items()}
+    rate_hz = _rate_of(values)
+    # the delay in the simulator's own periods (the same number unless rates differ)
+    actuation_delay = int(round(result.delay * result.period * rate_hz))
 
     fitted = dict(values)
     fitted['model'] = model
@@ -107,6 +116,7 @@ def cmd_fit(args) -> int:
     for u, estimate in zip(result.unknowns, result.estimate):
         if u.plant_name:
             fitted[u.plant_name] = float(estimate)
+    fitted['actuation_delay'] = actuation_delay
     stamp = datetime.datetime.now().astimezone().isoformat(timespec='seconds')
     comments = [f'Fitted by `conveyor-model fit` on {stamp}.',
                 'Load with: ros2 run conveyor_ros simulator --ros-args --params-file '
@@ -123,6 +133,7 @@ def cmd_fit(args) -> int:
             value, interval = _interval(result.estimate[i], *result.interval[i])
             comments.append(f'  {u.name} = {value} {units[u.name]}, 95 % {interval}, '
                             f'{100 * result.change()[i]:+.2f} % from {_fmt(u.start)}')
+    comments.append(f'  {_delay_line(result, actuation_delay, rate_hz, " =")}')
     comments.append('NRMSE before -> after: ' + ', '.join(
         f'{name} {result.nrmse_before[name]:.4g} -> {result.nrmse_after[name]:.4g}'
         for name in result.nrmse_after))
@@ -131,18 +142,26 @@ def cmd_fit(args) -> int:
 
     if args.plot:
         try:
-            before = validate.replay(records, base, model, args.step)
+            before = validate.replay(records, base, model, args.step,
+                                     shifts=fit.delay_shifts(records, args.delay or 0))
             after = validate.replay(records, result.params, model, args.step,
-                                    starts=result.initial_states)
+                                    starts=result.initial_states,
+                                    shifts=fit.delay_shifts(records, result.delay))
             validate.plot(args.plot, after, f'fit of {", ".join(free)} ({model}, N = '
                           f'{base.sections})', before=before)
         except OSError as error:
             raise TwinError(f'cannot write the plot {args.plot!r}: {error.strerror}') from None
 
     if args.json:
-        print(json.dumps(_fit_json(result, records, model, base, args, units), indent=1))
+        report = _fit_json(result, records, model, base, args, units)
+        report['actuation_delay'] = {
+            'periods': result.delay, 'seconds': result.delay * result.period,
+            'period': result.period, 'fixed': result.delay_fixed,
+            'max_delay': args.max_delay, 'simulator_periods': actuation_delay,
+            'simulator_rate_hz': rate_hz, 'scan_cost': [float(c) for c in result.delay_scan]}
+        print(json.dumps(report, indent=1))
     else:
-        _print_fit(result, records, units)
+        _print_fit(result, records, units, _delay_line(result, actuation_delay, rate_hz, ':'))
     for warning in result.warnings:
         print(f'{PROG}: warning: {warning}', file=sys.stderr)
     print(f'wrote {args.out}' + (f' and {args.plot}' if args.plot else ''), file=sys.stderr)
@@ -151,6 +170,37 @@ def cmd_fit(args) -> int:
               f'in {args.out}', file=sys.stderr)
         return 1
     return 0
+
+
+def _rate_of(values: dict) -> float:
+    rate = values.get('rate_hz', DEFAULT_RATE_HZ)
+    if isinstance(rate, bool) or not isinstance(rate, (int, float)) or not (
+            math.isfinite(rate) and rate > 0):
+        raise TwinError(f"parameter 'rate_hz' = {rate!r} is invalid: allowed (0, 10000] Hz")
+    return float(rate)
+
+
+def _delay_line(result, actuation_delay: int, rate_hz: float, sep: str) -> str:
+    """The delay as ``fit`` prints it and fitted.yaml's comment says it: periods, ms, how it
+    was found and how clearly (the fitted model's replay cost one period either side, as a
+    multiple of the cost at the delay)."""
+    d, scan = result.delay, result.delay_scan
+    text = f'actuation_delay{sep} {d} periods ({1e3 * d * result.period:.4g} ms)'
+    if result.delay_fixed:
+        text += ', given (--delay)'
+        if len(scan) and int(scan.argmin()) != d:
+            text += f'; the fitted model replays the record best at {int(scan.argmin())}'
+    else:
+        text += f', estimated over 0..{len(scan) - 1}'
+    sides = [f'x{scan[k] / scan[d]:.3g} at {k}' for k in (d - 1, d + 1)
+             if 0 <= k < len(scan) and scan[d] > 0]
+    if sides:
+        text += f' (replay cost {", ".join(sides)})'
+    if abs(actuation_delay - d * result.period * rate_hz) > 1e-9 or \
+            abs(result.period * rate_hz - 1.0) > 1e-6:
+        text += (f'; {actuation_delay} periods of the simulator\'s {rate_hz:g} Hz in the params '
+                 f'file')
+    return text
 
 
 def _step_of(records, step) -> float:
@@ -181,7 +231,7 @@ def _fit_json(result, records, model, base, args, units) -> dict:
         'wall_time': round(result.wall_time, 3)}
 
 
-def _print_fit(result, records, units) -> None:
+def _print_fit(result, records, units, delay_line: str) -> None:
     for r in records:
         print(f'data: {r.describe()}')
     print(f'{"parameter":<20}{"start":>10}{"estimate":>16}   {"95 % interval":<34}'
@@ -194,6 +244,7 @@ def _print_fit(result, records, units) -> None:
         flag = '' if result.identifiable[i] else '  NOT IDENTIFIABLE'
         print(f'{u.name:<20}{_fmt(u.start):>10} {value:>15}   {interval:<34}'
               f'{100 * change[i]:>+8.2f} % {units[u.name]}{flag}')
+    print(delay_line)
     others = [i for i, u in enumerate(result.unknowns) if not u.plant_name]
     if others:
         print('initial state' + (' (measured start positions, estimated along)'
@@ -220,12 +271,21 @@ def _print_fit(result, records, units) -> None:
 
 # ---------------------------------------------------------------------------- validate
 def cmd_validate(args) -> int:
+    from ..plant.simulation import SimulationSettings
     from . import paramfile, validate
     values = paramfile.read_simulator_parameters(args.params)
     params = _plant(values, args.sections)
     model = _model_of(values, args.model)
+    if args.delay is not None:
+        delay, delay_source = args.delay, '--delay'
+    else:  # the simulator's own rule for it: one 'error:' line for a bad value
+        delay = SimulationSettings.from_mapping(
+            {'actuation_delay': values.get('actuation_delay', 0)}).actuation_delay
+        delay_source = os.path.basename(args.params)
+    rate_hz = _rate_of(values)
     records = _load_records(args.data, params.torque_constant)
-    replays = validate.replay(records, params, model, args.step)
+    shifts = validate.simulator_shifts(records, delay, rate_hz)
+    replays = validate.replay(records, params, model, args.step, shifts=shifts)
     worst = min(v for rp in replays for v in rp.fit.values())
     if args.plot:
         try:
@@ -235,14 +295,18 @@ def cmd_validate(args) -> int:
             raise TwinError(f'cannot write the plot {args.plot!r}: {error.strerror}') from None
     if args.json:
         print(json.dumps({'params': args.params, 'model': model, 'sections': params.sections,
+                          'actuation_delay': delay, 'actuation_delay_from': delay_source,
                           'records': [{'source': rp.record.source, 'samples': rp.record.samples,
-                                       'duration': rp.record.duration, 'fit_percent': rp.fit}
-                                      for rp in replays]}, indent=1))
+                                       'duration': rp.record.duration, 'fit_percent': rp.fit,
+                                       'delay_samples': shift}
+                                      for rp, shift in zip(replays, shifts)]}, indent=1))
     else:
         for rp in replays:
             print(f'{rp.record.describe()}')
             for name, value in rp.fit.items():
                 print(f'  {name:<8} fit {value:7.2f} %')
+        print(f'actuation_delay: {delay} periods of {rate_hz:g} Hz ({delay_source}); '
+              f'replayed {", ".join(str(s) for s in shifts)} samples after the recorded voltage')
     if args.plot:
         print(f'wrote {args.plot}', file=sys.stderr)
     if args.min_fit is not None and not worst >= args.min_fit:

@@ -71,6 +71,18 @@ class Record:
         return float(np.median(np.diff(self.time)))
 
 
+def recorded_delay(record: Record) -> int:
+    """Periods by which a record's voltage already lags the commands its node took. A
+    simulator records what its plant got, each command ``actuation_delay`` periods after it
+    came (its metadata, the node's parameters, says how many); the CAN driver records the
+    command it sent, and the drive's own delay is in the response (no such metadata); a CSV
+    says nothing of it (0)."""
+    value = record.metadata.get('actuation_delay', 0)
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not value >= 0:
+        return 0
+    return int(round(value))
+
+
 def load(path: str, torque_constant: float | None = None) -> Record:
     """An MCAP or CSV record (by content, not by name). ``torque_constant`` (N m/A) converts an
     MCAP's effort to current when the file's metadata lacks it."""

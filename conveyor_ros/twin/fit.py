@@ -71,7 +71,7 @@ from ..errors import ConveyorError
 from ..plant.models import StateLayout
 from ..plant.parameters import PlantParameters
 from . import record_format as rf
-from .data import SIGNALS, Record
+from .data import SIGNALS, Record, recorded_delay
 from .simulator import Plan, Simulator, cut, make_plan, whole_records
 
 PARAMETER_NAMES = rf.TABLE1
@@ -186,6 +186,8 @@ class Options:
     alpha: float = 0.0
     q: float = 0.5
     max_nfev: int = 40  # per stage: model evaluations least_squares may ask for
+    delay: int | None = None  # periods from a recorded voltage to the plant; None: estimated
+    max_delay: int = 20  # periods: the estimate is one of 0..max_delay
     estimate_start: bool = True  # start positions (and unmeasured speed, current) estimated
     verbose: bool = False
 
@@ -209,6 +211,11 @@ class FitResult:
     iterations: dict  # stage -> least_squares nfev
     wall_time: float
     initial_states: list  # per record, the fitted start state
+    delay: int = 0  # periods (of the first record) from its recorded voltage to the plant
+    delay_fixed: bool = False  # given (--delay), not estimated
+    delay_scan: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
+    # ^ the fitted model's replay cost at each delay 0, 1, ...: how clearly the record says it
+    period: float = 0.0  # s, the first record's sample period: the delay's unit
 
     def change(self) -> np.ndarray:
         start = np.array([u.start for u in self.unknowns])
@@ -229,12 +236,38 @@ class Problem:
         if not 0 < self.step <= 0.01:
             raise FitError(f'integration step {self.step!r} s is invalid: allowed (0, 0.01] s '
                            f'(pass --step)')
+        self.delay = 0  # the rig's actuation delay the plan replays, periods (set_delay)
         self.plan: Plan = make_plan(records, self.step)
         self.sim = Simulator(options.model, base, self.step, options.alpha, options.q)
         self.layout = StateLayout(base.sections)
         self.unknowns = self._unknowns(free)
         self.weights = self._weights()
         self.z0 = [initial_state(r, base, self.sim.n_states) for r in records]
+
+    # ----------------------------------------------------------------- delay
+    def set_delay(self, delay: int) -> None:
+        """Replay the records with the plant acting ``delay`` periods after each command."""
+        self.delay = int(delay)
+        self.plan = make_plan(self.records, self.step, delay_shifts(self.records, self.delay))
+
+    def scan_delays(self, x: np.ndarray, delays: list[int]) -> np.ndarray:
+        """The replay's cost at ``x`` (outputs only, what the polish minimizes without its
+        pull to the start) for each delay: one batch, every delay a copy of the records."""
+        copies = len(delays)
+        plan = make_plan(self.records * copies, self.step,
+                         [s for d in delays for s in delay_shifts(self.records, d)])
+        starts = np.tile(self.apply_initial(self.z0, x), (copies, 1))[None]
+        outputs, _ = self.sim.run([self.params_of(x)], starts, plan, whole_records(plan))
+        self.sim.evaluations += copies - 1  # counted as one above (one pass over the plan)
+        y = np.nan_to_num(plan.measured)
+        n = self.plan.samples
+        costs = np.empty(copies)
+        mask = self.weights > 0
+        for c in range(copies):
+            rows = slice(c * n, (c + 1) * n)
+            r = _finite_residual(((outputs[0, rows] - y[rows]) * self.weights)[mask])
+            costs[c] = _cost(r)
+        return costs
 
     # ----------------------------------------------------------------- unknowns
     def _unknowns(self, free: list[str]) -> list[Unknown]:
@@ -360,6 +393,14 @@ class Problem:
         for name in num:
             pooled[name] = math.sqrt(num[name] / den[name]) if den[name] > 0 else math.nan
         return pooled, per_record
+
+
+def delay_shifts(records: list[Record], delay: int) -> list[int]:
+    """Per record, the samples by which its plant acts after its recorded voltage when the
+    rig's actuation delay is ``delay`` periods (of the first record). A simulator's record
+    already carries its own delay in its voltage (``data.recorded_delay``)."""
+    period = records[0].period()
+    return [int(round(delay * period / r.period())) - recorded_delay(r) for r in records]
 
 
 def _finite_residual(r: np.ndarray) -> np.ndarray:
@@ -494,9 +535,60 @@ def fd_steps(unknowns: list[Unknown], x: np.ndarray, step: float) -> np.ndarray:
                      for u, v in zip(unknowns, x)])
 
 
+def _stages(problem: 'Problem', x_start: np.ndarray, x_prior: np.ndarray, lower, upper,
+            iterations: dict) -> tuple['_SingleShooting', object]:
+    """Segment-wise, then the single-shooting polish, from ``x_start`` at the problem's
+    delay; (the polish's objective, its least_squares solution). ``iterations`` adds up."""
+    from scipy.optimize import least_squares
+    options = problem.options
+    single = _SingleShooting(problem, problem.z0, x_prior)
+    x_plant = x_start
+    segments = cut(problem.plan, options.segment) if options.segment > 0 else None
+    if segments is not None and segments.count > len(problem.records):
+        resets = np.zeros(problem.plan.samples, dtype=bool)
+        resets[segments.begin] = True
+        stage = _SingleShooting(problem, problem.z0, x_prior, resets, 'segment-wise')
+        if options.verbose:
+            print(f'segment-wise: {segments.count} segments, {len(x_start)} unknowns, '
+                  f'delay {problem.delay}', flush=True)
+        sol = least_squares(stage.fun, x_start, jac=stage.jac, bounds=(lower, upper),
+                            method='trf', x_scale='jac', max_nfev=options.max_nfev,
+                            ftol=1e-8, xtol=1e-8, gtol=1e-8)
+        iterations['segment_wise'] = iterations.get('segment_wise', 0) + int(sol.nfev)
+        # The polish starts from the better of the two in its own cost: where the segment-
+        # wise estimate replays the record worse than the start, it is no step forward
+        # (least_squares then only goes downhill from the start).
+        if _cost(single.fun(sol.x)) < _cost(single.fun(x_start)):
+            x_plant = sol.x
+
+    if options.verbose:
+        print(f'single shooting polish: {len(x_start)} unknowns, delay {problem.delay}',
+              flush=True)
+    sol = least_squares(single.fun, x_plant, jac=single.jac, bounds=(lower, upper),
+                        method='trf', x_scale='jac', max_nfev=options.max_nfev, ftol=1e-10,
+                        xtol=1e-9, gtol=1e-10)
+    iterations['single_shooting'] = iterations.get('single_shooting', 0) + int(sol.nfev)
+    return single, sol
+
+
+# The delay is estimated as a profile: the parameters fitted at one delay (0 first), their
+# replay scored at every delay 0..max_delay at once (one batch), and a refit at the delay that
+# scan likes best, else at a neighbour of the best so far; the refit that lowers the fitted
+# cost becomes the best, until the scan's choice and both neighbours of the best are fitted
+# (a minimum of the fitted cost over the delay). Why not before the fit, or by a
+# cross-correlation: at the start values (Table 1, far from the truth) every replay, single
+# shooting or segment-wise down to 50 ms segments, scored delay 0 best on records made with 2
+# periods (what the start leaves unexplained outweighs a shift of 2 ms), and the current's
+# direct response to a voltage step is within its noise over a period (and a record of theta
+# alone has none). Fitted, the shift shows plainly (at the truth a replay one period off
+# costs 1.1-1000 times the least, by the signals recorded). Why the neighbours: parameters
+# fitted at a wrong delay make up for part of it, and from a theta-only record fitted at 2
+# the scan liked 2 where the fit at 3, the truth, costs 1000 times less.
+MAX_DELAY_FITS = 8
+
+
 def run(records: list[Record], base: PlantParameters, free: list[str],
         options: Options = Options()) -> FitResult:
-    from scipy.optimize import least_squares
     started = _time.perf_counter()
     problem = Problem(records, base, free, options)
     unknowns = problem.unknowns
@@ -507,34 +599,35 @@ def run(records: list[Record], base: PlantParameters, free: list[str],
             u.start = x_plant0[i]
     lower = np.array([u.lower for u in unknowns])
     upper = np.array([u.upper for u in unknowns])
-    single = _SingleShooting(problem, problem.z0, x_plant0)
-    before = single.simulate([x_plant0])[0]
+    fixed = options.delay is not None
+    problem.set_delay(options.delay if fixed else 0)
+    start = _SingleShooting(problem, problem.z0, x_plant0)
+    before = start.simulate([x_plant0])[0]
     nrmse_before, per_before = problem.nrmse(before)
-    iterations, x_plant = {}, x_plant0
+    iterations = {}
 
-    segments = cut(problem.plan, options.segment) if options.segment > 0 else None
-    if segments is not None and segments.count > len(records):
-        resets = np.zeros(problem.plan.samples, dtype=bool)
-        resets[segments.begin] = True
-        stage = _SingleShooting(problem, problem.z0, x_plant0, resets, 'segment-wise')
-        if options.verbose:
-            print(f'segment-wise: {segments.count} segments, {len(unknowns)} unknowns', flush=True)
-        sol = least_squares(stage.fun, x_plant0, jac=stage.jac, bounds=(lower, upper),
-                            method='trf', x_scale='jac', max_nfev=options.max_nfev,
-                            ftol=1e-8, xtol=1e-8, gtol=1e-8)
-        iterations['segment_wise'] = int(sol.nfev)
-        # The polish starts from the better of the two in its own cost: where the segment-
-        # wise estimate replays the record worse than the start, it is no step forward
-        # (least_squares then only goes downhill from the start).
-        if _cost(single.fun(sol.x)) < _cost(single.fun(x_plant0)):
-            x_plant = sol.x
-
-    if options.verbose:
-        print(f'single shooting polish: {len(unknowns)} unknowns', flush=True)
-    sol = least_squares(single.fun, x_plant, jac=single.jac, bounds=(lower, upper),
-                        method='trf', x_scale='jac', max_nfev=options.max_nfev, ftol=1e-10,
-                        xtol=1e-9, gtol=1e-10)
-    iterations['single_shooting'] = int(sol.nfev)
+    single, sol = _stages(problem, x_plant0, x_plant0, lower, upper, iterations)
+    delays = list(range(options.max_delay + 1))
+    scan, scanned, best = None, None, problem.delay
+    if not fixed:
+        fitted = {problem.delay: (single, sol, _cost(single.outputs_residual(sol.x)))}
+        while len(fitted) < MAX_DELAY_FITS:
+            if scanned != best:
+                scan, scanned = problem.scan_delays(fitted[best][1].x, delays), best
+            trials = [delays[int(np.argmin(scan))], best - 1, best + 1]
+            trial = next((d for d in trials if d in delays and d not in fitted), None)
+            if trial is None:  # the scan's best and both neighbours fitted: a minimum
+                break
+            problem.set_delay(trial)
+            refit = _stages(problem, fitted[best][1].x, x_plant0, lower, upper, iterations)
+            fitted[trial] = (*refit, _cost(refit[0].outputs_residual(refit[1].x)))
+            if options.verbose:
+                print(f'delay {trial}: cost {fitted[trial][2]:.6g} (delay {best}: '
+                      f'{fitted[best][2]:.6g})', flush=True)
+            if fitted[trial][2] < fitted[best][2]:
+                best = trial
+        problem.set_delay(best)
+        single, sol, _ = fitted[best]
     converged = sol.status > 0
     reason = (sol.message if converged else
               f'no convergence within {options.max_nfev} iterations ({sol.message})')
@@ -588,6 +681,13 @@ def run(records: list[Record], base: PlantParameters, free: list[str],
         warnings.insert(0, f'the fit did not converge: {reason}')
     params = problem.params_of(x)
     fitted_starts = single._states(x)
+    if fixed or scanned != best or not np.array_equal(x, sol.x):
+        delays = list(range(max(options.max_delay, problem.delay) + 1))
+        scan = problem.scan_delays(x, delays)
+    if not fixed and problem.delay == options.max_delay and options.max_delay > 0:
+        warnings.append(f'the actuation delay is at the end of the range tried '
+                        f'(0..{options.max_delay} periods): it may be longer; pass a larger '
+                        f'--max-delay, or --delay')
     return FitResult(
         unknowns=unknowns, estimate=estimate, interval=interval, std_x=std_x,
         correlation=corr, identifiable=identifiable, warnings=warnings,
@@ -596,7 +696,8 @@ def run(records: list[Record], base: PlantParameters, free: list[str],
         params=params, converged=converged, reason=reason,
         evaluations=problem.sim.evaluations, iterations=iterations,
         wall_time=_time.perf_counter() - started,
-        initial_states=[list(map(float, z)) for z in fitted_starts])
+        initial_states=[list(map(float, z)) for z in fitted_starts],
+        delay=problem.delay, delay_fixed=fixed, delay_scan=scan, period=records[0].period())
 
 
 def _gauss_newton_step(J: np.ndarray, residual: np.ndarray, usable: np.ndarray

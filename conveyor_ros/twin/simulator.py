@@ -35,10 +35,25 @@ class Plan:
         return len(self.sample_step)
 
 
-def make_plan(records: list[Record], step: float) -> Plan:
+def shifted(voltage: np.ndarray, shift: int) -> np.ndarray:
+    """The voltage held from each sample on when the plant acts ``shift`` samples after the
+    record's voltage (before it, when negative). Before the record's first voltage the plant
+    is taken to have had that one: a record starts at rest at 0 V, or mid-run at a held command.
+    (Beyond its end: the last.)"""
+    voltage = np.asarray(voltage, dtype=float)
+    if shift == 0 or len(voltage) == 0:
+        return voltage
+    index = np.clip(np.arange(len(voltage)) - int(shift), 0, len(voltage) - 1)
+    return voltage[index]
+
+
+def make_plan(records: list[Record], step: float, shifts: list[int] | None = None) -> Plan:
+    """``shifts``: per record, the samples by which the plant acts after the record's voltage
+    (the actuation delay the model replays it with; default 0)."""
     steps, volts, bounds, measured, v_m = [], [], [], [], []
     begin = 0
-    for record in records:
+    shifts = [0] * len(records) if shifts is None else list(shifts)
+    for record, shift in zip(records, shifts):
         n = np.rint(record.time / step).astype(np.int64)
         close = np.nonzero(np.diff(n) < 1)[0]
         if close.size:
@@ -46,7 +61,7 @@ def make_plan(records: list[Record], step: float) -> Plan:
             raise DataError(f'{record.source}: samples {k - 1} and {k} are closer than the '
                             f'integration step {step:g} s: pass a smaller --step')
         steps.append(n)
-        volts.append(np.asarray(record.voltage, dtype=float))
+        volts.append(shifted(record.voltage, shift))
         y = np.full((record.samples, len(SIGNALS)), np.nan)
         for o, name in enumerate(SIGNALS):
             if name in record.signals:

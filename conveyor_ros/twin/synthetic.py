@@ -1,6 +1,13 @@
 """Synthetic records: the simulated conveyor run as the simulator node runs it, period by
 period, with its sensor realism, and written as the recorder writes (for tests, benchmarks and
-trying the workflow without hardware)."""
+trying the workflow without hardware).
+
+With ``actuation_delay`` d the plant gets each command d periods late, as a rig does. Which
+voltage the record then carries is ``recorded``: ``'applied'``, what the plant got (as the
+simulator node records it; its metadata says actuation_delay d), or ``'command'``, what the
+node sent (as the CAN driver records it: it cannot see when the drive acts, so the record's
+response lags its voltage by d periods, which ``conveyor-model fit`` finds).
+"""
 from __future__ import annotations
 
 import dataclasses
@@ -53,12 +60,19 @@ class Run:
             v_m=self.v_m, metadata=dict(self.metadata)))
 
 
+RECORDED = ('applied', 'command')
+
+
 def run(params: PlantParameters, times: np.ndarray, values: np.ndarray, duration: float,
         sensors: SensorModel = SensorModel(), rate_hz: float = 1000.0, step: float = 1e-3,
-        model: str = 'nonlinear', initial: InitialState = InitialState()) -> Run:
+        model: str = 'nonlinear', initial: InitialState = InitialState(),
+        actuation_delay: int = 0, recorded: str = 'applied') -> Run:
     """The profile (times, values held from each time on) through the simulated conveyor."""
+    if recorded not in RECORDED:
+        raise ValueError(f'recorded {recorded!r}: allowed one of {", ".join(RECORDED)}')
     period = 1.0 / rate_hz
-    plant = SimulatedConveyor(params, model, step, period, initial, sensors)
+    plant = SimulatedConveyor(params, model, step, period, initial, sensors,
+                              actuation_delay=actuation_delay)
     plant.activate()
     count = int(round(duration * rate_hz))
     volts = held(np.asarray(times), np.asarray(values), np.arange(count) * period)
@@ -66,7 +80,7 @@ def run(params: PlantParameters, times: np.ndarray, values: np.ndarray, duration
     applied = np.empty(count)
     for k in range(count):
         plant.write(float(volts[k]))
-        applied[k] = plant.applied_voltage()
+        applied[k] = plant.applied_voltage() if recorded == 'applied' else volts[k]
         plant.update(period)
         f = plant.read()
         out[k] = (f.motor_angle, f.motor_velocity, f.motor_torque, f.load_position,
@@ -78,4 +92,6 @@ def run(params: PlantParameters, times: np.ndarray, values: np.ndarray, duration
         'load_position_noise': sensors.load_position_noise, 'noise_seed': sensors.noise_seed,
         'initial_load_position': initial.load_position,
         'initial_motor_angle': initial.motor_angle})
+    if actuation_delay and recorded == 'applied':  # the node's parameter, as it records them
+        metadata['actuation_delay'] = int(actuation_delay)
     return Run(stamps, applied, out[:, 0], out[:, 1], out[:, 2], out[:, 3], out[:, 4], metadata)

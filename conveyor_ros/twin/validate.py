@@ -4,7 +4,9 @@ and score each measured signal as
 
     fit = 100 (1 - ||y - y_sim|| / ||y - mean(y)||)  %
 
-(100 % is a perfect replay, 0 % no better than the signal's mean). Also the plot of measured
+(100 % is a perfect replay, 0 % no better than the signal's mean). The voltage reaches the
+model the params file's ``actuation_delay`` periods late, as it reaches the simulator's plant
+(``shifts``: per record, in its samples; ``simulator_shifts``). Also the plot of measured
 against simulated that ``fit --plot`` draws.
 """
 from __future__ import annotations
@@ -15,7 +17,7 @@ import os
 import numpy as np
 
 from ..plant.parameters import PlantParameters
-from .data import LABELS, SIGNALS, UNITS, Record
+from .data import LABELS, SIGNALS, UNITS, Record, recorded_delay
 from .fit import initial_state
 from .simulator import Simulator, make_plan, whole_records
 
@@ -27,11 +29,19 @@ class Replay:
     fit: dict  # signal -> percent
 
 
+def simulator_shifts(records: list[Record], actuation_delay: int, rate_hz: float) -> list[int]:
+    """Per record, the samples by which its plant acts after its recorded voltage in the
+    simulator with ``actuation_delay`` of its periods (1 / ``rate_hz``); less what a
+    simulator's record already carries (``data.recorded_delay``)."""
+    return [int(round(actuation_delay / (rate_hz * r.period()))) - recorded_delay(r)
+            for r in records]
+
+
 def replay(records: list[Record], params: PlantParameters, model: str = 'nonlinear',
            step: float | None = None, alpha: float = 0.0, q: float = 0.5,
-           starts: list | None = None) -> list[Replay]:
+           starts: list | None = None, shifts: list[int] | None = None) -> list[Replay]:
     step = float(step or records[0].metadata.get('integration_step') or records[0].period())
-    plan = make_plan(records, step)
+    plan = make_plan(records, step, shifts)
     sim = Simulator(model, params, step, alpha, q)
     if starts is None:
         starts = [initial_state(r, params, sim.n_states) for r in records]

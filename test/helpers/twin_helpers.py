@@ -45,9 +45,10 @@ def record_sine(params: PlantParameters, amplitude: float, frequency: float, dur
                           duration, noise_seed)
 
 
-def record_profile(params, times, values, duration, noise_seed) -> synthetic.Run:
+def record_profile(params, times, values, duration, noise_seed, **timing) -> synthetic.Run:
+    """``timing``: synthetic.run's actuation_delay and recorded (default: the simulator's)."""
     run = synthetic.run(params, times, values, duration,
-                        SensorModel(noise_seed=noise_seed, **SENSORS))
+                        SensorModel(noise_seed=noise_seed, **SENSORS), **timing)
     noise = np.random.default_rng([noise_seed, 10])
     run.omega = run.omega + noise.normal(0.0, OMEGA_NOISE, run.omega.shape)
     run.effort = run.effort + params.torque_constant * noise.normal(0.0, CURRENT_NOISE,
