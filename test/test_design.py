@@ -5,6 +5,7 @@ import os
 
 import numpy as np
 import pytest
+import yaml
 
 from conveyor_ros.cli.main import main
 from conveyor_ros.control.design import (
@@ -193,8 +194,7 @@ def test_a_design_clamped_at_its_voltage_limit_is_a_failure_too(capsys, tmp_path
     ('--model', 'linear', '--rate-hz', '200'),
     # the README's design for the drive, on Table 1 in place of its fitted.yaml
     ('--model', 'linear', '--rate-hz', '200', '--measure',
-     'motor_position,motor_velocity,motor_effort', '--input-delay', '2', '--applied-offset', '1',
-     '--voltage-limit', '12'),
+     'motor_position,motor_velocity,motor_effort', '--voltage-limit', '12'),
 ])
 def test_the_readme_designs_settle_and_exit_0_without_a_warning(capsys, tmp_path, args):
     code, _, err, written = design_cli(capsys, tmp_path, *args)
@@ -262,3 +262,27 @@ def test_the_setpoint_ramp_keeps_time_when_the_loop_steps_late():
     every_period, every_tenth = run(1), run(10)
     assert every_period['settling_time'] < 1.5, every_period
     assert every_tenth['settling_time'] < every_period['settling_time'] + 0.2, every_tenth
+
+
+def test_the_design_is_for_the_io_delay_in_its_params_file_and_says_what_it_tolerates(
+        capsys, tmp_path):
+    """fitted.yaml carries the rig's delay (actuation_delay): the design is for it without a
+    flag, writes how many periods more it tolerates (delay_tolerance, from its delay margin)
+    and prints both; --input-delay overrides the file."""
+    fitted = tmp_path / 'fitted.yaml'
+    fitted.write_text('conveyor_simulator:\n  ros__parameters:\n    actuation_delay: 2\n')
+    code, printed, _, written = design_cli(capsys, tmp_path, '--model', 'linear', '--rate-hz',
+                                           '200', '--params', str(fitted))
+    assert code == 0
+    values = yaml.safe_load(written)['state_feedback_controller']['ros__parameters']
+    assert values['input_delay'] == 2 and len(values['delay_gain']) == 2
+    margin = float(printed.split('delay margin ')[1].split(' ms')[0]) * 1e-3
+    tolerance = values['delay_tolerance']
+    assert tolerance >= 1 and tolerance * 0.005 < margin <= (tolerance + 1) * 0.005
+    assert (f'designed for an io_delay of 2 periods (actuation_delay of {fitted}); tolerates '
+            f'{tolerance} more') in printed
+    code, printed, _, written = design_cli(capsys, tmp_path, '--model', 'linear', '--rate-hz',
+                                           '200', '--params', str(fitted), '--input-delay', '0')
+    assert code == 0 and yaml.safe_load(written)['state_feedback_controller'][
+        'ros__parameters']['input_delay'] == 0
+    assert 'designed for an io_delay of 0 periods (--input-delay)' in printed

@@ -107,3 +107,21 @@ def test_missing_design_is_one_clear_line(launch):
     errors = [line for line in controller.output if line.startswith('error:')]
     assert len(errors) == 1 and "'feedback_gain'" in errors[0] and 'conveyor-model design' \
         in errors[0], controller.text
+
+
+@pytest.mark.parametrize('input_delay, warned', [(0, False), (4, True)])
+def test_a_design_for_another_io_delay_is_one_warning_line_at_start(
+        launch, probe, tmp_path, input_delay, warned):
+    """The simulator measures io_delay 0: a design for 0 says it is within, one for 4 (and
+    the few periods more it tolerates) warns in one line naming both and the fix."""
+    path = tmp_path / 'controller.yaml'
+    d = design(PlantParameters(), DesignOptions(model='linear', rate_hz=200.0,
+                                                input_delay=input_delay))
+    write_params_file(str(path), d.settings.replace(delay_tolerance=1), ['test design'])
+    start_sim(launch, probe, rate_hz=200.0)
+    controller = launch(CONTROLLER, params_file=str(path))
+    said = ('reports io_delay 0 periods; this design is for 4 and tolerates 4..5' if warned
+            else 'io_delay 0 periods: within this design\'s 0..1')
+    probe.wait_for(lambda: said in controller.text, 20.0, said, controller)
+    lines = [line for line in controller.text.splitlines() if 'io_delay' in line]
+    assert len(lines) == 1, lines

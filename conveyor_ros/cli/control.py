@@ -46,13 +46,15 @@ def add_subcommands(subparsers) -> None:
                    help='measurement noise std. dev. by measurement name, SI (Kalman R)')
     p.add_argument('--process-noise', action='append', default=[], metavar='NAME=STD',
                    help='voltage=V (at the input) and force=N (on the load), Kalman Q')
-    p.add_argument('--input-delay', type=int, default=0, metavar='D',
-                   help='periods from a joint state to the period its command is first held '
-                   'over: 0 for the simulator, 2 for the driver (default 0)')
+    p.add_argument('--input-delay', type=int, default=None, metavar='D',
+                   help="periods from a joint state to the period its command is first held "
+                   "over, the io_delay the node reports (default: the params file's "
+                   "actuation_delay, a rig's as conveyor-model fit writes it into fitted.yaml; "
+                   "0 without one)")
     p.add_argument('--applied-offset', type=int, default=-1, metavar='A',
                    help='voltage_applied with a joint state is the voltage of the period '
-                   'starting A periods after it: -1 for the simulator, +1 for the driver '
-                   '(default -1)')
+                   'starting A periods after it: -1 on both nodes (the period that ends at '
+                   'the state; default); for records of other interfaces')
     p.add_argument('--voltage-limit', type=positive_float, default=24.0,
                    help='the output clamp, V (the node\'s output_limit)')
     p.add_argument('--integral-limit', type=positive_float, default=None,

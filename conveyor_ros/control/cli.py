@@ -72,9 +72,26 @@ def _sorted(z: np.ndarray) -> np.ndarray:
     return np.array(sorted(z, key=lambda v: (-abs(v), v.imag)))
 
 
+def design_delay(args) -> tuple[int, str]:
+    """(input delay, where it comes from): --input-delay, else the params file's
+    actuation_delay (a rig's delay, which a simulator on that file reproduces), else 0."""
+    if args.input_delay is not None:
+        return args.input_delay, '--input-delay'
+    if args.params:
+        from ..plant.parameters import load_ros_parameters
+        value = load_ros_parameters(args.params).get('actuation_delay', 0)
+        if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+            raise ValueError(f'{args.params}: actuation_delay {value!r} is invalid: allowed an '
+                             f'integer >= 0 (periods)')
+        if value:
+            return value, f'actuation_delay of {args.params}'
+    return 0, 'default'
+
+
 def cmd_design(args) -> int:
     from . import design as dz
     params = plant_parameters(args)
+    input_delay, delay_from = design_delay(args)
     measurements = tuple(name.strip() for name in args.measure.split(',') if name.strip())
     options = dz.DesignOptions(
         model=args.model, rate_hz=args.rate_hz, method=args.method,
@@ -82,7 +99,7 @@ def cmd_design(args) -> int:
         bandwidth=args.bandwidth, measurements=measurements,
         noise=_assignments(args.noise, '--noise'),
         process_noise=_assignments(args.process_noise, '--process-noise'),
-        voltage_limit=args.voltage_limit, input_delay=args.input_delay,
+        voltage_limit=args.voltage_limit, input_delay=input_delay,
         applied_offset=args.applied_offset, alpha=args.alpha, q=args.q)
     result = dz.design(params, options)
     changes = {'setpoint': args.setpoint}
@@ -94,6 +111,9 @@ def cmd_design(args) -> int:
         changes['setpoint_rate'] = args.setpoint_rate
     result.settings = result.settings.replace(**changes)
     margins = dz.margins(result.settings)
+    # whole periods of extra delay the loop takes (what the controller checks io_delay against)
+    tolerated = dz.tolerated_periods(margins.delay_margin, 1.0 / args.rate_hz)
+    result.settings = result.settings.replace(delay_tolerance=tolerated)
     model_step = dz.step_on_model(result, args.setpoint, args.duration)
     plant_step = dz.step_on_plant(result, setpoint=args.setpoint, duration=args.duration)
     predicted, simulated = dz.metrics(model_step), dz.metrics(plant_step)
@@ -109,6 +129,8 @@ def cmd_design(args) -> int:
         f'margins at the plant input: gain +{margins.gain_margin_db:.3g} / '
         f'{margins.gain_reduction_db:.3g} dB, phase {margins.phase_margin_deg:.3g} deg at '
         f'{margins.crossover:.3g} rad/s, delay {margins.delay_margin * 1e3:.3g} ms',
+        f'designed for an io_delay of {input_delay} periods ({delay_from}); it tolerates '
+        f'{tolerated} more',
         f'{args.setpoint:g} m step, predicted on the model / simulated on the nonlinear plant: '
         f'settling to 1 cm {predicted["settling_time"]:.3g} / {simulated["settling_time"]:.3g} '
         f's, overshoot {predicted["overshoot"] * 100:.3g} / {simulated["overshoot"] * 100:.3g} '
@@ -138,7 +160,8 @@ def cmd_design(args) -> int:
         'rate_hz': args.rate_hz, 'method': args.method, 'states': s.state_names.split(','),
         'left_out': result.model.left_out, 'measurements': list(result.settings.measured),
         'feedback_gain': list(s.feedback_gain), 'integral_gain': s.integral_gain,
-        'input_delay': s.input_delay, 'delay_gain': list(s.delay_gain),
+        'input_delay': s.input_delay, 'input_delay_from': delay_from,
+        'delay_tolerance': tolerated, 'delay_gain': list(s.delay_gain),
         'reference_state': list(s.reference_state), 'reference_voltage': s.reference_voltage,
         'observer_gain': result.M.tolist(),
         'controller_poles': _complex(_sorted(result.controller_poles)),
@@ -172,6 +195,9 @@ def cmd_design(args) -> int:
     print(f'margins at the plant input: gain +{margins.gain_margin_db:.3g} dB / '
           f'{margins.gain_reduction_db:.3g} dB, phase {margins.phase_margin_deg:.3g} deg at '
           f'{margins.crossover:.3g} rad/s, delay margin {margins.delay_margin * 1e3:.3g} ms')
+    print(f'designed for an io_delay of {s.input_delay} periods ({delay_from}); tolerates '
+          f'{tolerated} more ({tolerated / args.rate_hz * 1e3:.3g} ms): the node\'s io_delay '
+          f'{s.input_delay}..{s.input_delay + tolerated} is within it')
     print(f'{args.setpoint:g} m step at {args.voltage_limit:g} V: {"":22}design model   '
           f'nonlinear plant')
     rows = (('settling to 1 cm [s]', 'settling_time', 1.0), ('overshoot [cm]', 'overshoot', 100),

@@ -412,6 +412,14 @@ class Margins:
         return dataclasses.asdict(self)
 
 
+def tolerated_periods(delay_margin: float, period: float) -> int:
+    """Whole periods of extra delay within ``delay_margin`` (s): a delay of k periods is one
+    the loop takes when k T < the margin."""
+    if not math.isfinite(delay_margin):
+        return 1000 if delay_margin > 0 else 0
+    return max(0, math.ceil(delay_margin / period) - 1)
+
+
 def margins(settings: StateFeedbackSettings, points: int = 40000) -> Margins:
     period = 1.0 / settings.rate_hz
     omega = np.logspace(-3, math.log10(math.pi / period * 0.9999), points)

@@ -115,19 +115,22 @@ class StateFeedbackSettings(Settings):
                                        '(every period measured)')
     feedback_gain: tuple = _numbers('V per state unit', 'K, n: u = -K x ...')
     input_delay: int = setting(0, 'd: periods from a joint state to the period its command is '
-                               'first held over (0: the simulator, which applies it over the '
-                               'period that starts at the state; 2: the driver, whose state is '
-                               'sampled a period before its cycle writes the last command)',
-                               min=0, max=20, read_only=True)
+                               'first held over: the io_delay the node reports (0: the '
+                               'simulator; 2: the driver with CiA 402 in sync mode, whose state '
+                               'answers the previous SYNC and whose command goes out with the '
+                               'next)', min=0, max=20, read_only=True)
+    delay_tolerance: int = setting(-1, 'periods of io delay beyond input_delay the design '
+                                   'tolerates (its delay margin; conveyor-model design writes '
+                                   'it): an io_delay outside input_delay .. input_delay + this '
+                                   'is warned about at start (-1: not known, no check)',
+                                   min=-1, max=1000, read_only=True)
     delay_gain: tuple = _numbers('V/V', 'K_w, input_delay: ... - K_w (w - N_u r), w the '
                                  'voltages already commanded for the next input_delay periods')
     applied_offset: int = setting(-1, 'the voltage_applied published with a joint state is the '
                                   'voltage held over the period that starts this many periods '
-                                  'after the state: -1 for the simulator (the period that ends '
-                                  'at it), +1 for the driver in CiA 402 sync mode or with VESC '
-                                  'status every period (its state is a period old, its '
-                                  'voltage_applied the command it just sent)', min=-20, max=20,
-                                  read_only=True)
+                                  'after the state: -1 on both nodes (the period that ends at '
+                                  'it, their one timing contract); other values for other '
+                                  'interfaces', min=-20, max=20, read_only=True)
     integral_gain: float = _field(0.0, 'V/(m s)', 'K_i: ... - K_i xi, xi the integral of '
                                   'the load position error', -1e9, 1e9)
     load_row: tuple = _numbers('', 'C_x, n: load position x_m = C_x x')

@@ -18,9 +18,13 @@ interface publishes ``voltage_applied`` in the same cycle as ``joint_states``, j
 (a late interface catches up periods back to back with the command it had, older than the
 controller's latest). The values published before a joint state (DDS source timestamps) are
 those of the cycles up to it; which period each one is for is the design's
-``applied_offset`` (simulator -1, driver +1); where one is missing the law's own command
+``applied_offset`` (-1 on both nodes); where one is missing the law's own command
 stands in. Each callback works on the newest joint state waiting (a loop slower than the
 interface's would otherwise fall a queue's depth behind).
+
+The design is for one io delay (``input_delay``) and tolerates ``delay_tolerance`` periods more:
+the interface reports the delay it measures (``io_delay`` in its diagnostics), and one warning
+line at start says when it is outside that range.
 
 Safety: a NaN/inf measurement publishes 0 V (and warns) and the estimate starts again from the
 next finite one; no new joint state for ``measurement_timeout`` publishes 0 V (and warns);
@@ -34,6 +38,7 @@ import sys
 import time
 
 import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
@@ -89,11 +94,47 @@ class StateFeedbackController(Node):
         self._joint_sub = self.create_subscription(JointState, 'joint_states',
                                                    self._on_joint_state, sensor_qos)
         self.create_timer(min(0.05, self.settings.measurement_timeout / 4), self._watch)
+        # the io delay of the node it drives, once: from that node's diagnostics
+        self._diagnostics_sub = self.create_subscription(
+            DiagnosticArray, '/diagnostics', self._on_diagnostics, 10)
         scheduling = raise_priority(self, self.settings.realtime_priority)
         self.get_logger().info(
             f'state feedback ({self.settings.design or "design"}; states '
             f'{self.settings.state_names}) on {", ".join(self.measured)}: setpoint '
             f'{self.setpoint.value:g} m, limit {self.settings.output_limit:g} V, {scheduling}')
+
+    def _on_diagnostics(self, message: DiagnosticArray) -> None:
+        """The first measured io_delay of a node that publishes this controller's joint_states:
+        one warning line when the design does not cover it, then no more diagnostics."""
+        names = {info.node_name for info in self.get_publishers_info_by_topic(
+            self.resolve_topic_name('joint_states'))}
+        for status in message.status:
+            if status.name.split(':', 1)[0] not in names:
+                continue
+            values = {kv.key: kv.value for kv in status.values}
+            try:
+                delay = int(values['io_delay'])
+            except (KeyError, ValueError):
+                continue
+            if delay < 0:
+                return  # not measured yet: the next diagnostics
+            self._check_delay(delay, status.name.split(':', 1)[0])
+            self.destroy_subscription(self._diagnostics_sub)
+            self._diagnostics_sub = None
+            return
+
+    def _check_delay(self, delay: int, node: str) -> None:
+        designed, tolerance = self.settings.input_delay, self.settings.delay_tolerance
+        if tolerance < 0:
+            return
+        if not designed <= delay <= designed + tolerance:
+            self.get_logger().warning(
+                f'{node} reports io_delay {delay} periods; this design is for {designed} and '
+                f'tolerates {designed}..{designed + tolerance}: design for it (conveyor-model '
+                f'design --params fitted.yaml, or --input-delay {delay})')
+        else:
+            self.get_logger().info(f'{node} io_delay {delay} periods: within this design\'s '
+                                   f'{designed}..{designed + tolerance}')
 
     def _retune(self, changes: dict) -> None:
         settings = dataclasses.replace(self.settings, **changes)
