@@ -236,11 +236,16 @@ def test_joint_commands_effort_shows_as_the_motor_effort_on_a_torque_drive(
         return len(recent) >= 10 and all(abs(e - effort) <= 0.25 * effort for e in recent)
     probe.wait_for(shown, 20.0, f'a motor effort of {effort} N m (last: '
                                 f'{joints[-1][1].effort[0] if joints else None})')
-    probe.wait_for(lambda: diagnostics_now(probe).get('command_kind') == 'torque', 10.0,
-                   'diagnostics of the torque command')
-    values = diagnostics_now(probe)
-    assert values['command_interface'] == 'torque', values
-    assert abs(float(values['applied_torque']) - effort) <= 0.01 * effort, values
+
+    def commanding():  # diagnostics while the command still comes (the watchdog: 0.2 s)
+        commands.publish(JointState(name=['motor', 'load'], effort=[effort]))
+        time.sleep(0.01)
+        values = diagnostics_now(probe)
+        return values.get('command_kind') == 'torque' and float(values['commands_received']) \
+            and abs(float(values['applied_torque']) - effort) <= 0.01 * effort
+    probe.wait_for(commanding, 10.0, f'diagnostics: the torque drive applies {effort} N m '
+                                     f'(last: {diagnostics_now(probe)})')
+    assert diagnostics_now(probe)['command_interface'] == 'torque'
 
 
 @pytest.mark.parametrize('protocol', PROTOCOLS)

@@ -505,3 +505,23 @@ def test_state_topics_reach_subscribers_that_join_late_or_come_back(launch, doma
                                                                sorted(missing)[:5])
         time.sleep(1.0)  # nobody listens now
     assert 'Traceback' not in sim.text
+
+
+@pytest.mark.parametrize('params, delay', [({}, 0), ({'actuation_delay': 2}, 2),
+                                           ({'actuation_delay': 1, 'measurement_delay': 0.003},
+                                            4)])
+def test_io_delay_is_measured_and_reported(launch, probe, params, delay):
+    """The periods from the newest state's sample to the first period a command answering it
+    drives: the simulator's actuation_delay, plus a sensor delay's periods (its states are
+    that much older); in diagnostics and as the read-only parameter io_delay."""
+    from rcl_interfaces.srv import GetParameters
+    start_sim(launch, probe, **params)
+    probe.wait_for(lambda: (diagnostics_now(probe) or {}).get('io_delay') not in (None, '-1'),
+                   10.0, 'a measured io_delay')
+    values = diagnostics_now(probe)
+    assert int(values['io_delay']) == delay, values
+    # (the first periods after the start measure less: a sensor delay's history starts full)
+    assert int(values['io_delay_max']) == delay, values
+    answer = probe.call(GetParameters, '/conveyor_simulator/get_parameters',
+                        GetParameters.Request(names=['io_delay']))
+    assert answer.values[0].integer_value == delay

@@ -128,6 +128,10 @@ class SimulatedConveyor(ConveyorBackend):
     def read(self) -> Feedback:
         return self._history[0]
 
+    @property
+    def update_count(self) -> int:
+        return self.cycles
+
     def applied_voltage(self) -> float:
         return 0.0 if (self._fault or not self._active) else self._commands[0]
 
@@ -183,7 +187,7 @@ class SimulatedConveyor(ConveyorBackend):
             angle += self._rng.normal(0.0, sensors.motor_angle_noise)
         if sensors.load_position_noise:
             load += self._rng.normal(0.0, sensors.load_position_noise)
-        return Feedback(time=self.cycles * self.period, motor_angle=angle,
+        return Feedback(time=self.cycles * self.period, period=self.cycles, motor_angle=angle,
                         motor_velocity=velocity, motor_current=current,
                         motor_torque=self._torque_constant * current, load_position=load,
                         load_velocity=load_velocity)
