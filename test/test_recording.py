@@ -8,6 +8,7 @@ import json
 import signal
 import time
 
+import numpy as np
 import pytest
 import test_driver_node as driver_tests
 from mcap.reader import NonSeekingReader, make_reader
@@ -258,3 +259,14 @@ def test_driver_records_each_state_with_the_voltage_of_its_period(tmp_path, rig_
     drive(probe, 6.0, 0.5)
     assert rig.stop(signal.SIGTERM) == 0, rig.text
     assert_voltage_paired_with_the_period_it_drove(path, 6.0)
+    # the twin reads it so: the voltage held after sample k drives the current's change to
+    # sample k + 1 (on the twin's uniform grid, interpolated from the jittering SYNC times: a
+    # part of that period's 0.06 A), not before; the rig's io delay (2 in sync mode) is what
+    # the node measured
+    from conveyor_ros.twin import data
+    record = data.load(str(path))
+    assert data.recorded_delay(record) == 2, record.metadata.get('io_delay')
+    current = record.signals['current']
+    k = int(np.argmax(record.voltage > 5.99))
+    assert current[k + 1] - current[k] > 0.01 and abs(current[k] - current[k - 1]) < 0.005, \
+        (k, current[k - 2:k + 3], record.voltage[k - 2:k + 3])

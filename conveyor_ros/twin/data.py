@@ -71,12 +71,31 @@ class Record:
         return float(np.median(np.diff(self.time)))
 
 
+def _io_delays(array) -> list[int]:
+    """The measured io_delay values (>= 0) of a recorded DiagnosticArray."""
+    out = []
+    for status in array.status:
+        for kv in status.values:
+            if kv.key == 'io_delay':
+                try:
+                    value = int(kv.value)
+                except ValueError:
+                    continue
+                if value >= 0:
+                    out.append(value)
+    return out
+
+
 def recorded_delay(record: Record) -> int:
-    """Periods by which a record's voltage already lags the commands its node took. A
-    simulator records what its plant got, each command ``actuation_delay`` periods after it
-    came (its metadata, the node's parameters, says how many); the CAN driver records the
-    command it sent, and the drive's own delay is in the response (no such metadata); a CSV
-    says nothing of it (0)."""
+    """Periods by which a record's voltage already lags the commands that answer its states:
+    the io delay its node measured while recording (its diagnostics, in the file; both nodes
+    record each state with the voltage of the period that ended at it, so a command answering
+    a state shows in the voltage this many periods later: the simulator's actuation_delay, the
+    driver's SYNC and bus timing); else the simulator's ``actuation_delay`` (its metadata, the
+    node's parameters); a CSV says nothing of it (0)."""
+    value = record.metadata.get('io_delay', -1)
+    if isinstance(value, (int, float)) and not isinstance(value, bool) and value >= 0:
+        return int(round(value))
     value = record.metadata.get('actuation_delay', 0)
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not value >= 0:
         return 0
@@ -217,14 +236,17 @@ def _load_mcap(path: str, torque_constant: float | None) -> Record:
                     raise DataError(f'{path}: no {role} topic: the fit needs '
                                     f'{rf.TOPIC_JOINT_STATES} and {rf.TOPIC_VOLTAGE_APPLIED}')
             topics = [roles[rf.TOPIC_JOINT_STATES][0], roles[rf.TOPIC_VOLTAGE_APPLIED][0]]
-            states, applied, logs = [], [], []
+            diagnostics = roles.get(rf.TOPIC_DIAGNOSTICS, [])[:1]
+            states, applied, logs, io_delays = [], [], [], []
             for _schema, channel, message, decoded in reader.iter_decoded_messages(
-                    topics=topics, log_time_order=True):
+                    topics=topics + diagnostics, log_time_order=True):
                 if channel.topic == topics[0]:
                     states.append(decoded)
                     logs.append(message.log_time)
-                else:
+                elif channel.topic == topics[1]:
                     applied.append((message.log_time, decoded.data))
+                else:
+                    io_delays += _io_delays(decoded)
     except McapError as error:
         raise DataError(f'{path}: not a readable MCAP file ({error})') from None
     except (OSError, EOFError) as error:
@@ -232,6 +254,8 @@ def _load_mcap(path: str, torque_constant: float | None) -> Record:
     if not states or not applied:
         raise DataError(f'{path}: {len(states)} {rf.TOPIC_JOINT_STATES} and {len(applied)} '
                         f'{rf.TOPIC_VOLTAGE_APPLIED} messages: needs both')
+    if io_delays:  # what the node measured while it recorded (its median)
+        metadata = dict(metadata, io_delay=int(np.median(io_delays)))
     motor = str(metadata.get('motor_joint_name', rf.DEFAULT_MOTOR_JOINT))
     load_joint = str(metadata.get('load_joint_name', rf.DEFAULT_LOAD_JOINT))
     # the simulator's Table 1 value, or the driver's drive.torque_constant (its effort = K_m i_a)
@@ -254,13 +278,25 @@ def _load_mcap(path: str, torque_constant: float | None) -> Record:
     if not has['motor'] and not has['load']:
         raise DataError(f'{path}: {rf.TOPIC_JOINT_STATES} has neither joint {motor!r} nor '
                         f'{load_joint!r} (names: {", ".join(states[0].name)})')
-    # One sample per control period, at its log time. A simulator stamps its state with the
-    # period's time, so stamps and log times agree; a drive stamps each state with the receive
-    # time of the frame it came from (feedback every few periods, at its own times): there each
-    # signal is interpolated from its receive times onto the periods.
+    # One sample per control period. A simulator stamps its state with the period's time, so
+    # stamps and log times agree. A drive stamps each state with the time its values were
+    # sampled (the SYNC it answers, or its frame's arrival: feedback every few periods, at its
+    # own times), and its voltage_applied, logged with the state, is the voltage of the period
+    # that ended at that sample (the timing contract, docs/interface.md): there the signals
+    # are interpolated from their sample times onto a grid at the rate, and the voltage over
+    # (sample j-1, sample j] is the one logged with sample j.
     logs = np.array(logs, dtype=np.int64)
+    applied_times = np.array([t for t, _ in applied], dtype=np.int64)
+    applied_values = np.array([v for _, v in applied], dtype=float)
+    # the voltage logged with each state: the latest voltage_applied logged up to its log time
+    # (the recorder logs both with the period's time)
+    index = np.searchsorted(applied_times, logs, side='right') - 1
+    if index[0] < 0:
+        raise DataError(f'{path}: no {rf.TOPIC_VOLTAGE_APPLIED} at or before the first '
+                        f'{rf.TOPIC_JOINT_STATES} stamp')
+    with_state = applied_values[index]
     if np.any(stamps != logs):
-        first = np.concatenate(([True], np.diff(stamps) > 0))  # each frame once
+        first = np.concatenate(([True], np.diff(stamps) > 0))  # each sample once
         measured = stamps[first]
         if len(measured) < 2 or np.any(np.diff(measured) <= 0):
             raise DataError(f'{path}: {rf.TOPIC_JOINT_STATES} stamps go back in time')
@@ -268,25 +304,21 @@ def _load_mcap(path: str, torque_constant: float | None) -> Record:
         rate = metadata.get('rate_hz')
         period_ns = int(round(1e9 / rate)) if isinstance(rate, (int, float)) and rate > 0 \
             else int(np.median(np.diff(logs)))
-        grid = np.arange(logs[0], logs[-1] + 1, period_ns, dtype=np.int64)
+        grid = np.arange(measured[0], measured[-1] + 1, period_ns, dtype=np.int64)
         for name, column in columns.items():
             values = column[first]
             columns[name] = (np.interp(grid, measured, values) if np.all(np.isfinite(values))
                              else np.full(len(grid), np.nan))
+        # a grid time in (sample j-1, sample j]: the period ending at sample j
+        ends = np.minimum(np.searchsorted(measured, grid, side='left'), len(measured) - 1)
+        in_period = with_state[first][ends]
         logs = grid
+    else:
+        in_period = with_state
     if metadata.get('load_position_is_estimate') is True:
         columns['x_m'][:] = np.nan  # r * theta, not a measurement of the load
         columns['v_m'][:] = np.nan
     stamps = logs
-    # the voltage applied in each sample's period: the latest voltage_applied logged up to
-    # its log time (the recorder logs both with the period's time)
-    applied_times = np.array([t for t, _ in applied], dtype=np.int64)
-    applied_values = np.array([v for _, v in applied], dtype=float)
-    index = np.searchsorted(applied_times, stamps, side='right') - 1
-    if index[0] < 0:
-        raise DataError(f'{path}: no {rf.TOPIC_VOLTAGE_APPLIED} at or before the first '
-                        f'{rf.TOPIC_JOINT_STATES} stamp')
-    in_period = applied_values[index]
     # held after sample k = applied in period k + 1 (the last one is never used)
     voltage = np.append(in_period[1:], in_period[-1])
     signals = {}
