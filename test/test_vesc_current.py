@@ -278,3 +278,28 @@ def test_the_backend_commands_the_torque_every_update(rig):
     wait_until(lambda: emulator.mode == 'released')
     assert emulator.last_command_packet == Packet.SET_CURRENT
     assert emulator.last_command_current == 0.0 and backend.applied_torque() == 0.0
+
+
+@pytest.fixture
+def duty_rig(request):
+    rig = make_rig('vesc', vesc_test_config(), name=request.node.name, command_timeout=5.0)
+    yield rig
+    rig.close()
+
+
+@pytest.mark.parametrize('volts', [math.nan, math.inf, -math.inf])
+def test_a_non_finite_voltage_in_duty_mode_releases_the_motor_not_full_duty(duty_rig, volts):
+    """Clamping a NaN to +-max_duty gave the duty limit (95 % of the supply): a non-finite
+    voltage releases the motor in its frame and raises BackendError; the next finite one
+    drives again."""
+    protocol, emulator = duty_rig.backend.protocol, duty_rig.emulator
+    protocol.enable()
+    wait_until(lambda: protocol.bus_voltage)
+    assert protocol.command_voltage(3.0) == pytest.approx(3.0, abs=0.01)
+    wait_until(lambda: emulator.mode == 'duty' and emulator.duty > 0)
+    received = emulator.commands_received
+    with pytest.raises(BackendError, match='not finite'):
+        protocol.command_voltage(volts)
+    wait_until(lambda: emulator.commands_received == received + 1)
+    assert emulator.mode == 'released' and emulator.duty == 0.0, (emulator.mode, emulator.duty)
+    assert protocol.command_voltage(3.0) == pytest.approx(3.0, abs=0.01)

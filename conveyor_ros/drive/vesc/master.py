@@ -294,6 +294,12 @@ class VescProtocol(DriveProtocol):
         if self.bus is None:
             return None
         mode = self._mode
+        if not math.isfinite(volts):
+            # clamping a NaN gives the duty limit (every comparison with it is false): release
+            # in this very frame instead, then say so
+            self._send_stop(mode)
+            raise BackendError(f'VESC {self.config.controller_id}: voltage {volts!r} is not '
+                               f'finite: released')
         v_in = self.bus_voltage
         # no duty from a bus voltage in doubt: this very frame releases the motor instead
         if mode == 'duty' and v_in and not self._bus_voltage_problems():
