@@ -286,3 +286,17 @@ def test_the_design_is_for_the_io_delay_in_its_params_file_and_says_what_it_tole
     assert code == 0 and yaml.safe_load(written)['state_feedback_controller'][
         'ros__parameters']['input_delay'] == 0
     assert 'designed for an io_delay of 0 periods (--input-delay)' in printed
+
+
+def test_a_delay_recorded_at_another_rate_is_the_same_time_at_the_design_s(capsys, tmp_path):
+    """fitted.yaml's actuation_delay counts periods of its rate_hz (the rig's when it was
+    recorded): 10 periods at 1 kHz are 2 at a 200 Hz design."""
+    fitted = tmp_path / 'fitted.yaml'
+    fitted.write_text('conveyor_simulator:\n  ros__parameters:\n    actuation_delay: 10\n'
+                      '    rate_hz: 1000.0\n')
+    code, printed, _, written = design_cli(capsys, tmp_path, '--model', 'linear', '--rate-hz',
+                                           '200', '--params', str(fitted))
+    assert code == 0, printed
+    values = yaml.safe_load(written)['state_feedback_controller']['ros__parameters']
+    assert values['input_delay'] == 2
+    assert f'(actuation_delay 10 at 1000 Hz of {fitted})' in printed

@@ -79,12 +79,19 @@ def design_delay(args) -> tuple[int, str]:
         return args.input_delay, '--input-delay'
     if args.params:
         from ..plant.parameters import load_ros_parameters
-        value = load_ros_parameters(args.params).get('actuation_delay', 0)
+        values = load_ros_parameters(args.params)
+        value = values.get('actuation_delay', 0)
         if isinstance(value, bool) or not isinstance(value, int) or value < 0:
             raise ValueError(f'{args.params}: actuation_delay {value!r} is invalid: allowed an '
                              f'integer >= 0 (periods)')
         if value:
-            return value, f'actuation_delay of {args.params}'
+            # periods of the file's rate_hz (the rig's, recorded): the same time at the design's
+            rate = values.get('rate_hz', args.rate_hz)
+            if not isinstance(rate, (int, float)) or isinstance(rate, bool) or not rate > 0:
+                rate = args.rate_hz
+            delay = int(round(value * args.rate_hz / rate))
+            at = '' if rate == args.rate_hz else f' at {rate:g} Hz'
+            return delay, f'actuation_delay {value}{at} of {args.params}'
     return 0, 'default'
 
 
