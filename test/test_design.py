@@ -279,7 +279,7 @@ def test_the_design_is_for_the_io_delay_in_its_params_file_and_says_what_it_tole
     margin = float(printed.split('delay margin ')[1].split(' ms')[0]) * 1e-3
     tolerance = values['delay_tolerance']
     assert tolerance >= 1 and tolerance * 0.005 < margin <= (tolerance + 1) * 0.005
-    assert (f'designed for an io_delay of 2 periods (actuation_delay of {fitted}); tolerates '
+    assert (f'designed for an io_delay of 2 periods (actuation_delay 2 of {fitted}); tolerates '
             f'{tolerance} more') in printed
     code, printed, _, written = design_cli(capsys, tmp_path, '--model', 'linear', '--rate-hz',
                                            '200', '--params', str(fitted), '--input-delay', '0')
