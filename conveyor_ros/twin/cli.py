@@ -106,11 +106,12 @@ def cmd_fit(args) -> int:
                           max_delay=args.max_delay)
     result = fit.run(records, base, free, options)
     units = {name: meta['unit'] for name, meta in fit.plant_metadata().items()}
-    rate_hz = _rate_of(values)
+    rate_hz = _twin_rate(values, records)
     # the delay in the simulator's own periods (the same number unless rates differ)
     actuation_delay = int(round(result.delay * result.period * rate_hz))
 
     fitted = dict(values)
+    fitted['rate_hz'] = rate_hz
     fitted['model'] = model
     fitted['sections'] = base.sections
     for u, estimate in zip(result.unknowns, result.estimate):
@@ -170,6 +171,25 @@ def cmd_fit(args) -> int:
               f'in {args.out}', file=sys.stderr)
         return 1
     return 0
+
+
+def _twin_rate(values: dict, records) -> float:
+    """The twin's rate_hz: the rig's, where the records say it (a node's metadata) and the
+    params file's integration step divides its period, so that the simulator on fitted.yaml
+    runs the controller the rig runs (one step per joint state) with the rig's delay in the
+    same periods; else the params file's."""
+    rates = {r.metadata.get('rate_hz') for r in records}
+    if len(rates) == 1:
+        rate = rates.pop()
+        if isinstance(rate, (int, float)) and not isinstance(rate, bool) and 0 < rate <= 10000:
+            from ..plant.simulation import steps_in
+            step = values.get('integration_step', 1e-3)
+            try:
+                if isinstance(step, (int, float)) and steps_in(1.0 / rate, float(step)) >= 1:
+                    return float(rate)
+            except ValueError:
+                pass
+    return _rate_of(values)
 
 
 def _rate_of(values: dict) -> float:
