@@ -7,9 +7,10 @@ after the node took it (``actuation_delay``).
 - ``conveyor-model fit`` estimates it from a record, or takes ``--delay N``, prints it and
   writes it into fitted.yaml as ``actuation_delay``; ``validate`` replays with it.
 
-The records are synthetic (``twin.synthetic``), of the "true" conveyor of the other twin tests,
-recorded as the CAN driver records: the command each period sent, the plant acting on it
-2 periods later. Every figure here is computed, nothing is timed: no test depends on load.
+The records are synthetic (``twin.synthetic``), of the "true" conveyor of the other twin tests:
+the command each period sent, the plant acting on it 2 periods later (a logger of commands;
+the nodes' own records carry their io delay instead, which fit starts from). Every figure here
+is computed, nothing is timed: no test depends on load.
 """
 import json
 

@@ -144,7 +144,7 @@ def cmd_fit(args) -> int:
     if args.plot:
         try:
             before = validate.replay(records, base, model, args.step,
-                                     shifts=fit.delay_shifts(records, args.delay or 0))
+                                     shifts=fit.delay_shifts(records, result.start_delay))
             after = validate.replay(records, result.params, model, args.step,
                                     starts=result.initial_states,
                                     shifts=fit.delay_shifts(records, result.delay))

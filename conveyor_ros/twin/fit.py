@@ -216,6 +216,7 @@ class FitResult:
     delay_scan: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
     # ^ the fitted model's replay cost at each delay 0, 1, ...: how clearly the record says it
     period: float = 0.0  # s, the first record's sample period: the delay's unit
+    start_delay: int = 0  # the delay of the start values (nrmse_before)
 
     def change(self) -> np.ndarray:
         start = np.array([u.start for u in self.unknowns])
@@ -571,19 +572,20 @@ def _stages(problem: 'Problem', x_start: np.ndarray, x_prior: np.ndarray, lower,
     return single, sol
 
 
-# The delay is estimated as a profile: the parameters fitted at one delay (0 first), their
-# replay scored at every delay 0..max_delay at once (one batch), and a refit at the delay that
-# scan likes best, else at a neighbour of the best so far; the refit that lowers the fitted
-# cost becomes the best, until the scan's choice and both neighbours of the best are fitted
-# (a minimum of the fitted cost over the delay). Why not before the fit, or by a
-# cross-correlation: at the start values (Table 1, far from the truth) every replay, single
-# shooting or segment-wise down to 50 ms segments, scored delay 0 best on records made with 2
-# periods (what the start leaves unexplained outweighs a shift of 2 ms), and the current's
-# direct response to a voltage step is within its noise over a period (and a record of theta
-# alone has none). Fitted, the shift shows plainly (at the truth a replay one period off
-# costs 1.1-1000 times the least, by the signals recorded). Why the neighbours: parameters
-# fitted at a wrong delay make up for part of it, and from a theta-only record fitted at 2
-# the scan liked 2 where the fit at 3, the truth, costs 1000 times less.
+# The delay is estimated as a profile: the parameters fitted at one delay (first the one the
+# record carries: its node's io delay, else 0), their replay scored at every delay
+# 0..max_delay at once (one batch), and a refit at the delay that scan likes best, else at a
+# neighbour of the best so far; the refit that lowers the fitted cost becomes the best, until
+# the scan's choice and both neighbours of the best are fitted (a minimum of the fitted cost
+# over the delay). Why not before the fit, or by a cross-correlation: at the start values
+# (Table 1, far from the truth) every replay, single shooting or segment-wise down to 50 ms
+# segments, scored delay 0 best on records made with 2 periods (what the start leaves
+# unexplained outweighs a shift of 2 ms), and the current's direct response to a voltage step
+# is within its noise over a period (a record of theta alone has none). Fitted, the shift
+# shows (a replay one period off costs 1.07-1.1 times the least with all four signals, whose
+# cost the speed's and current's noise dominate; 3500 times from theta alone). Why the
+# neighbours: parameters fitted at a wrong delay make up for part of it; from a theta-only
+# record made with 3 and fitted at 2 the scan liked 2, where the fit at 3 costs 1000 times less.
 MAX_DELAY_FITS = 8
 
 
@@ -600,7 +602,10 @@ def run(records: list[Record], base: PlantParameters, free: list[str],
     lower = np.array([u.lower for u in unknowns])
     upper = np.array([u.upper for u in unknowns])
     fixed = options.delay is not None
-    problem.set_delay(options.delay if fixed else 0)
+    # an estimate starts from the delay the record already carries (its node's io delay):
+    # what the record's own pairing says, the replay of old
+    start_delay = options.delay if fixed else min(recorded_delay(records[0]), options.max_delay)
+    problem.set_delay(start_delay)
     start = _SingleShooting(problem, problem.z0, x_plant0)
     before = start.simulate([x_plant0])[0]
     nrmse_before, per_before = problem.nrmse(before)
@@ -697,7 +702,8 @@ def run(records: list[Record], base: PlantParameters, free: list[str],
         evaluations=problem.sim.evaluations, iterations=iterations,
         wall_time=_time.perf_counter() - started,
         initial_states=[list(map(float, z)) for z in fitted_starts],
-        delay=problem.delay, delay_fixed=fixed, delay_scan=scan, period=records[0].period())
+        delay=problem.delay, delay_fixed=fixed, delay_scan=scan, period=records[0].period(),
+        start_delay=start_delay)
 
 
 def _gauss_newton_step(J: np.ndarray, residual: np.ndarray, usable: np.ndarray

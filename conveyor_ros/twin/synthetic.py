@@ -5,8 +5,9 @@ trying the workflow without hardware).
 With ``actuation_delay`` d the plant gets each command d periods late, as a rig does. Which
 voltage the record then carries is ``recorded``: ``'applied'``, what the plant got (as the
 simulator node records it; its metadata says actuation_delay d), or ``'command'``, what the
-node sent (as the CAN driver records it: it cannot see when the drive acts, so the record's
-response lags its voltage by d periods, which ``conveyor-model fit`` finds).
+node was told (a logger of the commands sent, as the CAN driver recorded before the timing
+contract: the record's response lags its voltage by d periods, which ``conveyor-model fit``
+finds).
 """
 from __future__ import annotations
 
