@@ -118,6 +118,9 @@ class ConveyorBackend(abc.ABC):
     update_count: int = 0
     #: updates between a `write` and the first period that applies it (0: that update's)
     actuation_delay: int = 0
+    #: the node's io delay measurement is only a lower bound: a real drive's own time from a
+    #: frame's arrival to its power stage is not seen by the node (the fit of a record finds it)
+    io_delay_is_lower_bound: bool = False
 
     #: what the plant takes natively: 'voltage' (V at the motor terminals) or 'torque' (N m
     #: at the motor shaft, a torque drive). The node turns the other kind into it

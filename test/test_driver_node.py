@@ -35,11 +35,13 @@ VESC_OFF_MODES = ('released', 'brake', 'timeout')
 class DriverRig:
     """test/scenarios/drive_rig.py as a process: driver node + emulated drive on a private virtual bus."""
 
-    def __init__(self, protocol, domain_id, *ros_args):
+    def __init__(self, protocol, domain_id, *ros_args, env=None):
+        """``env``: more environment (RIG_PLANT_PARAMS: the plant the emulated drive runs)."""
         channel = f'rig-{protocol}-{domain_id}-{time.monotonic_ns()}'
         self.process = subprocess.Popen(
             [sys.executable, 'test/scenarios/drive_rig.py', protocol, channel, *ros_args], cwd=ROOT,
-            env=ros_env(domain_id), stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+            env=dict(ros_env(domain_id), **(env or {})), stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT, text=True)
         self.output = []
         threading.Thread(target=self._read, daemon=True).start()
@@ -97,8 +99,8 @@ class DriverRig:
 def rig_factory(domain_id):
     rigs = []
 
-    def make(protocol, *ros_args):
-        rig = DriverRig(protocol, domain_id, *ros_args)
+    def make(protocol, *ros_args, env=None):
+        rig = DriverRig(protocol, domain_id, *ros_args, env=env)
         rigs.append(rig)
         return rig
     yield make

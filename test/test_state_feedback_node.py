@@ -109,19 +109,22 @@ def test_missing_design_is_one_clear_line(launch):
         in errors[0], controller.text
 
 
-@pytest.mark.parametrize('input_delay, warned', [(0, False), (4, True)])
+@pytest.mark.parametrize('input_delay, actuation_delay, said', [
+    (0, 0, "io_delay 0 periods: within this design's 0..1"),
+    (4, 0, 'reports io_delay 0 periods; this design is for 4 and tolerates 4..5'),
+    (0, 3, 'reports io_delay 3 periods; this design is for 0 and tolerates 0..1'),
+])
 def test_a_design_for_another_io_delay_is_one_warning_line_at_start(
-        launch, probe, tmp_path, input_delay, warned):
-    """The simulator measures io_delay 0: a design for 0 says it is within, one for 4 (and
-    the few periods more it tolerates) warns in one line naming both and the fix."""
+        launch, probe, tmp_path, input_delay, actuation_delay, said):
+    """The simulator measures all of its io delay (its actuation_delay): a design that covers
+    it says so in one line, one for more or for less warns in one line naming both and the
+    fix."""
     path = tmp_path / 'controller.yaml'
     d = design(PlantParameters(), DesignOptions(model='linear', rate_hz=200.0,
                                                 input_delay=input_delay))
     write_params_file(str(path), d.settings.replace(delay_tolerance=1), ['test design'])
-    start_sim(launch, probe, rate_hz=200.0)
+    start_sim(launch, probe, rate_hz=200.0, actuation_delay=actuation_delay)
     controller = launch(CONTROLLER, params_file=str(path))
-    said = ('reports io_delay 0 periods; this design is for 4 and tolerates 4..5' if warned
-            else 'io_delay 0 periods: within this design\'s 0..1')
     probe.wait_for(lambda: said in controller.text, 20.0, said, controller)
     lines = [line for line in controller.text.splitlines() if 'io_delay' in line]
     assert len(lines) == 1, lines

@@ -47,6 +47,8 @@ PROTOCOLS: dict[str, tuple[type[DriveProtocol], type[DriveConfig]]] = {
 class CanDriveBackend(ConveyorBackend):
     """Bus + protocol + supervision."""
 
+    io_delay_is_lower_bound = True  # the drive's own processing is not seen from here
+
     def __init__(self, protocol: DriveProtocol, bus_config: BusConfig,
                  bus_factory: BusFactory | None = None):
         bus_config.validate()

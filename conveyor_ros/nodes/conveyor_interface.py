@@ -851,6 +851,7 @@ class ConveyorNodeCore:
             'io_delay_min': io_delay_min,
             'io_delay_max': io_delay_max,
             'actuation_delay': self.backend.actuation_delay,
+            'io_delay_is_lower_bound': self.backend.io_delay_is_lower_bound,
             'command_to_state_p99': float(np.percentile(path, 99)),
             'command_to_state_max': float(path.max()),
             'scheduling': self._scheduling,

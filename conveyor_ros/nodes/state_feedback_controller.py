@@ -118,16 +118,23 @@ class StateFeedbackController(Node):
                 continue
             if delay < 0:
                 return  # not measured yet: the next diagnostics
-            self._check_delay(delay, status.name.split(':', 1)[0])
+            self._check_delay(delay, status.name.split(':', 1)[0],
+                              values.get('io_delay_is_lower_bound') == 'True')
             self.destroy_subscription(self._diagnostics_sub)
             self._diagnostics_sub = None
             return
 
-    def _check_delay(self, delay: int, node: str) -> None:
+    def _check_delay(self, delay: int, node: str, lower_bound: bool) -> None:
+        """``lower_bound``: the node cannot see all of the delay (a drive's own processing,
+        which a fit of its record includes): less than designed is then no evidence."""
         designed, tolerance = self.settings.input_delay, self.settings.delay_tolerance
         if tolerance < 0:
             return
-        if not designed <= delay <= designed + tolerance:
+        if lower_bound and delay < designed:
+            self.get_logger().info(f'{node} io_delay {delay} periods (what it sees; the '
+                                   f'drive\'s own delay adds to it): this design is for '
+                                   f'{designed}, tolerates {designed}..{designed + tolerance}')
+        elif not designed <= delay <= designed + tolerance:
             self.get_logger().warning(
                 f'{node} reports io_delay {delay} periods; this design is for {designed} and '
                 f'tolerates {designed}..{designed + tolerance}: design for it (conveyor-model '

@@ -15,6 +15,7 @@ and, last, `EMULATOR_STATE=<state>` (CiA 402: its state machine's state; VESC: i
 in every frame sent before it was asked (two more command frames received: the bus keeps their
 order), or after 3 s without them (no frame gets out).
 """
+import os
 import sys
 import threading
 import time
@@ -112,7 +113,9 @@ def main(argv=None, on_emulator=None, on_exit=None):
         else {}
     # the drive's own SYNC watchdog gets the same room as its heartbeat and command watchdogs
     # below: a stall of this whole process (emulator included) must not count as sync loss
-    emulator = make_emulator(protocol, make_plant(), bus,
+    # RIG_PLANT_PARAMS: a params file whose plant the emulated drive runs (a plant the test
+    # does not tell the fit); Table 1 without it
+    emulator = make_emulator(protocol, make_plant(os.environ.get('RIG_PLANT_PARAMS') or None), bus,
                              Cia402Config(sync_timeout=1.0) if protocol == 'cia402' else None,
                              **extra)
     if on_emulator is not None:
