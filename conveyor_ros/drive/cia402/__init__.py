@@ -1,7 +1,8 @@
 """CANopen CiA 402 drive: settings (`config`), the object dictionary (`dictionary`), a canopen
 network on a `DriveBus` (`network`), the CiA 402 state machine's tables (`state`) and the master
-(`master`). The emulated drive (`conveyor_ros.drive.emulation.cia402`) shares all but the master.
-No ROS imports."""
+(`master`: `Cia402Protocol`, composed of `configure`, `torque_mode`, `state_machine`, `cyclic`
+and `supervision`). The emulated drive (`conveyor_ros.drive.emulation.cia402`) shares all but
+the master. No ROS imports."""
 from conveyor_ros.drive.cia402.config import (
     DATA_TYPES,
     EDS_NAME,
