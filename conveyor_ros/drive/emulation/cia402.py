@@ -13,123 +13,81 @@ command (0x2000), and cyclic synchronous torque (CST, 10), where a current loop 
 target torque 0x6071 into the armature voltage. What the drive does on mode changes and NMT
 transitions, and its scaling, is described in docs/drive-setup.md ("The emulated drive's
 object dictionary").
+
+`Cia402DriveEmulator` is composed of one mixin a concern, in sibling modules:
+
+* `cia402_dictionary.Cia402Dictionary` - the object dictionary: live objects, the SDO read and
+  write callbacks, mapping checks, the SDO server's errors;
+* `cia402_state_machine.Cia402StateMachine` - NMT (boot, reset, pre-operational) and the
+  CiA 402 state machine on the controlword;
+* `cia402_power.Cia402PowerStage` - the modes of operation and the voltage the power stage
+  applies: the voltage command, or the CST current loop;
+* `cia402_pdo.Cia402PdoExchange` - the PDOs as mapped, SYNC, and the watchdogs (master
+  heartbeat, RPDO deadline, sync loss);
+* `cia402_faults.Cia402Faults` - the fault reaction (EMCY) and the fault reset; faults, EMCY,
+  heartbeat loss and bad frames injected on demand.
 """
 from __future__ import annotations
 
 import collections
-import logging
-import math
-import struct
-import threading
 import time
 
 import can
 import canopen
-from canopen.sdo.exceptions import SdoAbortedError
 
 from conveyor_ros.drive.bus import BusConfig
 from conveyor_ros.drive.cia402.config import Cia402Config
-from conveyor_ros.drive.cia402.dictionary import (
-    CountCodec,
-    encode_count,
-    load_dictionary,
-    pdo_struct,
-)
+from conveyor_ros.drive.cia402.dictionary import load_dictionary
 from conveyor_ros.drive.cia402.network import BusNetwork
-from conveyor_ros.drive.cia402.state import (
-    CW_FAULT_RESET,
-    FAULT_STATES,
-    MODE_CST,
-    MODE_VOLTAGE,
-    STATUSWORDS,
-    SW_REMOTE,
-    TRANSITIONS,
-    controlword_command,
-)
+from conveyor_ros.drive.cia402.state import MODE_VOLTAGE
 from conveyor_ros.drive.emulation.base import DriveEmulator
+from conveyor_ros.drive.emulation.cia402_dictionary import (
+    _COUNTED,
+    ABORT_DEVICE_STATE,
+    ABORT_NO_OBJECT,
+    ABORT_NOT_MAPPABLE,
+    ABORT_VALUE_RANGE,
+    MAX_TORQUE,
+    MODES,
+    MODES_DISPLAY,
+    MODES_OF_OPERATION,
+    RATED_TORQUE,
+    SUPPORTED_MODES,
+    TARGET_TORQUE,
+    TORQUE_ACTUAL,
+    Cia402Dictionary,
+    _SdoServerErrors,
+)
+from conveyor_ros.drive.emulation.cia402_faults import (
+    EMCY_CURRENT,
+    EMCY_HEARTBEAT,
+    EMCY_RPDO_TIMEOUT,
+    EMCY_SYNC_LOSS,
+    ERR_COMMUNICATION,
+    ERR_CURRENT,
+    ERR_GENERIC,
+    Cia402Faults,
+)
+from conveyor_ros.drive.emulation.cia402_pdo import SYNC_TYPES, Cia402PdoExchange
+from conveyor_ros.drive.emulation.cia402_power import SUPPLY_VOLTAGE, Cia402PowerStage
+from conveyor_ros.drive.emulation.cia402_state_machine import (
+    COMMUNICATION_AREA,
+    Cia402StateMachine,
+)
 from conveyor_ros.plant.armature import CurrentLoop
 
-logger = logging.getLogger(__name__)
+# importable from here as before the split into modules
+__all__ = [
+    'ABORT_DEVICE_STATE', 'ABORT_NO_OBJECT', 'ABORT_NOT_MAPPABLE', 'ABORT_VALUE_RANGE',
+    'COMMUNICATION_AREA', 'EMCY_CURRENT', 'EMCY_HEARTBEAT', 'EMCY_RPDO_TIMEOUT', 'EMCY_SYNC_LOSS',
+    'ERR_COMMUNICATION', 'ERR_CURRENT', 'ERR_GENERIC', 'MAX_TORQUE', 'MODES', 'MODES_DISPLAY',
+    'MODES_OF_OPERATION', 'RATED_TORQUE', 'SUPPLY_VOLTAGE', 'SUPPORTED_MODES', 'SYNC_TYPES',
+    'TARGET_TORQUE', 'TORQUE_ACTUAL', 'Cia402DriveEmulator',
+]
 
 
-class _SdoServerErrors(logging.Filter):
-    """canopen's SDO server catches every exception a malformed request raises (a segment
-    outside a transfer, ...), answers with an abort, as a drive should, and logs a traceback or an
-    error line, which a drive would not. While an emulator hands a frame to canopen, such a
-    record becomes one count in that emulator's `malformed` (logged throttled, one line per
-    kind) instead."""
-
-    _local = threading.local()
-    _installed = False
-    _install_lock = threading.Lock()
-
-    def filter(self, record: logging.LogRecord) -> bool:
-        emulator = getattr(self._local, 'emulator', None)
-        if emulator is None or record.levelno < logging.WARNING:
-            return True
-        if record.exc_info:
-            exc = record.exc_info[1]
-            kind, detail = type(exc).__name__, f'{type(exc).__name__}: {exc}'
-        else:  # e.g. 'Block download is not supported'
-            kind = detail = record.getMessage()
-        emulator._note_malformed(f'SDO request ({kind})', f'{detail}; answered with an abort')
-        return False
-
-    @classmethod
-    def catching(cls, emulator):
-        with cls._install_lock:
-            if not cls._installed:
-                logging.getLogger('canopen.sdo.server').addFilter(cls())
-                cls._installed = True
-        return _Catching(cls._local, emulator)
-
-
-class _Catching:
-    """Context manager: records of canopen's SDO server on this thread go to ``emulator``."""
-
-    def __init__(self, local, emulator):
-        self._local, self._emulator = local, emulator
-
-    def __enter__(self):
-        self._previous = getattr(self._local, 'emulator', None)
-        self._local.emulator = self._emulator
-
-    def __exit__(self, *exc):
-        self._local.emulator = self._previous
-        return False
-
-
-EMCY_CURRENT = 0x2310  # continuous over-current
-EMCY_HEARTBEAT = 0x8130  # life guard / heartbeat error
-EMCY_RPDO_TIMEOUT = 0x8250
-EMCY_SYNC_LOSS = 0x8100  # communication, generic: SYNC silent longer than sync_timeout
-#: transmission types of synchronous PDOs (CiA 301): 0 acyclic, 1..240 every N-th SYNC
-SYNC_TYPES = range(0, 241)
-ERR_GENERIC, ERR_CURRENT, ERR_COMMUNICATION = 0x01, 0x02, 0x10
-#: SDO abort: "data cannot be transferred or stored to the application because of the present
-#: device state" (CiA 301)
-ABORT_DEVICE_STATE = 0x08000022
-ABORT_NO_OBJECT = 0x06020000  # object does not exist in the object dictionary
-ABORT_NOT_MAPPABLE = 0x06040041  # object cannot be mapped to the PDO
-ABORT_VALUE_RANGE = 0x06090030  # value range of parameter exceeded (an unsupported mode)
-#: the modes of operation this drive has (0x6502 advertises them: bit 16 and bit 9)
-MODES = (MODE_VOLTAGE, MODE_CST)
-#: objects of the torque mode (CiA 402): target torque, max torque, rated torque, torque actual
-TARGET_TORQUE, MAX_TORQUE, RATED_TORQUE, TORQUE_ACTUAL = 0x6071, 0x6072, 0x6076, 0x6077
-MODES_OF_OPERATION, MODES_DISPLAY = 0x6060, 0x6061
-SUPPORTED_MODES = 0x6502
-#: the configured objects this drive computes from the plant (`_counts`); the torque mode's
-#: objects are its own fixed ones above
-_COUNTED = ('voltage', 'position', 'velocity', 'current', 'load')
-SUPPLY_VOLTAGE = 24.0  # V, the power stage's supply: the current loop's voltage limit
-#: CiA 301 communication profile area: what an NMT reset communication restores
-COMMUNICATION_AREA = range(0x1000, 0x2000)
-#: states a controlword may not command outside NMT OPERATIONAL (the power stage is off there)
-_SWITCHED_ON_STATES = ('READY TO SWITCH ON', 'SWITCHED ON', 'OPERATION ENABLED',
-                       'QUICK STOP ACTIVE')
-
-
-class Cia402DriveEmulator(DriveEmulator):
+class Cia402DriveEmulator(Cia402Dictionary, Cia402StateMachine, Cia402PowerStage,
+                          Cia402PdoExchange, Cia402Faults, DriveEmulator):
     """A CiA 402 brushed-DC drive: canopen LocalNode with the shared EDS.
 
     Real state machine, commanded by the controlword over SDO or RPDO; heartbeat producer
@@ -238,220 +196,7 @@ class Cia402DriveEmulator(DriveEmulator):
             self._live[RATED_TORQUE] = lambda: round(self._rated_torque * 1000.0)  # mN m
         self._load_parameters()
 
-    def _stored(self, index: int, fallback):
-        """An object's value in the data store, else in the EDS; ``fallback`` where the EDS
-        lacks it (not the live value `_on_read` gives)."""
-        try:
-            obj = self.node.object_dictionary[index]
-        except KeyError:
-            return fallback
-        raw = self.node.data_store.get(index, {}).get(0)
-        if raw is not None:
-            return obj.decode_raw(raw)
-        value = obj.value if obj.value is not None else obj.default
-        return fallback if value is None else value
-
-    def _load_parameters(self) -> None:
-        """The mode and the torque scaling from the object dictionary: at power-up and after
-        a reset node (every object back to its EDS value)."""
-        mode = self._stored(MODES_OF_OPERATION, MODE_VOLTAGE)
-        self._mode = self._requested_mode = mode if mode in MODES else MODE_VOLTAGE
-        self._max_torque = self._stored(MAX_TORQUE, 0)
-        self._rated_torque = (self._stored(RATED_TORQUE, 0) / 1000.0  # mN m -> N m
-                              if self._rated_torque_override is None
-                              else self._rated_torque_override)
-        self._zero_commands()
-
-    # the object dictionary: live objects
-    def _statusword(self) -> int:
-        return STATUSWORDS[self.state] | SW_REMOTE
-
-    def _counts(self, name: str) -> float:
-        """The value of a configured object, in its counts: the command or an actual value."""
-        cfg, plant = self.config, self.plant
-        if name == 'voltage':
-            return self._command_volts * cfg.voltage_counts_per_volt
-        if name == 'position':
-            return plant.motor_angle / (2 * math.pi) * cfg.position_counts_per_rev
-        if name == 'velocity':
-            return (plant.motor_velocity / (2 * math.pi) * cfg.velocity_counts_per_rev
-                    * cfg.velocity_time_unit)
-        if name == 'current':
-            return plant.armature_current / cfg.current_amps_per_count
-        return plant.load_position / cfg.load_metres_per_count  # 'load'
-
-    def _torque_actual(self) -> int:
-        """0x6077: K_m i_a in per mille of the rated torque (INTEGER16)."""
-        if not self._rated_torque:
-            return 0
-        value = self._torque_constant * self.plant.armature_current / self._rated_torque * 1e3
-        return int(min(max(round(value), -0x8000), 0x7FFF))
-
-    def _on_read(self, index, subindex, od):
-        """SDO read callback (SDO uploads and the TPDOs): the live objects, None for the rest
-        (canopen then answers from its data store or the EDS default)."""
-        with self._lock:
-            reader = self._live.get(index) if subindex == 0 else None
-            if reader is not None:
-                return reader()
-            name = self._keys.get((index, subindex))
-            if name is None:
-                return None
-            return encode_count(od, self._counts(name))
-
-    # boot / NMT
-    def _boot(self) -> None:
-        with self._lock:
-            if self.state == 'NOT READY TO SWITCH ON':
-                self.state = 'SWITCH ON DISABLED'  # transition 1 happens by itself
-            self._zero_commands()
-        self.node.nmt.send_command(0x81)  # INITIALISING: sends the boot-up message
-        self.node.nmt.send_command(0x80)  # PRE-OPERATIONAL: starts the 0x1017 heartbeat
-
-    def reboot(self) -> None:
-        """A power cycle: every object back to its EDS value, boot-up message, PRE-OPERATIONAL
-        (as an NMT reset node does)."""
-        self._on_nmt(0x000, bytes([0x81, self.config.node_id]), time.monotonic())
-
-    def _shutdown(self) -> None:
-        self.node.nmt.stop_heartbeat()
-        self.network.disconnect()
-
-    def _on_nmt(self, can_id, data, timestamp) -> None:
-        if len(data) < 2 or data[1] not in (0, self.config.node_id):
-            return
-        command = data[0]
-        refault = None
-        with self._lock:
-            # a reset leaves OPERATIONAL whatever canopen's state says yet (`reboot` calls this
-            # directly, before canopen's NMT handler has seen the command)
-            if self.node.nmt.state == 'OPERATIONAL' and command not in (0x81, 0x82):
-                self._apply_pdo_config()
-            else:
-                # PDOs stop outside OPERATIONAL: the drive can no longer be commanded, so it
-                # disables its power stage (transitions 7, 9, 10, 12: as abort connection
-                # option code 0x6007 = 2, "disable voltage"); a fault stays
-                self._leave_operational()
-            if command in (0x81, 0x82):  # reset node / communication: reboot
-                self._consumer, self._master_seen = None, None
-                self._heartbeat_time_ms = 0
-                self._pdo_dirty = True
-                if command == 0x81:  # every object back to its EDS value, the fault cleared
-                    self.node.data_store.clear()
-                    self._load_parameters()  # the power-up mode, the EDS max torque
-                    if self.state in FAULT_STATES and self._fault_persistent:
-                        refault = (self._fault_code, self._error_register)  # cause persists
-                    self._fault_code = self._error_register = 0
-                    self.state = 'NOT READY TO SWITCH ON'
-                else:  # the communication objects back to their EDS values
-                    for index in [i for i in self.node.data_store if i in COMMUNICATION_AREA]:
-                        del self.node.data_store[index]
-        if command in (0x81, 0x82):
-            self._boot()
-        if refault is not None:
-            with self._lock:
-                self._enter_fault(*refault)
-
-    def _leave_operational(self) -> None:
-        if self.state in _SWITCHED_ON_STATES:
-            self._set_state('SWITCH ON DISABLED')
-        self._zero_commands()
-        self._tpdos = []
-        self._sync_tpdos = []
-        self._sync_rpdo, self._last_sync = None, None
-
-    def _on_write(self, index, subindex, od, data) -> None:
-        """SDO write callback, for SDO downloads and RPDOs alike. An SdoAbortedError refuses
-        the write (canopen answers an SDO with the abort; nothing is stored)."""
-        with self._lock:
-            name = self._keys.get((index, subindex))
-            if index == 0x6040 and subindex == 0:
-                self._on_controlword(od.decode_raw(data))
-            elif name == 'voltage':
-                volts = od.decode_raw(data) / self.config.voltage_counts_per_volt
-                self._command_volts = volts
-                self._record_command(volts)
-            elif index == MODES_OF_OPERATION and subindex == 0:
-                self._set_mode(od.decode_raw(data))
-            elif index == TARGET_TORQUE and subindex == 0:
-                self._target_torque = od.decode_raw(data)
-                self._record_torque_command(self._target_torque / 1e3 * self._rated_torque)
-            elif index == MAX_TORQUE and subindex == 0:
-                self._max_torque = od.decode_raw(data)
-            elif index == 0x1016 and subindex == 1:
-                value = struct.unpack('<I', bytes(data).ljust(4, b'\0'))[0]
-                node, ms = (value >> 16) & 0x7F, value & 0xFFFF
-                self._consumer = (node, ms / 1000.0) if ms and node else None
-                self._master_seen = None  # armed by the next heartbeat (CiA 301)
-            elif index == 0x1017:
-                self._heartbeat_time_ms = struct.unpack('<H', bytes(data)[:2])[0]
-            elif 0x1400 <= index <= 0x1BFF:
-                if (0x1600 <= index <= 0x17FF or 0x1A00 <= index <= 0x1BFF) and subindex:
-                    self._check_mapping(od.decode_raw(data))
-                self._pdo_dirty = True
-
-    def _check_mapping(self, entry: int) -> None:
-        """A PDO mapping entry (index << 16 | subindex << 8 | bits) for an object this drive
-        lacks, or cannot map, is refused as a drive refuses it (CiA 301 abort codes)."""
-        index, subindex = entry >> 16, (entry >> 8) & 0xFF
-        if not entry or index < 0x1000:  # 0: unused entry; below 0x1000: dummy mapping
-            return
-        dictionary = self.node.object_dictionary
-        try:
-            var = dictionary[index]
-            if not isinstance(var, canopen.objectdictionary.ODVariable):
-                var = var[subindex]
-        except KeyError:
-            raise SdoAbortedError(ABORT_NO_OBJECT) from None
-        if not var.pdo_mappable:
-            raise SdoAbortedError(ABORT_NOT_MAPPABLE)
-
-    def _on_master_heartbeat(self, can_id, data, timestamp) -> None:
-        with self._lock:
-            self._master_seen = timestamp  # receive time, monotonic clock (`_handle`)
-
-    def _apply_pdo_config(self) -> None:
-        """Read the PDO configuration the master wrote (via SDO) into the object dictionary."""
-        for maps in (self.node.rpdo, self.node.tpdo):
-            for pdo_map in maps.map.values():
-                if pdo_map.cob_id is not None:
-                    callbacks = self.network.subscribers.get(pdo_map.cob_id, [])
-                    if pdo_map.on_message in callbacks:
-                        self.network.unsubscribe(pdo_map.cob_id, pdo_map.on_message)
-                pdo_map.read()
-        self._rpdo_deadline = 0.0
-        for pdo_map in self.node.rpdo.map.values():
-            if pdo_map.enabled:
-                if self._on_rpdo not in pdo_map.callbacks:
-                    pdo_map.add_callback(self._on_rpdo)
-                # CiA 301 v4.2: RPDO deadline monitoring, whatever the transmission type
-                # (canopen's read() takes 0x14xx:05 for types 254 and 255 only)
-                timer = pdo_map.event_timer
-                if pdo_map.trans_type in SYNC_TYPES and 5 in pdo_map.com_record.od:
-                    timer = pdo_map.com_record[5].raw
-                if timer:
-                    self._rpdo_deadline = timer / 1000.0
-        self._rpdo_lengths = {m.cob_id: len(m.data) for m in self.node.rpdo.map.values()
-                              if m.enabled}
-        self._tpdos, self._sync_tpdos, self._tpdo_samplers = [], [], {}
-        for pdo_map in self.node.tpdo.map.values():
-            if not pdo_map.enabled:
-                continue
-            sampler = self._sampler(pdo_map)
-            if sampler is not None:
-                self._tpdo_samplers[pdo_map] = sampler
-            if pdo_map.trans_type in SYNC_TYPES:
-                self._sync_tpdos.append((pdo_map, max(1, pdo_map.trans_type)))
-            else:
-                period = (pdo_map.event_timer or 10) / 1000.0
-                self._tpdos.append((pdo_map, period))
-        self._sync_used = bool(self._sync_tpdos) or any(
-            m.enabled and m.trans_type in SYNC_TYPES for m in self.node.rpdo.map.values())
-        self._sync_rpdo, self._last_sync, self._sync_count = None, None, 0
-        self._tpdo_sent.clear()
-        self._pdo_dirty = False
-
-    # RPDO: controlword and voltage
+    # frames received -------------------------------------------------------------------------
     def _handle(self, msg: can.Message, stamp: float | None = None) -> bool:
         if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
             return False
@@ -488,310 +233,3 @@ class Cia402DriveEmulator(DriveEmulator):
                                      f'0x{cob_id:03X} {bytes(msg.data).hex()}: {exc}')
                 return False
         return True
-
-    def _set_mode(self, mode: int, confirm: bool | None = None) -> None:
-        """0x6060 written: a mode this drive has takes effect at once, in any state, with
-        both commands at 0 (enabled, the power stage applies 0 V, or holds 0 torque, until
-        the master commands in the new mode); any other is refused. Without ``confirm``
-        (``mode_confirms``) it is only stored."""
-        if mode not in MODES:
-            raise SdoAbortedError(ABORT_VALUE_RANGE)
-        self._requested_mode = mode
-        if not (self._mode_confirms if confirm is None else confirm):
-            return
-        if mode != self._mode:
-            self._mode = mode
-            self._zero_commands()
-            self.applied_voltage = self._voltage()
-
-    def change_mode(self, mode: int) -> None:
-        """The drive changes its mode of operation by itself (a local panel, its own reaction
-        to an event): 0x6060 and 0x6061 show ``mode``, both commands at 0, as `_set_mode`."""
-        with self._lock:
-            self._set_mode(mode, confirm=True)
-
-    def _zero_commands(self) -> None:
-        """Both modes' commands to 0 and the current loop reset (an exit from OPERATION
-        ENABLED, a fault, a mode change)."""
-        self._command_volts = 0.0
-        self._target_torque = 0
-        self._loop.reset()
-        self._loop_volts = 0.0
-
-    def _on_rpdo(self, pdo_map) -> None:
-        """An RPDO writes its objects into the object dictionary as SDO downloads would, the
-        mode of operation first and the controlword last: a frame that disables the drive
-        leaves the command at 0, and a frame that changes the mode commands in the new one."""
-        with self._lock:
-            if self.node.nmt.state != 'OPERATIONAL':
-                return
-            order = {(MODES_OF_OPERATION, 0): -1, (0x6040, 0): 1}
-            variables = sorted(pdo_map, key=lambda var: order.get((var.index, var.subindex), 0))
-            writes = [(var.index, var.subindex, bytes(var.get_data())) for var in variables]
-            self._last_rpdo = time.monotonic()
-            if pdo_map.trans_type in SYNC_TYPES:
-                self._sync_rpdo = writes  # a later one before the SYNC replaces it
-                return
-            self._write_objects(writes)
-
-    def _write_objects(self, writes) -> None:
-        for index, subindex, data in writes:
-            try:
-                self.node.set_data(index, subindex, data)
-            except SdoAbortedError:
-                pass  # refused (no answer to a PDO); the other objects still count
-
-    def _on_sync(self, can_id, data, timestamp) -> None:
-        """SYNC: apply the held synchronous RPDO, then sample and send the synchronous TPDOs
-        due at this SYNC, all under the plant's lock (one consistent sample).
-
-        As a drive in a cyclic synchronous mode does: the power stage takes the command at
-        the SYNC's reception (not at the emulator's next plant step), and the actual values
-        are those at that SYNC (the plant's latest step), sent right after it. So the TPDOs
-        of the SYNC that applied a command are the first frames sent after it was applied;
-        they cannot show its effect yet, the next SYNC's do (the plant integrates the new
-        voltage from its next step on: a 1 ms zero-order hold)."""
-        with self._lock:
-            if self.node.nmt.state != 'OPERATIONAL':
-                return
-            self._last_sync = timestamp
-            self._sync_count += 1
-            writes, self._sync_rpdo = self._sync_rpdo, None
-            if writes is not None:
-                self._write_objects(writes)
-            self.applied_voltage = self._voltage()  # the power stage, from this SYNC on
-            plant = self.plant
-            self.sync_log.append({
-                'time': timestamp, 'count': self._sync_count,
-                'applied_volts': None if writes is None else self._command_volts,
-                'target_torque': None if writes is None else self._target_torque,
-                'motor_angle': plant.motor_angle, 'motor_velocity': plant.motor_velocity,
-                'armature_current': plant.armature_current})
-            if not self._status_enabled:
-                return
-            due = [self._sampled(pdo_map) for pdo_map, every in self._sync_tpdos
-                   if self._sync_count % every == 0]
-        self._send_sync_status(due)
-
-    def _send_sync_status(self, due) -> None:
-        """The synchronous TPDOs sampled at this SYNC, right after it (outside the lock)."""
-        for frame in due:
-            self._transmit(frame)
-
-    def _sampler(self, pdo_map):
-        """(struct, readers) for a TPDO whose objects are all live ones (`_on_read`) in a
-        struct's layout, else None."""
-        packer = pdo_struct(pdo_map)
-        if packer is None:
-            return None
-        readers = []
-        for var in pdo_map:
-            name = self._keys.get((var.index, var.subindex))
-            if var.subindex == 0 and var.index in self._live:
-                readers.append(self._live[var.index])
-            elif name is not None:
-                codec = CountCodec(var.od)
-                readers.append(lambda codec=codec, name=name: codec.encode(self._counts(name)))
-            else:
-                return None
-        return packer, readers
-
-    def _sampled(self, pdo_map):
-        """A TPDO sampled now (under the lock): its frame, or the map itself, sampled, for
-        canopen to send."""
-        sampler = self._tpdo_samplers.get(pdo_map)
-        if sampler is None:
-            self._sample(pdo_map)
-            return pdo_map
-        packer, readers = sampler
-        return can.Message(arbitration_id=pdo_map.cob_id, is_extended_id=False,
-                           data=packer.pack(*[read() for read in readers]))
-
-    def _transmit(self, frame) -> None:
-        if isinstance(frame, can.Message):
-            self.bus.send(frame)  # a failure is counted by the bus
-            return
-        try:
-            frame.transmit()
-        except can.CanError:
-            pass  # counted by the bus
-
-    def _sample(self, pdo_map) -> None:
-        for var in pdo_map:  # what an SDO upload of each object would return now
-            try:
-                var.set_data(self.node.get_data(var.index, var.subindex))
-            except SdoAbortedError:
-                pass  # nothing to read there (no value, no default): the field stays
-
-    def _on_controlword(self, controlword: int) -> None:
-        if self.state not in FAULT_STATES and self.node.nmt.state != 'OPERATIONAL':
-            # no switching on where no PDO can command or stop the drive
-            target = TRANSITIONS.get((self.state, controlword_command(controlword)))
-            if target in _SWITCHED_ON_STATES:
-                raise SdoAbortedError(ABORT_DEVICE_STATE)
-        previous, self._controlword = self._controlword, controlword
-        self.last_controlword = controlword
-        if self.state in FAULT_STATES:
-            if controlword & CW_FAULT_RESET and not previous & CW_FAULT_RESET \
-                    and self.state == 'FAULT' and not self._fault_persistent:
-                self._clear_fault()
-            return
-        target = TRANSITIONS.get((self.state, controlword_command(controlword)))
-        if target == 'QUICK STOP ACTIVE':
-            option = self.node.sdo[0x605A].raw if 0x605A in self.node.object_dictionary else 6
-            if 0 <= option <= 4:  # (disable or) stop, then switch on disabled
-                target = 'SWITCH ON DISABLED'
-        if target is not None:
-            self._set_state(target)
-
-    def _set_state(self, state: str) -> None:
-        """Every exit from OPERATION ENABLED sets the command to 0: enabling again starts at
-        0 V unless the master writes a new command."""
-        if state != 'OPERATION ENABLED':
-            if self.state == 'OPERATION ENABLED' or state in FAULT_STATES:
-                self._zero_commands()
-            # the power stage is off from this moment, not from the next plant step
-            self.applied_voltage = 0.0
-        self.state = state
-
-    # faults
-    def inject_fault(self, code: int = EMCY_CURRENT, register: int = ERR_CURRENT,
-                     persistent: bool = False) -> None:
-        """Enter FAULT REACTION ACTIVE (then FAULT) and send EMCY ``code``. A ``persistent``
-        fault refuses fault resets until `clear_fault_cause`."""
-        with self._lock:
-            self._note_fault(f'injected EMCY 0x{code:04X}')
-            self._fault_persistent = persistent
-            self._enter_fault(code, register)
-
-    def clear_fault_cause(self) -> None:
-        with self._lock:
-            self._fault_persistent = False
-
-    def _enter_fault(self, code: int, register: int) -> None:
-        if self.state not in FAULT_STATES:
-            self._set_state('FAULT REACTION ACTIVE')
-        self._zero_commands()
-        self._fault_code = code
-        self._error_register |= register | ERR_GENERIC
-        try:
-            self.node.emcy.send(code, self._error_register)
-        except can.CanError:
-            logger.warning('emulated drive could not send EMCY 0x%04X', code)
-
-    def _clear_fault(self) -> None:
-        self.state = 'SWITCH ON DISABLED'  # transition 15
-        self._fault_code = 0
-        self._error_register = 0
-        try:
-            self.node.emcy.reset()  # EMCY 0x0000: error reset / no error
-        except can.CanError:
-            pass
-
-    def send_emcy(self, code: int, register: int = ERR_GENERIC) -> None:
-        """An EMCY (and error register bits) without a state change."""
-        with self._lock:
-            self._error_register |= register
-        self.node.emcy.send(code, register)
-
-    def clear_emcy(self) -> None:
-        """Clear the error register and send the EMCY error reset."""
-        with self._lock:
-            if self.state not in FAULT_STATES:
-                self._error_register = 0
-        self.node.emcy.reset()
-
-    def stop_heartbeat(self) -> None:
-        self.node.nmt.stop_heartbeat()
-
-    def resume_heartbeat(self) -> None:
-        ms = self._heartbeat_time_ms or self.node.sdo[0x1017].raw
-        self.node.nmt.start_heartbeat(ms)
-
-    @property
-    def error_register(self) -> int:
-        return self._error_register
-
-    def state_name(self) -> str:
-        return self.state
-
-    # plant loop
-    def _enabled(self) -> bool:
-        return self.state == 'OPERATION ENABLED' and self.node.nmt.state == 'OPERATIONAL'
-
-    def _voltage(self) -> float:
-        if not self._enabled():
-            return 0.0
-        return self._loop_volts if self._mode == MODE_CST else self._command_volts
-
-    def _power_stage(self, duration: float) -> float:
-        """CST: the current loop's voltage for the next ``duration`` s, for the target torque
-        (limited by 0x6072) over K_m, from the armature current the plant has now."""
-        if self._mode != MODE_CST:
-            return self._voltage()
-        if not self._enabled():
-            self._loop.reset()
-            self._loop_volts = 0.0
-            return 0.0
-        limit = self._max_torque
-        torque = min(max(self._target_torque, -limit), limit) / 1e3 * self._rated_torque
-        self._loop_volts = self._loop.update(torque / self._torque_constant,
-                                             self.plant.armature_current, duration)
-        return self._loop_volts
-
-    def _supervise(self, now: float) -> None:
-        if self._pdo_dirty and self.node.nmt.state == 'OPERATIONAL':
-            self._apply_pdo_config()
-        if self.state == 'FAULT REACTION ACTIVE':
-            self.state = 'FAULT'  # transition 14: the reaction (0 V) is immediate here
-        if self.state in FAULT_STATES:
-            return
-        if self._consumer is not None and self._master_seen is not None \
-                and now - self._master_seen > self._consumer[1]:
-            silent = now - self._master_seen
-            logger.warning('emulated drive: master heartbeat lost (silent %.3f s, limit %g s), '
-                           'faulting', silent, self._consumer[1])
-            self._master_seen = None
-            self._note_fault('master heartbeat lost', now, silent, self._consumer[1])
-            self._enter_fault(EMCY_HEARTBEAT, ERR_COMMUNICATION)
-        elif self.state == 'OPERATION ENABLED' and self._rpdo_deadline and \
-                self._last_rpdo is not None and now - self._last_rpdo > self._rpdo_deadline:
-            silent = now - self._last_rpdo
-            logger.warning('emulated drive: no command for %.3f s (RPDO deadline %g s), '
-                           'faulting', silent, self._rpdo_deadline)
-            self._note_fault('RPDO deadline', now, silent, self._rpdo_deadline)
-            self._enter_fault(EMCY_RPDO_TIMEOUT, ERR_COMMUNICATION)
-        elif self.state == 'OPERATION ENABLED' and self._sync_used and self.config.sync_timeout \
-                and self._last_sync is not None \
-                and now - self._last_sync > self.config.sync_timeout:
-            silent = now - self._last_sync
-            logger.warning('emulated drive: no SYNC for %.3f s (sync loss, limit %g s), '
-                           'faulting', silent, self.config.sync_timeout)
-            self._last_sync = None
-            self._note_fault('sync loss', now, silent, self.config.sync_timeout)
-            self._enter_fault(EMCY_SYNC_LOSS, ERR_COMMUNICATION)
-
-    def _send_status(self, sim_time: float) -> None:
-        if self.node.nmt.state != 'OPERATIONAL' or not self._tpdos:
-            return
-        for pdo_map, period in self._tpdos:
-            last = self._tpdo_sent.get(pdo_map.cob_id)
-            if last is not None and sim_time - last < period - 1e-9:
-                continue
-            self._tpdo_sent[pdo_map.cob_id] = sim_time
-            self._transmit(self._sampled(pdo_map))
-
-    # frames for injection
-    def garbage_frame(self) -> can.Message:
-        # TPDO1 with a statusword no CiA 402 state has (0x0001: ready to switch on alone)
-        return can.Message(arbitration_id=0x180 + self.config.node_id, is_extended_id=False,
-                           data=bytes([0x01, 0x00, 0, 0, 0, 0]))
-
-    def wrong_length_frame(self) -> can.Message:
-        return can.Message(arbitration_id=0x180 + self.config.node_id, is_extended_id=False,
-                           data=bytes([0x37, 0x02]))
-
-    def unknown_id_frame(self) -> can.Message:
-        # TPDO4 of this node: passes the master's filters, but the master disabled it
-        return can.Message(arbitration_id=0x480 + self.config.node_id, is_extended_id=False,
-                           data=bytes(8))
