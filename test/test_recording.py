@@ -212,26 +212,28 @@ def test_driver_file_reads_up_to_its_last_chunk_after_kill_9(tmp_path, rig_facto
 
 # --- the timing contract both nodes keep (docs/interface.md, "Timing") -------------------------
 def first_response(states, applied, volts):
-    """Index k of the first period whose recorded voltage_applied is ``volts``, and the
-    motor effort's change over that period and over the one before (N m)."""
+    """Index k of the first period whose recorded voltage_applied is ``volts``, the motor
+    effort's change over that period and the next (N m), and over the one before."""
     values = [m.data for _, m in applied]
     effort = [m.effort[0] for _, m in states]
     k = next(i for i, v in enumerate(values) if abs(v - volts) < 0.01 and i >= 2)
-    return k, effort[k] - effort[k - 1], effort[k - 1] - effort[k - 2]
+    return k, effort[k + 1] - effort[k - 1], effort[k - 1] - effort[k - 2]
 
 
 def assert_voltage_paired_with_the_period_it_drove(path, volts):
     """Each recorded state comes with the voltage applied over the period that ended at its
-    sample: the first state recorded with the step's voltage already shows the armature
-    current rising (L di/dt = V: 6 V over 5 ms at 0.5 H is 0.06 A, 0.12 N m), the one before
-    it does not (the plant had no voltage yet)."""
+    sample: the armature current rises from the first state recorded with the step's voltage
+    on (L di/dt = V: 6 V over 5 ms at 0.5 H is 0.06 A, 0.12 N m a period; by the state after
+    it at the latest, the room an emulated drive sharing a loaded process may take to apply
+    it), and not before (the plant had no voltage yet). With the pairing off by the two
+    periods of the driver's old one, neither of the two states shows a rise."""
     topics, _, _ = read_all(path)
     states, applied = topics['/joint_states'], topics['/voltage_applied']
     assert len(states) == len(applied), 'one state and one voltage per period'
     k, rise, before = first_response(states, applied, volts)
-    assert rise > 0.05 and abs(before) < 0.02, (
-        f'state {k}, the first with {volts} V: effort change over its period {rise:.4f} N m, '
-        f'over the period before {before:.4f} N m')
+    assert rise > 0.1 and abs(before) < 0.02, (
+        f'state {k}, the first with {volts} V: effort change over its period and the next '
+        f'{rise:.4f} N m, over the period before {before:.4f} N m')
 
 
 def test_simulator_records_each_state_with_the_voltage_of_its_period(tmp_path, launch, probe):
@@ -268,5 +270,5 @@ def test_driver_records_each_state_with_the_voltage_of_its_period(tmp_path, rig_
     assert data.recorded_delay(record) == 2, record.metadata.get('io_delay')
     current = record.signals['current']
     k = int(np.argmax(record.voltage > 5.99))
-    assert current[k + 1] - current[k] > 0.01 and abs(current[k] - current[k - 1]) < 0.005, \
+    assert current[k + 2] - current[k] > 0.05 and abs(current[k] - current[k - 1]) < 0.005, \
         (k, current[k - 2:k + 3], record.voltage[k - 2:k + 3])

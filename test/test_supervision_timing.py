@@ -94,7 +94,8 @@ class Loop:
     def __init__(self, rig, voltage):
         self.rig, self.voltage = rig, voltage
         self.times: list[float] = []
-        self.fault_at: tuple | None = None  # (update time, gap, silence, fault, update end)
+        #: (update time, gap, silence at its start, fault, update end, silence at its end)
+        self.fault_at: tuple | None = None
         self.silence = None  # () -> seconds the watched input has been silent, per protocol
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
@@ -111,9 +112,11 @@ class Loop:
             silence = self.silence() if self.silence is not None else None
             self.rig.tick(self.voltage, PERIOD)  # its one command frame is out on return
             if self.fault_at is None and self.rig.backend.status().fault:
+                end = time.monotonic()
                 gap = now - self.times[-2] if len(self.times) > 1 else PERIOD
-                self.fault_at = (now, gap, silence, self.rig.backend.status().fault,
-                                 time.monotonic())
+                after = self.silence() if self.silence is not None else None
+                self.fault_at = (now, gap, silence, self.rig.backend.status().fault, end,
+                                 after)
             next_time += PERIOD
             delay = next_time - time.monotonic()
             if delay < -0.05:
@@ -211,12 +214,14 @@ def test_vesc_command_timeout_at_its_shipped_limit(request):
 
 def _driver_detected_in_time(rig, loop, limit, words):
     wait_until(lambda: loop.fault_at is not None, timeout=limit + 10.0)
-    detected, gap, silence, fault, sent_by = loop.fault_at
+    detected, gap, silence, fault, sent_by, silence_after = loop.fault_at
     assert re.search(words, fault), fault
-    # checked at every update: the first update past the limit faults. An update that ran
-    # late (gap > one period) moves the detection by as much: the loop's own account
-    assert silence is not None and silence > limit - PERIOD, loop.fault_at  # not early
-    assert silence <= limit + max(PERIOD, gap) + EPS, loop.fault_at
+    # checked at every update: the first update past the limit faults, somewhere within that
+    # update (which a stall of this process can stretch: 62 ms seen). Not early: by the
+    # update's end the input was silent past the limit; not late: at its start it was silent
+    # at most the limit plus the time since the update before (the loop's own account)
+    assert silence_after is not None and silence_after > limit - PERIOD, loop.fault_at
+    assert silence is not None and silence <= limit + max(PERIOD, gap) + EPS, loop.fault_at
     # the 0 V, disabled frame is on its way: give the drive (its receive thread) time to act
     stops = wait_until(lambda: [t for t in rig.emulator.stopped_applying
                                 if t >= detected - limit], timeout=2.0)
@@ -329,8 +334,9 @@ def test_node_watchdog_at_its_shipped_limit(request, domain_id):
         spinner.start()
         trip = wait_until(lambda: (t := node.interface.watchdog_trip) and t['time'] > silent_from
                           and t, timeout=10.0)
-        assert trip['age'] > timeout, trip
-        assert trip['age'] - trip['lateness'] <= timeout + PERIOD + EPS, trip
+        # the first check past the limit acted: the one before still found the command fresh
+        # (however long the machine held the loop between the two: skipped periods, a stall)
+        assert trip['age'] > timeout >= trip['previous_age'], trip
         wait_until(lambda: emulator.applied_voltage == 0.0, timeout=2.0)
         stops = [t for t in emulator.stopped_applying if t >= trip['time'] - EPS]
         waited, _ = emulator.bus.lateness()

@@ -252,6 +252,7 @@ class ConveyorNodeCore:
         self._paused = False
         self._watchdog_tripped = False
         self._watchdog_trips = 0
+        self._checked_age = math.inf  # s: the command's age when the last period checked it
         self._travel_fault = ''  # why the travel limit holds 0 V ('' while it does not)
         self._travel_faults = 0
         self._travel_trip_position = math.nan  # m: the load position that tripped it last
@@ -425,10 +426,13 @@ class ConveyorNodeCore:
             if tripped and not self._watchdog_tripped and self.command.count:
                 self._throttled('watchdog', f'no command for {timeout:g} s: applying 0 V')
                 # its own account of how promptly it acted: the command's age at the first
-                # period that saw it too old, and how late that period ran (the machine's share)
-                self.watchdog_trip = {'time': now, 'age': age, 'lateness': self._cycle_lateness}
+                # period that saw it too old, at the period that checked before (a stall or
+                # skipped periods can lie between), and how late that period ran
+                self.watchdog_trip = {'time': now, 'age': age, 'lateness': self._cycle_lateness,
+                                      'previous_age': self._checked_age}
                 self._watchdog_trips += 1
             self._watchdog_tripped = tripped
+            self._checked_age = age
             if tripped or self.command.count == 0 or self._travel_fault:
                 return None
             # the limit as it is now, every period: lowering it also limits the command held
