@@ -2,6 +2,8 @@
 drive_rig.py), and the example PID and the state-feedback controller unchanged in their own
 processes."""
 import functools
+import pathlib
+import shlex
 import signal
 import subprocess
 import sys
@@ -9,6 +11,7 @@ import threading
 import time
 
 import pytest
+import yaml
 from diagnostic_msgs.msg import DiagnosticArray
 from lifecycle_msgs.msg import Transition
 from lifecycle_msgs.srv import ChangeState
@@ -16,11 +19,9 @@ from ros_helpers import ROOT, diagnostic_values, ros_env
 from std_msgs.msg import Float64
 from std_srvs.srv import Trigger
 
-from conveyor_ros.control.design import DesignOptions, design
-from conveyor_ros.control.law import write_params_file
 from conveyor_ros.drive.cia402.state import OFF_STATES
-from conveyor_ros.plant.parameters import PlantParameters
 
+ROOT_PATH = pathlib.Path(ROOT)
 PID = 'conveyor_ros.nodes.pid_controller'
 STATE_FEEDBACK = 'conveyor_ros.nodes.state_feedback_controller'
 PROTOCOLS = ['cia402', 'vesc']
@@ -450,27 +451,43 @@ MEASURED = {'cia402': ('motor_position', 'motor_velocity', 'motor_effort'),
             'vesc': ('motor_position', 'motor_effort')}
 
 
+DRIVE_DESIGN_MARKER = '<!-- recipe: drive design -->'
+
+
+def readme_drive_design() -> list[str]:
+    """The README's drive design command, as written (the first command of the block after
+    its marker), split as a shell would."""
+    text = (ROOT_PATH / 'README.md').read_text()
+    block = text.split(DRIVE_DESIGN_MARKER, 1)[1].split('```', 2)[1]
+    command = block.replace('\\\n', ' ').strip().splitlines()[0]
+    words = shlex.split(command)
+    assert words[:2] == ['.venv/bin/conveyor-model', 'design'], words
+    return words[1:]
+
+
 @pytest.fixture(scope='module')
 def driver_controller_yaml(tmp_path_factory):
-    """The default design at the driver's rate, on what the driver measures (no load sensor:
-    its load_position is r theta; `MEASURED`), for the driver's timing: its state is sampled a
-    period before the cycle that publishes it, and the command goes out in the cycle after
-    (input delay 2, the driver's io_delay); its voltage_applied, as the simulator's, is the
-    voltage of the period that ended at the state.
-    Gentler than the simulator's default (voltage weight 10, a tenth of the load force noise):
-    driver and emulated drive share one process here, whose loop skips periods and stalls
-    (seen: 16 % of the periods skipped, 0.33 s late at worst); this design's delay margin is
-    40 ms, the default's 13 ms. A function of the protocol: the controller's params file."""
+    """The README's drive design, unchanged but for its files, from a fitted.yaml that is
+    Table 1 (the emulated drive's plant) at the rig's rate with the delay a fit of this rig
+    finds (2 periods at 200 Hz: test_twin_recipe.py fits it from a record): for the driver's
+    timing without a delay flag. Per protocol the measurements the README says (a VESC's
+    STATUS rounds the speed to 1 ERPM, 0.105 rad/s on a brushed motor, coarse at standstill,
+    where the loop hunted +-1.5 cm on the stiction with it). A function of the protocol: the
+    controller's params file."""
+    from conveyor_ros.cli.main import main as model_main
     folder = tmp_path_factory.mktemp('design')
+    fitted = folder / 'fitted.yaml'
+    fitted.write_text(yaml.safe_dump({'conveyor_simulator': {'ros__parameters': {
+        'rate_hz': DRIVER_RATE, 'actuation_delay': 2}}}))
 
     @functools.cache
     def for_protocol(protocol: str) -> str:
         path = folder / f'controller_{protocol}.yaml'
-        d = design(PlantParameters(), DesignOptions(
-            model='linear', rate_hz=DRIVER_RATE, input_delay=2,
-            measurements=MEASURED[protocol], process_noise={'force': 0.3},
-            weights={'voltage': 10.0}))
-        write_params_file(str(path), d.settings.replace(setpoint=0.3), ['test design'])
+        words = readme_drive_design()
+        words = [str(fitted) if w == 'fitted.yaml' else str(path)
+                 if w == 'drive_controller.yaml' else w for w in words]
+        words[words.index('--measure') + 1] = ','.join(MEASURED[protocol])
+        assert model_main(words) == 0, words
         return str(path)
     return for_protocol
 
@@ -482,7 +499,8 @@ def test_state_feedback_controller_through_the_driver_settles(rig_factory, launc
     loads = probe.record(Float64, '/load_position')
     rig = start(rig_factory, probe, protocol, '-p', f'rate_hz:={DRIVER_RATE}',
                 *FEEDBACK_EVERY_PERIOD[protocol], *MODES[mode])
-    controller = launch(STATE_FEEDBACK, params_file=driver_controller_yaml(protocol))
+    controller = launch(STATE_FEEDBACK, params_file=driver_controller_yaml(protocol),
+                        params={'setpoint': 0.3})
     try:
         probe.wait_for(lambda: held_at(probe, loads, 0.3), 150.0,
                        'the load held within 1 cm of 0.3 m for 2 s', controller)
