@@ -537,14 +537,17 @@ def fd_steps(unknowns: list[Unknown], x: np.ndarray, step: float) -> np.ndarray:
 
 
 def _stages(problem: 'Problem', x_start: np.ndarray, x_prior: np.ndarray, lower, upper,
-            iterations: dict) -> tuple['_SingleShooting', object]:
+            iterations: dict, polish_only: bool = False) -> tuple['_SingleShooting', object]:
     """Segment-wise, then the single-shooting polish, from ``x_start`` at the problem's
-    delay; (the polish's objective, its least_squares solution). ``iterations`` adds up."""
+    delay; (the polish's objective, its least_squares solution). ``iterations`` adds up.
+    ``polish_only``: a start already fitted (at a neighbouring delay) needs no segment-wise
+    stage to get near: the polish alone."""
     from scipy.optimize import least_squares
     options = problem.options
     single = _SingleShooting(problem, problem.z0, x_prior)
     x_plant = x_start
-    segments = cut(problem.plan, options.segment) if options.segment > 0 else None
+    segments = (cut(problem.plan, options.segment)
+                if options.segment > 0 and not polish_only else None)
     if segments is not None and segments.count > len(problem.records):
         resets = np.zeros(problem.plan.samples, dtype=bool)
         resets[segments.begin] = True
@@ -624,7 +627,8 @@ def run(records: list[Record], base: PlantParameters, free: list[str],
             if trial is None:  # the scan's best and both neighbours fitted: a minimum
                 break
             problem.set_delay(trial)
-            refit = _stages(problem, fitted[best][1].x, x_plant0, lower, upper, iterations)
+            refit = _stages(problem, fitted[best][1].x, x_plant0, lower, upper, iterations,
+                            polish_only=True)
             fitted[trial] = (*refit, _cost(refit[0].outputs_residual(refit[1].x)))
             if options.verbose:
                 print(f'delay {trial}: cost {fitted[trial][2]:.6g} (delay {best}: '
