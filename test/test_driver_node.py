@@ -492,9 +492,16 @@ def driver_controller_yaml(tmp_path_factory):
     return for_protocol
 
 
-@pytest.mark.parametrize('mode', MODES)
+#: the voltage modes' state feedback through the driver, with the README's design from a real
+#: fit of the rig: test_twin_recipe.py (both protocols), and across two hosts: test_two_hosts.py
+TORQUE_MODES = [mode for mode, args in MODES.items() if args]
+
+
+@pytest.mark.parametrize('mode', TORQUE_MODES)
 def test_state_feedback_controller_through_the_driver_settles(rig_factory, launch, probe,
                                                               driver_controller_yaml, mode):
+    """The README's drive design, as written, on a torque drive: its volts become the torque
+    they stand for (the armature model), and it holds as on a voltage drive."""
     protocol = mode.split('-')[0]
     loads = probe.record(Float64, '/load_position')
     rig = start(rig_factory, probe, protocol, '-p', f'rate_hz:={DRIVER_RATE}',

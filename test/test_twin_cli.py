@@ -70,7 +70,8 @@ def _one_line_error(result, *words):
 
 
 def _fit(tmp_path, data, *extra):
-    return twin_cli('fit', '--data', data, '--free', 'spring_k', '--out', tmp_path / 'f.yaml',
+    return twin_cli('fit', '--delay', '0', '--data', data, '--free', 'spring_k', '--out',
+                    tmp_path / 'f.yaml',
                     *extra, check=False)
 
 
@@ -114,12 +115,14 @@ def test_mcap_without_joint_states_or_with_nan_samples(tmp_path):
 
 
 def test_unknown_free_parameter_and_bad_params(good, tmp_path):
-    result = twin_cli('fit', '--data', good / 'run.csv', '--free', 'spring_k,spring_q',
+    result = twin_cli('fit', '--delay', '0', '--data', good / 'run.csv', '--free',
+                      'spring_k,spring_q',
                       '--out', tmp_path / 'f.yaml', check=False)
     _one_line_error(result, "unknown parameter 'spring_q'", 'coulomb_per_kg')
     bad = tmp_path / 'bad.yaml'
     bad.write_text('conveyor_simulator:\n  ros__parameters:\n    spring_k: -3.0\n')
-    result = twin_cli('fit', '--data', good / 'run.csv', '--free', 'spring_k', '--params', bad,
+    result = twin_cli('fit', '--delay', '0', '--data', good / 'run.csv', '--free', 'spring_k',
+                      '--params', bad,
                       '--out', tmp_path / 'f.yaml', check=False)
     _one_line_error(result, "'spring_k' = -3.0", 'allowed (0, inf) N/m')
     assert not (tmp_path / 'f.yaml').exists()
@@ -130,7 +133,8 @@ def test_unknown_free_parameter_and_bad_params(good, tmp_path):
 
 def test_a_fit_that_does_not_converge_exits_1_with_its_best_estimate_written(good, tmp_path):
     out = tmp_path / 'best.yaml'
-    result = twin_cli('fit', '--data', good / 'run.mcap', '--free', 'spring_k,resistance',
+    result = twin_cli('fit', '--delay', '0', '--data', good / 'run.mcap', '--free',
+                      'spring_k,resistance',
                       '--segment', '0', '--max-evaluations', '1', '--out', out, '--json',
                       check=False)
     assert result.returncode == 1, result.stderr

@@ -2,7 +2,8 @@
 Table 1 is recorded with encoder quantization and noise (on the load position, the motor
 speed and the current), the fit starts from Table 1.
 
-The fits run as a user runs them (``conveyor-model fit``/``validate`` processes). Each 95 %
+The fits run as a user runs them (``conveyor-model fit``/``validate`` processes), with
+``--delay 0``: these records have none, and finding a rig's delay is test_twin_delay.py's. Each 95 %
 interval must cover the truth: intervals are statistical, so for a given record that holds
 or not. Over 20 PRBS records the intervals cover the truth in about 95 % of cases
 (benchmarks/fit_coverage.py), so six at once hold in about 0.95^6 = 74 % of records. The N = 3
@@ -47,7 +48,7 @@ def one_section(tmp_path_factory):
 def test_fit_recovers_six_parameters_n1_from_mcap_and_validates_on_a_chirp(one_section):
     folder, true = one_section
     out, png = folder / 'fitted.yaml', folder / 'fit.png'
-    result = twin_cli('fit', '--data', folder / 'prbs.mcap', '--free', ','.join(SIX),
+    result = twin_cli('fit', '--delay', '0', '--data', folder / 'prbs.mcap', '--free', ','.join(SIX),
                       '--out', out, '--plot', png, '--json')
     report = json.loads(result.stdout)
     assert report['data'][0]['signals'] == ['theta', 'omega', 'current', 'x_m']
@@ -85,7 +86,7 @@ def test_fit_recovers_six_parameters_n3_from_angle_and_position_only(tmp_path):
     record_run(true, 'prbs', 20.0).write_csv(tmp_path / 'prbs.csv')
     record_run(true, 'chirp', 20.0, noise_seed=4).write_mcap(tmp_path / 'chirp.mcap')
     out = tmp_path / 'fitted.yaml'
-    result = twin_cli('fit', '--data', tmp_path / 'prbs.csv', '--sections', '3',
+    result = twin_cli('fit', '--delay', '0', '--data', tmp_path / 'prbs.csv', '--sections', '3',
                       '--free', ','.join(SIX), '--out', out, '--json')
     report = json.loads(result.stdout)
     assert report['sections'] == 3 and report['data'][0]['signals'] == ['theta', 'x_m']
@@ -103,7 +104,7 @@ def test_parameters_the_record_cannot_see_are_flagged_not_reported_as_found(tmp_
     run.write_csv(tmp_path / 'no_current.csv', signals=('theta', 'x_m'))
     run.write_mcap(tmp_path / 'with_current.mcap')
     motor = 'torque_constant,resistance,inductance'
-    blind = twin_cli('fit', '--data', tmp_path / 'no_current.csv', '--free', motor,
+    blind = twin_cli('fit', '--delay', '0', '--data', tmp_path / 'no_current.csv', '--free', motor,
                      '--out', tmp_path / 'blind.yaml', '--json')
     report = json.loads(blind.stdout)
     assert report['unidentifiable'] == motor.split(','), report['warnings']
@@ -116,7 +117,8 @@ def test_parameters_the_record_cannot_see_are_flagged_not_reported_as_found(tmp_
     est = {n: report['parameters'][n]['estimate'] for n in motor.split(',')}
     assert est['resistance'] / est['torque_constant'] == pytest.approx(0.6, rel=1e-3)
 
-    seen = json.loads(twin_cli('fit', '--data', tmp_path / 'with_current.mcap', '--free', motor,
+    seen = json.loads(twin_cli('fit', '--delay', '0', '--data', tmp_path / 'with_current.mcap',
+                               '--free', motor,
                                '--out', tmp_path / 'seen.yaml', '--json').stdout)
     assert not seen['unidentifiable'] and not seen['warnings']
     for name in motor.split(','):
@@ -133,7 +135,7 @@ def test_section_mass_from_a_slow_record_is_flagged_and_its_interval_covers_it(t
     outside: the fit's weak pull towards the start had held it back."""
     true = PlantParameters().replace(section_mass=0.013)
     record_sine(true, 4.0, 0.1, 20.0).write_csv(tmp_path / 'slow.csv')
-    result = twin_cli('fit', '--data', tmp_path / 'slow.csv', '--free', 'section_mass',
+    result = twin_cli('fit', '--delay', '0', '--data', tmp_path / 'slow.csv', '--free', 'section_mass',
                       '--out', tmp_path / 'f.yaml', '--json')
     report = json.loads(result.stdout)
     entry = report['parameters']['section_mass']
@@ -150,7 +152,7 @@ def test_fit_takes_several_records_mcap_and_csv_alike(tmp_path):
     true = truth(1)
     record_run(true, 'prbs', 6.0, seed=1).write_mcap(tmp_path / 'a.mcap')
     record_run(true, 'steps', 6.0).write_csv(tmp_path / 'b.csv')
-    result = twin_cli('fit', '--data', tmp_path / 'a.mcap', '--data', tmp_path / 'b.csv',
+    result = twin_cli('fit', '--delay', '0', '--data', tmp_path / 'a.mcap', '--data', tmp_path / 'b.csv',
                       '--free', ','.join(SIX), '--out', tmp_path / 'f.yaml', '--json')
     report = json.loads(result.stdout)
     assert [d['signals'] for d in report['data']] == [['theta', 'omega', 'current', 'x_m'],
@@ -172,7 +174,7 @@ def test_a_fit_the_record_cannot_explain_is_flagged_not_returned_as_confident(tm
     clipped residual of a failed run divided by a 1e-6 step was taken for a derivative."""
     record_run(truth(1), 'prbs', 5.0).write_csv(tmp_path / 'prbs.csv',
                                                 signals=('theta', 'omega', 'current', 'x_m'))
-    result = twin_cli('fit', '--data', tmp_path / 'prbs.csv', '--free', free,
+    result = twin_cli('fit', '--delay', '0', '--data', tmp_path / 'prbs.csv', '--free', free,
                       '--out', tmp_path / 'f.yaml', '--json', check=False)
     assert result.returncode in (0, 1), result.stderr  # 1: did not converge, best written
     report = json.loads(result.stdout)
