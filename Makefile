@@ -60,11 +60,13 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 
 # Two phases: the tests side by side on two workers (each file on one worker, so its shared
-# set-up is made once), then the few marked solo, alone. Exit status 5 is "nothing selected"
+# set-up is made once, the longest files first: test/conftest.py's LONGEST_FIRST, kept by
+# --no-loadscope-reorder, which would otherwise hand out files by their number of tests and
+# leave the long two-test ones to the end), then the few marked solo, alone. Exit status 5 is "nothing selected"
 # (e.g. PYTEST_ARGS='-k recording' selects no solo test): not a failure.
 test: $(STAMP) $(CHROMIUM)
 	$(VENV)/bin/ruff check .
-	$(PY) -m pytest test -n 2 --dist loadfile -m "not solo" --durations=15 $(PYTEST_ARGS) || [ $$? -eq 5 ]
+	$(PY) -m pytest test -n 2 --dist loadfile --no-loadscope-reorder -m "not solo" --durations=15 $(PYTEST_ARGS) || [ $$? -eq 5 ]
 	$(PY) -m pytest test -m solo --durations=5 $(PYTEST_ARGS) || [ $$? -eq 5 ]
 
 benchmark: $(STAMP)

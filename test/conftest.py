@@ -102,3 +102,22 @@ def no_leaks(request):
     problems += [f'python-can virtual channel {name!r} still open' for name in open_channels]
     if problems:
         pytest.fail('the test leaked:\n' + '\n'.join(problems), pytrace=False)
+
+
+#: The files that take longest (CI's --durations), longest first. `make test` runs each file on
+#: one of two workers, handing files out in collection order: the longest go first, so that
+#: what is left at the end is short and the two workers finish together (alphabetical order
+#: left the fits and the twin recipe to the end, on one worker, while the other waited).
+LONGEST_FIRST = (
+    'test_driver_node.py', 'test_conveyorctl.py', 'test_shipped_defaults.py',
+    'test_twin_recipe.py', 'test_simulator_node.py', 'test_recording.py',
+    'test_readme_recipes.py', 'test_twin_fit.py', 'test_twin_delay.py', 'test_scope_browser.py',
+    'test_node_signals.py', 'test_node_startup.py', 'test_drive_cst.py', 'test_twin_cli.py',
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    """Longest files first (`LONGEST_FIRST`), the rest in their order; within a file the
+    order is kept (a stable sort on the file alone)."""
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
