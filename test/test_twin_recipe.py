@@ -30,7 +30,9 @@ from conveyor_ros.plant.parameters import PlantParameters
 
 SIMULATOR = 'conveyor_ros.nodes.simulator'
 RATE = 200.0  # Hz: the rig's, the design's and (through fitted.yaml) the twin's
-HOLD_TIMEOUT = 120.0  # s: the step is held after 2-6 s on a quiet machine
+# s: the step is held after 2-6 s on a quiet machine; the VESC's (its current in 0.1 A steps,
+# its speed unmeasured) hunted up to a minute on the stiction in a loaded CI run before it held
+HOLD_TIMEOUT = 180.0
 #: the emulated drive's plant, which the fit is not told: the twin tests' factors, but Table 1's
 #: Coulomb friction (with 1.5 times it the VESC's coarse speed made the loop hunt +-1.5 cm on
 #: the stiction, the limit docs/control.md gives, where the hold asks for 1 cm)
