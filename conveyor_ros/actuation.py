@@ -55,10 +55,7 @@ class Actuator:
     def stop(self) -> None:
         """The zero of the plant's own interface, now: 0 V, or 0 N m. Forgets the loop's and
         the model's state (the power stage is off: no current is left to follow)."""
-        if self.native == TORQUE:
-            self.backend.write_torque(0.0)
-        else:
-            self.backend.write(0.0)
+        self.backend.stop()
         self._loop.reset()
         self._model.reset()
         self._voltage = 0.0

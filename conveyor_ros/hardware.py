@@ -132,6 +132,12 @@ class ConveyorBackend(abc.ABC):
         """Set the voltage held over the next period (V). Already within limits. A torque
         backend only gets 0 here (its way of stopping); commands go to `write_torque`."""
 
+    def stop(self) -> None:
+        """Zero now, whatever is on its way (a stop: no command, the watchdog, a travel limit,
+        a signal, a failed cycle): 0 V, or 0 N m on a torque drive. A backend that delays
+        its commands (the simulator's actuation_delay) must not delay this one."""
+        self.write(0.0)
+
     def write_torque(self, torque: float) -> None:
         """Torque backends: set the motor torque held over the next period (N m)."""
         raise NotImplementedError(f'{self.name} takes {self.command_interface}, not torque')

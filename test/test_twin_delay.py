@@ -118,9 +118,9 @@ def test_deactivate_gives_0_volts_at_once_and_activate_starts_from_zeros():
 
 
 def test_the_interfaces_stop_on_top_of_a_command_is_0_volts_at_once_a_0_command_is_delayed():
-    """The shared interface stops (travel limit, a signal, a failed cycle) with a second write
-    of 0 V within one period: not delayed. A controller's 0 V command is the one write of its
-    period and waits its turn like any other."""
+    """The shared interface stops (travel limit, a signal, a failed cycle) with ``stop``: not
+    delayed. A controller's 0 V command is the one write of its period and waits its turn like
+    any other."""
     plant = conveyor(DELAY)
     run_commands(plant, [6.0] * 5)
     _, applied, _ = run_commands(plant, [0.0, 0.0, 0.0])  # commanded 0 V
@@ -129,7 +129,7 @@ def test_the_interfaces_stop_on_top_of_a_command_is_0_volts_at_once_a_0_command_
     plant = conveyor(DELAY)
     run_commands(plant, [6.0] * 5)
     plant.write(6.0)
-    plant.write(0.0)  # the stop on top of the period's command
+    plant.stop()  # the stop on top of the period's command
     assert plant.applied_voltage() == 0.0
     plant.update(PERIOD)
     assert plant.applied_voltage() == 0.0
@@ -139,8 +139,8 @@ def test_the_interfaces_stop_on_top_of_a_command_is_0_volts_at_once_a_0_command_
     # the travel-limit order: after the period's update, and again in the next period
     plant = conveyor(DELAY)
     run_commands(plant, [6.0] * 5)
-    plant.write(0.0)
-    plant.write(0.0)
+    plant.stop()
+    plant.stop()
     plant.update(PERIOD)
     assert plant.applied_voltage() == 0.0
 

@@ -106,12 +106,13 @@ class SimulatedConveyor(ConveyorBackend):
         if self._stepped:  # the period's command: it enters the FIFO, the oldest leaves
             self._commands.append(voltage)
             self._stepped = False
-        elif voltage == 0.0:
-            # 0 V on top of the period's command: the interface stopping (travel limit, a
-            # signal, a failed cycle), which must not wait behind the commands on their way
-            self._zero_commands()
         else:  # a later command of the same period replaces it
             self._commands[-1] = voltage
+
+    def stop(self) -> None:
+        """0 V at once: not behind the commands on their way (actuation_delay)."""
+        self._zero_commands()
+        self._stepped = False
 
     def update(self, period: float) -> None:
         self.cycles += 1
