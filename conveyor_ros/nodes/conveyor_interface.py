@@ -17,7 +17,6 @@ scheduling jitter. Lateness (wake-up minus deadline) is measured every cycle and
 from __future__ import annotations
 
 import collections
-import dataclasses
 import gc
 import math
 import os
@@ -25,10 +24,8 @@ import sys
 import threading
 import time
 
-import numpy as np
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.msg import ParameterDescriptor
-from rclpy.event_handler import PublisherEventCallbacks, UnsupportedEventTypeError
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
@@ -36,173 +33,28 @@ from std_msgs.msg import Float64
 from std_srvs.srv import SetBool, Trigger
 
 from ..actuation import TORQUE, VOLTAGE, Actuator
-from ..config import ParameterError, Settings, setting, specs
-from ..hardware import ConveyorBackend, Feedback, Health
+from ..config import ParameterError, specs
+from ..hardware import ConveyorBackend, Feedback
+from .interface_diagnostics import InterfaceDiagnostics
+from .interface_outlets import CommandState, Outlet
+from .interface_settings import (  # noqa: F401 (re-exported)
+    APPLIED_LOG,
+    JOINT_NAMES,
+    LATENESS_WINDOW,
+    SENSOR_QOS,
+    SPIN_MARGIN,
+    SPIN_QUANTILE,
+    SPIN_STEP,
+    TRAVEL_OFF,
+    InterfaceSettings,
+    SimulatedTimeSettings,
+    _name,
+)
 from .params import bind, declare_settings
 from .recorder import LoopRecorder
 
-#: m: load_position_min at -this, load_position_max at +this (their defaults) is no limit
-TRAVEL_OFF = 1e9
 
-
-def _name(default: str, description: str):
-    return setting(default, description)
-
-
-@dataclasses.dataclass(frozen=True)
-class InterfaceSettings(Settings):
-    """What every conveyor node has (simulator and driver alike)."""
-
-    rate_hz: float = setting(1000.0, 'control rate: one command and one state per period',
-                             unit='Hz', min=1.0, max=10000.0, read_only=True)
-    voltage_limit: float = setting(24.0, 'voltage commands beyond +-limit are clamped; also the '
-                                   'most the current loop of a torque command applies',
-                                   unit='V', min=0.0, max=1000.0, min_inclusive=False)
-    effort_limit: float = setting(10.0, 'motor torque commands (joint_commands effort) beyond '
-                                  '+-limit are clamped', unit='N m', min=0.0, max=1e4,
-                                  min_inclusive=False)
-    current_loop_bandwidth: float = setting(50.0, 'bandwidth of the current loop that makes a '
-                                            'voltage-taking plant produce a commanded torque '
-                                            '(at most rate_hz / 10)', unit='Hz', min=0.1,
-                                            max=1000.0, read_only=True)
-    command_timeout: float = setting(0.2, 'no command for this long: 0 V (0 disables)',
-                                     unit='s', min=0.0, max=3600.0)
-    # end stops: finite, as every float setting is; the range's end (the default) is off
-    load_position_min: float = setting(-TRAVEL_OFF, 'travel limit: a load position below it is '
-                                       'a fault at 0 V (-1e+09: off)', unit='m',
-                                       min=-TRAVEL_OFF, max=TRAVEL_OFF)
-    load_position_max: float = setting(TRAVEL_OFF, 'travel limit: a load position above it is '
-                                       'a fault at 0 V (1e+09: off)', unit='m',
-                                       min=-TRAVEL_OFF, max=TRAVEL_OFF)
-    diagnostics_period: float = setting(1.0, 'period of /diagnostics', unit='s', min=0.05,
-                                        max=60.0)
-    # 50 as ros2_control's controller_manager asks for its loop; without the right to it the
-    # loop runs on with normal scheduling and a warning
-    realtime_priority: int = setting(50, 'SCHED_FIFO priority of the control loop thread '
-                                     '(0 = normal scheduling; needs CAP_SYS_NICE or rtprio)',
-                                     min=0, max=98, read_only=True)
-    motor_joint_name: str = _name('motor', 'JointState name of the motor joint')
-    load_joint_name: str = _name('load', 'JointState name of the load joint')
-    record_file: str = setting('', 'MCAP file recording every control period (empty: off); '
-                               '~/reset and each new start continue in NAME-1.mcap, ...')
-
-    def check_fields(self) -> None:
-        """Two distinct, non-empty JointState names (a controller finds its joint by name)."""
-        for name in JOINT_NAMES:
-            if not getattr(self, name).strip():
-                raise ParameterError(name, getattr(self, name), 'a non-empty name')
-        if self.motor_joint_name == self.load_joint_name:
-            raise ParameterError('load_joint_name', self.load_joint_name,
-                                 f'a name other than motor_joint_name ({self.motor_joint_name!r})')
-        if not self.load_position_min < self.load_position_max:
-            raise self.travel_limit_error('load_position_max', self.load_position_min,
-                                          self.load_position_max)
-
-    @staticmethod
-    def travel_limit_error(name: str, low: float, high: float) -> ParameterError:
-        """load_position_min ``low`` >= load_position_max ``high``, blamed on ``name``."""
-        if name == 'load_position_min':
-            return ParameterError(name, low, f'[-1e+09, {high:g}) m: below load_position_max '
-                                             f'({high:g} m)')
-        return ParameterError(name, high, f'({low:g}, 1e+09] m: above load_position_min '
-                                          f'({low:g} m)')
-
-    def travel_limits(self) -> str:
-        """The limits as diagnostics show them, e.g. ``[-0.1, 0.5] m``, ``(-inf, 0.5] m``,
-        ``off``."""
-        low, high = self.load_position_min, self.load_position_max
-        if low == -TRAVEL_OFF and high == TRAVEL_OFF:
-            return 'off'
-        return (f'{"(-inf" if low == -TRAVEL_OFF else f"[{low:g}"}, '
-                f'{"inf)" if high == TRAVEL_OFF else f"{high:g}]"} m')
-
-    def travel_outside(self, position: float) -> str:
-        """'' while ``position`` (m) is within the travel limits that are on, else why not
-        (the limit and the position). Not a number is outside while a limit is on."""
-        low, high = self.load_position_min, self.load_position_max
-        if high != TRAVEL_OFF and not position <= high:
-            if position != position:
-                return f'load_position is not a number (limits {self.travel_limits()})'
-            return f'load_position {position:.4g} m above load_position_max {high:g} m'
-        if low != -TRAVEL_OFF and not position >= low:
-            if position != position:
-                return f'load_position is not a number (limits {self.travel_limits()})'
-            return f'load_position {position:.4g} m below load_position_min {low:g} m'
-        return ''
-
-
-@dataclasses.dataclass(frozen=True)
-class SimulatedTimeSettings(Settings):
-    """Only for a backend whose time is its own (``ConveyorBackend.can_freeze_time``)."""
-
-    publish_clock: bool = setting(False, 'publish /clock with the simulation time',
-                                  read_only=True)
-    real_time_factor: float = setting(1.0, 'simulated seconds per wall second (0 = as fast as '
-                                      'possible)', min=0.0, max=1000.0)
-
-
-JOINT_NAMES = ('motor_joint_name', 'load_joint_name')
-SPIN_MARGIN = 0.0002  # s: the longest the loop spins before a deadline
-# The loop sleeps until deadline - margin, then spins to the deadline. The margin follows this
-# quantile of the kernel's oversleep (measured every period), so most wake-ups land just before
-# the deadline: lateness stays at the machine's noise, and the spin costs tens of us a period,
-# not a fixed 0.2 ms (a fifth of a core at 1 kHz).
-# 0.98: on the shared 2-core VM this kept lateness p99 below a bare SCHED_FIFO sleep loop's
-# (0.95 did not always), for a few % of a core more than 0.95 (0.99: more again)
-SPIN_QUANTILE = 0.98
-SPIN_STEP = 2e-6  # s: the margin's step towards that quantile (a stochastic-approximation step)
-LATENESS_WINDOW = 2000  # cycles kept for the lateness percentiles in diagnostics
-SENSOR_QOS = 10
-APPLIED_LOG = 256  # periods of applied voltage kept for pairing with older feedback
-
-
-@dataclasses.dataclass
-class CommandState:
-    """The latest command as received, and what the limits did to it."""
-
-    requested: float = 0.0  # V or N m (by kind), after clamping
-    kind: str = VOLTAGE  # voltage (voltage_cmd) or torque (joint_commands)
-    received_at: float = -math.inf  # monotonic s
-    count: int = 0
-    clamped: int = 0
-    rejected: int = 0
-    source: str = 'none'  # the topic of the latest command: voltage_cmd or joint_commands
-    ignored: int = 0  # joint_commands without an effort for the motor joint
-
-
-class Outlet:
-    """One published topic, and whether anyone listens to it: a period builds and sends no
-    message on a topic nobody subscribes to (sending was most of a period's cost).
-
-    DDS's matched event keeps ``listened`` current from the executor thread, so a subscriber
-    gets the period after it matched (what it would have got anyway: these topics are volatile,
-    a late joiner sees nothing older). A middleware without the event is asked every period.
-    """
-
-    def __init__(self, node, msg_type, topic: str, qos):
-        try:
-            self.publisher = node.create_publisher(
-                msg_type, topic, qos, event_callbacks=PublisherEventCallbacks(
-                    matched=self._on_matched))
-            self._ask = False
-        except UnsupportedEventTypeError:
-            self.publisher = node.create_publisher(msg_type, topic, qos)
-            self._ask = True
-        self._listened = self.publisher.get_subscription_count() > 0
-
-    def _on_matched(self, status) -> None:
-        self._listened = status.current_count > 0
-
-    def listened(self) -> bool:
-        if self._ask:
-            return self.publisher.get_subscription_count() > 0
-        return self._listened
-
-    def publish(self, message) -> None:
-        self.publisher.publish(message)
-
-
-class ConveyorNodeCore:
+class ConveyorNodeCore(InterfaceDiagnostics):
     """Wires one backend to the shared topics, services and parameters of ``node``."""
 
     def __init__(self, node, make_backend, *, travel_limit_clears_inside: bool = False):
@@ -725,23 +577,6 @@ class ConveyorNodeCore:
                 break
         return 0.0
 
-    def io_delay(self) -> tuple[int, int, int]:
-        """(median, min, max) of the measured io delay in periods; -1s before any."""
-        if not self._io_delays:
-            return -1, -1, -1
-        delays = sorted(self._io_delays)
-        return delays[len(delays) // 2], delays[0], delays[-1]
-
-    def _report_io_delay(self, delay: int) -> None:
-        """The read-only io_delay parameter follows the measurement. A read-only parameter
-        cannot be set through set_parameters, even by its node: the value is replaced in
-        rclpy's table (what get_parameters and ros2 param get read)."""
-        if delay == self._io_delay_reported:
-            return
-        from rclpy.parameter import Parameter
-        self._io_delay_reported = delay
-        self.node._parameters['io_delay'] = Parameter('io_delay', Parameter.Type.INTEGER, delay)
-
     # ------------------------------------------------------------------ output
     def stamp_ns(self, feedback: Feedback) -> int:
         """Simulation: origin + simulated time (origin 0 with /clock, else the start's wall
@@ -792,96 +627,3 @@ class ConveyorNodeCore:
         if self._load_pub.listened():
             self._load.data = feedback.load_position
             self._load_pub.publish(self._load)
-
-    def publish_diagnostics(self) -> None:
-        now = time.monotonic()
-        with self._lock:
-            status = self.backend.status()
-            command = dataclasses.replace(self.command)
-            timeout = self.settings.command_timeout
-            tripped = self._watchdog_tripped
-            trip = self.watchdog_trip
-            paused = self._paused
-            cycles, stamp_ns = self._cycles, self._last_stamp_ns
-            travel, travel_faults = self._travel_fault, self._travel_faults
-            trip_position = self._travel_trip_position
-            limits = self.settings
-        io_delay, io_delay_min, io_delay_max = self.io_delay()
-        self._report_io_delay(io_delay)
-        lateness = np.array(self._lateness) if self._lateness else np.zeros(1)
-        path = np.array(self._command_path) if self._command_path else np.zeros(1)
-        level = int(status.health)
-        messages = [status.message]
-        if travel:
-            level = max(level, int(Health.ERROR))
-            messages.insert(0, travel)
-        if tripped or (timeout > 0 and command.count == 0):
-            level = max(level, int(Health.WARN))
-            messages.append(f'watchdog: no command for > {timeout:g} s, holding 0 V')
-        if paused:
-            messages.append('paused')
-        age = now - command.received_at
-        values = {
-            'backend': self.backend.name,
-            'period': self.period,
-            'cycles': cycles,
-            'applied_voltage': self._applied,
-            # the latest command as limited: V (voltage_cmd) or N m (joint_commands)
-            'requested_voltage': command.requested if command.kind == VOLTAGE else math.nan,
-            'requested_effort': command.requested if command.kind == TORQUE else math.nan,
-            'command_kind': command.kind,
-            'command_interface': self.backend.command_interface,
-            'current_loop_bandwidth': self.actuator.bandwidth,
-            # the armature the conversions between volts and newton metres use
-            **{f'motor.{name}': value for name, value in
-               dataclasses.asdict(self.backend.motor_constants()).items()},
-            'command_age': round(age, 4) if math.isfinite(age) else 'never',
-            'commands_received': command.count,
-            'commands_rejected': command.rejected,
-            'commands_clamped': command.clamped,
-            'command_source': command.source,
-            'joint_commands_ignored': command.ignored,
-            'watchdog': 'tripped' if tripped else 'disabled' if timeout == 0 else 'ok',
-            'watchdog_trips': self._watchdog_trips,
-            # the last trip: the command's age when the watchdog acted, and how late that
-            # period ran (age - lateness stays within command_timeout + one period)
-            'watchdog_trip_age': round(trip['age'], 6) if trip else -1.0,
-            'watchdog_trip_lateness': round(trip['lateness'], 6) if trip else -1.0,
-            'lateness_p50': float(np.percentile(lateness, 50)),
-            'lateness_p99': float(np.percentile(lateness, 99)),
-            'lateness_max': self._max_lateness,
-            'overruns': self._overruns,
-            'io_delay': io_delay,
-            'io_delay_min': io_delay_min,
-            'io_delay_max': io_delay_max,
-            'actuation_delay': self.backend.actuation_delay,
-            'io_delay_is_lower_bound': self.backend.io_delay_is_lower_bound,
-            'command_to_state_p99': float(np.percentile(path, 99)),
-            'command_to_state_max': float(path.max()),
-            'scheduling': self._scheduling,
-            'spin_margin': round(self._spin_margin, 6),
-            'skipped_periods': self._skipped,
-            'drift_min': self._drift[0],
-            'drift_max': self._drift[1],
-            'paused': paused,
-            'travel_limit': ('tripped' if travel else 'off' if limits.travel_limits() == 'off'
-                             else 'ok'),
-            'travel_limits': limits.travel_limits(),
-            'travel_limit_fault': travel,
-            'travel_limit_faults': travel_faults,
-            'travel_limit_trip_position': trip_position,
-            **status.values,
-        }
-        recorder = self._recorder
-        if recorder is not None:
-            values.update(recorder.status())
-        diag = DiagnosticStatus(level=bytes([level]), name=f'{self.node.get_name()}: conveyor',
-                                message='; '.join(messages), hardware_id=self.backend.name,
-                                values=[KeyValue(key=k, value=str(v)) for k, v in values.items()])
-        array = DiagnosticArray(status=[diag])
-        array.header.stamp = self.node.get_clock().now().to_msg()
-        self._diag_pub.publish(array)
-        if recorder is not None:
-            recorder.diagnostics(stamp_ns, {
-                'level': level, 'name': diag.name, 'message': diag.message,
-                'hardware_id': diag.hardware_id, 'values': values})
