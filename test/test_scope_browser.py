@@ -632,7 +632,16 @@ def _new_scope_hears_the_node(rig, page, timeout: float) -> str | None:
 @pytest.mark.hands_over_children  # the new scope it starts is the rig's from then on
 def test_killing_the_scope_changes_nothing_on_the_node(rig, tmp_path):
     page = rig.page
-    commander = Commander(rig, 1.25)
+    # The commander's 20 ms re-sends, not the scope, keep the voltage: the node's 0.2 s
+    # watchdog off, so a command late on a loaded machine (a fresh-clone CI run saw one 0 V
+    # period in the kill) cannot pass for something the kill did; the commander sends 0 V
+    # when stopped, and the watchdog is back on after
+    rig.set_parameter('command_timeout', 0.0)
+    try:
+        commander = Commander(rig, 1.25)
+    except BaseException:
+        rig.set_parameter('command_timeout', 0.2)
+        raise
     try:
         # the node's own account of every period from before the kill to after it
         record = str(tmp_path / 'scope_killed.mcap')
@@ -651,7 +660,10 @@ def test_killing_the_scope_changes_nothing_on_the_node(rig, tmp_path):
         assert answer.success and rig.sim.process.poll() is None
         assert diagnostic_values(rig.probe.latest('/diagnostics'))['_level'] in (0, 1)
     finally:
-        commander.stop()
+        try:
+            commander.stop()
+        finally:
+            rig.set_parameter('command_timeout', 0.2)
     # A new scope on the same port: the page reconnects by itself, and the scope has to find
     # the node again (DDS): room for a loaded machine. Fast DDS 2.14's shared-memory transport
     # can leave a process restarted after kill -9 unreached (eProsima/Fast-DDS#5053, seen once

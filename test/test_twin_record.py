@@ -121,6 +121,32 @@ def test_joint_names_come_from_the_metadata_and_namespaced_topics_are_found(tmp_
     np.testing.assert_allclose(record.v_m, 0.1)
 
 
+def test_a_driver_stall_holds_the_voltage_from_before_it_over_the_gap(tmp_path):
+    """A drive record (each state stamped when it was sampled, logged at the period's time)
+    where the driver stalled 335 ms: the sample it had before the stall is logged after it,
+    then the first fresh sample, with the first new voltage. The drive held the voltage from
+    before the stall all along; the new one was applied over one period only. Read as the
+    voltage of the whole gap, it made the fit of a loaded CI run miss the motor by radians."""
+    path = tmp_path / 'stall.mcap'
+    meta = rf.plant_metadata(PlantParameters(), 'nonlinear', 200.0, 1e-3)
+    period, age = 5 * 10**6, 10**6  # 200 Hz; each state logged 1 ms after it was sampled
+    before = np.arange(100)  # periods before the stall, then 67 missed, then 30 after
+    after = np.arange(167, 197)
+    stamps = np.concatenate((before * period, [100 * period], after * period))
+    logs = np.concatenate((before * period + age, [167 * period], after * period + age))
+    applied = np.concatenate((np.zeros(101), np.full(30, 4.0)))
+    with open(path, 'wb') as stream, rf.RecordWriter(stream, meta) as writer:
+        for stamp, log, volts in zip(stamps, logs, applied):
+            writer.write_period(int(stamp), volts, 0.0, 0.0, 0.0, 0.0, 0.0, log_ns=int(log))
+    record = data.load(str(path))
+    assert record.samples == 197  # a grid at the rate over the gap
+    held = record.voltage[:-1]  # held after sample k: applied over (t_k, t_k+1]
+    # 0 V up to the stall's end; 4 V only over the period after it, and on from there
+    last_zero = int(np.nonzero(held == 0.0)[0][-1])
+    assert record.time[last_zero + 1] == pytest.approx(0.835, abs=0.006), record.time[last_zero]
+    np.testing.assert_array_equal(held[last_zero + 1:], 4.0)
+
+
 def test_csv_with_header_units_aliases_or_positional_columns(tmp_path):
     named = tmp_path / 'named.csv'
     named.write_text('# logged by hand\ntime [s],voltage [V],x_m [m],i_a [A],theta [rad],extra\n'

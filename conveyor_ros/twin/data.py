@@ -284,7 +284,7 @@ def _load_mcap(path: str, torque_constant: float | None) -> Record:
     # own times), and its voltage_applied, logged with the state, is the voltage of the period
     # that ended at that sample (the timing contract, docs/interface.md): there the signals
     # are interpolated from their sample times onto a grid at the rate, and the voltage over
-    # (sample j-1, sample j] is the one logged with sample j.
+    # (sample j-1, sample j] is the one logged with sample j (after a stall: see below).
     logs = np.array(logs, dtype=np.int64)
     applied_times = np.array([t for t, _ in applied], dtype=np.int64)
     applied_values = np.array([v for _, v in applied], dtype=float)
@@ -309,8 +309,17 @@ def _load_mcap(path: str, torque_constant: float | None) -> Record:
             values = column[first]
             columns[name] = (np.interp(grid, measured, values) if np.all(np.isfinite(values))
                              else np.full(len(grid), np.nan))
-        # a grid time in (sample j-1, sample j]: the period ending at sample j
-        ends = np.minimum(np.searchsorted(measured, grid, side='left'), len(measured) - 1)
+        # a grid time in (sample j-1, sample j]: the period ending at sample j. A sample logged
+        # over 1.5 periods after it was taken (the driver stalled: it had the sample before
+        # and logged it after) ends its period at its log time less the usual age instead: its
+        # voltage, the last one from before the stall, was held through it, and the next
+        # sample's voltage only over the one period after the stall, not the whole gap
+        ends_at = measured.copy()
+        age = logs[first] - measured
+        stale = age > 1.5 * period_ns
+        ends_at[stale] = logs[first][stale] - max(0, int(np.median(age)))
+        ends_at = np.maximum.accumulate(ends_at)
+        ends = np.minimum(np.searchsorted(ends_at, grid, side='left'), len(measured) - 1)
         in_period = with_state[first][ends]
         logs = grid
     else:

@@ -100,8 +100,16 @@ class DriveEmulator(abc.ABC):
                 self.step(period)
                 next_time += period
                 delay = next_time - time.monotonic()
-                if delay < -0.1:  # far behind (machine stalled): do not race to catch up
+                if delay < -0.1:
+                    # far behind (this thread or the machine stalled): the plant runs on over
+                    # the time missed, in one step at the voltage in force, as hardware does
+                    # while its host stalls; no burst of steps (and status frames) to catch up.
+                    # Dropping that time made a stalled rig's plant lag the clock its records
+                    # are stamped with, a plant that stood still under a held voltage.
+                    self._step_due = next_time
+                    self.step(-delay)
                     next_time = time.monotonic()
+                    delay = 0.0
                 self._stop.wait(max(0.0, delay))
 
         self._thread = threading.Thread(target=run, daemon=True, name='drive-emulator')
