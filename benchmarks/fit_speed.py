@@ -34,7 +34,7 @@ from conveyor_ros.plant.parameters import PlantParameters  # noqa: E402
 from conveyor_ros.plant.simulation import InitialState, reference  # noqa: E402
 from conveyor_ros.twin import excitation, fit, synthetic  # noqa: E402
 from conveyor_ros.twin.data import SIGNALS  # noqa: E402
-from conveyor_ros.twin.simulator import whole_records  # noqa: E402
+from conveyor_ros.twin.replay import whole_records  # noqa: E402
 
 FACTORS = {'spring_k': 1.3, 'spring_b': 0.6, 'coulomb_per_kg': 1.5, 'lugre_sigma1': 0.7,
            'viscous_friction': 1.4, 'resistance': 1.2}

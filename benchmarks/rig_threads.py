@@ -57,9 +57,9 @@ def main() -> None:
         yappi.set_clock_type('cpu')
         yappi.start(builtins=True, profile_threads=True)
     from conveyor_ros.drive import backend as drive_backend
-    from conveyor_ros.nodes import conveyor_interface
+    from conveyor_ros.nodes import node_core
     if os.environ.get('SPIN_MARGIN') is not None:
-        conveyor_interface.SPIN_MARGIN = float(os.environ['SPIN_MARGIN'])
+        node_core.SPIN_MARGIN = float(os.environ['SPIN_MARGIN'])
     spent = {'cycle': 0.0, 'publish_state': 0.0, 'backend': 0.0}
     cycles = [0]
 
@@ -75,7 +75,7 @@ def main() -> None:
                 if count:
                     cycles[0] += 1
         return wrapper
-    core = conveyor_interface.ConveyorNodeCore
+    core = node_core.ConveyorNodeCore
     core.cycle = timed(core.cycle, 'cycle', count=True)
     core.publish_state = timed(core.publish_state, 'publish_state')
     for name in ('write', 'update', 'read', 'applied_voltage', 'fault'):

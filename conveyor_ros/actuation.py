@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 
-from .hardware import ConveyorBackend, Feedback
+from .backend import ConveyorBackend, Feedback
 from .plant.armature import ArmatureModel, CurrentLoop
 
 #: the two kinds of command, by the quantity they carry

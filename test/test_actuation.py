@@ -6,8 +6,8 @@ import math
 import pytest
 
 from conveyor_ros.actuation import TORQUE, VOLTAGE, Actuator
+from conveyor_ros.backend import ConveyorBackend
 from conveyor_ros.config import ParameterError
-from conveyor_ros.hardware import ConveyorBackend
 from conveyor_ros.nodes.driver import motor_constants_from
 from conveyor_ros.plant.armature import CurrentLoop
 from conveyor_ros.plant.backend import SimulatedConveyor

@@ -6,9 +6,9 @@ import threading
 import can
 import pytest
 
+from conveyor_ros.backend import BackendError
 from conveyor_ros.drive.bus import BusConfig, DriveBus, PeriodicSender, make_error_frame
 from conveyor_ros.drive.testing import FaultInjector, unique_channel, wait_until
-from conveyor_ros.hardware import BackendError
 
 pytestmark = pytest.mark.timeout(60)
 

@@ -4,6 +4,7 @@ import time
 
 import pytest
 
+from conveyor_ros.backend import BackendError, Health
 from conveyor_ros.drive.backend import make_backend
 from conveyor_ros.drive.bus import BusConfig
 from conveyor_ros.drive.emulation import EMCY_CURRENT, EMCY_HEARTBEAT, ERR_COMMUNICATION
@@ -14,7 +15,6 @@ from conveyor_ros.drive.testing import (
     unique_channel,
     wait_until,
 )
-from conveyor_ros.hardware import BackendError, Health
 
 pytestmark = pytest.mark.timeout(120)
 

@@ -14,6 +14,7 @@ import pytest
 import yaml
 
 from conveyor_ros import config as settings
+from conveyor_ros.backend import BackendError, Health
 from conveyor_ros.drive.backend import load_drive_config, make_backend
 from conveyor_ros.drive.bus import BusConfig
 from conveyor_ros.drive.cia402 import Cia402Config
@@ -27,7 +28,6 @@ from conveyor_ros.drive.testing import (
     unique_channel,
     wait_until,
 )
-from conveyor_ros.hardware import BackendError, Health
 
 pytestmark = pytest.mark.timeout(180)
 ROOT = pathlib.Path(__file__).resolve().parents[1]

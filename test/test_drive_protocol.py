@@ -258,7 +258,7 @@ def test_cia402_filters_and_bad_eds():
     proto = Cia402Protocol(Cia402Config(node_id=9))
     ids = {f['can_id'] for f in proto.filters()}
     assert ids == {0x89, 0x189, 0x289, 0x389, 0x489, 0x589, 0x709}
-    from conveyor_ros.hardware import BackendError
+    from conveyor_ros.backend import BackendError
     with pytest.raises(BackendError, match='cannot use EDS'):
         Cia402Protocol(Cia402Config(eds_file='/nonexistent.eds'))
     with pytest.raises(BackendError, match='not the configured'):

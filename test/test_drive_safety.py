@@ -12,6 +12,7 @@ import time
 import can
 import pytest
 
+from conveyor_ros.backend import BackendError, Health
 from conveyor_ros.drive.backend import make_backend
 from conveyor_ros.drive.bus import BusConfig, DriveBus, receive_time
 from conveyor_ros.drive.cia402 import config as cia402_config
@@ -25,7 +26,6 @@ from conveyor_ros.drive.vesc import (
     encode_status,
     encode_status_5,
 )
-from conveyor_ros.hardware import BackendError, Health
 
 pytestmark = pytest.mark.timeout(120)
 PROTOCOLS = ['cia402', 'vesc']

@@ -13,8 +13,8 @@ import time
 import can
 import pytest
 
+from conveyor_ros.backend import Health
 from conveyor_ros.drive.testing import PERIOD, cia402_test_config, make_rig, wait_until
-from conveyor_ros.hardware import Health
 
 pytestmark = pytest.mark.timeout(120)
 SYNC, RPDO1 = 0x080, 0x201

@@ -5,6 +5,7 @@ import time
 import can
 import pytest
 
+from conveyor_ros.backend import BackendError, Health
 from conveyor_ros.drive.backend import make_backend
 from conveyor_ros.drive.bus import BusConfig
 from conveyor_ros.drive.testing import (
@@ -23,7 +24,6 @@ from conveyor_ros.drive.vesc import (
     encode_status_4,
     encode_status_5,
 )
-from conveyor_ros.hardware import BackendError, Health
 
 pytestmark = pytest.mark.timeout(120)
 

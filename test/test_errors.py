@@ -28,7 +28,7 @@ def test_every_exception_class_of_the_package_derives_from_conveyor_error():
 
 def test_the_roots_keep_their_builtin_kinds():
     """Code that caught ValueError or RuntimeError before still does."""
+    from conveyor_ros.backend import BackendError, DriveNotFound
     from conveyor_ros.config import ParameterError
-    from conveyor_ros.hardware import BackendError, DriveNotFound
     assert issubclass(ParameterError, ValueError) and issubclass(BackendError, RuntimeError)
     assert issubclass(DriveNotFound, BackendError)

@@ -8,8 +8,8 @@ from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.parameter import Parameter
 from ros_helpers import ROOT, diagnostic_values
 
+from conveyor_ros.backend import BackendError
 from conveyor_ros.drive.backend import make_backend
-from conveyor_ros.hardware import BackendError
 
 SIM = 'conveyor_ros.nodes.simulator'
 DRIVER = 'conveyor_ros.nodes.driver'

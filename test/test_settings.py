@@ -12,8 +12,8 @@ from conveyor_ros import config
 from conveyor_ros.control.law import StateFeedbackSettings
 from conveyor_ros.drive.backend import PROTOCOLS
 from conveyor_ros.drive.bus import BusConfig
-from conveyor_ros.nodes.conveyor_interface import InterfaceSettings, SimulatedTimeSettings
 from conveyor_ros.nodes.driver import DriverSettings
+from conveyor_ros.nodes.node_core import InterfaceSettings, SimulatedTimeSettings
 from conveyor_ros.nodes.pid_controller import PidSettings
 from conveyor_ros.nodes.simulator import SIMULATOR_SETTINGS
 from conveyor_ros.plant.parameters import PlantParameters

@@ -25,9 +25,9 @@ import warnings
 
 import pytest
 
+from conveyor_ros.backend import Health
 from conveyor_ros.drive.backend import load_drive_config
 from conveyor_ros.drive.testing import make_rig, wait_until
-from conveyor_ros.hardware import Health
 
 pytestmark = pytest.mark.timeout(120)
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -302,7 +302,7 @@ def test_node_watchdog_at_its_shipped_limit(request, domain_id):
             Parameter('bus.interface', value='virtual'),
             Parameter('bus.channel', value=bus.channel),
             *[Parameter(f'drive.{name}', value=RELAXED) for name in LIMITS['cia402']]])
-        timeout = node.interface.settings.command_timeout
+        timeout = node.core.settings.command_timeout
         assert timeout == pytest.approx(0.2)  # as shipped
         executor.add_node(node)
 
@@ -332,7 +332,7 @@ def test_node_watchdog_at_its_shipped_limit(request, domain_id):
         stop.clear()
         spinner = threading.Thread(target=spin, daemon=True)
         spinner.start()
-        trip = wait_until(lambda: (t := node.interface.watchdog_trip) and t['time'] > silent_from
+        trip = wait_until(lambda: (t := node.core.watchdog_trip) and t['time'] > silent_from
                           and t, timeout=10.0)
         # the first check past the limit acted: the one before still found the command fresh
         # (however long the machine held the loop between the two: skipped periods, a stall)

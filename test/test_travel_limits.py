@@ -27,7 +27,7 @@ from test_driver_node import rig_factory  # noqa: F401 - the driver rig's fixtur
 
 from conveyor_ros.config import ParameterError
 from conveyor_ros.ctl.status import render
-from conveyor_ros.nodes.conveyor_interface import TRAVEL_OFF, InterfaceSettings
+from conveyor_ros.nodes.node_core import TRAVEL_OFF, InterfaceSettings
 
 pytestmark = pytest.mark.timeout(240)
 SIM = 'conveyor_ros.nodes.simulator'

@@ -24,7 +24,7 @@ from conveyor_ros.plant.backend import SimulatedConveyor
 from conveyor_ros.plant.parameters import PlantParameters
 from conveyor_ros.plant.simulation import MAX_ACTUATION_DELAY
 from conveyor_ros.twin import data, excitation, fit
-from conveyor_ros.twin.simulator import shifted
+from conveyor_ros.twin.replay import shifted
 
 PERIOD = 1e-3
 DELAY = 2  # periods: the rig's of these tests
@@ -165,8 +165,8 @@ def test_the_simulator_node_declares_actuation_delay_and_gives_it_to_its_plant(d
         node = SimulatorNode(context=context,
                              parameter_overrides=[Parameter('actuation_delay', value=3)])
         try:
-            assert node.interface.backend.actuation_delay == 3
-            assert node.interface.backend.status().values['actuation_delay'] == 3
+            assert node.core.backend.actuation_delay == 3
+            assert node.core.backend.status().values['actuation_delay'] == 3
             descriptor = node.describe_parameter('actuation_delay')
             assert descriptor.read_only
             assert (descriptor.integer_range[0].from_value,
@@ -193,7 +193,7 @@ def test_a_bad_actuation_delay_stops_the_simulator_with_one_error_line(launch):
 
 def test_the_command_lines_constants_are_the_simulators():
     from conveyor_ros.cli import twin as cli_twin
-    from conveyor_ros.nodes.conveyor_interface import InterfaceSettings
+    from conveyor_ros.nodes.node_core import InterfaceSettings
     from conveyor_ros.twin import cli
 
     assert cli_twin.MAX_ACTUATION_DELAY == MAX_ACTUATION_DELAY

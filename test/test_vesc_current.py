@@ -8,6 +8,7 @@ import math
 import can
 import pytest
 
+from conveyor_ros.backend import BackendError
 from conveyor_ros.config import ParameterError
 from conveyor_ros.drive.testing import make_rig, vesc_test_config, wait_until
 from conveyor_ros.drive.vesc import (
@@ -18,7 +19,6 @@ from conveyor_ros.drive.vesc import (
     decode_int32_command,
     decode_status,
 )
-from conveyor_ros.hardware import BackendError
 
 pytestmark = pytest.mark.timeout(120)
 

@@ -1,4 +1,4 @@
-"""Layer 2: CAN motor drives behind `conveyor_ros.hardware.ConveyorBackend`. No ROS imports.
+"""Layer 2: CAN motor drives behind `conveyor_ros.backend.ConveyorBackend`. No ROS imports.
 
 * `bus` - `DriveBus`: python-can bus, receive thread, error frames, ENOBUFS retry, reopen.
 * `protocol` - `DriveProtocol` (one small interface) and self-describing config dataclasses.

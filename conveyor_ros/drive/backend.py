@@ -28,12 +28,12 @@ import typing
 
 import yaml
 
+from conveyor_ros.backend import BackendError, ConveyorBackend, Feedback, Health, MotorConstants, Status
 from conveyor_ros.config import ParameterError
 from conveyor_ros.drive.bus import BusConfig, BusFactory, DriveBus
 from conveyor_ros.drive.cia402 import Cia402Config, Cia402Protocol
 from conveyor_ros.drive.protocol import DriveConfig, DriveProtocol, config_from_dict
 from conveyor_ros.drive.vesc import VescConfig, VescProtocol
-from conveyor_ros.hardware import BackendError, ConveyorBackend, Feedback, Health, MotorConstants, Status
 
 logger = logging.getLogger(__name__)
 
@@ -72,7 +72,7 @@ class CanDriveBackend(ConveyorBackend):
         self._load_velocity = 0.0
         self.update_count = 0
         # (update_count, monotonic time its command frame (and SYNC) went out), newest last:
-        # which update's period a feedback sample ends (the timing contract, hardware.py)
+        # which update's period a feedback sample ends (the timing contract, conveyor_ros/backend.py)
         self._sent = collections.deque(maxlen=256)
         #: SCHED_FIFO priority of the bus's threads (receive, heartbeat, the master's own SYNC),
         #: 0 for normal scheduling: the owner's control loop priority (the driver node sets it)

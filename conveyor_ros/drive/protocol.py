@@ -20,8 +20,8 @@ import typing
 
 import can
 
+from conveyor_ros.backend import BackendError
 from conveyor_ros.config import ParameterError, Settings, setting, specs
-from conveyor_ros.hardware import BackendError
 
 __all__ = [
     'BackendError', 'ConfigBase', 'DriveConfig', 'DriveFeedback', 'DriveProtocol', 'param',

@@ -17,12 +17,12 @@ import sys
 from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from std_srvs.srv import Trigger
 
+from ..backend import BackendError, DriveNotFound
 from ..config import ParameterError, Settings, setting, specs
 from ..drive.backend import PROTOCOLS, make_backend
 from ..drive.bus import BusConfig, BusFactory
-from ..hardware import BackendError, DriveNotFound
 from ..realtime import set_fifo
-from .conveyor_interface import ConveyorNodeCore
+from .node_core import ConveyorNodeCore
 from .params import declare, declare_settings
 from .run import reason, run
 
@@ -71,10 +71,10 @@ class DriverNode(LifecycleNode):
         super().__init__(self.NODE_NAME, **node_options)
         self._bus_factory = bus_factory
         self.driver_settings = declare_settings(self, DriverSettings)
-        self.interface = ConveyorNodeCore(self, self._make_backend)
-        self.backend = self.interface.backend
+        self.core = ConveyorNodeCore(self, self._make_backend)
+        self.backend = self.core.backend
         # the bus's threads judge the drive's feedback: as real-time as the loop they serve
-        self.backend.realtime_priority = self.interface.settings.realtime_priority
+        self.backend.realtime_priority = self.core.settings.realtime_priority
         self._active = False
         self._last_error = ''  # why the last transition failed (the services' answer)
         self._not_found = False  # the last configure found no drive at all (DriveNotFound)
@@ -97,7 +97,7 @@ class DriverNode(LifecycleNode):
         # holds: at normal scheduling another process preempting it stalled them past the
         # drive's RPDO deadline (priority inversion). So it runs as the interface's executor
         # thread will (one below the loop) from here on.
-        priority = self.interface.settings.realtime_priority
+        priority = self.core.settings.realtime_priority
         if priority:
             problem = set_fifo(max(1, priority - 1))
             if problem:
@@ -128,7 +128,7 @@ class DriverNode(LifecycleNode):
 
     def halt(self) -> None:
         """On a signal, at once: 0 V from the next control period on (the rest follows)."""
-        self.interface.halt()
+        self.core.halt()
 
     def _make_backend(self, period: float):
         protocol = self.driver_settings.protocol
@@ -162,7 +162,7 @@ class DriverNode(LifecycleNode):
             self._last_error = f'activate failed: {reason(error)}'
             self.get_logger().error(self._last_error)
             return TransitionCallbackReturn.FAILURE
-        self.interface.start()
+        self.core.start()
         self._active = True
         self.get_logger().info('drive enabled at 0 V; control loop running')
         return super().on_activate(state)
@@ -170,7 +170,7 @@ class DriverNode(LifecycleNode):
     def _zero_and_disable(self) -> None:
         """Zero volts first, then disable: on every way out."""
         if self._active:
-            self.interface.stop()
+            self.core.stop()
             self._active = False
         self.backend.deactivate()
 
@@ -230,7 +230,7 @@ class DriverNode(LifecycleNode):
 
     def _on_recover(self, request, response):
         # the interface's travel-limit fault (refused while the load is outside), then the drive's
-        response.success, response.message = self.interface.recover()
+        response.success, response.message = self.core.recover()
         return response
 
 

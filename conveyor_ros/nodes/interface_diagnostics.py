@@ -10,7 +10,7 @@ import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 
 from ..actuation import TORQUE, VOLTAGE
-from ..hardware import Health
+from ..backend import Health
 
 
 class InterfaceDiagnostics:

@@ -1,5 +1,5 @@
 """``ros2 run conveyor_ros simulator``: the conveyor plant in real time behind the shared
-conveyor interface (see ``conveyor_interface``)."""
+conveyor interface (its core: ``node_core``)."""
 from __future__ import annotations
 
 import sys
@@ -9,7 +9,7 @@ from rclpy.node import Node
 from ..plant.backend import SensorModel, SimulatedConveyor
 from ..plant.parameters import PlantParameters
 from ..plant.simulation import SimulationSettings
-from .conveyor_interface import ConveyorNodeCore
+from .node_core import ConveyorNodeCore
 from .params import declare_settings
 from .run import run
 
@@ -24,14 +24,13 @@ class SimulatorNode(Node):
         super().__init__(self.NODE_NAME, **node_options)
         # a travel-limit fault ends once the load is back inside (the belt's springs, a
         # ~/reset): the simulator has no ~/recover
-        self.interface = ConveyorNodeCore(self, self._make_backend,
-                                          travel_limit_clears_inside=True)
+        self.core = ConveyorNodeCore(self, self._make_backend, travel_limit_clears_inside=True)
 
     def start(self) -> None:
         """Run the plant (after construction, so that a signal meanwhile finds a whole node)."""
-        self.interface.backend.activate()
-        self.interface.start()
-        s = self.interface.settings
+        self.core.backend.activate()
+        self.core.start()
+        s = self.core.settings
         self.get_logger().info(
             f'{self.backend_summary} at {s.rate_hz:g} Hz, voltage_limit {s.voltage_limit:g} V, '
             f'command_timeout {s.command_timeout:g} s')
@@ -51,15 +50,15 @@ class SimulatorNode(Node):
 
 
 def _shutdown(node: SimulatorNode) -> None:
-    interface = getattr(node, 'interface', None)
-    if interface is not None:
-        interface.stop()
-        interface.backend.deactivate()
+    core = getattr(node, 'core', None)
+    if core is not None:
+        core.stop()
+        core.backend.deactivate()
 
 
 def main(args=None) -> int:
     return run(SimulatorNode, args, start=SimulatorNode.start,
-               on_signal=lambda node: node.interface.halt(), on_exit=_shutdown)
+               on_signal=lambda node: node.core.halt(), on_exit=_shutdown)
 
 
 if __name__ == '__main__':

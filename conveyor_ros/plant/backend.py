@@ -13,8 +13,8 @@ import math
 
 import numpy as np
 
+from ..backend import ConveyorBackend, Feedback, Health, MotorConstants, Status
 from ..config import INF, ParameterError, Settings, setting, specs
-from ..hardware import ConveyorBackend, Feedback, Health, MotorConstants, Status
 from .parameters import PlantParameters
 from .simulation import InitialState, Plant, SimulationSettings, steps_in
 

@@ -16,7 +16,7 @@ from ..plant.models import StateLayout
 from ..plant.parameters import PlantParameters
 from . import record_format as rf
 from .data import SIGNALS, Record, recorded_delay
-from .simulator import Plan, Simulator, make_plan, whole_records
+from .replay import Plan, Replayer, make_plan, whole_records
 
 PARAMETER_NAMES = rf.TABLE1
 INITIAL_NAMES = ('initial_load_position', 'initial_motor_angle', 'initial_load_velocity',
@@ -183,7 +183,7 @@ class Problem:
                            f'(pass --step)')
         self.delay = 0  # the rig's actuation delay the plan replays, periods (set_delay)
         self.plan: Plan = make_plan(records, self.step)
-        self.sim = Simulator(options.model, base, self.step, options.alpha, options.q)
+        self.sim = Replayer(options.model, base, self.step, options.alpha, options.q)
         self.layout = StateLayout(base.sections)
         self.unknowns = self._unknowns(free)
         self.weights = self._weights()

@@ -33,7 +33,7 @@ from .fit_report import (
     _nrmse_warnings,
     fd_steps,
 )
-from .simulator import cut, whole_records
+from .replay import cut, whole_records
 
 
 class _SingleShooting:

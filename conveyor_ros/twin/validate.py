@@ -19,7 +19,7 @@ import numpy as np
 from ..plant.parameters import PlantParameters
 from .data import LABELS, SIGNALS, UNITS, Record, recorded_delay
 from .fit import initial_state
-from .simulator import Simulator, make_plan, whole_records
+from .replay import Replayer, make_plan, whole_records
 
 
 @dataclasses.dataclass
@@ -42,7 +42,7 @@ def replay(records: list[Record], params: PlantParameters, model: str = 'nonline
            starts: list | None = None, shifts: list[int] | None = None) -> list[Replay]:
     step = float(step or records[0].metadata.get('integration_step') or records[0].period())
     plan = make_plan(records, step, shifts)
-    sim = Simulator(model, params, step, alpha, q)
+    sim = Replayer(model, params, step, alpha, q)
     if starts is None:
         starts = [initial_state(r, params, sim.n_states) for r in records]
     outputs, _ = sim.run([params], np.array(starts)[None], plan, whole_records(plan))

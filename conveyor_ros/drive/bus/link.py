@@ -10,8 +10,8 @@ import threading
 
 import can
 
+from conveyor_ros.backend import BackendError
 from conveyor_ros.drive.bus.config import KERNEL_FILTER_INTERFACES, can_support_problem
-from conveyor_ros.hardware import BackendError
 
 logger = logging.getLogger(__package__)  # one logger for the whole bus, as before the split
 

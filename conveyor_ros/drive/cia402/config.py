@@ -8,9 +8,9 @@ import sys
 
 from canopen import objectdictionary as od
 
+from conveyor_ros.backend import BackendError
 from conveyor_ros.config import ParameterError
 from conveyor_ros.drive.protocol import DriveConfig, param
-from conveyor_ros.hardware import BackendError
 
 #: configurable object data types -> canopen data type codes
 DATA_TYPES = {

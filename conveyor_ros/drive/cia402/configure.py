@@ -33,12 +33,12 @@ import can
 from canopen.profiles.p402 import State402
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
+from conveyor_ros.backend import BackendError, DriveNotFound
 from conveyor_ros.drive.bus import PeriodicSender
 from conveyor_ros.drive.cia402.cyclic import _Expected
 from conveyor_ros.drive.cia402.dictionary import pdo_struct
 from conveyor_ros.drive.cia402.state import NMT_PRE_OPERATIONAL, NMT_START, statusword_state
 from conveyor_ros.drive.cia402.torque_mode import _TorqueSetupError
-from conveyor_ros.hardware import BackendError, DriveNotFound
 
 # the master's one logger, as before the split into modules
 logger = logging.getLogger('conveyor_ros.drive.cia402.master')

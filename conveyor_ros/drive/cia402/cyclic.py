@@ -15,8 +15,8 @@ import typing
 import can
 from canopen.nmt import NMT_STATES
 
+from conveyor_ros.backend import BackendError
 from conveyor_ros.drive.protocol import DriveFeedback
-from conveyor_ros.hardware import BackendError
 
 
 @dataclasses.dataclass(frozen=True)

@@ -27,6 +27,7 @@ import canopen
 from canopen.profiles.p402 import State402
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
+from conveyor_ros.backend import BackendError
 from conveyor_ros.drive.bus import DriveBus, PeriodicSender
 from conveyor_ros.drive.cia402.config import Cia402Config
 from conveyor_ros.drive.cia402.configure import (
@@ -42,7 +43,6 @@ from conveyor_ros.drive.cia402.state_machine import Cia402StateMachine
 from conveyor_ros.drive.cia402.supervision import Cia402Supervision
 from conveyor_ros.drive.cia402.torque_mode import ABORT_NO_OBJECT, OBJECT_NAMES, Cia402TorqueMode
 from conveyor_ros.drive.protocol import DriveFeedback, DriveProtocol
-from conveyor_ros.hardware import BackendError
 
 # the names this module had before the split into mixins, importable from here still
 __all__ = ['ABORT_NO_OBJECT', 'NMT_OPERATIONAL_STATE', 'NMT_PRE_OPERATIONAL_STATE',

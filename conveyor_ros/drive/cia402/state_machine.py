@@ -13,13 +13,13 @@ import can
 from canopen.profiles.p402 import State402
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
+from conveyor_ros.backend import BackendError
 from conveyor_ros.drive.cia402.state import (
     CW_FAULT_RESET,
     FAULT_STATES,
     OFF_STATES,
     statusword_state,
 )
-from conveyor_ros.hardware import BackendError
 
 
 class Cia402StateMachine:

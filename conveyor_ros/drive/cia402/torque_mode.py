@@ -20,9 +20,9 @@ import time
 import can
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
+from conveyor_ros.backend import BackendError
 from conveyor_ros.drive.cia402.dictionary import struct_format
 from conveyor_ros.drive.cia402.state import MODE_CST, SUPPORTED_CST
-from conveyor_ros.hardware import BackendError
 
 # the master's one logger, as before the split into modules
 logger = logging.getLogger('conveyor_ros.drive.cia402.master')

@@ -39,6 +39,7 @@ import time
 
 import can
 
+from conveyor_ros.backend import BackendError, DriveNotFound
 from conveyor_ros.drive.protocol import DriveFeedback, DriveProtocol
 from conveyor_ros.drive.vesc.config import VescConfig
 from conveyor_ros.drive.vesc.frames import (
@@ -52,7 +53,6 @@ from conveyor_ros.drive.vesc.frames import (
     encode_duty,
     scalar_size,
 )
-from conveyor_ros.hardware import BackendError, DriveNotFound
 
 logger = logging.getLogger(__name__)
 

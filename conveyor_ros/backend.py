@@ -1,7 +1,7 @@
-"""The one small interface between the shared ROS node and a conveyor backend.
+"""The backend contract: one small ABC between the shared ROS node and a conveyor backend.
 
 In the spirit of ros2_control's hardware interfaces (and python-can's ``BusABC``): the ROS node
-(`conveyor_ros.nodes.conveyor_interface`) owns topics, services, parameters, limits, watchdog and
+(`conveyor_ros.nodes.node_core`) owns topics, services, parameters, limits, watchdog and
 diagnostics; a backend owns the plant. Two backends implement this: the simulated plant
 (`conveyor_ros.plant.backend.SimulatedConveyor`) and a CAN motor drive
 (`conveyor_ros.drive.backend.CanDriveBackend`). No ROS imports here, so both stay ROS-free.

@@ -3,7 +3,7 @@
 A ``Plan`` puts the samples of one or more records on the grid of integration steps h (sample
 k of a record is at step round(t_k / h), the voltage of sample k is held until the next), and
 ``Segments`` cut it into runs that each start from their own state (one per record for a plain
-simulation, many for multiple shooting). ``Simulator.run`` simulates a batch of parameter sets
+simulation, many for multiple shooting). ``Replayer.run`` simulates a batch of parameter sets
 over those segments, compiled and in parallel (``_batch``): the nonlinear model with the
 plant's RODAS4, the linear and linearized ones with their exact zero-order-hold matrices.
 """
@@ -108,7 +108,7 @@ def cut(plan: Plan, seconds: float) -> Segments:
     return Segments(as_int(begin), as_int(end), as_int(nxt), as_int(rec))
 
 
-class Simulator:
+class Replayer:
     """Runs one model kind (nonlinear, linearized, linear) for many parameter sets at once."""
 
     def __init__(self, model: str, base: PlantParameters, step: float, alpha: float = 0.0,
