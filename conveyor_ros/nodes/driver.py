@@ -67,7 +67,7 @@ class DriverNode(LifecycleNode):
 
     def __init__(self, bus_factory: BusFactory | None = None, **node_options):
         """``bus_factory`` makes the python-can bus (default: ``can.Bus``); tests pass one whose
-        buses fail on demand (``drive.testing.FaultInjector``)."""
+        buses fail on demand (``FaultInjector`` in test/helpers/drive_rigs.py)."""
         super().__init__(self.NODE_NAME, **node_options)
         self._bus_factory = bus_factory
         self.driver_settings = declare_settings(self, DriverSettings)
@@ -156,6 +156,7 @@ class DriverNode(LifecycleNode):
         return TransitionCallbackReturn.SUCCESS
 
     def on_activate(self, state) -> TransitionCallbackReturn:
+        self.core.prepare()  # before the enable: the drive's command deadline runs from there
         try:
             self.backend.activate()
         except BackendError as error:

@@ -127,6 +127,7 @@ class ConveyorNodeCore(CommandIntake, InterfaceDiagnostics):
         self._last_count = 0
         self._skipped = 0  # periods a drive's loop skipped after a stall
         self._thread = None
+        self._prepared = False  # `prepare` done for the next start
         self._monotonic_to_wall = time.time() - time.monotonic()
         self._origin_ns = 0 if self.time_settings.publish_clock else time.time_ns()
         self._log_every = {}
@@ -292,15 +293,28 @@ class ConveyorNodeCore(CommandIntake, InterfaceDiagnostics):
                 f'{f" ({recorder.dropped} records dropped)" if recorder.dropped else ""}')
 
     # ------------------------------------------------------------------ loop
-    def start(self) -> None:
-        """Start the control loop and diagnostics (backend already active)."""
+    def prepare(self) -> None:
+        """The slow part of a start, BEFORE the backend is activated: a full collection holds
+        the GIL for tens of milliseconds, up to 0.13 s on a loaded machine, and once a drive is
+        enabled the bus threads must feed its command deadline (0.1 s as shipped) all along."""
         # The loop thread shares the GIL with the executor; Python's default 5 ms switch interval
         # would let a callback hold the loop off for five periods: 1/20 of a period instead.
         sys.setswitchinterval(min(sys.getswitchinterval(), self.period / 20))
         # What exists now (modules, the node, the plant) lives as long as the process: move it
         # out of the collector's reach, so a full collection stays short inside a period.
+        if self.settings.record_file:
+            # the MCAP writer's import (0.1 s) too, which recording would do after the enable
+            import mcap_ros2.writer  # noqa: F401
         gc.collect()
         gc.freeze()
+        self._prepared = True
+
+    def start(self) -> None:
+        """Start the control loop and diagnostics (backend already active, `prepare` done
+        before it was activated; done here where it was not)."""
+        if not self._prepared:
+            self.prepare()
+        self._prepared = False  # the next start prepares again
         self._start_recording()
         self._running.set()
         self._thread = threading.Thread(target=self._loop, name='conveyor-loop', daemon=True)

@@ -28,6 +28,7 @@ class SimulatorNode(Node):
 
     def start(self) -> None:
         """Run the plant (after construction, so that a signal meanwhile finds a whole node)."""
+        self.core.prepare()
         self.core.backend.activate()
         self.core.start()
         s = self.core.settings
