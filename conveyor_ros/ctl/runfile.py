@@ -10,9 +10,8 @@ import re
 import numpy as np
 
 from ..twin import record_format as rf
+from ..twin.record_reader import MCAP_MAGIC, TOPIC_SETPOINT, RecordReadError, read_mcap
 from .client import CtlError
-
-MCAP_MAGIC = b'\x89MCAP'
 
 
 @dataclasses.dataclass
@@ -45,40 +44,21 @@ def load_run(path: str, torque_constant: float | None = None) -> Run:
     return run
 
 
-def _role(topic: str) -> str:
-    return topic.rstrip('/').split('/')[-1]
+def _has_states(path: str, topics: dict) -> None:
+    if rf.TOPIC_JOINT_STATES not in topics:
+        raise CtlError(f'{path}: no joint_states topic in this MCAP')
 
 
 def _mcap(path: str, torque_constant: float | None) -> Run:
-    from mcap.exceptions import McapError
-    from mcap.reader import make_reader
-    from mcap_ros2.decoder import DecoderFactory
-    wanted = ('joint_states', 'voltage_applied', 'voltage_cmd', 'load_position_setpoint')
-    series = {role: [] for role in wanted}
-    metadata = {}
     try:
-        with open(path, 'rb') as stream:
-            reader = make_reader(stream, decoder_factories=[DecoderFactory()])
-            for entry in reader.iter_metadata():
-                if entry.name == rf.METADATA_NAME:
-                    metadata = rf.decode_metadata(entry.metadata)
-            summary = reader.get_summary()
-            topics = [c.topic for c in (summary.channels.values() if summary else [])
-                      if _role(c.topic) in wanted]
-            if not any(_role(t) == 'joint_states' for t in topics):
-                raise CtlError(f'{path}: no joint_states topic in this MCAP')
-            for _schema, channel, message, decoded in reader.iter_decoded_messages(
-                    topics=topics, log_time_order=True):
-                series[_role(channel.topic)].append((message.log_time, decoded))
-    except McapError as error:
-        raise CtlError(f'{path}: not a readable MCAP file ({error})') from None
-    except (OSError, EOFError, ValueError) as error:
-        raise CtlError(f'{path}: cannot read the MCAP file ({error})') from None
-    states = [m for _, m in series['joint_states']]
+        raw = read_mcap(path, (rf.TOPIC_JOINT_STATES, rf.TOPIC_VOLTAGE_APPLIED,
+                               rf.TOPIC_VOLTAGE_CMD, TOPIC_SETPOINT),
+                        check=lambda topics: _has_states(path, topics))
+    except RecordReadError as error:
+        raise CtlError(str(error)) from None
+    states, metadata, stamps = raw.states, raw.metadata, raw.state_stamp_ns
     motor = str(metadata.get('motor_joint_name', rf.DEFAULT_MOTOR_JOINT))
     load = str(metadata.get('load_joint_name', rf.DEFAULT_LOAD_JOINT))
-    stamps = np.array([m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in states],
-                      dtype=np.int64)
     theta, x_m, effort = (np.full(len(states), np.nan) for _ in range(3))
     for k, m in enumerate(states):
         names = list(m.name)
@@ -87,28 +67,24 @@ def _mcap(path: str, torque_constant: float | None) -> Run:
         theta[k], x_m[k] = m.position[i], m.position[j]
         effort[k] = m.effort[i] if len(m.effort) > i else np.nan
     origin = stamps[0]
-    applied_t = np.array([t for t, _ in series['voltage_applied']], dtype=np.int64)
-    applied_v = np.array([m.data for _, m in series['voltage_applied']], dtype=float)
+    applied_t, applied_v = raw.applied_log_ns, raw.applied
     if len(applied_t):
         index = np.searchsorted(applied_t, stamps, side='right') - 1
         applied = np.where(index >= 0, applied_v[np.maximum(index, 0)], np.nan)
     else:
         applied = np.full(len(states), np.nan)
 
-    def steps(role):
-        items = series[role]
-        if not items:
-            return None
-        return (np.array([(t - origin) * 1e-9 for t, _ in items]),
-                np.array([m.data for _, m in items], dtype=float))
+    def steps(series):
+        log_ns, values = series
+        return ((log_ns - origin) * 1e-9, values) if len(log_ns) else None
     km = torque_constant or metadata.get('torque_constant') or \
         metadata.get('drive.torque_constant')
     has_effort = bool(np.any(np.isfinite(effort)))
     return Run(source=path, time=(stamps - origin) * 1e-9, theta=theta, x_m=x_m,
                voltage_applied=applied,
                current=effort / float(km) if km and has_effort else None,
-               torque=effort if has_effort else None, voltage_cmd=steps('voltage_cmd'),
-               setpoint=steps('load_position_setpoint'), metadata=metadata)
+               torque=effort if has_effort else None, voltage_cmd=steps(raw.voltage_cmd),
+               setpoint=steps(raw.setpoint), metadata=metadata)
 
 
 def _csv(path: str, torque_constant: float | None) -> Run:

@@ -4,8 +4,9 @@
 from sample k to sample k + 1) and the measured signals present, of ``theta`` (rad), ``omega``
 (rad/s), ``current`` (A) and ``x_m`` (m); ``v_m`` (m/s) when recorded, for the initial state.
 
-- MCAP: ``joint_states`` gives the samples (header stamps) and the signals (joints matched by
-  name, from the metadata's ``motor_joint_name``/``load_joint_name`` or ``motor``/``load``;
+- MCAP (read by ``record_reader``): ``joint_states`` gives the samples (header stamps) and
+  the signals (joints matched by name, from the metadata's ``motor_joint_name``/
+  ``load_joint_name`` or ``motor``/``load``;
   current = motor effort / torque_constant, absent when the effort is NaN). The voltage held
   *after* sample k is the ``voltage_applied`` of period k + 1 (a period's applied voltage leads
   to the state published with it). The metadata says which plant produced the file.
@@ -30,6 +31,7 @@ import numpy as np
 
 from ..errors import ConveyorError
 from . import record_format as rf
+from .record_reader import MCAP_MAGIC, RecordReadError, read_mcap
 
 SIGNALS = ('theta', 'omega', 'current', 'x_m')
 UNITS = {'theta': 'rad', 'omega': 'rad/s', 'current': 'A', 'x_m': 'm', 'v_m': 'm/s',
@@ -38,7 +40,6 @@ LABELS = {'theta': 'motor angle theta', 'omega': 'motor velocity omega',
           'current': 'armature current i_a', 'x_m': 'load position x_m',
           'voltage': 'voltage V'}
 CSV_ALIASES = {'i_a': 'current', 'v': 'voltage', 't': 'time'}
-MCAP_MAGIC = b'\x89MCAP'
 
 
 class DataError(ConveyorError, ValueError):
@@ -69,21 +70,6 @@ class Record:
     def period(self) -> float:
         """Median sample interval, s."""
         return float(np.median(np.diff(self.time)))
-
-
-def _io_delays(array) -> list[int]:
-    """The measured io_delay values (>= 0) of a recorded DiagnosticArray."""
-    out = []
-    for status in array.status:
-        for kv in status.values:
-            if kv.key == 'io_delay':
-                try:
-                    value = int(kv.value)
-                except ValueError:
-                    continue
-                if value >= 0:
-                    out.append(value)
-    return out
 
 
 def recorded_delay(record: Record) -> int:
@@ -210,62 +196,40 @@ def _is_number(text: str) -> bool:
 
 
 # ------------------------------------------------------------------ MCAP
+def _check_topics(path: str, topics: dict) -> None:
+    """One conveyor per file, and the two topics the fit needs."""
+    for role, names in topics.items():
+        if role in rf.TOPIC_TYPES and len(names) > 1:
+            raise DataError(f'{path}: several {role} topics ({", ".join(names)}): '
+                            f'record one conveyor per file')
+    for role in (rf.TOPIC_JOINT_STATES, rf.TOPIC_VOLTAGE_APPLIED):
+        if role not in topics:
+            raise DataError(f'{path}: no {role} topic: the fit needs '
+                            f'{rf.TOPIC_JOINT_STATES} and {rf.TOPIC_VOLTAGE_APPLIED}')
+
+
 def _load_mcap(path: str, torque_constant: float | None) -> Record:
-    from mcap.exceptions import McapError
-    from mcap.reader import make_reader
-    from mcap_ros2.decoder import DecoderFactory
     try:
-        with open(path, 'rb') as stream:
-            reader = make_reader(stream, decoder_factories=[DecoderFactory()])
-            metadata = {}
-            for entry in reader.iter_metadata():
-                if entry.name == rf.METADATA_NAME:
-                    metadata = rf.decode_metadata(entry.metadata)
-            summary = reader.get_summary()
-            roles = {}
-            for channel in (summary.channels.values() if summary else []):
-                role = rf.topic_role(channel.topic)
-                if role:
-                    roles.setdefault(role, []).append(channel.topic)
-            for role, topics in roles.items():
-                if len(topics) > 1:
-                    raise DataError(f'{path}: several {role} topics ({", ".join(topics)}): '
-                                    f'record one conveyor per file')
-            for role in (rf.TOPIC_JOINT_STATES, rf.TOPIC_VOLTAGE_APPLIED):
-                if role not in roles:
-                    raise DataError(f'{path}: no {role} topic: the fit needs '
-                                    f'{rf.TOPIC_JOINT_STATES} and {rf.TOPIC_VOLTAGE_APPLIED}')
-            topics = [roles[rf.TOPIC_JOINT_STATES][0], roles[rf.TOPIC_VOLTAGE_APPLIED][0]]
-            diagnostics = roles.get(rf.TOPIC_DIAGNOSTICS, [])[:1]
-            states, applied, logs, io_delays = [], [], [], []
-            for _schema, channel, message, decoded in reader.iter_decoded_messages(
-                    topics=topics + diagnostics, log_time_order=True):
-                if channel.topic == topics[0]:
-                    states.append(decoded)
-                    logs.append(message.log_time)
-                elif channel.topic == topics[1]:
-                    applied.append((message.log_time, decoded.data))
-                else:
-                    io_delays += _io_delays(decoded)
-    except McapError as error:
-        raise DataError(f'{path}: not a readable MCAP file ({error})') from None
-    except (OSError, EOFError) as error:
-        raise DataError(f'{path}: cannot read the MCAP file ({error})') from None
-    if not states or not applied:
-        raise DataError(f'{path}: {len(states)} {rf.TOPIC_JOINT_STATES} and {len(applied)} '
+        raw = read_mcap(path, (rf.TOPIC_JOINT_STATES, rf.TOPIC_VOLTAGE_APPLIED,
+                               rf.TOPIC_DIAGNOSTICS),
+                        check=lambda topics: _check_topics(path, topics))
+    except RecordReadError as error:
+        raise DataError(str(error)) from None
+    states, metadata = raw.states, raw.metadata
+    if not states or not len(raw.applied):
+        raise DataError(f'{path}: {len(states)} {rf.TOPIC_JOINT_STATES} and {len(raw.applied)} '
                         f'{rf.TOPIC_VOLTAGE_APPLIED} messages: needs both')
-    if io_delays:  # what the node measured while it recorded (its median)
-        metadata = dict(metadata, io_delay=int(np.median(io_delays)))
+    if raw.io_delays:  # what the node measured while it recorded (its median)
+        metadata = dict(metadata, io_delay=int(np.median(raw.io_delays)))
     motor = str(metadata.get('motor_joint_name', rf.DEFAULT_MOTOR_JOINT))
     load_joint = str(metadata.get('load_joint_name', rf.DEFAULT_LOAD_JOINT))
     # the simulator's Table 1 value, or the driver's drive.torque_constant (its effort = K_m i_a)
     km = metadata.get('torque_constant', metadata.get('drive.torque_constant', torque_constant))
-    stamps = np.empty(len(states), dtype=np.int64)
+    stamps, logs = raw.state_stamp_ns, raw.state_log_ns
     columns = {name: np.full(len(states), np.nan) for name in
                ('theta', 'omega', 'effort', 'x_m', 'v_m')}
     has = {'motor': False, 'load': False}
     for k, msg in enumerate(states):
-        stamps[k] = msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
         names = list(msg.name)
         for joint, fields in ((motor, ('theta', 'omega', 'effort')), (load_joint, ('x_m', 'v_m'))):
             if joint not in names:
@@ -285,9 +249,7 @@ def _load_mcap(path: str, torque_constant: float | None) -> Record:
     # that ended at that sample (the timing contract, docs/interface.md): there the signals
     # are interpolated from their sample times onto a grid at the rate, and the voltage over
     # (sample j-1, sample j] is the one logged with sample j (after a stall: see below).
-    logs = np.array(logs, dtype=np.int64)
-    applied_times = np.array([t for t, _ in applied], dtype=np.int64)
-    applied_values = np.array([v for _, v in applied], dtype=float)
+    applied_times, applied_values = raw.applied_log_ns, raw.applied
     # the voltage logged with each state: the latest voltage_applied logged up to its log time
     # (the recorder logs both with the period's time)
     index = np.searchsorted(applied_times, logs, side='right') - 1
