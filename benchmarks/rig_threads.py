@@ -12,6 +12,7 @@ CPU (``time.thread_time``) spent in ``cycle()``, in ``publish_state()`` (rclpy m
 publish) and in the backend's calls (the drive layer: write, update, read, applied_voltage,
 fault). The loop thread's CPU outside ``cycle()`` is its pacing: the sleep and the spin before
 each deadline. Environment: ``SPIN_MARGIN=0`` runs the loop without that spin (sleep only),
+``SPIN_QUANTILE=q`` with the margin following another quantile of the oversleep,
 ``YAPPI=1`` adds a yappi profile (CPU clock, every thread; yappi is not a requirement: pip
 install it to use this) of the 40 functions with the most time in each thread. The wrappers
 measure from outside: nothing in the node or the drive layer is changed.
@@ -60,6 +61,8 @@ def main() -> None:
     from conveyor_ros.nodes import node_core
     if os.environ.get('SPIN_MARGIN') is not None:
         node_core.SPIN_MARGIN = float(os.environ['SPIN_MARGIN'])
+    if os.environ.get('SPIN_QUANTILE') is not None:
+        node_core.SPIN_QUANTILE = float(os.environ['SPIN_QUANTILE'])
     spent = {'cycle': 0.0, 'publish_state': 0.0, 'backend': 0.0}
     cycles = [0]
 

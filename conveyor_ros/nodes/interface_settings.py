@@ -109,12 +109,12 @@ class SimulatedTimeSettings(Settings):
 JOINT_NAMES = ('motor_joint_name', 'load_joint_name')
 SPIN_MARGIN = 0.0002  # s: the longest the loop spins before a deadline
 # The loop sleeps until deadline - margin, then spins to the deadline. The margin follows this
-# quantile of the kernel's oversleep (measured every period), so most wake-ups land just before
-# the deadline: lateness stays at the machine's noise, and the spin costs tens of us a period,
-# not a fixed 0.2 ms (a fifth of a core at 1 kHz).
-# 0.98: on the shared 2-core VM this kept lateness p99 below a bare SCHED_FIFO sleep loop's
-# (0.95 did not always), for a few % of a core more than 0.95 (0.99: more again)
-SPIN_QUANTILE = 0.98
+# quantile of the kernel's oversleep (measured every period): the median. Half the wake-ups then
+# land before the deadline and spin a few us; the late half is as late as a bare sleep loop's
+# less the median (lateness p99 at or below the bare SCHED_FIFO loop's). A high quantile bought
+# little more: on this VM the oversleep's median is ~26 us and its p98 ~180 us, so 0.98 spun
+# ~150 us a period, a tenth of a core at 1 kHz (node_timing: the simulator's CPU 23 % -> 12 %).
+SPIN_QUANTILE = 0.5
 SPIN_STEP = 2e-6  # s: the margin's step towards that quantile (a stochastic-approximation step)
 LATENESS_WINDOW = 2000  # cycles kept for the lateness percentiles in diagnostics
 SENSOR_QOS = 10
