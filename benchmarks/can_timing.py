@@ -6,7 +6,7 @@
 Printed per protocol (no floors, no asserts; the figures are this machine's, which is shared):
 
 1. Command-to-feedback round trip (median, p99) through `CanDriveBackend` and the drive emulator
-   in this process (ROS-free layer, the same pairing as conveyor_ros/drive/testing.py), the
+   in this process (ROS-free layer, the same pairing as test/helpers/drive_rigs.py), the
    backend driven like the node at 1 kHz (write, update(1 ms), read every millisecond).
    Definition: t0 = `time.monotonic()` just before ``backend.write(v); backend.update(0.001)``
    (the command frame leaves the backend in update); t1 = the time the backend's receive thread
@@ -68,6 +68,7 @@ import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
+# ros_helpers (and drive_rigs, which drive_rig.py uses) live in test/helpers, outside the package
 sys.path.insert(0, os.path.join(ROOT, 'test', 'helpers'))
 sys.path.insert(0, os.path.join(ROOT, 'test', 'scenarios'))
 
@@ -163,7 +164,7 @@ def load_percent(fps: float, n: int, extended: bool) -> float:
 # in-process rig ------------------------------------------------------------------------------
 def drive_config(protocol: str, mode: str | None = None):
     """Default feedback rates; only the supervision timeouts get room for this shared
-    machine's stalls (as conveyor_ros/drive/testing.py does), so a stall does not fault: a
+    machine's stalls (as test/helpers/drive_rigs.py does), so a stall does not fault: a
     stall longer than 3 feedback periods (15 ms / 30 ms) would latch a stale-feedback fault
     (0 V, release) and end the measurement, so 50 periods here."""
     if protocol == 'cia402':

@@ -5,10 +5,10 @@ import threading
 
 import can
 import pytest
+from drive_rigs import FaultInjector, unique_channel, wait_until
 
 from conveyor_ros.backend import BackendError
 from conveyor_ros.drive.bus import BusConfig, DriveBus, PeriodicSender, make_error_frame
-from conveyor_ros.drive.testing import FaultInjector, unique_channel, wait_until
 
 pytestmark = pytest.mark.timeout(60)
 

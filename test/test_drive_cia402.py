@@ -3,18 +3,12 @@ import math
 import time
 
 import pytest
+from drive_rigs import PERIOD, cia402_test_config, make_rig, unique_channel, wait_until
 
 from conveyor_ros.backend import BackendError, Health
 from conveyor_ros.drive.backend import make_backend
 from conveyor_ros.drive.bus import BusConfig
 from conveyor_ros.drive.emulation import EMCY_CURRENT, EMCY_HEARTBEAT, ERR_COMMUNICATION
-from conveyor_ros.drive.testing import (
-    PERIOD,
-    cia402_test_config,
-    make_rig,
-    unique_channel,
-    wait_until,
-)
 
 pytestmark = pytest.mark.timeout(120)
 

@@ -20,7 +20,7 @@ SCRIPT = textwrap.dedent('''
     import json, signal, subprocess, sys, time
     from conveyor_ros.drive.backend import make_backend
     from conveyor_ros.drive.bus import BusConfig
-    from conveyor_ros.drive.testing import cia402_test_config, vesc_test_config
+    from drive_rigs import cia402_test_config, vesc_test_config
 
     protocol = sys.argv[1]
     group = '239.74.163.2'
@@ -70,7 +70,8 @@ SCRIPT = textwrap.dedent('''
 def test_backend_and_emulator_in_two_processes(protocol, tmp_path):
     script = tmp_path / 'crossprocess.py'
     script.write_text(SCRIPT)
-    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get('PYTHONPATH', ''))
+    path = os.pathsep.join([str(ROOT), str(ROOT / 'test' / 'helpers'), os.environ.get('PYTHONPATH', '')])
+    env = dict(os.environ, PYTHONPATH=path)  # test/helpers: the script's drive_rigs
     # lo up and a multicast route on it: the namespace's only network
     shell = (f'ip link set lo up && ip route add 224.0.0.0/4 dev lo && '
              f'exec {sys.executable} {script} {protocol}')

@@ -12,6 +12,7 @@ import pathlib
 
 import pytest
 import yaml
+from drive_rigs import PERIOD, TICK, cia402_test_config, make_rig, unique_channel, wait_until
 
 from conveyor_ros import config as settings
 from conveyor_ros.backend import BackendError, Health
@@ -20,14 +21,6 @@ from conveyor_ros.drive.bus import BusConfig
 from conveyor_ros.drive.cia402 import Cia402Config
 from conveyor_ros.drive.cia402.state import MODE_CST, MODE_VOLTAGE
 from conveyor_ros.drive.emulation import make_emulator, make_plant
-from conveyor_ros.drive.testing import (
-    PERIOD,
-    TICK,
-    cia402_test_config,
-    make_rig,
-    unique_channel,
-    wait_until,
-)
 
 pytestmark = pytest.mark.timeout(180)
 ROOT = pathlib.Path(__file__).resolve().parents[1]

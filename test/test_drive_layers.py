@@ -1,7 +1,8 @@
 """The drive layer's import rules, read from the source (``ast``) and checked in a fresh
 interpreter: nothing in conveyor_ros/drive imports ROS or the node layer, and an emulator uses
 its protocol's config / frame / object-dictionary / state modules, never the protocol's master
-(nor a package ``__init__`` that loads the master)."""
+(nor a package ``__init__`` that loads the master). The drive test rigs
+(test/helpers/drive_rigs.py) keep to the same rule: tests and benchmarks use them without ROS."""
 import ast
 import importlib.util
 import json
@@ -14,6 +15,7 @@ import pytest
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 DRIVE = ROOT / 'conveyor_ros' / 'drive'
 EMULATION = DRIVE / 'emulation'
+RIGS = ROOT / 'test' / 'helpers' / 'drive_rigs.py'
 #: what an emulator must not import: the masters, the packages that load them, the backend
 MASTERS = ('conveyor_ros.drive.cia402.master', 'conveyor_ros.drive.vesc.master',
            'conveyor_ros.drive.cia402', 'conveyor_ros.drive.vesc', 'conveyor_ros.drive.backend')
@@ -78,6 +80,10 @@ def test_no_drive_module_imports_ros_or_the_nodes(path):
     assert under(imported_modules(path), NOT_BELOW_NODES) == []
 
 
+def test_the_drive_rigs_import_no_ros_nor_the_nodes():
+    assert under(imported_modules(RIGS), NOT_BELOW_NODES) == []
+
+
 @pytest.mark.parametrize('path', sorted(EMULATION.glob('*.py')), ids=module_name)
 def test_an_emulator_never_imports_a_master(path):
     if path.name == '__init__.py':  # make_emulator and the re-exports: emulation's own modules
@@ -103,14 +109,15 @@ def test_the_parser_sees_a_master_import():
 
 
 def test_importing_every_drive_module_loads_no_ros():
-    """In a fresh interpreter: the whole drive layer (protocols, emulators, CLI, test rigs)
-    imports without rclpy or the node layer being loaded."""
+    """In a fresh interpreter: the whole drive layer (protocols, emulators, CLI) and the test
+    rigs (test/helpers/drive_rigs.py) import without rclpy or the node layer being loaded."""
     code = ('import importlib, json, sys\n'
+            'sys.path.insert(1, "test/helpers")\n'
             'for name in sys.argv[1:]:\n'
             '    importlib.import_module(name)\n'
             'print(json.dumps(sorted(m for m in sys.modules if m.split(".")[0] in '
             '("rclpy", "rosidl_runtime_py") or m.startswith("conveyor_ros.nodes"))))\n')
-    modules = [module_name(p) for p in drive_modules()]
+    modules = [module_name(p) for p in drive_modules()] + [RIGS.stem]
     done = subprocess.run([sys.executable, '-c', code, *modules], cwd=str(ROOT),
                           capture_output=True, text=True, timeout=50)
     assert done.returncode == 0, done.stderr

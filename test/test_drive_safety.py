@@ -11,13 +11,13 @@ import time
 
 import can
 import pytest
+from drive_rigs import cia402_test_config, make_rig, unique_channel, wait_until
 
 from conveyor_ros.backend import BackendError, Health
 from conveyor_ros.drive.backend import make_backend
 from conveyor_ros.drive.bus import BusConfig, DriveBus, receive_time
 from conveyor_ros.drive.cia402 import config as cia402_config
 from conveyor_ros.drive.emulator_cli import main as emulator_main
-from conveyor_ros.drive.testing import cia402_test_config, make_rig, unique_channel, wait_until
 from conveyor_ros.drive.vesc import (
     Packet,
     VescConfig,

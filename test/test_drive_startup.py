@@ -6,9 +6,9 @@ import threading
 import time
 
 import pytest
+from drive_rigs import cia402_test_config, make_rig, wait_until
 
 from conveyor_ros.backend import Health
-from conveyor_ros.drive.testing import cia402_test_config, make_rig, wait_until
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -103,11 +103,12 @@ def test_waiting_for_a_drive_that_comes_up_later(request):
 def test_an_sdo_abort_at_configure_names_the_object_and_the_parameter(request, tmp_path):
     """A CiA 402 drive without the vendor voltage object (0x2000 here): the error names the
     object and the parameter that chose it, in one line."""
+    from drive_rigs import unique_channel
+
     from conveyor_ros.backend import BackendError
     from conveyor_ros.drive.backend import make_backend
     from conveyor_ros.drive.bus import BusConfig
     from conveyor_ros.drive.emulation import make_emulator, make_plant
-    from conveyor_ros.drive.testing import unique_channel
 
     eds = (pathlib.Path(__file__).resolve().parents[1] / 'config' / 'cia402_drive.eds').read_text()
     start = eds.index('[2000]')

@@ -12,9 +12,9 @@ import time
 
 import can
 import pytest
+from drive_rigs import PERIOD, cia402_test_config, make_rig, wait_until
 
 from conveyor_ros.backend import Health
-from conveyor_ros.drive.testing import PERIOD, cia402_test_config, make_rig, wait_until
 
 pytestmark = pytest.mark.timeout(120)
 SYNC, RPDO1 = 0x080, 0x201

@@ -4,17 +4,11 @@ import time
 
 import can
 import pytest
+from drive_rigs import PERIOD, make_rig, unique_channel, vesc_test_config, wait_until
 
 from conveyor_ros.backend import BackendError, Health
 from conveyor_ros.drive.backend import make_backend
 from conveyor_ros.drive.bus import BusConfig
-from conveyor_ros.drive.testing import (
-    PERIOD,
-    make_rig,
-    unique_channel,
-    vesc_test_config,
-    wait_until,
-)
 from conveyor_ros.drive.vesc import (
     Packet,
     VescConfig,

@@ -5,10 +5,10 @@ stall would stand still under a held voltage in the record, which no model can f
 import time
 
 import pytest
+from drive_rigs import unique_channel, wait_until
 
 from conveyor_ros.drive.bus import BusConfig
 from conveyor_ros.drive.emulation import make_emulator, make_plant
-from conveyor_ros.drive.testing import unique_channel, wait_until
 
 pytestmark = pytest.mark.timeout(60)
 RATE = 500.0  # Hz: the emulator's steps

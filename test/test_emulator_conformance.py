@@ -16,12 +16,12 @@ import canopen
 import pytest
 from canopen.profiles.p402 import BaseNode402, State402
 from canopen.sdo.exceptions import SdoAbortedError, SdoCommunicationError
+from drive_rigs import unique_channel, wait_until
 
 from conveyor_ros.drive.bus import BusConfig
 from conveyor_ros.drive.cia402.config import Cia402Config
 from conveyor_ros.drive.cia402.state import MODE_CST, MODE_VOLTAGE
 from conveyor_ros.drive.emulation import EMCY_CURRENT, Cia402DriveEmulator, make_plant
-from conveyor_ros.drive.testing import unique_channel, wait_until
 
 pytestmark = pytest.mark.timeout(60)
 

@@ -24,10 +24,10 @@ import time
 import warnings
 
 import pytest
+from drive_rigs import make_rig, wait_until
 
 from conveyor_ros.backend import Health
 from conveyor_ros.drive.backend import load_drive_config
-from conveyor_ros.drive.testing import make_rig, wait_until
 
 pytestmark = pytest.mark.timeout(120)
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -273,13 +273,13 @@ def test_node_watchdog_at_its_shipped_limit(request, domain_id):
     """The controller falls silent (no 0 V, as a crashed one): the driver node's watchdog
     (``command_timeout``, 0.2 s shipped) applies 0 V, and the drive stops applying."""
     import rclpy
+    from drive_rigs import unique_channel
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.parameter import Parameter
     from std_msgs.msg import Float64
 
     from conveyor_ros.drive.bus import BusConfig
     from conveyor_ros.drive.emulation import make_emulator, make_plant
-    from conveyor_ros.drive.testing import unique_channel
     from conveyor_ros.nodes.driver import DriverNode
 
     config = shipped('cia402', ())  # the drive's watchdogs relaxed: the node's under test

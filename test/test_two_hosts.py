@@ -1,6 +1,6 @@
-"""Driver and controller on two hosts (issue 19 item 5): the rig host runs `drive_emulator` and
-`driver` (config/drive_cia402.yaml at 200 Hz), the controller host `state_feedback_controller`
-(the design for the driver) and `conveyorctl status`, and the two meet over a network link only.
+"""Driver and controller must work on two hosts joined by nothing but a network link: the rig host
+runs `drive_emulator` and `driver` (config/drive_cia402.yaml at 200 Hz), the controller host
+`state_feedback_controller` (the design for the driver) and `conveyorctl status`.
 
 The two hosts are two private network namespaces (``unshare -n``) that this test makes, joined by
 a veth pair the rig host creates (``test/scenarios/two_hosts_scenario.py``): ``va`` 10.231.7.1/24

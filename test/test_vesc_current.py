@@ -7,10 +7,10 @@ import math
 
 import can
 import pytest
+from drive_rigs import make_rig, vesc_test_config, wait_until
 
 from conveyor_ros.backend import BackendError
 from conveyor_ros.config import ParameterError
-from conveyor_ros.drive.testing import make_rig, vesc_test_config, wait_until
 from conveyor_ros.drive.vesc import (
     Packet,
     VescConfig,

@@ -7,5 +7,6 @@
 * `backend` - `CanDriveBackend` and the `make_backend(protocol, bus_config, drive_config)` factory.
 * `emulation` - emulated drives driving the plant, one module per protocol, beside the masters
   (they share the protocols' config / frame / state modules, never a master); `emulator_cli` -
-  the ``drive_emulator`` executable; `testing` - test rigs and the `FaultInjector` bus double.
+  the ``drive_emulator`` executable. (The test rigs and the `FaultInjector` bus double live in
+  test/helpers/drive_rigs.py, outside the package.)
 """

@@ -21,12 +21,12 @@ import threading
 import time
 
 import _paths  # noqa: E402, F401  (sys.path: the repository, test/helpers)
+from drive_rigs import FaultInjector  # noqa: E402
 from std_msgs.msg import Float64  # noqa: E402
 
 from conveyor_ros.drive.bus import BusConfig  # noqa: E402
 from conveyor_ros.drive.cia402 import Cia402Config  # noqa: E402
 from conveyor_ros.drive.emulation import make_emulator, make_plant  # noqa: E402
-from conveyor_ros.drive.testing import FaultInjector  # noqa: E402
 from conveyor_ros.nodes import driver  # noqa: E402
 
 INJECTOR = FaultInjector()

@@ -2,9 +2,10 @@
 private bus, and `FaultInjector`, a bus factory whose buses can report a full transmit queue
 (ENOBUFS) or vanish (ENODEV).
 
-Used by test/test_drive_*.py and handy in a Python shell. Timing is generous on purpose (heartbeat
-and staleness limits of hundreds of ms): tests check behaviour, never speed, and must pass on a
-loaded machine. No ROS imports.
+Used by test/test_drive_*.py and test/scenarios/drive_rig.py (test/helpers is on their sys.path:
+test/conftest.py, test/scenarios/_paths.py); not part of the installed package. Timing is generous
+on purpose (heartbeat and staleness limits of hundreds of ms): tests check behaviour, never speed,
+and must pass on a loaded machine. No ROS imports.
 """
 from __future__ import annotations
 
