@@ -44,7 +44,7 @@ run: $(STAMP)
 	  $(PY) -m conveyor_ros.nodes.pid_controller --ros-args --params-file $(PARAMS) & pids="$$pids $$!"; \
 	fi; \
 	if [ "$(SCOPE)" = 1 ]; then \
-	  $(PY) -m conveyor_ros.ctl.cli scope --port $(SCOPE_PORT) & pids="$$pids $$!"; \
+	  $(PY) -m conveyor_ros.conveyorctl.cli scope --port $(SCOPE_PORT) & pids="$$pids $$!"; \
 	fi; \
 	trap 'kill -INT $$pids 2>/dev/null; wait' EXIT; \
 	$(PY) -m conveyor_ros.nodes.simulator --ros-args --params-file $(PARAMS)

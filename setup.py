@@ -13,8 +13,8 @@ setup(
         ('share/' + PACKAGE, ['package.xml']),
         ('share/' + PACKAGE + '/config', glob('config/*')),
         # conveyorctl scope's page and uPlot (with its LICENCE), for an installed (colcon) copy
-        ('share/' + PACKAGE + '/static', glob('conveyor_ros/ctl/static/*.*')),
-        ('share/' + PACKAGE + '/static/uplot', glob('conveyor_ros/ctl/static/uplot/*')),
+        ('share/' + PACKAGE + '/static', glob('conveyor_ros/conveyorctl/static/*.*')),
+        ('share/' + PACKAGE + '/static/uplot', glob('conveyor_ros/conveyorctl/static/uplot/*')),
     ],
     install_requires=['setuptools'],
     zip_safe=True,
@@ -33,7 +33,7 @@ setup(
             'drive_emulator = conveyor_ros.drive.emulator_cli:main',
             'driver = conveyor_ros.nodes.driver:main',
             'play = conveyor_ros.nodes.play:main',
-            'conveyorctl = conveyor_ros.ctl.cli:main',
+            'conveyorctl = conveyor_ros.conveyorctl.cli:main',
         ],
     },
 )

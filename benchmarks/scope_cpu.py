@@ -113,8 +113,8 @@ def main() -> int:
     domain = 101 + new_domain_id() % 100  # beside the tests' 1..100, so a run beside them stays apart
     port = free_port()
     sim = NodeProcess('conveyor_ros.nodes.simulator', domain, params={'rate_hz': 1000.0})
-    scope = subprocess.Popen([sys.executable, '-m', 'conveyor_ros.ctl.cli', 'scope', '--port',
-                              str(port)], env=ros_env(domain), cwd=ROOT,
+    scope = subprocess.Popen([sys.executable, '-m', 'conveyor_ros.conveyorctl.cli', 'scope',
+                              '--port', str(port)], env=ros_env(domain), cwd=ROOT,
                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         line = scope.stdout.readline()

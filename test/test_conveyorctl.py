@@ -26,7 +26,7 @@ from test_driver_node import (
 from conveyor_ros.drive.cia402.state import FAULT_STATES
 
 SIM = 'conveyor_ros.nodes.simulator'
-CTL = [sys.executable, '-m', 'conveyor_ros.ctl.cli']
+CTL = [sys.executable, '-m', 'conveyor_ros.conveyorctl.cli']
 STARTUP = 40.0
 pytestmark = pytest.mark.timeout(240)
 
@@ -539,7 +539,7 @@ def test_serialized_joint_states_read_as_rclpy_reads_them():
     from rclpy.serialization import serialize_message
     from sensor_msgs.msg import JointState
 
-    from conveyor_ros.ctl.samples import joint_state_of, parse_float64, parse_joint_state
+    from conveyor_ros.conveyorctl.samples import joint_state_of, parse_float64, parse_joint_state
     for frame, names, values in (('', ['motor', 'load'], [1.5, -0.25]), ('abc', ['m'], [2.0]),
                                  ('frame_id', ['a' * 7, 'bb', 'c'], [1e-9, 3.0, -7.5]),
                                  ('x', [], [])):
@@ -556,7 +556,7 @@ def test_serialized_joint_states_read_as_rclpy_reads_them():
 
 
 def test_ring_keeps_the_newest_rows_in_order():
-    from conveyor_ros.ctl.samples import Ring
+    from conveyor_ros.conveyorctl.samples import Ring
     ring = Ring(5, width=2)
     for start in range(0, 12, 3):
         ring.extend(np.array([[t, 10 * t] for t in range(start, start + 3)], dtype=float))
@@ -570,7 +570,7 @@ def test_a_signal_that_lands_inside_rclpy_still_counts_as_the_stop():
     """pybind11 turns the handler's KeyboardInterrupt into a RuntimeError when SIGINT lands while
     rclpy's C++ converts a message (seen: `conveyorctl voltage` exited 1 with that traceback
     after Ctrl-C, though its 0 V went out). After a stop signal, any error is that stop."""
-    from conveyor_ros.ctl.client import install_interrupt_handlers, stopped_by_signal
+    from conveyor_ros.conveyorctl.client import install_interrupt_handlers, stopped_by_signal
     previous = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
     converted = RuntimeError("Unable to convert call argument '0' to Python object")
     try:

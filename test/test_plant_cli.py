@@ -156,7 +156,7 @@ def test_unparseable_voltage_csv(tmp_path):
 #: what the plant layer must not load at all
 HEAVY = ('scipy.signal', 'matplotlib', 'numba', 'conveyor_ros.twin', 'conveyor_ros.control')
 ABOVE_PLANT = ('conveyor_ros.twin', 'conveyor_ros.control', 'conveyor_ros.cli',
-               'conveyor_ros.nodes', 'conveyor_ros.drive', 'conveyor_ros.ctl')
+               'conveyor_ros.nodes', 'conveyor_ros.drive', 'conveyor_ros.conveyorctl')
 
 
 def loaded_after(code: str, prefixes: tuple) -> list:

@@ -53,7 +53,7 @@ class Scope:
 
     def __init__(self, domain: int, port: int):
         self.process = subprocess.Popen(
-            [sys.executable, '-m', 'conveyor_ros.ctl.cli', 'scope', '--port', str(port)],
+            [sys.executable, '-m', 'conveyor_ros.conveyorctl.cli', 'scope', '--port', str(port)],
             env=ros_env(domain), cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
             text=True)
         self.first = self.process.stdout.readline()
@@ -198,7 +198,7 @@ class Commander:
 
     def __init__(self, rig, volts: float):
         self.process = subprocess.Popen(
-            [sys.executable, '-m', 'conveyor_ros.ctl.cli', 'voltage', str(volts)],
+            [sys.executable, '-m', 'conveyor_ros.conveyorctl.cli', 'voltage', str(volts)],
             env=ros_env(rig.domain), cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
             text=True)
         self.output = []
@@ -232,7 +232,7 @@ class Commander:
 
 def _stop_recording(rig, path: str):
     """The node closes its record_file; what it recorded, read as conveyorctl plot reads it."""
-    from conveyor_ros.ctl.runfile import load_run
+    from conveyor_ros.conveyorctl.runfile import load_run
     rig.set_parameter('record_file', '')
     return load_run(path)
 

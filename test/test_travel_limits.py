@@ -26,13 +26,13 @@ from std_srvs.srv import Trigger
 from test_driver_node import rig_factory  # noqa: F401 - the driver rig's fixture
 
 from conveyor_ros.config import ParameterError
-from conveyor_ros.ctl.status import render
+from conveyor_ros.conveyorctl.status import render
 from conveyor_ros.nodes.node_core import TRAVEL_OFF, InterfaceSettings
 
 pytestmark = pytest.mark.timeout(240)
 SIM = 'conveyor_ros.nodes.simulator'
 DRIVER = 'conveyor_ros.nodes.driver'
-CTL = [sys.executable, '-m', 'conveyor_ros.ctl.cli']
+CTL = [sys.executable, '-m', 'conveyor_ros.conveyorctl.cli']
 STARTUP = 60.0
 
 

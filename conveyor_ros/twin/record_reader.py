@@ -5,8 +5,8 @@ the metadata, the ``joint_states`` messages with their log times and header stam
 ``voltage_applied``, ``voltage_cmd`` and ``load_position_setpoint`` with their log times, the
 ``io_delay`` values of the ``/diagnostics``. What a series means is left to the caller:
 ``twin.data`` puts the samples on a grid under the timing contract for the fit,
-``conveyorctl plot`` (``ctl.runfile``) shows them as they are. A file that cannot be read is a
-``RecordReadError`` (one line, naming the file), whoever reads it.
+``conveyorctl plot`` (``conveyorctl.runfile``) shows them as they are. A file that cannot be
+read is a ``RecordReadError`` (one line, naming the file), whoever reads it.
 
 Topics are matched by role, the last component of their name (``record_format.topic_role``,
 and ``load_position_setpoint``), so a namespaced record (``/cia402/joint_states``) reads as

@@ -85,8 +85,8 @@ class Pair:
         return any(ENABLED in line for line in list(self.children['driver'].lines))
 
     def hold(self, volts: float, seconds: float) -> None:
-        command = [sys.executable, '-m', 'conveyor_ros.ctl.cli', '--ns', f'/{self.protocol}',
-                   'voltage', f'{volts:g}', '--for', f'{seconds + 30:g}']
+        command = [sys.executable, '-m', 'conveyor_ros.conveyorctl.cli',
+                   '--ns', f'/{self.protocol}', 'voltage', f'{volts:g}', '--for', f'{seconds + 30:g}']
         if shutil.which('chrt') and os.geteuid() == 0:
             command = ['chrt', '-f', str(COMMANDER_PRIORITY)] + command
         self.children['commander'] = Child('commander', command, self.env)

@@ -325,7 +325,7 @@ def controller(args) -> int:
               f'{window[1] - window[0]:.2f} s of the driver\'s stamps '
               f'{time.monotonic() - start:.1f} s after the start', flush=True)
         status = subprocess.run(
-            [sys.executable, '-m', 'conveyor_ros.ctl.cli', 'status', '--once'], env=env,
+            [sys.executable, '-m', 'conveyor_ros.conveyorctl.cli', 'status', '--once'], env=env,
             cwd=_paths.ROOT, capture_output=True, text=True, timeout=60)
         lines = status.stdout.splitlines()
         print('conveyorctl status:\n' + status.stdout + status.stderr, flush=True)

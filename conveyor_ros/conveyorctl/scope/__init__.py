@@ -27,7 +27,7 @@ One module a concern, `run_scope` and the rest importable from here:
 - ``bridge``: the ROS thread (`Bridge`: topics, node, status, controls);
 - ``stream``: the samples and their way to the pages (`Samples`, `Decimator`, `Client`);
 - ``server``: the HTTP server and WebSockets (`Hub`), `run_scope`;
-- ``page``: the page's files in ``ctl/static/``.
+- ``page``: the page's files in ``conveyorctl/static/``.
 """
 from .bridge import TICK, ZERO_REPEATS, Bridge
 from .page import page_files, read_page_file, static_dir

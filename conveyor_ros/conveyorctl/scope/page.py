@@ -10,7 +10,7 @@ from ..client import CtlError
 
 
 def static_dir() -> str:
-    """The page's files: ``ctl/static`` in a source tree or editable install, else in the
+    """The page's files: ``conveyorctl/static`` in a source tree or editable install, else in the
     package's share/ folder (a colcon install puts them there, see setup.py)."""
     here = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), 'static')
     if os.path.isfile(os.path.join(here, 'index.html')):
