@@ -6,10 +6,14 @@ nor the drive and node layers, so a record can be fitted on any machine.
 
 - ``record_format``: the MCAP layout the recorders write (topics, schemas, metadata) and a
   ROS-free writer for it;
-- ``data``: a record (MCAP or CSV) as arrays, checked;
+- ``record_reader``: an MCAP record read once into its raw per-topic series (what ``data`` and
+  ``conveyorctl plot`` build on);
+- ``data``: a record (MCAP or CSV) as arrays on the rate's grid, checked;
 - ``excitation``: PRBS, chirp and step voltage profiles;
-- ``fit``: nonlinear least squares on the simulated output error (multiple shooting, then a
-  single-shooting polish and the covariance);
+- ``replay``: records on the plant's step grid, and batched runs of a model over their segments;
+- ``fit``: nonlinear least squares on the simulated output error (``fit_problem``: the cost;
+  ``fit_solve``: multiple shooting, then a single-shooting polish and the covariance;
+  ``fit_report``: what it prints);
 - ``validate``: replay a record through a parameter set, fit per signal;
 - ``cli``: the ``excite``, ``fit`` and ``validate`` subcommands of ``conveyor-model``.
 """

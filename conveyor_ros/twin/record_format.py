@@ -2,8 +2,9 @@
 
 Shared by everything that writes or reads a record: the nodes' recorder (``record_file``) writes
 through ``RecordWriter``, the tests write synthetic records with ``write_arrays``, and
-``twin.data`` reads them. The file is what rosbag2 writes (profile ``ros2``, ``ros2msg`` schemas,
-CDR messages), so ``ros2 bag info``/``play``, Foxglove and PlotJuggler open it.
+``twin.record_reader`` reads them (for ``twin.data`` and ``conveyorctl plot``). The file is what
+rosbag2 writes (profile ``ros2``, ``ros2msg`` schemas, CDR messages), so ``ros2 bag
+info``/``play``, Foxglove and PlotJuggler open it.
 
 Topics (recorded under their resolved names, e.g. ``/joint_states`` or ``/cia402/joint_states``;
 a reader matches the last name component)::
