@@ -389,6 +389,14 @@ def _check_png(path):
 def test_bad_input_is_one_line_and_changes_nothing(sim, tmp_path):
     before = len(sim.applied)
     (tmp_path / 'junk.csv').write_text('a,b\n1,2\n')
+    # a record whose joint_states topic has no message (a recording stopped at once)
+    from mcap.writer import Writer
+    with open(tmp_path / 'empty.mcap', 'wb') as stream:
+        writer = Writer(stream)
+        writer.start(profile='ros2', library='test')
+        schema = writer.register_schema('sensor_msgs/msg/JointState', 'ros2msg', b'')
+        writer.register_channel('/joint_states', 'cdr', schema)
+        writer.finish()
     cases = [
         (['voltage', 'abc'], "voltage 'abc' is not a number"),
         (['voltage', 'nan'], 'voltage must be finite'),
@@ -398,6 +406,8 @@ def test_bad_input_is_one_line_and_changes_nothing(sim, tmp_path):
           'cmd_vel'], "cannot record 'cmd_vel'"),
         (['plot', tmp_path / 'missing.mcap', '--out', tmp_path / 'x.png'], 'cannot read'),
         (['plot', tmp_path / 'junk.csv', '--out', tmp_path / 'x.png'], "no 'time' column"),
+        (['plot', tmp_path / 'empty.mcap', '--out', tmp_path / 'x.png'],
+         '0 states: nothing to plot'),
         (['status', '--once', '--ns', '/nowhere', '--timeout', '2'],
          'no conveyor node in namespace /nowhere after 2 s'),
     ]

@@ -57,6 +57,8 @@ def _mcap(path: str, torque_constant: float | None) -> Run:
     except RecordReadError as error:
         raise CtlError(str(error)) from None
     states, metadata, stamps = raw.states, raw.metadata, raw.state_stamp_ns
+    if len(states) < 2:  # a topic with no messages (a recording stopped at once)
+        raise CtlError(f'{path}: {len(states)} states: nothing to plot')
     motor = str(metadata.get('motor_joint_name', rf.DEFAULT_MOTOR_JOINT))
     load = str(metadata.get('load_joint_name', rf.DEFAULT_LOAD_JOINT))
     theta, x_m, effort = (np.full(len(states), np.nan) for _ in range(3))
