@@ -51,10 +51,13 @@ def free_port() -> int:
 class Scope:
     """``conveyorctl scope`` as a process."""
 
-    def __init__(self, domain: int, port: int):
+    def __init__(self, domain: int, port: int, transports: str | None = None):
+        env = ros_env(domain)
+        if transports:  # Fast DDS's own choice of built-in transports (e.g. UDPv4 only)
+            env['FASTDDS_BUILTIN_TRANSPORTS'] = transports
         self.process = subprocess.Popen(
             [sys.executable, '-m', 'conveyor_ros.conveyorctl.cli', 'scope', '--port', str(port)],
-            env=ros_env(domain), cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+            env=env, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
             text=True)
         self.first = self.process.stdout.readline()
         self.output = [self.first]
@@ -666,14 +669,15 @@ def test_killing_the_scope_changes_nothing_on_the_node(rig, tmp_path):
             rig.set_parameter('command_timeout', 0.2)
     # A new scope on the same port: the page reconnects by itself, and the scope has to find
     # the node again (DDS): room for a loaded machine. Fast DDS 2.14's shared-memory transport
-    # can leave a process restarted after kill -9 unreached (eProsima/Fast-DDS#5053, seen once
-    # in CI: no data in 60 s). That symptom alone (a live scope and page, the node publishing,
-    # the scope hearing nothing) starts one more scope, and the run says so in pytest's
-    # warnings summary; a scope that exits, a page error, a page that shows nothing of what
-    # the scope got fail at once.
+    # can leave a process restarted after kill -9 unreached (eProsima/Fast-DDS#5053, seen twice
+    # in CI: the new scope found the node, and no data came in 40 s): the new scope talks UDP
+    # on loopback only, out of the dead one's shared memory. Should the symptom still show (a
+    # live scope and page, the node publishing, the scope hearing nothing), one more scope
+    # starts, and the run says so in pytest's warnings summary; a scope that exits, a page
+    # error, a page that shows nothing of what the scope got fail at once.
     causes = []
     for attempt in (1, 2):
-        rig.scope = Scope(rig.domain, rig.port)
+        rig.scope = Scope(rig.domain, rig.port, transports='UDPv4')
         cause = _new_scope_hears_the_node(rig, page, 40.0)
         if cause is None:
             break

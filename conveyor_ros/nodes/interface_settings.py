@@ -111,9 +111,9 @@ SPIN_MARGIN = 0.0002  # s: the longest the loop spins before a deadline
 # The loop sleeps until deadline - margin, then spins to the deadline. The margin follows this
 # quantile of the kernel's oversleep (measured every period): the median. Half the wake-ups then
 # land before the deadline and spin a few us; the late half is as late as a bare sleep loop's
-# less the median (lateness p99 at or below the bare SCHED_FIFO loop's). A high quantile bought
-# little more: on this VM the oversleep's median is ~26 us and its p98 ~180 us, so 0.98 spun
-# ~150 us a period, a tenth of a core at 1 kHz (node_timing: the simulator's CPU 23 % -> 12 %).
+# less the median. On this VM the oversleep's median is ~26 us and its p98 ~180 us: 0.98 spun
+# ~150 us a period, a tenth of a core at 1 kHz, to keep lateness p99 at a bare SCHED_FIFO
+# loop's (the median: 0.9-1.8x of it; docs/benchmarks.md, "CPU at 1 kHz").
 SPIN_QUANTILE = 0.5
 SPIN_STEP = 2e-6  # s: the margin's step towards that quantile (a stochastic-approximation step)
 LATENESS_WINDOW = 2000  # cycles kept for the lateness percentiles in diagnostics
