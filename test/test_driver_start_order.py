@@ -1,10 +1,11 @@
-"""The driver's start does its slow part before the drive is enabled. A full garbage collection
-holds the GIL for tens of milliseconds (0.13 s in a loaded CI run), and from the enable on the
-bus threads must feed the drive's command deadline (0.1 s as shipped): a collection after the
-enable starved them, and the drive faulted with EMCY 0x8250 at start. Judged from the order of
-the calls, not from timing: every collection the node's start makes comes while the drive's
-command deadline is not yet running (CiA 402: its RPDO deadline, in OPERATION ENABLED only; the
-VESC: its timeout, from its first command frame on)."""
+"""The driver's start does its slow part before it meets the drive. A full garbage collection
+holds the GIL for tens of milliseconds (0.13 s in a loaded CI run). From the configure on, the
+bus threads must take the drive's status in (the enable judges its staleness against 0.1 s as
+shipped), and from the enable on feed its command deadline (0.1 s): a collection after the
+enable starved them (EMCY 0x8250 at start), and one between configure and enable made the
+enable fail on stale feedback. Judged from the order of the calls, not from timing: every
+collection the node's start makes comes before the drive is configured (CiA 402: still not
+OPERATIONAL; the VESC: no command frame yet)."""
 import gc
 import os
 
@@ -27,14 +28,14 @@ def test_the_collection_at_start_comes_before_the_drive_is_enabled(
     emulator.open()
     emulator.start(500.0)
     if protocol == 'cia402':
-        def deadline_runs():
-            return emulator.state == 'OPERATION ENABLED'
+        def configured():  # configured: OPERATIONAL, its TPDOs watched from then on
+            return emulator.node.nmt.state == 'OPERATIONAL'
     else:
-        def deadline_runs():
+        def configured():
             return emulator.commands_received > 0
-    seen = []  # at each collection: did the drive's command deadline run?
+    seen = []  # at each collection: was the drive configured (its supervision running)?
     collect = gc.collect
-    monkeypatch.setattr(gc, 'collect', lambda *args: (seen.append(deadline_runs()),
+    monkeypatch.setattr(gc, 'collect', lambda *args: (seen.append(configured()),
                                                       collect(*args))[1])
     context = rclpy.Context()
     rclpy.init(context=context, domain_id=domain_id)
@@ -51,9 +52,8 @@ def test_the_collection_at_start_comes_before_the_drive_is_enabled(
         during = seen[before:]
         assert during, 'the start made no full collection'
         assert not any(during), (
-            f'a collection while the drive\'s command deadline ran (at each collection: '
-            f'{during})')
-        assert deadline_runs()  # and it runs now
+            f'a collection once the drive was configured (at each collection: {during})')
+        assert configured()  # and it runs now
     finally:
         monkeypatch.undo()
         if node is not None:

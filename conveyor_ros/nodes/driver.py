@@ -97,6 +97,7 @@ class DriverNode(LifecycleNode):
         # holds: at normal scheduling another process preempting it stalled them past the
         # drive's RPDO deadline (priority inversion). So it runs as the interface's executor
         # thread will (one below the loop) from here on.
+        self.core.prepare()  # before the drive is met: from the configure on, no GIL hold
         priority = self.core.settings.realtime_priority
         if priority:
             problem = set_fifo(max(1, priority - 1))
@@ -140,6 +141,7 @@ class DriverNode(LifecycleNode):
 
     # --- lifecycle ---
     def on_configure(self, state) -> TransitionCallbackReturn:
+        self.core.prepare()  # done in start(); here for a node driven by lifecycle calls alone
         try:
             self.backend.configure()
         except BackendError as error:
@@ -156,7 +158,6 @@ class DriverNode(LifecycleNode):
         return TransitionCallbackReturn.SUCCESS
 
     def on_activate(self, state) -> TransitionCallbackReturn:
-        self.core.prepare()  # before the enable: the drive's command deadline runs from there
         try:
             self.backend.activate()
         except BackendError as error:

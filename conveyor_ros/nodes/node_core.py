@@ -127,7 +127,7 @@ class ConveyorNodeCore(CommandIntake, InterfaceDiagnostics):
         self._last_count = 0
         self._skipped = 0  # periods a drive's loop skipped after a stall
         self._thread = None
-        self._prepared = False  # `prepare` done for the next start
+        self._prepared = False  # `prepare` done (once per process and node)
         self._monotonic_to_wall = time.time() - time.monotonic()
         self._origin_ns = 0 if self.time_settings.publish_clock else time.time_ns()
         self._log_every = {}
@@ -294,27 +294,30 @@ class ConveyorNodeCore(CommandIntake, InterfaceDiagnostics):
 
     # ------------------------------------------------------------------ loop
     def prepare(self) -> None:
-        """The slow part of a start, BEFORE the backend is activated: a full collection holds
-        the GIL for tens of milliseconds, up to 0.13 s on a loaded machine, and once a drive is
-        enabled the bus threads must feed its command deadline (0.1 s as shipped) all along."""
+        """The slow part of a start, once, BEFORE the backend meets its plant (a drive
+        configured, then enabled): a full collection holds the GIL for tens of milliseconds, up
+        to 0.13 s on a loaded machine, and from the configure on the bus threads must take the
+        drive's status in (its staleness is judged at the enable) and, once it is enabled, feed
+        its command deadline (0.1 s as shipped)."""
+        if self._prepared:
+            return
         # The loop thread shares the GIL with the executor; Python's default 5 ms switch interval
         # would let a callback hold the loop off for five periods: 1/20 of a period instead.
         sys.setswitchinterval(min(sys.getswitchinterval(), self.period / 20))
+        try:  # the MCAP writer's import (0.1 s), which a recording started later would do
+            import mcap_ros2.writer  # noqa: F401
+        except ImportError:
+            pass  # a recording says so when it starts
         # What exists now (modules, the node, the plant) lives as long as the process: move it
         # out of the collector's reach, so a full collection stays short inside a period.
-        if self.settings.record_file:
-            # the MCAP writer's import (0.1 s) too, which recording would do after the enable
-            import mcap_ros2.writer  # noqa: F401
         gc.collect()
         gc.freeze()
         self._prepared = True
 
     def start(self) -> None:
-        """Start the control loop and diagnostics (backend already active, `prepare` done
-        before it was activated; done here where it was not)."""
-        if not self._prepared:
-            self.prepare()
-        self._prepared = False  # the next start prepares again
+        """Start the control loop and diagnostics (backend already active; `prepare` done
+        before the backend met its plant, here where it was not)."""
+        self.prepare()
         self._start_recording()
         self._running.set()
         self._thread = threading.Thread(target=self._loop, name='conveyor-loop', daemon=True)
