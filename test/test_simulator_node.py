@@ -152,10 +152,14 @@ def test_watchdog_zeroes_voltage_and_next_command_resumes(launch, probe):
 
 def test_commands_beyond_limit_clamped_nan_rejected(launch, probe):
     sim, _, _ = start_sim(launch, probe, voltage_limit=12.0, command_timeout=2.0)
-    drive(probe, [(100.0, 0.3)])
-    eventually(probe, lambda: applied_now(probe), 12.0)
-    drive(probe, [(-100.0, 0.3)])
-    eventually(probe, lambda: applied_now(probe), -12.0)
+    # 60 commands beyond the limit each way, counted, not timed: a loaded test process sends
+    # fewer in a fixed time (a CI run: 46 clamped of the ~120 a 0.3 s burst should send)
+    publisher = probe.publisher(Float64, '/voltage_cmd', reliable=True)
+    for volts in (100.0, -100.0):
+        for _ in range(60):
+            publisher.publish(Float64(data=volts))
+            time.sleep(0.005)
+        eventually(probe, lambda: applied_now(probe), math.copysign(12.0, volts))
     drive(probe, [(5.0, 0.2), (math.nan, 0.3), (math.inf, 0.3)])
     settle_time = time.monotonic()
     eventually(probe, lambda: applied_now(probe), 5.0)  # held the last valid command
@@ -163,8 +167,10 @@ def test_commands_beyond_limit_clamped_nan_rejected(launch, probe):
     # of ~120 non-finite commands sent (fewer on a loaded machine)
     probe.wait_for(lambda: int((diagnostics_now(probe) or {}).get('commands_rejected', 0)) >= 20,
                    5.0, 'rejected commands in diagnostics')
-    values = diagnostics_now(probe)
-    assert int(values['commands_clamped']) >= 50
+    # the node's own count (its diagnostics come once a second): every command it received
+    # beyond the limit clamped (a reliable history of 10 may drop some on a stalled machine)
+    probe.wait_for(lambda: int((diagnostics_now(probe) or {}).get('commands_clamped', 0)) >= 90,
+                   10.0, 'clamped commands in diagnostics')
     assert sim.process.poll() is None
     assert 'rejected non-finite voltage command' in sim.text
     assert 'clamped' in sim.text
