@@ -109,12 +109,12 @@ class SimulatedTimeSettings(Settings):
 JOINT_NAMES = ('motor_joint_name', 'load_joint_name')
 SPIN_MARGIN = 0.0002  # s: the longest the loop spins before a deadline
 # The loop sleeps until deadline - margin, then spins to the deadline. The margin follows this
-# quantile of the kernel's oversleep (measured every period): the median. Half the wake-ups then
-# land before the deadline and spin a few us; the late half is as late as a bare sleep loop's
-# less the median. On this VM the oversleep's median is ~26 us and its p98 ~180 us: 0.98 spun
-# ~150 us a period, a tenth of a core at 1 kHz, to keep lateness p99 at a bare SCHED_FIFO
-# loop's (the median: 0.9-1.8x of it; docs/benchmarks.md, "CPU at 1 kHz").
-SPIN_QUANTILE = 0.5
+# quantile of the kernel's oversleep (measured every period). 0.98 keeps lateness p99 at a bare
+# SCHED_FIFO loop's, for ~150 us of spin a period on this VM (oversleep median ~26 us, p98
+# ~180 us). The median (0.5) halves the loop's CPU at 1 kHz, but its lateness was 0.9-1.8x the
+# bare loop's, and the 1 kHz drive records of test_twin_can then lost fidelity (more skipped
+# periods): docs/benchmarks.md, "CPU at 1 kHz". rig_threads.py's SPIN_QUANTILE compares them.
+SPIN_QUANTILE = 0.98
 SPIN_STEP = 2e-6  # s: the margin's step towards that quantile (a stochastic-approximation step)
 LATENESS_WINDOW = 2000  # cycles kept for the lateness percentiles in diagnostics
 SENSOR_QOS = 10

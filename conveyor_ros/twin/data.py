@@ -272,14 +272,16 @@ def _load_mcap(path: str, torque_constant: float | None) -> Record:
             columns[name] = (np.interp(grid, measured, values) if np.all(np.isfinite(values))
                              else np.full(len(grid), np.nan))
         # a grid time in (sample j-1, sample j]: the period ending at sample j. A sample logged
-        # over 1.5 periods after it was taken (the driver stalled: it had the sample before
+        # long after it was taken (the driver stalled: it had the sample before
         # and logged it after) ends its period at its log time less the usual age instead: its
         # voltage, the last one from before the stall, was held through it, and the next
         # sample's voltage only over the one period after the stall, not the whole gap
         ends_at = measured.copy()
         age = logs[first] - measured
-        stale = age > 1.5 * period_ns
-        ends_at[stale] = logs[first][stale] - max(0, int(np.median(age)))
+        usual = max(0, int(np.median(age)))
+        # a stall, not the jitter of a fast loop (at 1 kHz a sample is often 2-3 periods old)
+        stale = age - usual > max(5 * period_ns, 20_000_000)
+        ends_at[stale] = logs[first][stale] - usual
         ends_at = np.maximum.accumulate(ends_at)
         ends = np.minimum(np.searchsorted(ends_at, grid, side='left'), len(measured) - 1)
         in_period = with_state[first][ends]
