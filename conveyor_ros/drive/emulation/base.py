@@ -71,6 +71,7 @@ class DriveEmulator(abc.ABC):
         #: ``lateness`` (s the supervising step came after its schedule: the machine's share)
         self.fault_log: list[dict] = []
         self._step_due: float | None = None  # monotonic time the running step was due
+        self._step_now: float | None = None  # monotonic time the running step began
         self._applied_range: list[float] | None = None  # [min, max] V since `take_report`
         #: malformed frames received, by kind: counted, logged once per kind (throttled)
         self.malformed: collections.Counter = collections.Counter()
@@ -137,20 +138,27 @@ class DriveEmulator(abc.ABC):
         """Supervise, then advance the plant by ``dt`` (whole plant steps) at the voltage the
         drive applies, then send the status frames that are due."""
         with self._lock:
-            self._supervise(time.monotonic())  # watchdogs act before the power stage
-            plant_step = getattr(self.plant, 'step', dt) or dt
-            duration = max(1, round(dt / plant_step)) * plant_step
-            volts = self._power_stage(duration)
-            self.applied_voltage = volts
-            if self._applied_range is None:
-                self._applied_range = [volts, volts]
-            else:
-                self._applied_range = [min(self._applied_range[0], volts),
-                                       max(self._applied_range[1], volts)]
-            self.plant.advance(volts, duration)
-            self.steps += 1
-            if self._status_enabled:
-                self._send_status(self.plant.time)
+            now = self._step_now = time.monotonic()
+            try:
+                self._step(dt, now)
+            finally:
+                self._step_now = None
+
+    def _step(self, dt: float, now: float) -> None:
+        self._supervise(now)  # watchdogs act before the power stage
+        plant_step = getattr(self.plant, 'step', dt) or dt
+        duration = max(1, round(dt / plant_step)) * plant_step
+        volts = self._power_stage(duration)
+        self.applied_voltage = volts
+        if self._applied_range is None:
+            self._applied_range = [volts, volts]
+        else:
+            self._applied_range = [min(self._applied_range[0], volts),
+                                   max(self._applied_range[1], volts)]
+        self.plant.advance(volts, duration)
+        self.steps += 1
+        if self._status_enabled:
+            self._send_status(self.plant.time)
 
     @property
     def applied_voltage(self) -> float:
@@ -161,7 +169,11 @@ class DriveEmulator(abc.ABC):
     @applied_voltage.setter
     def applied_voltage(self, volts: float) -> None:
         if volts == 0.0 and self._applied_voltage != 0.0:
-            self.stopped_applying.append(time.monotonic())
+            # a stop within a step (its watchdog, its power stage) holds from the step's start:
+            # stamped there, not when this thread got back from a preemption inside the step
+            # (a loaded CI run put 5.6 ms between the two)
+            at = self._step_now if self._step_now is not None else time.monotonic()
+            self.stopped_applying.append(at)
         self._applied_voltage = volts
 
     def _note_fault(self, reason: str, now: float | None = None, silent: float | None = None,
