@@ -228,6 +228,60 @@ def test_periodic_sender_sends_updates_and_stops(channel):
         peer.shutdown()
 
 
+
+class _StallingBus:
+    """A DriveBus stand-in whose sender thread stalls when it looks up ``send``, once armed:
+    after the frame's data is read, before the frame is handed over (the thread preempted
+    there for as long as a loaded machine likes)."""
+
+    def __init__(self):
+        self.sent = []  # (data, whether the test's update had returned by then)
+        self.updated = threading.Event()
+        self.armed, self.stalled, self.release = (threading.Event() for _ in range(3))
+
+    def run_at_priority(self):
+        pass
+
+    @property
+    def send(self):
+        if self.armed.is_set():
+            self.armed.clear()
+            self.stalled.set()
+            self.release.wait(5.0)
+        return lambda msg: self.sent.append((bytes(msg.data), self.updated.is_set()))
+
+
+def test_periodic_sender_sends_no_old_frame_once_update_returned():
+    """A heartbeat updated PRE-OPERATIONAL -> OPERATIONAL: once `update` returned, no frame of
+    the old state may go out. The master has by then seen the new state (it waits for it),
+    and a late old one reads as a drive that fell back to PRE-OPERATIONAL (a CI guest run
+    faulted so, right after the enable)."""
+    bus = _StallingBus()
+    sender = PeriodicSender(bus, frame(0x701, b'\x7f'), 0.01)
+    try:
+        wait_until(lambda: bus.sent)
+        bus.armed.set()
+        assert bus.stalled.wait(5.0), 'the sender never sent again'
+
+        def update():
+            sender.update(b'\x05')
+            bus.updated.set()
+        updater = threading.Thread(target=update)
+        updater.start()
+        updater.join(0.2)  # the old code returned at once, the stalled frame still to go
+        bus.release.set()
+        updater.join(5.0)
+        wait_until(lambda: any(data == b'\x05' for data, _ in bus.sent))
+    finally:
+        bus.release.set()
+        sender.stop()
+    late = [data for data, after in bus.sent if after and data == b'\x7f']
+    assert not late, f'{len(late)} frame(s) of the old data sent after update() returned'
+    sent = len(bus.sent)
+    threading.Event().wait(0.05)
+    assert len(bus.sent) == sent, 'frames sent after stop() returned'
+
+
 def test_close_is_idempotent(channel):
     bus, _ = make(channel)
     bus.open()

@@ -243,10 +243,15 @@ class PeriodicSender:
     def _run(self) -> None:
         self._bus.run_at_priority()
         next_time = time.monotonic()
-        while not self._stop.is_set():
+        while True:
+            # read and handed to the bus under the lock that `update` and `stop` take: once
+            # either returns, no frame of the old data (or any frame) follows, even from a
+            # thread stalled between the two (a heartbeat saying PRE-OPERATIONAL after one
+            # saying OPERATIONAL reads as a drive that left OPERATIONAL)
             with self._lock:
-                msg = self._msg
-            self._bus.send(msg)
+                if self._stop.is_set():
+                    break
+                self._bus.send(self._msg)
             next_time += self._period
             delay = next_time - time.monotonic()
             if delay < 0:  # fell behind (overload): skip, never burst to catch up
@@ -260,7 +265,8 @@ class PeriodicSender:
                                     is_extended_id=self._msg.is_extended_id, data=bytes(data))
 
     def stop(self) -> None:
-        self._stop.set()
+        with self._lock:
+            self._stop.set()
         if self._thread is not threading.current_thread():
             self._thread.join(timeout=2.0)
 
