@@ -29,20 +29,62 @@ def test_a_stall_of_the_emulator_costs_its_plant_no_time(plant, protocol, reques
     try:
         wait_until(lambda: emulator.steps > 20, 10.0)
         with emulator._lock:  # each step takes it: the stepping thread stalls 0.6 s here
+            # the due time of the last step and the steps so far, read together (both are set
+            # under the lock): the schedule's first due time
             first_due = emulator._step_due - (emulator.steps - 1) / RATE
             time.sleep(0.6)
         steps = emulator.steps
         wait_until(lambda: emulator.steps > steps + 20, 10.0)
         with emulator._lock:
-            # the plant's time against the emulator's own schedule (the due time of its step,
-            # set before the step takes the lock: the plant is at most one step behind it),
-            # so the test's own lateness does not enter
-            lag = (emulator._step_due - first_due) - plant.time
+            # the plant's time against the emulator's own schedule (the last step, due at
+            # _step_due, took the plant to one period past it), so the test's own lateness
+            # does not enter
+            lag = (emulator._step_due + 1.0 / RATE - first_due) - plant.time
     finally:
         emulator.close()
-    assert -0.5 / RATE - 1e-3 <= lag <= 1.5 / RATE + 1e-3, \
-        f'the plant is {lag * 1e3:.1f} ms behind the emulator\'s clock after a 0.6 s stall'
+    # the one step over the stall is whole plant steps: up to half of one off
+    assert abs(lag) <= 0.5 * plant.step + 1e-6, \
+        f'the plant is {lag * 1e3:.2f} ms behind the emulator\'s clock after a 0.6 s stall'
 
+
+@pytest.mark.parametrize('protocol', ['cia402', 'vesc'])
+def test_a_command_after_a_stall_takes_effect_from_its_receive_time_on(plant, protocol, request):
+    """The rig's process stalled (the emulated drive's threads held by its lock), the driver
+    sends its next command first when it resumes: the plant steps due in the stall ran at the
+    voltage in force in it, the new one from the first step due after the command, as
+    hardware's power stage had them. Before, a receive thread that took the command before the
+    stepping thread caught up applied it to the stall's steps too: a record showed the voltage
+    step up to the stall's length before the driver sent it (a loaded CI run's fit failed on
+    one with a 40 ms stall)."""
+    from drive_rigs import make_rig
+
+    rig = make_rig(protocol, name=request.node.name, rate_hz=RATE, plant=plant)
+    period = 1.0 / RATE
+    steps = []  # (due, volts) of each plant step
+    advance = plant.advance
+    try:
+        rig.backend.activate()
+        wait_until(lambda: (rig.tick(2.0, period), rig.emulator.applied_voltage > 1.9)[1], 10.0)
+        plant.advance = lambda volts, duration: (
+            steps.append((rig.emulator._step_due, volts)), advance(volts, duration))
+        with rig.emulator._lock:
+            stalled = time.monotonic()
+            time.sleep(0.04)
+            sent_from = time.monotonic()
+            rig.tick(-2.0, period)  # RPDO + SYNC / SET_DUTY, out on return
+            sent_by = time.monotonic()
+        wait_until(lambda: any(v < -1.9 for _, v in steps), 10.0)
+        waited, _ = rig.emulator.bus.lateness()  # the drive's receive thread's own lateness
+    finally:
+        plant.advance = advance
+        rig.close()
+    in_stall = [(due, volts) for due, volts in steps if stalled <= due < sent_from - 1e-4]
+    assert len(in_stall) >= 15 and all(volts > 1.9 for _, volts in in_stall), \
+        f'the stall\'s steps (ms after it began, V): ' \
+        f'{[(round((d - stalled) * 1e3, 1), v) for d, v in in_stall]}'
+    first_new = next(due for due, volts in steps if volts < -1.9)
+    assert first_new <= sent_by + period + waited + 1e-4, \
+        f'-2 V applied from {(first_new - sent_by) * 1e3:+.1f} ms of the command being sent'
 
 
 #: each protocol's drive-side command watchdog at 0.2 s, the module that logs its act

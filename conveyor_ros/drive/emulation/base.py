@@ -50,7 +50,7 @@ class DriveEmulator(abc.ABC):
         self.plant = plant
         #: called with the volts of every command the drive receives (tests and tools watch)
         self.command_listeners: list[typing.Callable[[float], None]] = []
-        self.bus = DriveBus(bus_config, filters, self._handle, name=f'{name}-emulator')
+        self.bus = DriveBus(bus_config, filters, self._receive, name=f'{name}-emulator')
         self._lock = threading.RLock()
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
@@ -70,7 +70,10 @@ class DriveEmulator(abc.ABC):
         #: and for a watchdog ``silent`` (s since what it watches last came), ``limit`` (s) and
         #: ``lateness`` (s the supervising step came after its schedule: the machine's share)
         self.fault_log: list[dict] = []
-        self._step_due: float | None = None  # monotonic time the running step was due
+        self._step_due: float | None = None  # monotonic time the last step was due
+        self._next_due: float | None = None  # the real-time schedule's next step (`start`)
+        self._period = 0.0  # s, that schedule's step
+        self._step_late = 0.0  # s the running step judges after its schedule
         self._step_now: float | None = None  # monotonic time the running step began
         self._applied_range: list[float] | None = None  # [min, max] V since `take_report`
         #: malformed frames received, by kind: counted, logged once per kind (throttled)
@@ -91,30 +94,52 @@ class DriveEmulator(abc.ABC):
         """Step the plant in real time on a thread at ``rate_hz``."""
         if self._thread is not None:
             return
-        period = 1.0 / rate_hz
         self._stop.clear()
+        with self._lock:
+            self._period = 1.0 / rate_hz
+            self._next_due = time.monotonic()
 
         def run():
-            next_time = time.monotonic()
             while not self._stop.is_set():
-                self._step_due = next_time
-                self.step(period)
-                next_time += period
-                delay = next_time - time.monotonic()
-                if delay < -0.1:
-                    # far behind (this thread or the machine stalled): the plant runs on over
-                    # the time missed, in one step at the voltage in force, as hardware does
-                    # while its host stalls; no burst of steps (and status frames) to catch up.
-                    # Dropping that time made a stalled rig's plant lag the clock its records
-                    # are stamped with, a plant that stood still under a held voltage.
-                    self._step_due = next_time
-                    self.step(-delay)
-                    next_time = time.monotonic()
-                    delay = 0.0
+                with self._lock:
+                    self._run_due(time.monotonic(), steps=1)
+                    delay = self._next_due - time.monotonic()
                 self._stop.wait(max(0.0, delay))
 
         self._thread = threading.Thread(target=run, daemon=True, name='drive-emulator')
         self._thread.start()
+
+    def _run_due(self, until: float, steps: int | None = None) -> None:
+        """The plant steps of the real-time schedule due at or before ``until`` (monotonic s),
+        at most ``steps`` of them; the caller holds the lock."""
+        if self._next_due is None:
+            return
+        backlog = until - self._next_due
+        if backlog > 0.1:
+            # far behind (this thread or the machine stalled): the plant runs on over the
+            # time missed, in one step at the voltage in force, as hardware does while its host
+            # stalls; no burst of steps (and status frames) to catch up. Dropping that time
+            # made a stalled rig's plant lag the clock its records are stamped with.
+            # (judged at its end, when it runs: that much after the schedule)
+            self.step(backlog, due=until, late=backlog)
+            self._next_due = until
+            return
+        ran = 0
+        while self._next_due <= until and (steps is None or ran < steps):
+            self.step(self._period, due=self._next_due)
+            self._next_due += self._period
+            ran += 1
+
+    def _receive(self, msg: can.Message, stamp: float) -> bool:
+        """Receive thread: a frame takes effect at its receive time. The steps due before it
+        run first, at the voltage in force before it: a stall of both threads (a loaded
+        machine) must not apply a command that came late in the stall to the plant time
+        before it, which hardware's power stage spent on the old one (a record then shows a
+        voltage step earlier than the driver sent it, and no model fits it)."""
+        if self._thread is not None and not self._stop.is_set():
+            with self._lock:
+                self._run_due(stamp)
+        return self._handle(msg, stamp)
 
     def stop(self) -> None:
         self._stop.set()
@@ -134,11 +159,16 @@ class DriveEmulator(abc.ABC):
     def __exit__(self, *exc):
         self.close()
 
-    def step(self, dt: float) -> None:
+    def step(self, dt: float, due: float | None = None, late: float = 0.0) -> None:
         """Supervise, then advance the plant by ``dt`` (whole plant steps) at the voltage the
-        drive applies, then send the status frames that are due."""
+        drive applies, then send the status frames that are due. ``due``: when the real-time
+        schedule has this step (monotonic s); its watchdogs judge at that time, and a stop in
+        it holds from then, however late the thread runs it (``late``: s that judgement comes
+        after the schedule, for a step that covers a stall). Without one (stepped by hand):
+        now."""
         with self._lock:
-            now = self._step_now = time.monotonic()
+            self._step_due, self._step_late = due, late
+            now = self._step_now = time.monotonic() if due is None else due
             try:
                 self._step(dt, now)
             finally:
@@ -182,9 +212,7 @@ class DriveEmulator(abc.ABC):
         now = time.monotonic() if now is None else now
         entry = {'time': now, 'reason': reason}
         if silent is not None:
-            due = self._step_due
-            entry.update(silent=silent, limit=limit,
-                         lateness=max(0.0, now - due) if due is not None else 0.0)
+            entry.update(silent=silent, limit=limit, lateness=self._step_late)
         self.fault_log.append(entry)
 
     def take_report(self) -> dict:
