@@ -15,6 +15,7 @@ import pytest
 from drive_rigs import PERIOD, cia402_test_config, make_rig, wait_until
 
 from conveyor_ros.backend import Health
+from conveyor_ros.drive.bus.frames import receive_time
 
 pytestmark = pytest.mark.timeout(120)
 SYNC, RPDO1 = 0x080, 0x201
@@ -22,7 +23,9 @@ COUNT = 2 * math.pi / 16384  # rad, one position count
 
 
 class Recorder(can.Listener):
-    """Every frame on the channel: (monotonic receive time, COB-ID, data)."""
+    """Every frame on the channel: (monotonic send time, COB-ID, data). The virtual bus stamps
+    a frame as it is sent: the sender's own pacing, whatever this process's notifier thread
+    is doing when it reads it (a late read made a regular SYNC look like two close ones)."""
 
     def __init__(self):
         self.frames: list[tuple[float, int, bytes]] = []
@@ -30,7 +33,8 @@ class Recorder(can.Listener):
 
     def on_message_received(self, msg: can.Message) -> None:
         with self._lock:
-            self.frames.append((time.monotonic(), msg.arbitration_id, bytes(msg.data)))
+            self.frames.append((receive_time(msg, 'virtual'), msg.arbitration_id,
+                                bytes(msg.data)))
 
     def take(self, *cob_ids):
         with self._lock:
@@ -92,7 +96,8 @@ def test_a_command_is_applied_at_the_sync_after_it_not_on_arrival(rig):
     for value in volts:
         rig.tick(value)
         time.sleep(0.03)
-    wait_until(lambda: len(applied) >= len(volts))
+    wait_until(lambda: len(applied) >= len(volts)
+               and len(rig.recorder.take(SYNC)) >= len(volts))  # both receivers have them
     syncs = [t for t, _, _ in rig.recorder.take(SYNC)]
     assert len(syncs) == len(volts)
     assert [v for _, v in applied] == pytest.approx(volts)
@@ -128,7 +133,9 @@ def test_the_power_stage_takes_the_command_at_the_sync_and_the_tpdos_follow(rig)
 def step_then_sync(rig):
     """Step the plant with no SYNC (the feedback must not change), then one period: the
     feedback is what the drive sampled at that SYNC."""
-    time.sleep(0.05)  # the feedback of the last SYNC has arrived
+    # the feedback of the last SYNC has arrived
+    wait_until(lambda: abs(rig.backend.read().motor_angle
+                           - rig.emulator.sync_log[-1]['motor_angle']) <= COUNT)
     for _ in range(20):
         rig.emulator.step(0.01)
     before = rig.backend.read().motor_angle
@@ -164,9 +171,12 @@ def test_a_configured_drive_not_yet_active_keeps_its_feedback_fresh(request):
         rig.backend.activate()  # raised "feedback stale" before
         rig.run(0.3, 2.0)
         assert rig.backend.status().health == Health.OK, rig.backend.status().message
-        count = len(rig.emulator.sync_log)
+        quiet_from = time.monotonic()
         time.sleep(0.3)  # enabled: only the control loop sends SYNC (none without update)
-        assert len(rig.emulator.sync_log) == count
+        # by the SYNCs' own receive stamps: the drive may still be taking in the loop's last
+        late = [entry['time'] - quiet_from for entry in rig.emulator.sync_log
+                if entry['time'] > quiet_from]
+        assert not late, f'SYNCs {late} s after the last update'
         rig.backend.deactivate()
         count = len(rig.emulator.sync_log)
         time.sleep(1.0)

@@ -79,23 +79,34 @@ def diagnostics_now(probe):
 
 
 @pytest.mark.parametrize('model', ['nonlinear', 'linearized', 'linear'])
-def test_replaying_applied_voltage_reproduces_published_states(launch, probe, model):
-    sim, joints, applied = start_sim(launch, probe, joint_states=True, model=model,
-                                     command_timeout=0.0)
+def test_replaying_applied_voltage_reproduces_published_states(launch, probe, model, tmp_path):
+    """Every state the node published, replayed offline from its own applied voltages: equal.
+    Read from the node's own record of every period (record_file), not from this process's
+    subscription: a reliable KEEP_LAST 10 writer at 1 kHz overwrites what a stalled listener
+    has not taken yet, and a lost sample would shift the pairing."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    start_sim(launch, probe, model=model, command_timeout=0.0)
     assert probe.call(SetBool, '/conveyor_simulator/pause', SetBool.Request(data=True)).success
-    time.sleep(0.3)  # let in-flight messages land before the recording starts
     assert probe.call(Trigger, '/conveyor_simulator/reset', Trigger.Request()).success
-    probe.clear('/joint_states')
-    probe.clear('/voltage_applied')
     publisher = probe.publisher(Float64, '/voltage_cmd')
     publisher.publish(Float64(data=0.0))
+    record = tmp_path / 'replay.mcap'
+    assert set_parameter(probe, 'record_file', str(record)).successful
     assert probe.call(SetBool, '/conveyor_simulator/pause', SetBool.Request(data=False)).success
     drive(probe, [(8.0, 0.4), (-5.0, 0.4), (2.0, 0.3)])
-    probe.call(SetBool, '/conveyor_simulator/pause', SetBool.Request(data=True))
-    settle(probe, '/voltage_applied')
-    with probe.lock:
-        states = [m for _, m in joints]
-        volts = [m.data for _, m in applied]
+    assert probe.call(SetBool, '/conveyor_simulator/pause', SetBool.Request(data=True)).success
+    assert set_parameter(probe, 'record_file', '').successful  # the file closed, complete
+    states, volts = [], []
+    with open(record, 'rb') as stream:
+        reader = make_reader(stream, decoder_factories=[DecoderFactory()])
+        for _, channel, _, message in reader.iter_decoded_messages(
+                topics=['/joint_states', '/voltage_applied']):
+            if channel.topic == '/joint_states':
+                states.append(message)
+            else:
+                volts.append(message.data)
     assert len(states) == len(volts) > 800
     stamps_ns = np.array([m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in states])
     assert np.abs(np.diff(stamps_ns) - 10**6).max() <= 1  # one state per period, none lost
@@ -151,7 +162,7 @@ def test_watchdog_zeroes_voltage_and_next_command_resumes(launch, probe):
 
 
 def test_commands_beyond_limit_clamped_nan_rejected(launch, probe):
-    sim, _, _ = start_sim(launch, probe, voltage_limit=12.0, command_timeout=2.0)
+    sim, _, applied = start_sim(launch, probe, voltage_limit=12.0, command_timeout=2.0)
     # 60 commands beyond the limit each way, counted, not timed: a loaded test process sends
     # fewer in a fixed time (a CI run: 46 clamped of the ~120 a 0.3 s burst should send)
     publisher = probe.publisher(Float64, '/voltage_cmd', reliable=True)
@@ -161,9 +172,7 @@ def test_commands_beyond_limit_clamped_nan_rejected(launch, probe):
             time.sleep(0.005)
         eventually(probe, lambda: applied_now(probe), math.copysign(12.0, volts))
     drive(probe, [(5.0, 0.2), (math.nan, 0.3), (math.inf, 0.3)])
-    settle_time = time.monotonic()
     eventually(probe, lambda: applied_now(probe), 5.0)  # held the last valid command
-    assert time.monotonic() - settle_time < 1.5
     # of ~120 non-finite commands sent (fewer on a loaded machine)
     probe.wait_for(lambda: int((diagnostics_now(probe) or {}).get('commands_rejected', 0)) >= 20,
                    5.0, 'rejected commands in diagnostics')
@@ -171,6 +180,15 @@ def test_commands_beyond_limit_clamped_nan_rejected(launch, probe):
     # beyond the limit clamped (a reliable history of 10 may drop some on a stalled machine)
     probe.wait_for(lambda: int((diagnostics_now(probe) or {}).get('commands_clamped', 0)) >= 90,
                    10.0, 'clamped commands in diagnostics')
+    # in the order the node applied them (not by this process's clock): from the 5 V command
+    # on, 5 V through the non-finite ones, until the watchdog's 0 V (2 s after the last valid)
+    with probe.lock:
+        sequence = [m.data for _, m in applied]
+    last_clamped = len(sequence) - 1 - sequence[::-1].index(-12.0)
+    after = sequence[last_clamped + 1:]
+    held = after[after.index(5.0):]
+    settled = held[:held.index(0.0)] if 0.0 in held else held
+    assert settled and set(settled) == {5.0} and set(held) <= {5.0, 0.0}, sorted(set(after))
     assert sim.process.poll() is None
     assert 'rejected non-finite voltage command' in sim.text
     assert 'clamped' in sim.text
