@@ -29,7 +29,7 @@ def main() -> int:
     for protocol in protocols:
         shell = ('ip link set lo up && ip route add 224.0.0.0/4 dev lo && '
                  f'exec "{sys.executable}" "{SCENARIO}" --rounds {rounds} --protocols '
-                 f'{protocol} --keep-going')
+                 f'{protocol} --keep-going --load-reruns 0')
         start = time.monotonic()
         run = subprocess.run(['unshare', '-n', 'sh', '-c', shell], env=env, cwd=ROOT,
                              capture_output=True, text=True, timeout=60 + 40 * rounds)

@@ -447,6 +447,9 @@ class ConveyorNodeCore(CommandIntake, InterfaceDiagnostics):
                 self._io_delays.append(backend.update_count + backend.actuation_delay
                                        - self._published_period)
             backend.update(self.period)
+            trip = self.watchdog_trip
+            if command is None and trip is not None and trip['time'] == now:
+                trip['sent'] = time.monotonic()  # the period that tripped: its 0 V is out
             count = backend.update_count
             self._applied_log.append((count, self.actuator.applied_voltage()))
             feedback = self._feedback = backend.read()

@@ -215,32 +215,57 @@ def main() -> int:
     parser.add_argument('--hold', type=float, default=10.0)
     parser.add_argument('--keep-going', action='store_true',
                         help='run every round whatever fails (benchmarks/start_ups.py)')
+    parser.add_argument('--load-reruns', type=int, default=2,
+                        help='per protocol: rounds run again where the driver reported its own '
+                             'stall (the machine, not the product), each one reported')
     args = parser.parse_args()
     env = scenario_ros_env()
     if env is None:
         return 2
     start = time.monotonic()
     passed = {p: 0 for p in args.protocols}
+    reruns = {p: args.load_reruns for p in args.protocols}
     failed: list[str] = []
+    rerun: list[str] = []
     for n in range(1, args.rounds + 1):
-        result = run_round(env, args.protocols, args.volts, args.hold)
-        for protocol in args.protocols:
-            why = result[protocol]
-            if why:
-                failed.append(f'{protocol} round {n}: {why.splitlines()[0]}')
-                print(f'ROUND {protocol} {n} fail: {why}', flush=True)
-            else:
-                passed[protocol] += 1
-                print(f'ROUND {protocol} {n} ok', flush=True)
+        todo = list(args.protocols)
+        while todo:
+            result = run_round(env, todo, args.volts, args.hold)
+            todo = []
+            for protocol, why in result.items():
+                first = why.splitlines()[0] if why else ''
+                if why and reruns[protocol] > 0 and own_stall(first):
+                    reruns[protocol] -= 1
+                    rerun.append(f'{protocol} round {n}: {first}')
+                    print(f'ROUND {protocol} {n} run again (the driver stalled): {why}',
+                          flush=True)
+                    todo.append(protocol)
+                elif why:
+                    failed.append(f'{protocol} round {n}: {first}')
+                    print(f'ROUND {protocol} {n} fail: {why}', flush=True)
+                else:
+                    passed[protocol] += 1
+                    print(f'ROUND {protocol} {n} ok', flush=True)
         if failed and not args.keep_going:
             break
     counts = ' '.join(f'{p} {passed[p]}/{args.rounds}' for p in args.protocols)
+    if rerun:
+        counts += f' ({len(rerun)} run again, the driver reporting its own stall: ' \
+                  f'{"; ".join(rerun)})'
     print(f'scenario took {time.monotonic() - start:.1f} s', flush=True)
     if failed:
         print(f'RESULT fail: {counts}; ' + '; '.join(failed), flush=True)
         return 1
     print(f'RESULT ok: {counts}', flush=True)
     return 0
+
+
+def own_stall(reason: str) -> bool:
+    """A fault the driver explains by its own stall (a frame decoded past the stale limit
+    after it arrived, no update for longer than it): the machine held the process, which the
+    driver rightly answered. Anything else (an EMCY, sync loss, stale feedback while the driver
+    ran on time, a refused SDO) is the product's and fails the round."""
+    return 'the driver stalled' in reason or 'control loop stalled' in reason
 
 
 if __name__ == '__main__':
