@@ -172,9 +172,9 @@ def stall(protocol: str) -> int:
             pauses.append((last_seen[who], now))
         last_seen[who] = now
 
-    def timed_step(dt):
+    def timed_step(dt, **schedule):
         note('step')
-        step(dt)
+        step(dt, **schedule)
     emulator.step = timed_step  # the plant thread calls it from here on
     watching = threading.Event()
 
