@@ -184,6 +184,30 @@ def _init(argv: list[str]) -> None:
         os.write(2, text)
 
 
+#: the executor a node spins in: ``events`` (rclpy's EventsExecutor, the default where this
+#: rclpy has one) or ``single`` (its SingleThreadedExecutor); docs/benchmarks.md compares them
+EXECUTOR_ENV = 'CONVEYOR_EXECUTOR'
+
+
+def make_executor(stop_on: tuple = ()):
+    """rclpy's EventsExecutor where this rclpy has it (Jazzy's has it, as experimental) and
+    ``$CONVEYOR_EXECUTOR`` is not ``single``, else the SingleThreadedExecutor. The events one
+    waits and dispatches in C++: the executor thread holds the GIL only inside our callbacks,
+    where the Python one rebuilds its wait set in Python for every message. At 1 kHz commands
+    that was the simulator's largest cost and the control loop's wait for the GIL at its
+    deadline (docs/benchmarks.md, "CPU at 1 kHz"). A node that ends its spin by raising from a
+    callback (``stop_on``) keeps the Python one: the events one logs such an exception as a
+    fatal error first."""
+    if not stop_on and os.environ.get(EXECUTOR_ENV, 'events') != 'single':
+        try:
+            from rclpy.experimental import EventsExecutor
+        except ImportError:  # an rclpy without it
+            pass
+        else:
+            return EventsExecutor()
+    return SingleThreadedExecutor()
+
+
 #: a node started with this parameter true refuses an unknown parameter (exit status 2)
 STRICT_PARAMETERS = 'strict_parameters'
 
@@ -224,7 +248,7 @@ def run(make_node, args=None, on_exit=None, on_signal=None, start=None,
     status = 0
     try:
         _init(argv)
-        executor = SingleThreadedExecutor()
+        executor = make_executor(stop_on)
         watch.executor = executor
         node_name = node_name or getattr(make_node, 'NODE_NAME', None)
         if node_name is None:
