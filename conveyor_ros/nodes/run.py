@@ -184,21 +184,22 @@ def _init(argv: list[str]) -> None:
         os.write(2, text)
 
 
-#: the executor a node spins in: ``events`` (rclpy's EventsExecutor, the default where this
-#: rclpy has one) or ``single`` (its SingleThreadedExecutor); docs/benchmarks.md compares them
+#: the executor a node spins in: ``single`` (rclpy's SingleThreadedExecutor, the default) or
+#: ``events`` (its EventsExecutor, where this rclpy has one); docs/benchmarks.md compares them
 EXECUTOR_ENV = 'CONVEYOR_EXECUTOR'
 
 
 def make_executor(stop_on: tuple = ()):
-    """rclpy's EventsExecutor where this rclpy has it (Jazzy's has it, as experimental) and
-    ``$CONVEYOR_EXECUTOR`` is not ``single``, else the SingleThreadedExecutor. The events one
+    """The SingleThreadedExecutor, or with ``$CONVEYOR_EXECUTOR`` ``events`` rclpy's
+    EventsExecutor where this rclpy has it (Jazzy's has it, as experimental). The events one
     waits and dispatches in C++: the executor thread holds the GIL only inside our callbacks,
-    where the Python one rebuilds its wait set in Python for every message. At 1 kHz commands
-    that was the simulator's largest cost and the control loop's wait for the GIL at its
-    deadline (docs/benchmarks.md, "CPU at 1 kHz"). A node that ends its spin by raising from a
-    callback (``stop_on``) keeps the Python one: the events one logs such an exception as a
-    fatal error first."""
-    if not stop_on and os.environ.get(EXECUTOR_ENV, 'events') != 'single':
+    where the Python one rebuilds its wait set in Python for every message; at 1 kHz commands
+    it halves the simulator's CPU (docs/benchmarks.md, "CPU at 1 kHz"). Not the default yet:
+    one fresh-clone run with it had the 1 kHz drive records of test_twin_can below their
+    fidelity floor three times, which later runs with either executor did not repeat. A node
+    that ends its spin by raising from a callback (``stop_on``) keeps the Python one: the
+    events one logs such an exception as a fatal error first."""
+    if not stop_on and os.environ.get(EXECUTOR_ENV, 'single') == 'events':
         try:
             from rclpy.experimental import EventsExecutor
         except ImportError:  # an rclpy without it
