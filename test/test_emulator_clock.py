@@ -64,7 +64,7 @@ def test_a_command_after_a_stall_takes_effect_from_its_receive_time_on(plant, pr
     advance = plant.advance
     try:
         rig.backend.activate()
-        wait_until(lambda: (rig.tick(2.0, period), rig.emulator.applied_voltage > 1.9)[1], 10.0)
+        rig.wait(lambda: rig.emulator.applied_voltage > 1.9, 10.0, voltage=2.0)
         plant.advance = lambda volts, duration: (
             steps.append((rig.emulator._step_due, volts)), advance(volts, duration))
         with rig.emulator._lock:
@@ -107,11 +107,7 @@ def test_a_watchdogs_stop_is_stamped_at_the_step_that_acted(request, monkeypatch
     rig = make_rig(protocol, config, name=request.node.name, rate_hz=RATE, **emulator_kwargs)
     try:
         rig.backend.activate()
-        deadline = time.monotonic() + 10.0
-        while abs(rig.emulator.applied_voltage - 2.0) > 0.01 and time.monotonic() < deadline:
-            rig.tick(2.0, 1.0 / RATE)
-            time.sleep(1.0 / RATE)
-        assert abs(rig.emulator.applied_voltage - 2.0) < 0.01, 'the drive never applied 2 V'
+        rig.wait(lambda: abs(rig.emulator.applied_voltage - 2.0) < 0.01, 10.0, voltage=2.0)
         logger = importlib.import_module(f'conveyor_ros.drive.emulation.{module}').logger
         warn = logger.warning
         monkeypatch.setattr(logger, 'warning', lambda *args: (time.sleep(0.03), warn(*args)))
