@@ -1,7 +1,9 @@
 """CanDriveBackend + emulated CiA 402 drive on a private virtual bus, with the real plant."""
+import logging
 import math
 import time
 
+import can
 import pytest
 from drive_rigs import PERIOD, cia402_test_config, make_rig, unique_channel, wait_until
 
@@ -280,6 +282,31 @@ def test_bus_off(active):
     assert_fault_reaction(rig, 'bus-off')
     recover(rig)  # frames arrived again after the bus-off: the controller is back
     assert_drives_again(rig)
+
+
+def test_a_drive_that_leaves_operational_by_itself_is_logged_faulted_and_reconfigured(
+        active, caplog):
+    """The drive's heartbeat says PRE-OPERATIONAL without this master commanding it (another
+    master, the drive's own error behaviour): a WARNING naming the change and what this master
+    last commanded, a fault, and recover configures it again and drives."""
+    rig = active
+    caplog.set_level(logging.INFO, logger='conveyor_ros.drive.cia402.master')
+    other = can.Bus(interface='virtual', channel=rig.backend.bus_config.channel)
+    try:  # another master's NMT "enter pre-operational" for node 1
+        other.send(can.Message(arbitration_id=0x000, is_extended_id=False, data=bytes([0x80, 1])))
+    finally:
+        other.shutdown()
+    rig.wait(lambda: is_faulted(rig, 'NMT state PRE-OPERATIONAL'), voltage=5.0)
+    assert rig.backend.applied_voltage() == 0.0
+    warned = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING
+              and 'heartbeat: NMT PRE-OPERATIONAL, was OPERATIONAL' in r.getMessage()]
+    assert warned and 'this master last commanded OPERATIONAL' in warned[0], warned
+    caplog.clear()
+    recover(rig)
+    assert_drives_again(rig)
+    # recover's own PRE-OPERATIONAL and start: commanded, so not warned of
+    assert not [r for r in caplog.records if r.levelno >= logging.WARNING
+                and 'heartbeat: NMT' in r.getMessage()]
 
 
 def test_error_passive(active):

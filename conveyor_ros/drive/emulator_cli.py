@@ -60,7 +60,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--report-period', type=float, default=0.0, metavar='SECONDS',
                         help="print the drive's own account every SECONDS: the voltage range it "
                         'applied, its state, commands received, faults; 0 = off')
-    parser.add_argument('--log-level', default='WARNING')
+    parser.add_argument('--log-level', default='WARNING',
+                        help="the emulated drive's own log level (DEBUG, INFO, WARNING, ERROR); "
+                        "its libraries' (canopen's) stays WARNING")
     return parser
 
 
@@ -74,8 +76,11 @@ def format_report(report: dict) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=getattr(logging, args.log_level.upper(), logging.WARNING),
+    logging.basicConfig(level=logging.WARNING,
                         format='%(asctime)s %(name)s %(levelname)s: %(message)s')
+    # canopen logs every SDO transfer at INFO: the drive's own lines would drown in them
+    logging.getLogger('conveyor_ros').setLevel(
+        getattr(logging, args.log_level.upper(), logging.WARNING))
     drive = {}
     if args.drive_file:
         protocol, _, config = load_drive_config(args.drive_file)

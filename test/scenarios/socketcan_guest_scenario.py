@@ -3,7 +3,7 @@
 Run INSIDE the vcan_guest QEMU guest only (``test/test_socketcan_guest.py`` does)::
 
     tools/vcan_guest/run_in_guest.sh -- python test/scenarios/socketcan_guest_scenario.py [cia402 vesc]
-        [--cases busoff,enobufs,linkdown,recreate]
+        [--cases busoff,enobufs,linkdown,recreate] [--tails]
 
 All protocols at once, on one bus, as a rig with two drives would run (every Python start in the
 guest is slow, so doing them side by side halves the run): per protocol an emulator, a driver
@@ -125,6 +125,7 @@ drive: {sync_timeout: 2.0}
 """
 
 results: list[tuple[str, bool, str]] = []
+TAILS = False  # --tails
 IMPORTED_AT = time.clock_gettime(time.CLOCK_BOOTTIME)
 # monotonic -> the phase table's clock (s since the guest's kernel started), and wall -> it (the
 # children's ROS log stamps)
@@ -503,6 +504,10 @@ def run_case(views: list[DriveView], children: dict, case: str, sign: float) -> 
 
     def verdict(protocol: str, ok: bool, why: str) -> None:
         pending.pop(protocol, None)
+        if not ok:  # the children's own last words, in the line a truncated log still shows
+            why += ''.join(f' | {name}: ' + ' / '.join(
+                line.strip() for line in children[name].lines[-6:])
+                for name in (f'{protocol} driver', f'{protocol} emulator') if name in children)
         result(f'{protocol}.{case}', ok, f'{why} [s: {", ".join(stages)}]')
 
     try:
@@ -703,7 +708,7 @@ def run_all(probe: GuestProbe, servers: dict[str, ForkServer], env: dict, protoc
         for protocol in protocols:
             emulator = [sys.executable, '-m', 'conveyor_ros.drive.emulator_cli', '--protocol',
                         protocol, '--interface', 'socketcan', '--channel', CHANNEL, '--rate-hz',
-                        EMULATOR_RATE_HZ, '--no-realtime']
+                        EMULATOR_RATE_HZ, '--no-realtime', '--log-level', 'INFO']
             path = os.path.join(tmpdir, f'{protocol}_emulator.yaml')
             with open(path, 'w') as stream:
                 stream.write({'vesc': VESC_EMULATOR_FILE, 'cia402': CIA402_EMULATOR_FILE}[protocol])
@@ -788,7 +793,7 @@ def run_all(probe: GuestProbe, servers: dict[str, ForkServer], env: dict, protoc
                 child.wait(5)
             child.kill()
             child.close()
-        if failed:
+        if failed or TAILS:
             for name, child in children.items():
                 print(f'--- {name} (rc={child.poll()}) output tail ---\n{child.tail()}',
                       flush=True)
@@ -818,6 +823,10 @@ def main() -> int:
     # arguments: [PROTOCOL ...] [--cases CASE,CASE...] [--budget-factor F] [--budget-min S];
     # none given: all protocols and cases, no budget
     args = sys.argv[1:]
+    global TAILS
+    if '--tails' in args:  # the children's output tails even when every case passed
+        TAILS = True
+        args.remove('--tails')
     cases = list(CASES)
     if '--cases' in args:
         i = args.index('--cases')

@@ -30,6 +30,7 @@ import struct
 import time
 
 import can
+from canopen.nmt import NMT_STATES
 from canopen.profiles.p402 import State402
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
@@ -57,11 +58,21 @@ class Cia402Configure:
         boots while being configured is configured again after its boot."""
         state = data[0] & 0x7F
         with self._lock:
-            self._heartbeat_state = state
+            previous, self._heartbeat_state = self._heartbeat_state, state
             self._heartbeats += 1
             if state == 0:
                 self._boots += 1
             self._status_update.notify_all()
+        if previous is not None and previous != state:
+            # the drive's own word on an NMT change, with its receive time: one this master did
+            # not command (a boot, a reset, another master) is what a fault it causes needs
+            names = {**NMT_STATES, 0: 'BOOT-UP'}
+            commanded = self._nmt_commanded
+            level = logging.WARNING if self._connected and state != commanded else logging.INFO
+            logger.log(level, 'drive node %d heartbeat: NMT %s, was %s (this master last '
+                       'commanded %s; received %.3f s ago)', self.config.node_id,
+                       names.get(state, state), names.get(previous, previous),
+                       names.get(commanded, 'nothing'), time.monotonic() - timestamp)
 
     def _confirm_operational(self, timeout: float) -> None:
         """After NMT start: wait for a heartbeat that says OPERATIONAL. A heartbeat in flight
@@ -78,11 +89,10 @@ class Cia402Configure:
         if state == 0:
             return  # booted: connect configures again
         if not confirmed or state != NMT_OPERATIONAL_STATE:
-            names = {NMT_PRE_OPERATIONAL_STATE: 'PRE-OPERATIONAL', 4: 'STOPPED'}
             raise BackendError(
                 f'drive node {self.config.node_id} on {self._where()} did not confirm NMT '
                 f'OPERATIONAL within {timeout:.3g} s (its heartbeat says '
-                f'{names.get(state, state) if confirmed else "nothing"})')
+                f'{NMT_STATES.get(state, state) if confirmed else "nothing"})')
 
     def _find(self, timeout: float) -> None:
         cfg, node = self.config, self.node
@@ -122,6 +132,7 @@ class Cia402Configure:
         self._check_pdo_sizes(*self.pdo_layout())  # a config error: before the drive is touched
         step = 'NMT pre-operational'
         try:
+            self._nmt_commanded = NMT_PRE_OPERATIONAL_STATE
             node.nmt.send_command(NMT_PRE_OPERATIONAL)
             step = 'drive heartbeat 0x1017'
             self._sdo_write(0x1017, 0, '<H', max(1, round(cfg.drive_heartbeat_period * 1000)))
@@ -142,6 +153,7 @@ class Cia402Configure:
             step = 'PDO configuration'
             self._configure_pdos()
             step = 'NMT start'
+            self._nmt_commanded = NMT_OPERATIONAL_STATE
             node.nmt.send_command(NMT_START)
         except _TorqueSetupError:
             # the drive stays as it was, disabled: it must not fault on this master's silence

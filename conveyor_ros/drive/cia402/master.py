@@ -90,6 +90,7 @@ class Cia402Protocol(Cia402Configure, Cia402TorqueMode, Cia402StateMachine, Cia4
         self._boots = 0  # boot-up messages of the drive received
         self._heartbeats = 0
         self._heartbeat_state: int | None = None  # NMT state of the drive's last heartbeat
+        self._nmt_commanded: int | None = None  # the NMT state this master last commanded
         self.consumer_heartbeat_supported: bool | None = None
         self._sync = config.feedback_mode == 'sync'
         self._sync_msg = can.Message(arbitration_id=config.sync_cob_id, is_extended_id=False,
@@ -180,6 +181,7 @@ class Cia402Protocol(Cia402Configure, Cia402TorqueMode, Cia402StateMachine, Cia4
                 self.node.sdo.RESPONSE_TIMEOUT, self.node.sdo.MAX_RETRIES = 0.1, 1
                 if self.consumer_heartbeat_supported:
                     self._sdo_write(0x1016, 1, '<I', 0)
+                self._nmt_commanded = NMT_PRE_OPERATIONAL_STATE
                 self.node.nmt.send_command(NMT_PRE_OPERATIONAL)
             except (SdoAbortedError, SdoCommunicationError, can.CanError) as exc:
                 logger.info('could not release node %d cleanly: %s', self.config.node_id, exc)

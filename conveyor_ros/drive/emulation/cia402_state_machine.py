@@ -5,6 +5,7 @@ clears a fault whose cause is gone (`cia402_faults`).
 """
 from __future__ import annotations
 
+import logging
 import time
 
 from canopen.sdo.exceptions import SdoAbortedError
@@ -16,6 +17,8 @@ from conveyor_ros.drive.cia402.state import (
     controlword_command,
 )
 from conveyor_ros.drive.emulation.cia402_dictionary import ABORT_DEVICE_STATE
+
+logger = logging.getLogger('conveyor_ros.drive.emulation.cia402')
 
 #: CiA 301 communication profile area: what an NMT reset communication restores
 COMMUNICATION_AREA = range(0x1000, 0x2000)
@@ -50,6 +53,10 @@ class Cia402StateMachine:
         if len(data) < 2 or data[1] not in (0, self.config.node_id):
             return
         command = data[0]
+        # what changed the drive's NMT state, and when (its heartbeat carries only the state)
+        logger.info('emulated drive: NMT command 0x%02X for node %d (received %.3f s ago), '
+                    'now %s', command, data[1], time.monotonic() - timestamp,
+                    self.node.nmt.state)
         refault = None
         with self._lock:
             # a reset leaves OPERATIONAL whatever canopen's state says yet (`reboot` calls this
