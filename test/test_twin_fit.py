@@ -13,13 +13,17 @@ misses its interval by 3.2 standard deviations (its cost there is below the trut
 is the record, not the optimizer).
 """
 import json
+import pathlib
 
 import pytest
 import yaml
-from twin_helpers import SIX, record_run, record_sine, truth, twin_cli
+from twin_helpers import ROOT, SIX, TRUE_FACTORS, record_run, record_sine, truth, twin_cli
 
 from conveyor_ros.plant.parameters import PlantParameters
 from conveyor_ros.twin import paramfile
+
+DATA = pathlib.Path(__file__).resolve().parent / 'data'
+CONFIG = pathlib.Path(ROOT) / 'config' / 'conveyor.yaml'
 
 
 def _check_recovery(report, true, tolerance=0.05, intervals=True):
@@ -189,3 +193,20 @@ def test_a_fit_the_record_cannot_explain_is_flagged_not_returned_as_confident(tm
         low, high = entry['interval95']
         assert high - low > 1e-6 * abs(entry['estimate']), (name, entry)
     assert 'these free parameters do not explain this record' in result.stderr, result.stderr
+
+
+def test_a_rig_record_from_a_loaded_machine_converges_at_the_default_budget(tmp_path):
+    """A PRBS the CiA 402 rig (driver and emulated drive, test_twin_recipe) recorded in a
+    loaded CI run, its plant Table 1 times TRUE_FACTORS with Table 1's Coulomb friction. Its
+    last single-shooting polish needs 43 model evaluations: the fit gave up at the old budget
+    of 40 with an estimate within 2 % of the truth, and the recipe stopped there."""
+    result = twin_cli('fit', '--data', DATA / 'cia402_rig_prbs_loaded.mcap', '--params',
+                      CONFIG, '--free', ','.join(SIX), '--out', tmp_path / 'f.yaml', '--json')
+    report = json.loads(result.stdout)
+    assert report['converged'], report['reason']
+    table1 = PlantParameters()
+    for name, factor in dict(TRUE_FACTORS, coulomb_per_kg=1.0).items():
+        if name == 'lugre_sigma1':  # the record shows it weakly: 2.5 against 2.2
+            continue
+        estimate = report['parameters'][name]['estimate']
+        assert estimate == pytest.approx(getattr(table1, name) * factor, rel=0.03), name

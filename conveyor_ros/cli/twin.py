@@ -65,8 +65,8 @@ def add_subcommands(subparsers) -> None:
                    help='integration step, s (default: the record\'s, else its sample period)')
     p.add_argument('--segment', type=non_negative_float, default=1.0,
                    help='segment length of the segment-wise stage, s (0 skips it; default 1)')
-    p.add_argument('--max-evaluations', type=positive_int, default=40,
-                   help='least_squares evaluations per stage before giving up (default 40)')
+    p.add_argument('--max-evaluations', type=positive_int, default=100,
+                   help='least_squares evaluations per stage before giving up (default 100)')
     p.add_argument('--delay', type=delay_periods, default=None, metavar='N',
                    help='the rig\'s actuation delay, control periods from a recorded voltage '
                         'to the plant, as given (default: estimated, 0..--max-delay); written '

@@ -129,7 +129,10 @@ class Options:
     segment: float = 1.0  # s, segment length of the segment-wise stage (0: skip it)
     alpha: float = 0.0
     q: float = 0.5
-    max_nfev: int = 40  # per stage: model evaluations least_squares may ask for
+    # per stage: model evaluations least_squares may ask for. A six-parameter polish of a
+    # record from a loaded CI run of the CiA 402 rig needed 43 (40 was the limit once); scipy's
+    # own default is 100 per unknown, and a fit that converges stops long before either
+    max_nfev: int = 100
     delay: int | None = None  # periods from a recorded voltage to the plant; None: estimated
     max_delay: int = 20  # periods: the estimate is one of 0..max_delay
     estimate_start: bool = True  # start positions (and unmeasured speed, current) estimated
