@@ -300,7 +300,9 @@ def test_record_mcap_opens_with_the_mcap_reader_and_decodes(sim, tmp_path):
     from mcap_ros2.decoder import DecoderFactory
     out = tmp_path / 'run.mcap'
     commanding = _command_in_background(sim, 2.0, 12.0)
-    result = ctl(sim.domain, 'record', '--duration', '2.5', '--out', out)
+    # 5 s: the record starts at the first state, and on a loaded machine the probe's
+    # voltage_cmd publisher was once not discovered within 2.5 s of it (none in the record)
+    result = ctl(sim.domain, 'record', '--duration', '5', '--out', out)
     commanding.join()
     assert result.returncode == 0, result.stdout + result.stderr
     summary = result.stdout

@@ -46,11 +46,19 @@ class RigDriver(driver.DriverNode):
             raise RuntimeError('injected failure in the voltage_cmd callback')
 
 
+def emit(line: str) -> None:
+    """One line to stdout in one write: print() writes the text and its newline apart, and
+    with the tests' PYTHONUNBUFFERED a log line from another thread (stderr, the same pipe)
+    landed between them ("LAST_COMMAND_VOLTS=4.0send failed on ...")."""
+    sys.stdout.write(line + '\n')
+    sys.stdout.flush()
+
+
 def report(emulator):
-    print(f'LAST_COMMAND_VOLTS={emulator.last_command_volts}', flush=True)
-    print(f'EMULATOR_APPLIED={emulator.applied_voltage}', flush=True)
+    emit(f'LAST_COMMAND_VOLTS={emulator.last_command_volts}')
+    emit(f'EMULATOR_APPLIED={emulator.applied_voltage}')
     state = emulator.state if hasattr(emulator, 'state') else emulator.mode
-    print(f'EMULATOR_STATE={state}', flush=True)  # last: the report is complete
+    emit(f'EMULATOR_STATE={state}')  # last: the report is complete
 
 
 def settled_report(emulator, frames=2, timeout=3.0):
@@ -79,10 +87,10 @@ def commands(emulator):
         'explode': lambda: ARMED.__setitem__('explode', True),
         # the next command frame's send blocks: that control cycle takes 0.5 s
         'stall': lambda: INJECTOR.stall_next_send(
-            0.5, then=lambda: print(f'STALL_END={time.monotonic()}', flush=True),
+            0.5, then=lambda: emit(f'STALL_END={time.monotonic()}'),
             thread_name='conveyor-loop'),
-        'count': lambda: print(f'COMMANDS_RECEIVED={emulator.commands_received} '
-                               f'AT={time.monotonic()}', flush=True),
+        'count': lambda: emit(f'COMMANDS_RECEIVED={emulator.commands_received} '
+                              f'AT={time.monotonic()}'),
     }
     if hasattr(emulator, 'inject_fault'):
         actions['drive_fault'] = lambda: emulator.inject_fault(persistent=True)
@@ -96,7 +104,7 @@ def commands(emulator):
         action = actions.get(line.strip())
         if action is not None:
             action()
-            print(f'INJECTED {line.strip()}', flush=True)
+            emit(f'INJECTED {line.strip()}')
 
 
 def main(argv=None, on_emulator=None, on_exit=None):

@@ -35,8 +35,7 @@ def hold() -> None:
 
     drive_rig.main([sys.argv[0]] + sys.argv[2:],
                    on_emulator=lambda emulator: emulator.command_listeners.append(recording),
-                   on_exit=lambda emulator: print(f'LAST_NONZERO_AT={LAST_NONZERO["at"]}',
-                                                  flush=True))
+                   on_exit=lambda emulator: drive_rig.emit(f'LAST_NONZERO_AT={LAST_NONZERO["at"]}'))
 
 
 def configure() -> None:
@@ -48,7 +47,7 @@ def configure() -> None:
         while True:
             message = listener.recv(0.1)
             if message is not None and message.arbitration_id == 0x600 + node_id:
-                print(f'SIGNALLED_AT={time.monotonic()}', flush=True)
+                drive_rig.emit(f'SIGNALLED_AT={time.monotonic()}')
                 os.kill(os.getpid(), signal.SIGTERM)
                 return
     threading.Thread(target=signal_at_first_sdo_request, daemon=True).start()
@@ -56,7 +55,7 @@ def configure() -> None:
             '-p', f'bus.channel:={channel}', '-p', f'drive.node_id:={node_id}',
             '-p', 'drive.connect_timeout:=20.0', '-p', 'realtime_priority:=0', *ros_args]
     code = driver.main(args)
-    print(f'DRIVER_EXIT={code}', flush=True)
+    drive_rig.emit(f'DRIVER_EXIT={code}')
     listener.shutdown()
     sys.exit(code)
 
@@ -81,8 +80,8 @@ def inside_rclpy() -> None:
                     from None
 
     code = run(Interrupted, ['inside-rclpy', *sys.argv[2:]],
-               on_exit=lambda node: print('ON_EXIT', flush=True))
-    print(f'RUN_EXIT={code}', flush=True)
+               on_exit=lambda node: drive_rig.emit('ON_EXIT'))
+    drive_rig.emit(f'RUN_EXIT={code}')
     sys.exit(code)
 
 
