@@ -1,6 +1,7 @@
 """CanDriveBackend + emulated CiA 402 drive on a private virtual bus, with the real plant."""
 import logging
 import math
+import threading
 import time
 
 import can
@@ -307,6 +308,30 @@ def test_a_drive_that_leaves_operational_by_itself_is_logged_faulted_and_reconfi
     # recover's own PRE-OPERATIONAL and start: commanded, so not warned of
     assert not [r for r in caplog.records if r.levelno >= logging.WARNING
                 and 'heartbeat: NMT' in r.getMessage()]
+
+
+def test_a_command_whose_sync_a_stall_delayed_never_takes_effect():
+    """Sync mode: the loop built its 6 V RPDO, then stood still for 1 s before it went out (a
+    stopped or starved driver process). The drive applies a held RPDO at the SYNC that
+    follows, so that SYNC would apply the 1 s old 6 V; the master sends 0 V before it
+    instead. (A stop after that check, right before the SYNC's own send, is not covered: the
+    loop's next update faults on the stall and sends 0 V.)"""
+    config = cia402_test_config(feedback_mode='sync', sync_timeout=3.0, command_timeout=3.0)
+    rig = make_rig('cia402', config, name='stalled-sync')
+    try:
+        rig.backend.activate()
+        rig.wait(lambda: rig.emulator.applied_voltage == pytest.approx(6.0), voltage=6.0)
+        applied = []
+        rig.emulator.command_listeners.append(lambda v: applied.append((time.monotonic(), v)))
+        rig.injector.stall_next_send(1.0, thread_name=threading.current_thread().name,
+                                     arbitration_id=0x200 + config.node_id)
+        stalled = time.monotonic()
+        rig.tick(6.0)  # its RPDO 1 s late, then its SYNC
+        wait_until(lambda: any(t > stalled + 0.5 for t, _ in applied), 5.0)
+        at_the_sync = next(v for t, v in applied if t > stalled + 0.5)
+        assert at_the_sync == 0.0, applied
+    finally:
+        rig.close()
 
 
 def test_error_passive(active):

@@ -86,21 +86,23 @@ class FaultInjector:
         self.fail_sends = 0
         self.vanished = False
         self.opened = 0
-        self._stall: tuple[float, typing.Callable[[], None] | None, str | None] | None = None
+        self._stall: tuple | None = None  # (seconds, then, thread name, arbitration id)
         self._lock = threading.Lock()
 
     def stall_next_send(self, seconds: float, then: typing.Callable[[], None] | None = None,
-                        thread_name: str | None = None) -> None:
+                        thread_name: str | None = None,
+                        arbitration_id: int | None = None) -> None:
         """The next send (from the thread called ``thread_name``, if given: e.g. the control
-        loop's, not a heartbeat's) blocks for ``seconds``, then ``then()`` runs: a stalled
-        control cycle whose frame goes out late."""
+        loop's, not a heartbeat's; of a frame with ``arbitration_id``, if given) blocks for
+        ``seconds``, then ``then()`` runs: a stalled control cycle whose frame goes out late."""
         with self._lock:
-            self._stall = (seconds, then, thread_name)
+            self._stall = (seconds, then, thread_name, arbitration_id)
 
-    def _take_stall(self):
+    def _take_stall(self, msg: can.Message):
         with self._lock:
             stall = self._stall
-            if stall is None or stall[2] not in (None, threading.current_thread().name):
+            if stall is None or stall[2] not in (None, threading.current_thread().name) \
+                    or stall[3] not in (None, msg.arbitration_id):
                 return None
             self._stall = None
         return stall[:2]
@@ -144,7 +146,7 @@ class InjectableBus:
         return self._bus.recv(timeout)
 
     def send(self, msg, timeout=None):
-        stall = self._injector._take_stall()
+        stall = self._injector._take_stall(msg)
         if stall is not None:
             seconds, then = stall
             time.sleep(seconds)

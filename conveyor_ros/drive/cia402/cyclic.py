@@ -96,6 +96,22 @@ class Cia402Cyclic:
         and the object's range), None if not sent."""
         if not self._command_scale:
             return None  # torque mode before the rated torque is known: nothing to scale by
+        counts = self._send_rpdo(value)
+        if self._sync and counts is not None:
+            if time.monotonic() - self._last_feed > self.config.stale_min_time and counts:
+                # this thread stood still between the command and its SYNC (a stopped or
+                # starved process): the drive would apply that old command at the SYNC, so
+                # it gets 0 first (the loop's next update sees the stall and faults)
+                counts = self._send_rpdo(0.0)
+            # right after the command: the drive applies it and samples its feedback now
+            if counts is not None and not self._send_sync():
+                counts = None
+        return counts / self._command_scale if counts is not None else None
+
+    def _send_rpdo(self, value: float) -> int | None:
+        """The command RPDO with the current controlword and ``value`` (0 while disabled;
+        after the max torque); its counts, None if not sent. `_last_feed` is when it was
+        built."""
         with self._lock:
             cw = self._controlword
             value = value if self._enabled else 0.0
@@ -111,10 +127,7 @@ class Cia402Cyclic:
         self._last_feed = time.monotonic()
         ok = self.bus.send(can.Message(arbitration_id=self._rpdo_cob_id, is_extended_id=False,
                                        data=data))
-        if self._sync and ok:
-            # right after the command: the drive applies it and samples its feedback now
-            ok = self._send_sync()
-        return counts / self._command_scale if ok else None
+        return counts if ok else None
 
     def command_voltage(self, volts: float) -> float | None:
         if self._torque:
