@@ -30,7 +30,7 @@ import struct
 import time
 
 import can
-from canopen.nmt import NMT_STATES
+from canopen.nmt import COMMAND_TO_STATE, NMT_STATES
 from canopen.profiles.p402 import State402
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
@@ -73,6 +73,12 @@ class Cia402Configure:
                        'commanded %s; received %.3f s ago)', self.config.node_id,
                        names.get(state, state), names.get(previous, previous),
                        names.get(commanded, 'nothing'), time.monotonic() - timestamp)
+
+    def _command_nmt(self, code: int) -> None:
+        """Send NMT ``code`` to the drive, and remember the state it commands (a heartbeat
+        change to another state is the drive's own: `_on_heartbeat` warns of it)."""
+        self._nmt_commanded = COMMAND_TO_STATE[code]
+        self.node.nmt.send_command(code)
 
     def _confirm_operational(self, timeout: float) -> None:
         """After NMT start: wait for a heartbeat that says OPERATIONAL. A heartbeat in flight
@@ -128,12 +134,11 @@ class Cia402Configure:
         self.node.sdo.download(index, subindex, struct.pack(fmt, value))
 
     def _configure_drive(self, timeout: float) -> None:
-        cfg, node, nid = self.config, self.node, self.config.node_id
+        cfg, nid = self.config, self.config.node_id
         self._check_pdo_sizes(*self.pdo_layout())  # a config error: before the drive is touched
         step = 'NMT pre-operational'
         try:
-            self._nmt_commanded = NMT_PRE_OPERATIONAL_STATE
-            node.nmt.send_command(NMT_PRE_OPERATIONAL)
+            self._command_nmt(NMT_PRE_OPERATIONAL)
             step = 'drive heartbeat 0x1017'
             self._sdo_write(0x1017, 0, '<H', max(1, round(cfg.drive_heartbeat_period * 1000)))
             self.start_master_heartbeat()
@@ -153,8 +158,7 @@ class Cia402Configure:
             step = 'PDO configuration'
             self._configure_pdos()
             step = 'NMT start'
-            self._nmt_commanded = NMT_OPERATIONAL_STATE
-            node.nmt.send_command(NMT_START)
+            self._command_nmt(NMT_START)
         except _TorqueSetupError:
             # the drive stays as it was, disabled: it must not fault on this master's silence
             # once the configure fails (its consumer was armed above)

@@ -181,8 +181,7 @@ class Cia402Protocol(Cia402Configure, Cia402TorqueMode, Cia402StateMachine, Cia4
                 self.node.sdo.RESPONSE_TIMEOUT, self.node.sdo.MAX_RETRIES = 0.1, 1
                 if self.consumer_heartbeat_supported:
                     self._sdo_write(0x1016, 1, '<I', 0)
-                self._nmt_commanded = NMT_PRE_OPERATIONAL_STATE
-                self.node.nmt.send_command(NMT_PRE_OPERATIONAL)
+                self._command_nmt(NMT_PRE_OPERATIONAL)
             except (SdoAbortedError, SdoCommunicationError, can.CanError) as exc:
                 logger.info('could not release node %d cleanly: %s', self.config.node_id, exc)
         self.stop_master_heartbeat()
