@@ -9,6 +9,7 @@ from drive_rigs import unique_channel, wait_until
 
 from conveyor_ros.drive.bus import BusConfig
 from conveyor_ros.drive.emulation import make_emulator, make_plant
+from conveyor_ros.drive.vesc.frames import Packet
 
 pytestmark = pytest.mark.timeout(60)
 RATE = 500.0  # Hz: the emulator's steps
@@ -47,15 +48,25 @@ def test_a_stall_of_the_emulator_costs_its_plant_no_time(plant, protocol, reques
         f'the plant is {lag * 1e3:.2f} ms behind the emulator\'s clock after a 0.6 s stall'
 
 
+#: each protocol's frame that a command takes effect with: CiA 402's SYNC, VESC's SET_DUTY
+COMMAND_TAKES_EFFECT = {'cia402': lambda msg: not msg.is_extended_id and msg.arbitration_id == 0x80,
+                        'vesc': lambda msg: msg.is_extended_id
+                        and msg.arbitration_id >> 8 == Packet.SET_DUTY}
+
+
+@pytest.mark.parametrize('preempted', [False, True], ids=['', 'preempted_in_handling'])
 @pytest.mark.parametrize('protocol', ['cia402', 'vesc'])
-def test_a_command_after_a_stall_takes_effect_from_its_receive_time_on(plant, protocol, request):
+def test_a_command_after_a_stall_takes_effect_from_its_receive_time_on(plant, protocol,
+                                                                        preempted, request):
     """The rig's process stalled (the emulated drive's threads held by its lock), the driver
     sends its next command first when it resumes: the plant steps due in the stall ran at the
     voltage in force in it, the new one from the first step due after the command, as
     hardware's power stage had them. Before, a receive thread that took the command before the
     stepping thread caught up applied it to the stall's steps too: a record showed the voltage
     step up to the stall's length before the driver sent it (a loaded CI run's fit failed on
-    one with a 40 ms stall)."""
+    one with a 40 ms stall). ``preempted``: the receive thread loses the CPU for 6 ms after
+    its catch-up, before the frame takes effect (a loaded CI run: the steps due then ran at
+    the old voltage, the command took effect 2.7 ms after it was sent)."""
     from drive_rigs import make_rig
 
     rig = make_rig(protocol, name=request.node.name, rate_hz=RATE, plant=plant)
@@ -67,14 +78,25 @@ def test_a_command_after_a_stall_takes_effect_from_its_receive_time_on(plant, pr
         rig.wait(lambda: rig.emulator.applied_voltage > 1.9, 10.0, voltage=2.0)
         plant.advance = lambda volts, duration: (
             steps.append((rig.emulator._step_due, volts)), advance(volts, duration))
+        # the frames the command takes effect with: each one's receive time and the due time
+        # of the last step run when the emulated drive handles it (a step due after the
+        # receive time that ran before is the receive thread's lateness, the machine's share)
+        handled, handle = [], rig.emulator._handle
+        takes_effect = COMMAND_TAKES_EFFECT[protocol]
+
+        def watched(msg, stamp):
+            if takes_effect(msg):
+                handled.append((stamp, rig.emulator._step_due))
+                if preempted:
+                    time.sleep(0.006)
+            return handle(msg, stamp)
+        rig.emulator._handle = watched
         with rig.emulator._lock:
             stalled = time.monotonic()
             time.sleep(0.04)
             sent_from = time.monotonic()
             rig.tick(-2.0, period)  # RPDO + SYNC / SET_DUTY, out on return
-            sent_by = time.monotonic()
         wait_until(lambda: any(v < -1.9 for _, v in steps), 10.0)
-        waited, _ = rig.emulator.bus.lateness()  # the drive's receive thread's own lateness
     finally:
         plant.advance = advance
         rig.close()
@@ -83,8 +105,11 @@ def test_a_command_after_a_stall_takes_effect_from_its_receive_time_on(plant, pr
         f'the stall\'s steps (ms after it began, V): ' \
         f'{[(round((d - stalled) * 1e3, 1), v) for d, v in in_stall]}'
     first_new = next(due for due, volts in steps if volts < -1.9)
-    assert first_new <= sent_by + period + waited + 1e-4, \
-        f'-2 V applied from {(first_new - sent_by) * 1e3:+.1f} ms of the command being sent'
+    received, last_step = next((stamp, due) for stamp, due in handled if stamp >= sent_from)
+    late = max(0.0, last_step - received)
+    assert first_new <= received + period + late + 1e-4, \
+        f'-2 V applied from {(first_new - received) * 1e3:+.1f} ms after the command was ' \
+        f'received, {late * 1e3:.1f} ms of it the receive thread\'s lateness'
 
 
 #: each protocol's drive-side command watchdog at 0.2 s, the module that logs its act

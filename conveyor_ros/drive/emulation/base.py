@@ -135,11 +135,14 @@ class DriveEmulator(abc.ABC):
         run first, at the voltage in force before it: a stall of both threads (a loaded
         machine) must not apply a command that came late in the stall to the plant time
         before it, which hardware's power stage spent on the old one (a record then shows a
-        voltage step earlier than the driver sent it, and no model fits it)."""
-        if self._thread is not None and not self._stop.is_set():
-            with self._lock:
+        voltage step earlier than the driver sent it, and no model fits it). The lock is held
+        from the catch-up to the frame's effect: released between them, the stepping thread
+        ran the steps due after the frame at the old voltage while this thread was preempted
+        (a loaded CI run: a command applied 2.7 ms after it was sent, at 2 ms steps)."""
+        with self._lock:
+            if self._thread is not None and not self._stop.is_set():
                 self._run_due(stamp)
-        return self._handle(msg, stamp)
+            return self._handle(msg, stamp)
 
     def stop(self) -> None:
         self._stop.set()

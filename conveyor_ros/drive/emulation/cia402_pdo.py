@@ -124,7 +124,7 @@ class Cia402PdoExchange:
         self._send_sync_status(due)
 
     def _send_sync_status(self, due) -> None:
-        """The synchronous TPDOs sampled at this SYNC, right after it (outside the lock)."""
+        """The synchronous TPDOs sampled at this SYNC, sent right after it."""
         for frame in due:
             self._transmit(frame)
 
