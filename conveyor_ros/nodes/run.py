@@ -184,22 +184,26 @@ def _init(argv: list[str]) -> None:
         os.write(2, text)
 
 
-#: the executor a node spins in: ``single`` (rclpy's SingleThreadedExecutor, the default) or
-#: ``events`` (its EventsExecutor, where this rclpy has one); docs/benchmarks.md compares them
+#: the executor a node spins in: ``single`` (rclpy's SingleThreadedExecutor) or ``events``
+#: (its EventsExecutor, where this rclpy has one); set, it overrides each node's own default.
+#: docs/benchmarks.md compares them
 EXECUTOR_ENV = 'CONVEYOR_EXECUTOR'
+EXECUTORS = ('single', 'events')
 
 
-def make_executor(stop_on: tuple = ()):
-    """The SingleThreadedExecutor, or with ``$CONVEYOR_EXECUTOR`` ``events`` rclpy's
-    EventsExecutor where this rclpy has it (Jazzy's has it, as experimental). The events one
-    waits and dispatches in C++: the executor thread holds the GIL only inside our callbacks,
-    where the Python one rebuilds its wait set in Python for every message; at 1 kHz commands
-    it halves the simulator's CPU (docs/benchmarks.md, "CPU at 1 kHz"). Not the default yet:
-    one fresh-clone run with it had the 1 kHz drive records of test_twin_can below their
-    fidelity floor three times, which later runs with either executor did not repeat. A node
-    that ends its spin by raising from a callback (``stop_on``) keeps the Python one: the
-    events one logs such an exception as a fatal error first."""
-    if not stop_on and os.environ.get(EXECUTOR_ENV, 'single') == 'events':
+def make_executor(stop_on: tuple = (), default: str = 'single'):
+    """The node's executor: ``$CONVEYOR_EXECUTOR`` if set, else ``default``. ``events`` is
+    rclpy's EventsExecutor where this rclpy has it (Jazzy's has it, as experimental), else the
+    SingleThreadedExecutor. The events one waits and dispatches in C++: the executor thread
+    holds the GIL only inside our callbacks, where the Python one rebuilds its wait set in
+    Python for every message; at 1 kHz commands it halves the simulator's CPU
+    (docs/benchmarks.md, "CPU at 1 kHz"). A node that ends its spin by raising from a callback
+    (``stop_on``) keeps the Python one: the events one logs such an exception as a fatal error
+    first."""
+    choice = os.environ.get(EXECUTOR_ENV) or default
+    if choice not in EXECUTORS:
+        raise StartupError(f'{EXECUTOR_ENV}={choice!r}: one of {", ".join(EXECUTORS)}')
+    if not stop_on and choice == 'events':
         try:
             from rclpy.experimental import EventsExecutor
         except ImportError:  # an rclpy without it
@@ -231,7 +235,7 @@ def _check_unknown_parameters(node) -> None:
 
 
 def run(make_node, args=None, on_exit=None, on_signal=None, start=None,
-        stop_on: tuple = (), node_name: str | None = None) -> int:
+        stop_on: tuple = (), node_name: str | None = None, executor: str = 'single') -> int:
     """Init, ``node = make_node()``, ``start(node)``, spin until SIGINT or SIGTERM (or one of
     the exceptions ``stop_on`` out of a callback: a node that has finished), then
     ``on_exit(node)``, destroy, shutdown. Returns the exit status: 0, or 2 after a start-up error;
@@ -241,7 +245,8 @@ def run(make_node, args=None, on_exit=None, on_signal=None, start=None,
     command zero volts). A ``make_node`` with a ``NODE_NAME`` (the node classes here) gets the
     command line's ``-p`` values as ``parameter_overrides`` (see
     ``params.command_line_overrides``; NODE_NAME selects the node-prefixed ones), and so does
-    any ``make_node`` when ``node_name`` is given.
+    any ``make_node`` when ``node_name`` is given. ``executor``: the node's default executor
+    (`make_executor`).
     """
     argv = list(sys.argv if args is None else args)
     watch = _SignalWatch()
@@ -249,7 +254,7 @@ def run(make_node, args=None, on_exit=None, on_signal=None, start=None,
     status = 0
     try:
         _init(argv)
-        executor = make_executor(stop_on)
+        executor = make_executor(stop_on, default=executor)
         watch.executor = executor
         node_name = node_name or getattr(make_node, 'NODE_NAME', None)
         if node_name is None:
