@@ -204,3 +204,43 @@ def test_strict_parameters_makes_an_unknown_parameter_an_error(launch, module):
                                          'autostart': False} if module == DRIVER else
                                  {'secitons': 3, 'strict_parameters': True}))
     assert "'secitons'" in line and 'strict_parameters' in line, line
+
+
+def test_an_unknown_executor_is_a_start_up_error(launch, monkeypatch):
+    monkeypatch.setenv('CONVEYOR_EXECUTOR', 'multi')
+    line = one_error_line(launch(SIM, params_file=SIM_CONFIG))
+    assert "CONVEYOR_EXECUTOR='multi'" in line and 'single, events' in line
+
+
+@pytest.mark.parametrize('setting', [None, 'single', 'events'])
+def test_each_node_spins_in_its_executor_unless_conveyor_executor_says(monkeypatch, setting,
+                                                                      domain_id):
+    """The simulator in rclpy's EventsExecutor (its CPU at 1 kHz commands), the driver in the
+    SingleThreadedExecutor; CONVEYOR_EXECUTOR, when set, for both."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+
+    from conveyor_ros.nodes import driver, run, simulator
+
+    defaults = {}
+    for module in (simulator, driver):
+        monkeypatch.setattr(module, 'run', lambda *args, module=module, **kwargs: defaults.update(
+            {module: kwargs.get('executor', 'single')}) or 0)
+        module.main([])
+    assert defaults == {simulator: 'events', driver: 'single'}
+    if setting is None:
+        monkeypatch.delenv('CONVEYOR_EXECUTOR', raising=False)
+    else:
+        monkeypatch.setenv('CONVEYOR_EXECUTOR', setting)
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=domain_id)
+    try:
+        for module, default in defaults.items():
+            executor = run.make_executor(default=default, context=context)
+            try:
+                assert isinstance(executor, SingleThreadedExecutor) == (
+                    (setting or default) == 'single'), (module.__name__, setting, executor)
+            finally:
+                executor.shutdown()
+    finally:
+        rclpy.shutdown(context=context)

@@ -115,6 +115,11 @@ SPIN_MARGIN = 0.0002  # s: the longest the loop spins before a deadline
 # bare loop's, and the 1 kHz drive records of test_twin_can then lost fidelity (more skipped
 # periods): docs/benchmarks.md, "CPU at 1 kHz". rig_threads.py's SPIN_QUANTILE compares them.
 SPIN_QUANTILE = 0.98
+# A backend with its own clock (the simulator) follows the median: its plant runs on simulated
+# time, so a wake-up some 100 us late moves no state, only when it is published; and in the
+# EventsExecutor (the simulator's) no executor thread holds the GIL at its deadlines. There the
+# median kept lateness p99 at 0.6-1.3x the bare loop's, at 10-13 % of a core against 20-22 %.
+SIMULATED_SPIN_QUANTILE = 0.5
 SPIN_STEP = 2e-6  # s: the margin's step towards that quantile (a stochastic-approximation step)
 LATENESS_WINDOW = 2000  # cycles kept for the lateness percentiles in diagnostics
 SENSOR_QOS = 10

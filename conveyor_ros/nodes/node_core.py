@@ -43,6 +43,7 @@ from .interface_settings import (  # noqa: F401 (re-exported)
     JOINT_NAMES,
     LATENESS_WINDOW,
     SENSOR_QOS,
+    SIMULATED_SPIN_QUANTILE,
     SPIN_MARGIN,
     SPIN_QUANTILE,
     SPIN_STEP,
@@ -377,6 +378,7 @@ class ConveyorNodeCore(CommandIntake, InterfaceDiagnostics):
         deadline = time.monotonic()
         anchor = None  # (cycles, monotonic s) where the drift measurement starts again
         margin = SPIN_MARGIN  # s before the deadline the sleep ends (adapts, see SPIN_QUANTILE)
+        quantile = SIMULATED_SPIN_QUANTILE if self.simulated_clock else SPIN_QUANTILE
         while self._running.is_set():
             rtf = self.time_settings.real_time_factor
             now = time.monotonic()
@@ -390,7 +392,7 @@ class ConveyorNodeCore(CommandIntake, InterfaceDiagnostics):
                         continue
                     time.sleep(wake - now)
                     oversleep = time.monotonic() - wake
-                    margin += SPIN_STEP * (SPIN_QUANTILE - (oversleep <= margin))
+                    margin += SPIN_STEP * (quantile - (oversleep <= margin))
                     margin = min(max(margin, 0.0), SPIN_MARGIN)
                     self._spin_margin = margin
                 continue

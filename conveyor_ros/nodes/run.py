@@ -191,7 +191,7 @@ EXECUTOR_ENV = 'CONVEYOR_EXECUTOR'
 EXECUTORS = ('single', 'events')
 
 
-def make_executor(stop_on: tuple = (), default: str = 'single'):
+def make_executor(stop_on: tuple = (), default: str = 'single', context=None):
     """The node's executor: ``$CONVEYOR_EXECUTOR`` if set, else ``default``. ``events`` is
     rclpy's EventsExecutor where this rclpy has it (Jazzy's has it, as experimental), else the
     SingleThreadedExecutor. The events one waits and dispatches in C++: the executor thread
@@ -199,7 +199,7 @@ def make_executor(stop_on: tuple = (), default: str = 'single'):
     Python for every message; at 1 kHz commands it halves the simulator's CPU
     (docs/benchmarks.md, "CPU at 1 kHz"). A node that ends its spin by raising from a callback
     (``stop_on``) keeps the Python one: the events one logs such an exception as a fatal error
-    first."""
+    first. ``context``: rclpy's (None: the default one)."""
     choice = os.environ.get(EXECUTOR_ENV) or default
     if choice not in EXECUTORS:
         raise StartupError(f'{EXECUTOR_ENV}={choice!r}: one of {", ".join(EXECUTORS)}')
@@ -209,8 +209,8 @@ def make_executor(stop_on: tuple = (), default: str = 'single'):
         except ImportError:  # an rclpy without it
             pass
         else:
-            return EventsExecutor()
-    return SingleThreadedExecutor()
+            return EventsExecutor(context=context)
+    return SingleThreadedExecutor(context=context)
 
 
 #: a node started with this parameter true refuses an unknown parameter (exit status 2)
