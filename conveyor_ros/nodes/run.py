@@ -196,8 +196,8 @@ def make_executor(stop_on: tuple = (), default: str = 'single', context=None):
     rclpy's EventsExecutor where this rclpy has it (Jazzy's has it, as experimental), else the
     SingleThreadedExecutor. The events one waits and dispatches in C++: the executor thread
     holds the GIL only inside our callbacks, where the Python one rebuilds its wait set in
-    Python for every message; at 1 kHz commands it halves the simulator's CPU
-    (docs/benchmarks.md, "CPU at 1 kHz"). A node that ends its spin by raising from a callback
+    Python for every message; at 1 kHz commands it took a sixth to a third off the
+    simulator's CPU (docs/benchmarks.md, "CPU at 1 kHz"). A node that ends its spin by raising from a callback
     (``stop_on``) keeps the Python one: the events one logs such an exception as a fatal error
     first. ``context``: rclpy's (None: the default one)."""
     choice = os.environ.get(EXECUTOR_ENV) or default

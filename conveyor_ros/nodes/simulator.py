@@ -58,8 +58,8 @@ def _shutdown(node: SimulatorNode) -> None:
 
 
 def main(args=None) -> int:
-    # the events executor: at 1 kHz commands the Python one's wait set rebuilt per message
-    # costs the simulator a third of its CPU and delays its loop at the GIL
+    # the events executor: at 1 kHz commands the Python one's wait set, rebuilt per message,
+    # cost the simulator up to a third more CPU and held the GIL its loop waited for
     # (docs/benchmarks.md, "CPU at 1 kHz"). The driver keeps the Python one: with the events
     # one, a fresh-clone run's 1 kHz VESC drive records fell below test_twin_can's floor
     return run(SimulatorNode, args, start=SimulatorNode.start,
