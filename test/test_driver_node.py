@@ -340,9 +340,7 @@ def test_deactivate_commands_zero_volts(rig_factory, probe, protocol):
                         ChangeState.Request(transition=Transition(id=Transition.TRANSITION_DEACTIVATE)))
     assert result.success
     drive(probe, 5.0, 0.3)  # a controller that keeps commanding changes nothing
-    rig.inject('last')
-    probe.wait_for(lambda: rig.last_command_volts() is not None, 5.0, 'the emulator report',)
-    assert rig.last_command_volts() == 0.0, rig.text
+    assert_drive_told_zero(rig)
     assert rig.process.poll() is None
 
 
@@ -420,8 +418,9 @@ def test_enable_and_disable_are_the_lifecycle_transitions(rig_factory, probe, pr
     answer = probe.call(Trigger, '/conveyor_driver/disable', Trigger.Request())
     assert answer.success, answer.message
     assert state() == 'inactive'
-    rig.inject('last')
-    probe.wait_for(lambda: rig.last_command_volts() == 0.0, 10.0, 'the drive told 0 V')
+    # settled: the rig's report once the drive has taken in what was sent before (a report
+    # read at once came before the drive's receive thread had the 0 V frame in a loaded CI run)
+    assert_drive_told_zero(rig)
     answer = probe.call(Trigger, '/conveyor_driver/enable', Trigger.Request())
     assert answer.success, answer.message
     assert state() == 'active'
