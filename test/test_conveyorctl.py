@@ -458,9 +458,10 @@ def test_status_voltage_and_recover_on_the_driver(rig_factory, probe, domain_id)
     probe.wait_for(lambda: seen_applied(probe, applied, 2.0, tolerance=0.01), 5.0,
                    'the drive applying 2 V')
     probe.wait_for(lambda: abs(probe.latest('/voltage_applied').data) < 0.01, 5.0, '0 V')
-    rig.inject('last')
-    probe.wait_for(lambda: rig.last_command_volts() is not None, 5.0, 'the last command')
-    assert rig.last_command_volts() == 0.0  # the drive was told 0 V last
+    # the drive was told 0 V last: its settled report (a report read at once can come before
+    # its receive thread has taken in the frames sent before)
+    report = rig.drive_report(settled=True)
+    assert report['last_command'] == 0.0, report
 
     # a fault: feedback stops; conveyorctl shows it, a voltage is not applied, recover fixes it
     rig.inject('stop_status')

@@ -449,3 +449,26 @@ def test_bunched_status_5_frames_are_spaced_by_their_own_period():
                                            is_extended_id=True, data=encode_status_5(0, v_in)),
                                stamp=stamp)
     assert protocol.faults() == [] and protocol.bus_voltage == pytest.approx(22.5)
+
+
+def test_a_command_a_stall_held_back_goes_out_as_the_release(active, monkeypatch):
+    """The loop began its 6 V command, then stood still for 1 s before the frame went out
+    (a stopped or starved driver process; stale_min_time 0.5 s here). The VESC applies a
+    frame at once, so the 1 s old 6 V would drive the motor until the next update faulted on
+    the stall: the release frame goes out instead."""
+    from conveyor_ros.drive.vesc import master
+
+    rig = active
+    rig.wait(lambda: rig.emulator.applied_voltage == pytest.approx(6.0, abs=0.01), voltage=6.0)
+    received = []  # (monotonic s, volts, packet) of each command the drive takes in
+    rig.emulator.command_listeners.append(lambda v: received.append(
+        (time.monotonic(), v, rig.emulator.last_command_packet)))
+    encode = master.encode_duty
+    stalls = [1.0]  # the next command's, between its start and its send
+    monkeypatch.setattr(master, 'encode_duty', lambda duty: (
+        time.sleep(stalls.pop()) if stalls else None, encode(duty))[1])
+    stalled = time.monotonic()
+    rig.tick(6.0)
+    # the frames of the ticks before are in by then
+    after = wait_until(lambda: [(v, p) for t, v, p in received if t > stalled + 0.5], 5.0)
+    assert after[0] == (0.0, Packet.SET_CURRENT), received
