@@ -64,7 +64,10 @@ COMMAND_TIMEOUT = 2.0
 #: well at least (>= 97 % seen), or the machine spoilt it: a stalled emulator steps its plant
 #: through the missed periods at the latest command, or loses them past 0.1 s (38-91 % seen)
 OWN_PLANT = 95.0
-ATTEMPTS = 3  # drive runs and simulator replays at most, for one whose input the machine's stalls spoilt
+#: drive runs and simulator replays at most, for one whose input the machine's stalls spoilt
+#: (a fresh-clone CI run at load 1.4-1.7 had three PRBS drive runs its own plant replayed
+#: at 89.7-93.2 %; the same commit's next run on a quiet machine, 97.4 % at the first)
+ATTEMPTS = 5
 
 PRELUDE = r'''
 set -e
