@@ -1,5 +1,6 @@
 """Drive layer safety: feedback times from the frames' receive stamps, a stalled driver
-faults whatever its backlog says, the stale limit's floor in time, an implausible VESC bus
+faults whatever its backlog says, a command a stall held back after the update judged the
+drive goes out as the zero, the stale limit's floor in time, an implausible VESC bus
 voltage never reaches a duty, the EDS found (or a one-line error naming drive.eds_file),
 malformed frames at the CiA 402 emulator counted and logged throttled, and an open error that
 says whether this kernel has CAN at all."""
@@ -141,6 +142,33 @@ def test_a_stalled_control_loop_faults_before_its_next_frame_even_with_fresh_fee
         rig.wait(lambda: rig.backend.recover()[0], timeout=10.0)
         rig.wait(lambda: rig.emulator.last_command_volts == pytest.approx(6.0, abs=1e-3),
                  voltage=6.0)
+    finally:
+        rig.close()
+
+
+@pytest.mark.parametrize('protocol', PROTOCOLS)
+def test_a_stall_between_the_updates_judgement_and_its_command_sends_the_zero(request, protocol):
+    """The update found the drive fit to command, then its thread stood still for 1 s before
+    the protocol began the 6 V command (a stopped or starved driver process; stale_min_time
+    0.5 s). That command went unsupervised for 1 s and would drive the motor (the VESC applies
+    a frame at once, a CiA 402 drive in sync mode at the SYNC after its RPDO): the first
+    command the drive takes after the stall is 0 V."""
+    config = cia402_test_config(feedback_mode='sync', sync_timeout=3.0, command_timeout=3.0) \
+        if protocol == 'cia402' else None
+    rig = active_rig(protocol, request, drive_config=config)
+    try:
+        rig.wait(lambda: rig.emulator.applied_voltage == pytest.approx(6.0, abs=0.01),
+                 voltage=6.0)
+        commands = record_commands(rig.emulator)
+        protocol_ = rig.backend.protocol
+        command = protocol_.command_voltage
+        stalls = [1.0]  # the next command's, before the protocol starts it
+        protocol_.command_voltage = lambda volts: (
+            time.sleep(stalls.pop()) if stalls else None, command(volts))[1]
+        stalled = time.monotonic()
+        rig.tick(6.0)
+        after = wait_until(lambda: [volts for at, volts in commands if at > stalled + 0.5], 5.0)
+        assert after[0] == 0.0, commands
     finally:
         rig.close()
 

@@ -193,10 +193,16 @@ class CanDriveBackend(ConveyorBackend):
                     self._enter_fault(causes)
             self._last_update = time.monotonic() if self._active else None
             drive = self._active and not self._fault
-            if self.protocol.command_interface == 'torque':
-                applied = self.protocol.command_torque(self._torque if drive else 0.0)
-            else:
-                applied = self.protocol.command_voltage(self._voltage if drive else 0.0)
+            # the command goes out as judged now: a protocol sends its zero instead if this
+            # thread stands still from here to its send (DriveProtocol.stood_still)
+            self.protocol.judged_at = time.monotonic()
+            try:
+                if self.protocol.command_interface == 'torque':
+                    applied = self.protocol.command_torque(self._torque if drive else 0.0)
+                else:
+                    applied = self.protocol.command_voltage(self._voltage if drive else 0.0)
+            finally:
+                self.protocol.judged_at = None
             if applied is None and not self._fault:
                 # the frame did not go out: the bus says why (ENOBUFS, vanished)
                 causes = self._causes() or [f'could not send the command frame on '

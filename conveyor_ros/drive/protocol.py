@@ -16,6 +16,7 @@ from __future__ import annotations
 import abc
 import dataclasses
 import math
+import time
 import typing
 
 import can
@@ -130,6 +131,9 @@ class DriveProtocol(abc.ABC):
         self.bus = None  # set by connect()
         #: the control period the node runs at (s), 0 when not known; set by the backend
         self.cycle_period = 0.0
+        #: monotonic s at which the backend's update judged the drive fit to command (its
+        #: fault checks passed); None outside an update, where a command counts from its start
+        self.judged_at: float | None = None
 
     @abc.abstractmethod
     def filters(self) -> list[dict]:
@@ -217,6 +221,15 @@ class DriveProtocol(abc.ABC):
         """Stop background work (heartbeat producer, ...). The bus is closed by its owner."""
 
     # helpers shared by the protocols --------------------------------------------------------
+    def stood_still(self, started: float) -> bool:
+        """The caller's thread stood still longer than stale_min_time between judging the
+        drive (`judged_at`; else ``started``, the command's own start, monotonic s) and now:
+        a stopped or starved process. Its command is that old and went unsupervised, so a
+        protocol sends its zero in its place (the next update faults on the stall). A stop
+        after this check, inside the send itself, is not covered."""
+        since = self.judged_at if self.judged_at is not None else started
+        return time.monotonic() - since > self.config.stale_min_time
+
     def _where(self) -> str:
         """'interface X channel Y' for operator messages."""
         bus = self.bus

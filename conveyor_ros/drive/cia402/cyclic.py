@@ -98,10 +98,8 @@ class Cia402Cyclic:
             return None  # torque mode before the rated torque is known: nothing to scale by
         counts = self._send_rpdo(value)
         if self._sync and counts is not None:
-            if time.monotonic() - self._last_feed > self.config.stale_min_time and counts:
-                # this thread stood still between the command and its SYNC (a stopped or
-                # starved process): the drive would apply that old command at the SYNC, so
-                # it gets 0 first (the loop's next update sees the stall and faults)
+            if counts and self.stood_still(self._last_feed):
+                # the drive would apply that old command at the SYNC: 0 goes before it
                 counts = self._send_rpdo(0.0)
             # right after the command: the drive applies it and samples its feedback now
             if counts is not None and not self._send_sync():

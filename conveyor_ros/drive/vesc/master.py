@@ -308,18 +308,10 @@ class VescProtocol(DriveProtocol):
             duty = max(-limit, min(limit, volts / v_in))
             duty = round(duty * 1e5) / 1e5  # what the frame can carry
             payload = encode_duty(duty)
-            if self._stood_still(started):
+            if self.stood_still(started):  # the VESC applies a frame at once: never an old one
                 return self._send_stop(mode)
             return duty * v_in if self._send(Packet.SET_DUTY, payload) else None
         return self._send_stop(mode)
-
-    def _stood_still(self, since: float) -> bool:
-        """This thread stood still longer than stale_min_time since ``since`` (monotonic s),
-        the start of the command it is about to send: a stopped or starved process. The VESC
-        applies a frame at once, so that old command would drive the motor until the loop's
-        next update faulted on the stall; the stop frame goes out instead. (A stop after this
-        check, inside the send, is not covered.)"""
-        return time.monotonic() - since > self.config.stale_min_time
 
     def _send_stop(self, mode: str) -> float | None:
         """The frame of a drive not driven: the brake after a quick stop, else release."""
@@ -360,7 +352,7 @@ class VescProtocol(DriveProtocol):
             amps = max(-cfg.max_current, min(cfg.max_current, amps))
             amps = round(amps * 1e3) / 1e3  # what the frame can carry (mA)
             payload = encode_current(amps)
-            if self._stood_still(started):
+            if self.stood_still(started):
                 return self._send_stop(mode)
             if not self._send(Packet.SET_CURRENT, payload):
                 return None
