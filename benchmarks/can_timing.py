@@ -34,6 +34,12 @@ Printed per protocol (no floors, no asserts; the figures are this machine's, whi
    own CPU (/proc/self/task/<tid>/stat) is subtracted. driver ~= rig - emulator. The rig's node
    keeps its default 3-feedback-period stale limit, so a stall may latch a fault (counted in
    the notes); it still sends one command frame per period, so the CPU figure stands.
+   Beside it, from the rig itself over the same seconds: the CPU of its threads by name
+   (drive_rig.py's `threads`), the emulated drive's (`*emulator*`) and all the others (the
+   node's: its loop, executor, bus receive thread, heartbeat, DDS threads), "driver threads".
+   That one needs no second process, so the machine's noise between two runs does not enter
+   it; what the emulator's threads cost the driver's in the shared GIL and caches does.
+   ``CPU_ONLY=1`` runs this part only.
    In process (1., 3.) the backend's stale limit is widened to 50 feedback periods instead, so
    a stall never turns the drive off mid-measurement; the feedback rates stay the defaults.
 3. Bus load at 1 kHz as % of a 1 Mbit/s bus. Configured: command frames per control cycle +
@@ -56,6 +62,7 @@ from __future__ import annotations
 import collections
 import json
 import os
+import queue
 import random
 import subprocess
 import sys
@@ -439,21 +446,31 @@ def rig_cpu(protocol: str, seconds: float, mode: str | None = None) -> dict:
                                stderr=subprocess.STDOUT, text=True)
     lines: list[str] = []
     running = threading.Event()
+    threads: queue.Queue = queue.Queue()
 
     def read():
         for line in process.stdout:
             lines.append(line)
             if 'control loop running' in line:
                 running.set()
+            if line.startswith('THREAD_CPU '):
+                threads.put(json.loads(line.split(' ', 1)[1]))
     reader = threading.Thread(target=read, daemon=True)
     reader.start()
+
+    def thread_cpu() -> dict[str, float]:  # the rig's threads, by name: CPU s so far
+        process.stdin.write('threads\n')
+        process.stdin.flush()
+        return threads.get(timeout=10)
     try:
         if not running.wait(60):
             raise RuntimeError('drive_rig.py did not start its control loop:\n' + ''.join(lines))
         time.sleep(1.0)
+        t0 = thread_cpu()
         c0, w0 = cpu_seconds(process.pid), time.monotonic()
         time.sleep(seconds)
         c1, w1 = cpu_seconds(process.pid), time.monotonic()
+        t1 = thread_cpu()
     finally:
         process.send_signal(2)
         try:
@@ -463,7 +480,11 @@ def rig_cpu(protocol: str, seconds: float, mode: str | None = None) -> dict:
             process.wait(5)
         reader.join(2)
     faults = sum('fault:' in line for line in lines)
-    return dict(cpu=(c1 - c0) / (w1 - w0), faults=faults)
+    used = {name: t1.get(name, 0.0) - t0.get(name, 0.0) for name in t1}
+    emulator = sum(v for name, v in used.items() if 'emulator' in name)
+    return dict(cpu=(c1 - c0) / (w1 - w0), faults=faults,
+                driver_threads=(sum(used.values()) - emulator) / (w1 - w0),
+                emulator_threads=emulator / (w1 - w0))
 
 
 def emulator_cpu(protocol: str, seconds: float, mode: str | None = None) -> dict:
@@ -492,7 +513,7 @@ def ms(values, q) -> str:
 
 def main() -> int:
     results, cpus = {}, {}
-    for protocol, mode in VARIANTS:
+    for protocol, mode in VARIANTS if os.environ.get('CPU_ONLY') != '1' else ():
         label = protocol if mode is None else f'{protocol} {mode}'
         print(f'[{label}] round trip and frame count in process ...', flush=True)
         with Loop(protocol, mode) as loop:
@@ -527,10 +548,12 @@ def main() -> int:
 
     print()
     print(f'2. CPU at rate_hz {RATE_HZ:g}, {CPU_SECONDS:g} s (utime+stime / wall, 1.0 = one core)')
-    print(f'{"protocol":12} {"rig (node+emu)":>15} {"emulator only":>14} {"driver ~":>9}  notes')
+    print(f'{"protocol":12} {"rig (node+emu)":>15} {"emulator only":>14} {"driver ~":>9} '
+          f'{"driver threads":>15} {"emulator threads":>17}  notes')
     for label, (rig, emu) in cpus.items():
         print(f'{label:12} {rig["cpu"] * 100:14.1f}% {emu["cpu"] * 100:13.1f}% '
-              f'{(rig["cpu"] - emu["cpu"]) * 100:8.1f}%  '
+              f'{(rig["cpu"] - emu["cpu"]) * 100:8.1f}% '
+              f'{rig["driver_threads"] * 100:14.1f}% {rig["emulator_threads"] * 100:16.1f}%  '
               f'emulator-only excludes its 1 kHz feeder thread ({emu["feeder"] * 100:.1f}%); '
               f'rig logged {rig["faults"]} fault(s)')
 

@@ -16,14 +16,22 @@ each deadline. Environment: ``SPIN_MARGIN=0`` runs the loop without that spin (s
 ``YAPPI=1`` adds a yappi profile (CPU clock, every thread; yappi is not a requirement: pip
 install it to use this) of the 40 functions with the most time in each thread. The wrappers
 measure from outside: nothing in the node or the drive layer is changed.
+
+Also printed: the loop's lateness (deadline to the start of ``cycle()``, median and p99 over the
+SECONDS, with its spin margin at the end) beside a bare Python sleep loop run in a helper
+process over the same seconds (node_timing.py's, at SCHED_FIFO 50 where granted): the floor is
+the loop's p99 within 1.5x the bare SCHED_FIFO loop's.
 """
 from __future__ import annotations
 
 import os
 import signal
+import subprocess
 import sys
 import threading
 import time
+
+import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
@@ -63,8 +71,17 @@ def main() -> None:
         node_core.SPIN_MARGIN = float(os.environ['SPIN_MARGIN'])
     if os.environ.get('SPIN_QUANTILE') is not None:
         node_core.SPIN_QUANTILE = float(os.environ['SPIN_QUANTILE'])
+    from node_timing import BARE_LOOP
     spent = {'cycle': 0.0, 'publish_state': 0.0, 'backend': 0.0}
     cycles = [0]
+    cores = []  # the node's ConveyorNodeCore, for its lateness and spin margin
+    core_init = node_core.ConveyorNodeCore.__init__
+
+    def keep_core(self, *args, **kwargs):
+        core_init(self, *args, **kwargs)
+        cores.append(self)
+    node_core.ConveyorNodeCore.__init__ = keep_core
+    lateness = []
 
     def timed(function, key, count=False, loop_only=False):
         def wrapper(*args, **kwargs):
@@ -92,8 +109,16 @@ def main() -> None:
         if yappi is not None:
             yappi.clear_stats()
         names = {t.native_id: t.name for t in threading.enumerate()}
+        bare = [subprocess.Popen([sys.executable, '-c', BARE_LOOP, str(SECONDS), priority],
+                                 stdout=subprocess.PIPE, text=True) for priority in ('50',)]
+        window = cores[0]._lateness
+        seen = len(window)
         c0, s0, n0, w0 = all_tasks(), dict(spent), cycles[0], time.monotonic()
-        time.sleep(SECONDS)
+        while time.monotonic() - w0 < SECONDS:  # the loop's lateness deque holds 2000 cycles
+            time.sleep(0.5)
+            fresh = list(window)[-min(len(window), cycles[0] - seen):] if cycles[0] > seen else []
+            seen = cycles[0]
+            lateness.extend(fresh)
         c1, s1, n1, wall = all_tasks(), dict(spent), cycles[0], time.monotonic() - w0
         if yappi is not None:
             yappi.stop()
@@ -111,6 +136,16 @@ def main() -> None:
         lines.append(f'{"all":28} {total / wall * 100:7.1f} {total / n * 1e6:9.1f}')
         lines.append('loop thread, us CPU per cycle: ' + ', '.join(
             f'{key} {(s1[key] - s0[key]) / n * 1e6:.1f}' for key in spent))
+        late = np.array(lateness) * 1e3
+        bares = [process.communicate()[0].split() for process in bare]
+        lines.append(f'loop lateness ms: median {np.median(late):.3f}, p99 '
+                     f'{np.percentile(late, 99):.3f} over {len(late)} cycles; spin margin '
+                     f'{cores[0]._spin_margin * 1e6:.0f} us (quantile '
+                     f'{node_core.SPIN_QUANTILE:g}); bare sleep loop p99 ' + ', '.join(
+                         f'{float(p99) * 1e3:.3f} ms ({how.replace("_", " ")})'
+                         for p99, _max, how in bares)
+                     + f'; loop p99 / bare SCHED_FIFO p99 '
+                     f'{np.percentile(late, 99) / 1e3 / float(bares[0][0]):.2f}x')
         print('\n'.join(lines), flush=True)
         if yappi is not None:
             for thread in yappi.get_thread_stats():

@@ -13,8 +13,12 @@ what the drive was told last, then `EMULATOR_APPLIED=<volts>` (what its power st
 and, last, `EMULATOR_STATE=<state>` (CiA 402: its state machine's state; VESC: its mode,
 `duty`, `released`, `brake` or `timeout`). `report` prints the same once the drive has taken
 in every frame sent before it was asked (two more command frames received: the bus keeps their
-order), or after 3 s without them (no frame gets out).
+order), or after 3 s without them (no frame gets out). `threads` prints `THREAD_CPU <json>`:
+the CPU seconds (utime + stime) each thread of this process has used, by its Python name (one
+Python does not know, such as a DDS thread, as `tid <n>`), so a benchmark can tell the
+driver's threads from the emulated drive's.
 """
+import json
 import os
 import sys
 import threading
@@ -73,6 +77,20 @@ def settled_report(emulator, frames=2, timeout=3.0):
     report(emulator)
 
 
+def thread_cpu() -> dict[str, float]:
+    names = {t.native_id: t.name for t in threading.enumerate()}
+    tick = os.sysconf('SC_CLK_TCK')
+    used = {}
+    for tid in os.listdir('/proc/self/task'):
+        try:
+            fields = open(f'/proc/self/task/{tid}/stat').read().rsplit(')', 1)[1].split()
+        except OSError:
+            continue  # the thread ended meanwhile
+        name = names.get(int(tid), f'tid {tid}')
+        used[name] = used.get(name, 0.0) + (int(fields[11]) + int(fields[12])) / tick
+    return used
+
+
 def commands(emulator):
     actions = {
         'stop_status': emulator.stop_status, 'resume_status': emulator.resume_status,
@@ -91,6 +109,7 @@ def commands(emulator):
             thread_name='conveyor-loop'),
         'count': lambda: emit(f'COMMANDS_RECEIVED={emulator.commands_received} '
                               f'AT={time.monotonic()}'),
+        'threads': lambda: emit(f'THREAD_CPU {json.dumps(thread_cpu())}'),
     }
     if hasattr(emulator, 'inject_fault'):
         actions['drive_fault'] = lambda: emulator.inject_fault(persistent=True)
