@@ -109,13 +109,13 @@ class SimulatedTimeSettings(Settings):
 JOINT_NAMES = ('motor_joint_name', 'load_joint_name')
 SPIN_MARGIN = 0.0002  # s: the longest the loop spins before a deadline
 # The loop sleeps until deadline - margin, then spins to the deadline. The margin follows this
-# quantile of the kernel's oversleep (measured every period). In six quiet runs of the driver
-# rig at 1 kHz on this VM, the 95th percentile kept lateness p99 within 1.5x a bare
-# SCHED_FIFO loop's in all six at a loop-thread median of 149 us a cycle; the 98th in four of
-# six at 211 us, the 90th in two (docs/benchmarks.md, "CPU at 1 kHz"). On a slowed machine
-# no quantile holds it: the GIL, not the sleep, is late then. rig_threads.py's SPIN_QUANTILE
-# compares them.
-SPIN_QUANTILE = 0.95
+# quantile of the kernel's oversleep (measured every period): 100-200 us of spin a period on
+# this VM. Lower quantiles save some of it and let the lateness grow: in 12 runs of the CiA 402
+# driver rig at 1 kHz, lateness p99 went above 1.5x a bare SCHED_FIFO loop's in 8 with the 95th
+# percentile and in 5 with the 98th, for a saving within the noise between runs; the median
+# spoilt test_twin_can's 1 kHz drive records (docs/benchmarks.md, "CPU at 1 kHz").
+# rig_threads.py's SPIN_QUANTILE compares them.
+SPIN_QUANTILE = 0.98
 # A backend with its own clock (the simulator) follows the median: its plant runs on simulated
 # time, so a wake-up some 100 us late moves no state, only when it is published; and in the
 # EventsExecutor (the simulator's) no executor thread holds the GIL at its deadlines. There the
