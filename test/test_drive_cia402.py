@@ -433,3 +433,45 @@ def test_configure_again_after_cleanup(rig):
     rig.run(0.3, 5.0)
     rig.wait(lambda: rig.emulator.last_command_volts == pytest.approx(5.0), voltage=5.0)
     assert rig.backend.status().health == Health.OK
+
+
+def test_two_heartbeat_starts_at_once_leave_one_heartbeat_carrying_the_current_state():
+    """The emulated drive's heartbeat can be started from two threads at once: its own boot
+    (PRE-OPERATIONAL) and a master's SDO write of 0x1017 on the receive thread. Once the drive
+    is OPERATIONAL, every heartbeat says so: no second producer left sending the state it
+    began with (a guest run's master saw PRE-OPERATIONAL between the OPERATIONAL heartbeats
+    and faulted the drive)."""
+    from conveyor_ros.drive.emulation import make_emulator, make_plant
+
+    config = cia402_test_config()
+    channel = unique_channel('heartbeat-race')
+    emulator = make_emulator('cia402', make_plant(), BusConfig(interface='virtual',
+                                                               channel=channel), config)
+    emulator.open()
+    listener = can.Bus(interface='virtual', channel=channel)
+    try:
+        send_periodic = emulator.network.send_periodic
+
+        def slow_send_periodic(*args, **kwargs):  # the window between stop and assignment
+            time.sleep(0.1)
+            return send_periodic(*args, **kwargs)
+        emulator.network.send_periodic = slow_send_periodic
+        starts = [threading.Thread(target=emulator.node.nmt.start_heartbeat, args=(20,))
+                  for _ in range(2)]
+        for thread in starts:
+            thread.start()
+        for thread in starts:
+            thread.join(5)
+        emulator.node.nmt.send_command(0x01)  # OPERATIONAL
+        time.sleep(0.1)
+        while listener.recv(0) is not None:
+            pass  # what was sent before the change
+        states, end = [], time.monotonic() + 0.5
+        while time.monotonic() < end:
+            msg = listener.recv(0.05)
+            if msg is not None and msg.arbitration_id == 0x700 + config.node_id:
+                states.append(msg.data[0])
+        assert states and set(states) == {0x05}, states
+    finally:
+        listener.shutdown()
+        emulator.close()

@@ -30,6 +30,7 @@ object dictionary").
 from __future__ import annotations
 
 import collections
+import threading
 import time
 
 import can
@@ -84,6 +85,23 @@ __all__ = [
     'MODES_OF_OPERATION', 'RATED_TORQUE', 'SUPPLY_VOLTAGE', 'SUPPORTED_MODES', 'SYNC_TYPES',
     'TARGET_TORQUE', 'TORQUE_ACTUAL', 'Cia402DriveEmulator',
 ]
+
+
+def _serialize_heartbeat(nmt) -> None:
+    """canopen's NmtSlave starts, updates and stops its heartbeat task from any thread without
+    a lock: this drive's boot (PRE-OPERATIONAL) on its own thread and a master's SDO write of
+    0x1017 on the receive thread can each start one at once. The task one of them replaced was
+    then never stopped nor updated and went on sending the state it began with (a guest run:
+    PRE-OPERATIONAL heartbeats between the OPERATIONAL ones, and the master faulted the
+    drive). One lock over the three makes one task, carrying the current state."""
+    lock = threading.RLock()
+    for name in ('start_heartbeat', 'stop_heartbeat', 'update_heartbeat'):
+        method = getattr(nmt, name)
+
+        def locked(*args, _method=method, **kwargs):
+            with lock:
+                return _method(*args, **kwargs)
+        setattr(nmt, name, locked)  # the instance's: canopen's own calls go through it too
 
 
 class Cia402DriveEmulator(Cia402Dictionary, Cia402StateMachine, Cia402PowerStage,
@@ -143,6 +161,7 @@ class Cia402DriveEmulator(Cia402Dictionary, Cia402StateMachine, Cia402PowerStage
         self._keys = {(index, sub): name for name, (index, sub, _) in objects.items()}
         self.network = BusNetwork(self.bus)
         self.node = canopen.LocalNode(nid, dictionary)
+        _serialize_heartbeat(self.node.nmt)
         self.network.add_node(self.node)
         self.node.add_read_callback(self._on_read)
         self.node.add_write_callback(self._on_write)
