@@ -109,10 +109,10 @@ def main() -> None:
         if yappi is not None:
             yappi.clear_stats()
         names = {t.native_id: t.name for t in threading.enumerate()}
-        bare = [subprocess.Popen([sys.executable, '-c', BARE_LOOP, str(SECONDS), priority],
-                                 stdout=subprocess.PIPE, text=True) for priority in ('50',)]
+        bare = subprocess.Popen([sys.executable, '-c', BARE_LOOP, str(SECONDS), '50'],
+                                stdout=subprocess.PIPE, text=True)
         window = cores[0]._lateness
-        seen = len(window)
+        seen = cycles[0]  # cycles counted so far: the deque's newer entries are the window's
         c0, s0, n0, w0 = all_tasks(), dict(spent), cycles[0], time.monotonic()
         while time.monotonic() - w0 < SECONDS:  # the loop's lateness deque holds 2000 cycles
             time.sleep(0.5)
@@ -137,15 +137,13 @@ def main() -> None:
         lines.append('loop thread, us CPU per cycle: ' + ', '.join(
             f'{key} {(s1[key] - s0[key]) / n * 1e6:.1f}' for key in spent))
         late = np.array(lateness) * 1e3
-        bares = [process.communicate()[0].split() for process in bare]
-        lines.append(f'loop lateness ms: median {np.median(late):.3f}, p99 '
-                     f'{np.percentile(late, 99):.3f} over {len(late)} cycles; spin margin '
-                     f'{cores[0]._spin_margin * 1e6:.0f} us (quantile '
-                     f'{node_core.SPIN_QUANTILE:g}); bare sleep loop p99 ' + ', '.join(
-                         f'{float(p99) * 1e3:.3f} ms ({how.replace("_", " ")})'
-                         for p99, _max, how in bares)
-                     + f'; loop p99 / bare SCHED_FIFO p99 '
-                     f'{np.percentile(late, 99) / 1e3 / float(bares[0][0]):.2f}x')
+        bare_p99, _bare_max, how = bare.communicate()[0].split()
+        p99 = np.percentile(late, 99)
+        lines.append(f'loop lateness ms: median {np.median(late):.3f}, p99 {p99:.3f} over '
+                     f'{len(late)} cycles; spin margin {cores[0]._spin_margin * 1e6:.0f} us '
+                     f'(quantile {node_core.SPIN_QUANTILE:g}); bare sleep loop p99 '
+                     f'{float(bare_p99) * 1e3:.3f} ms ({how.replace("_", " ")}); loop p99 / '
+                     f'bare loop p99 {p99 / 1e3 / float(bare_p99):.2f}x')
         print('\n'.join(lines), flush=True)
         if yappi is not None:
             for thread in yappi.get_thread_stats():
