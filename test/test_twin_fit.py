@@ -15,12 +15,24 @@ is the record, not the optimizer).
 import json
 import pathlib
 
+import numpy as np
 import pytest
 import yaml
-from twin_helpers import ROOT, SIX, TRUE_FACTORS, record_run, record_sine, truth, twin_cli
+from twin_helpers import (
+    ROOT,
+    SIX,
+    TRUE_FACTORS,
+    record_profile,
+    record_run,
+    record_sine,
+    truth,
+    twin_cli,
+)
 
 from conveyor_ros.plant.parameters import PlantParameters
-from conveyor_ros.twin import paramfile
+from conveyor_ros.twin import excitation, paramfile
+from conveyor_ros.twin import record_format as rf
+from conveyor_ros.twin.excitation import held
 
 DATA = pathlib.Path(__file__).resolve().parent / 'data'
 CONFIG = pathlib.Path(ROOT) / 'config' / 'conveyor.yaml'
@@ -210,3 +222,40 @@ def test_a_rig_record_from_a_loaded_machine_converges_at_the_default_budget(tmp_
             continue
         estimate = report['parameters'][name]['estimate']
         assert estimate == pytest.approx(getattr(table1, name) * factor, rel=0.03), name
+
+
+def test_stalls_of_the_recording_driver_are_left_out_of_the_fit(tmp_path):
+    """A drive record (states stamped when sampled, logged at the driver's period) in which
+    the driver stalled twice for 0.5 s: each time the drive's watchdog stopped the motor 0.1
+    s into the stall, and the record (the driver's account) holds the voltage from before it
+    throughout. The fit leaves the stalls out (said on stderr) and finds the six as from a
+    record without them; fitted across them, the model was bent to what the stalls did (a
+    loaded CI run's rig: a 20 ms delay found for 10 ms, theta missed by 14 %)."""
+    true = truth(1)
+    rate, stalls, stop_after = 200.0, ((4.0, 4.5), (7.0, 7.5)), 0.1
+    times, values = excitation.profile('prbs', 4.0, 10.0, seed=1, rate_hz=rate)
+    grid = np.arange(int(10.0 * rate)) / rate
+    recorded = held(times, values, grid)
+    got = recorded.copy()
+    inside = np.zeros(len(grid), dtype=bool)
+    for start, end in stalls:
+        during = (grid >= start) & (grid < end)
+        recorded[during] = recorded[np.flatnonzero(during)[0] - 1]  # the last command, held
+        got[during] = recorded[during]
+        got[during & (grid >= start + stop_after)] = 0.0  # the drive's watchdog stopped it
+        inside |= during
+    run = record_profile(true, grid, got, 10.0, 7, rate_hz=rate)
+    applied = np.where(inside, recorded, run.applied)
+    path = tmp_path / 'stalled.mcap'
+    age = 2 * 10**6  # ns: each state logged 2 ms after it was sampled
+    with open(path, 'wb') as stream, rf.RecordWriter(stream, run.metadata) as writer:
+        for k in np.flatnonzero(~inside):  # no state logged while the driver stalled
+            writer.write_period(int(run.stamps_ns[k]), applied[k], run.theta[k], run.omega[k],
+                                run.effort[k], run.x_m[k], run.v_m[k],
+                                log_ns=int(run.stamps_ns[k]) + age)
+    result = twin_cli('fit', '--delay', '0', '--data', path, '--free', ','.join(SIX),
+                      '--json', '--out', tmp_path / 'fitted.yaml')
+    assert 'stalled.mcap: the driver stalled 2 time(s) while it recorded (0.5' in result.stderr
+    report = json.loads(result.stdout)
+    assert len(report['data']) == 3, report['data']  # the parts between the stalls
+    _check_recovery(report, true, intervals=False)

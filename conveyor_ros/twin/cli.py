@@ -68,8 +68,20 @@ def _model_of(values: dict, model: str | None) -> str:
 
 
 def _load_records(paths: list[str], torque_constant: float):
+    """Each record, or where its driver stalled, its parts between the stalls (said)."""
     from . import data
-    return [data.load(path, torque_constant) for path in paths]
+    out = []
+    for path in paths:
+        record = data.load(path, torque_constant)
+        parts = data.pieces(record)
+        if record.stalls:
+            print(f'{os.path.basename(path)}: the driver stalled {len(record.stalls)} time(s) '
+                  f'while it recorded ({data.describe_stalls(record)}); what the drive did '
+                  f'then is not in the record, so it is used as {len(parts)} part(s), '
+                  f'{sum(p.duration for p in parts):.2f} s of its {record.duration:.2f} s',
+                  file=sys.stderr)
+        out.extend(parts)
+    return out
 
 
 def _fmt(value: float, digits: int = 6) -> str:

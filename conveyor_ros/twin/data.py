@@ -54,6 +54,9 @@ class Record:
     signals: dict  # name -> (K,) measured values, for the names of SIGNALS present
     v_m: np.ndarray | None = None  # (K,) m/s when recorded (initial state only)
     metadata: dict = dataclasses.field(default_factory=dict)  # the record's metadata, decoded
+    #: (start, end) s of ``time``: stalls of the recording driver, where what the drive did
+    #: is not in the record (``pieces`` leaves them out)
+    stalls: list = dataclasses.field(default_factory=list)
 
     @property
     def duration(self) -> float:
@@ -86,6 +89,56 @@ def recorded_delay(record: Record) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not value >= 0:
         return 0
     return int(round(value))
+
+
+#: a gap in a drive record's samples longer than this many periods, and than ``STALL_MIN``
+#: s, is a stall of the driver (its loop, or the machine), not jitter. Gaps of 20-35 ms at
+#: 200 Hz, a quarter of the periods skipped, came on a machine at a load of 11 and the fit was
+#: as good as on a quiet one: interpolated over, the drive held its voltage
+STALL_PERIODS = 20
+STALL_MIN = 0.100
+#: periods after a stall's last late sample that are left out too: the drive's next answers
+#: may still carry the stall (a state sampled before it, an emulated drive's catch-up step)
+STALL_SETTLE = 3
+#: s: a piece between stalls shorter than this is left out (its start state, unknown in
+#: part, would cost more than its few samples tell)
+MIN_PIECE = 0.5
+
+
+def pieces(record: Record, min_duration: float = MIN_PIECE) -> list[Record]:
+    """The record without its stalls: the parts between them, each a record from its own
+    start (time from 0 again; the fit and ``validate`` take each from its measured state).
+    Over a stall the drive did what the record cannot say: held the voltage, or its
+    watchdog stopped it part way, or (an emulated drive in the stalled process) it stood
+    still and caught up at once. Interpolated across, a stall of a loaded CI run's rig
+    bent the fit to a 20 ms delay and missed theta by 14 % where the plant's own
+    parameters replay the rest of the record to 0.1 %. Parts shorter than ``min_duration``
+    s are left out; none left is a ``DataError``."""
+    if not record.stalls:
+        return [record]
+    keep = np.ones(record.samples, dtype=bool)
+    for start, end in record.stalls:
+        keep &= ~((record.time > start) & (record.time < end))
+    edges = np.flatnonzero(np.diff(np.concatenate(([0], keep.view(np.int8), [0]))))
+    out = []
+    for first, stop in zip(edges[::2], edges[1::2]):
+        if record.time[stop - 1] - record.time[first] < min_duration:
+            continue
+        part = slice(first, stop)
+        out.append(dataclasses.replace(
+            record, time=record.time[part] - record.time[first], voltage=record.voltage[part],
+            signals={k: v[part] for k, v in record.signals.items()},
+            v_m=None if record.v_m is None else record.v_m[part], stalls=[],
+            source=f'{record.source} [{record.time[first]:.2f}-{record.time[stop - 1]:.2f} s]'))
+    if not out:
+        raise DataError(f'{record.source}: no part of at least {min_duration:g} s between its '
+                        f'{len(record.stalls)} stall(s) of the recording driver '
+                        f'({describe_stalls(record)}): record it again')
+    return out
+
+
+def describe_stalls(record: Record) -> str:
+    return ', '.join(f'{end - start:.3f} s at {start:.2f} s' for start, end in record.stalls)
 
 
 def load(path: str, torque_constant: float | None = None) -> Record:
@@ -277,17 +330,32 @@ def _load_mcap(path: str, torque_constant: float | None) -> Record:
         # voltage, the last one from before the stall, was held through it, and the next
         # sample's voltage only over the one period after the stall, not the whole gap
         ends_at = measured.copy()
-        age = logs[first] - measured
+        logged = logs[first]
+        age = logged - measured
         usual = max(0, int(np.median(age)))
         # a stall, not the jitter of a fast loop (at 1 kHz a sample is often 2-3 periods old)
         stale = age - usual > max(5 * period_ns, 20_000_000)
-        ends_at[stale] = logs[first][stale] - usual
+        ends_at[stale] = logged[stale] - usual
+        # a stall: a sample logged long after it was taken, or periods without one; from
+        # the sample before it to the stall's end (its late log) and a few periods on
+        limit = max(STALL_PERIODS * period_ns, int(STALL_MIN * 1e9))
+        stalled = age - usual > limit
+        stalled[1:] |= np.diff(logged) > limit
+        stalls = []
+        for j in np.flatnonzero(stalled):
+            start = measured[max(j - 1, 0)]
+            end = max(measured[j], logged[j] - usual) + STALL_SETTLE * period_ns
+            if stalls and start <= stalls[-1][1]:
+                stalls[-1][1] = max(stalls[-1][1], end)
+            else:
+                stalls.append([start, end])
         ends_at = np.maximum.accumulate(ends_at)
         ends = np.minimum(np.searchsorted(ends_at, grid, side='left'), len(measured) - 1)
         in_period = with_state[first][ends]
         logs = grid
     else:
-        in_period = with_state
+        # a simulator's periods are its plant's: a stall of its loop pauses both
+        in_period, stalls = with_state, []
     if metadata.get('load_position_is_estimate') is True:
         columns['x_m'][:] = np.nan  # r * theta, not a measurement of the load
         columns['v_m'][:] = np.nan
@@ -309,4 +377,5 @@ def _load_mcap(path: str, torque_constant: float | None) -> Record:
     signals = {s: signals[s] for s in SIGNALS if s in signals}
     time = (stamps - stamps[0]) * 1e-9
     return Record(source=path, time=time, voltage=voltage, signals=signals, v_m=v_m,
-                  metadata=metadata)
+                  metadata=metadata,
+                  stalls=[((a - stamps[0]) * 1e-9, (b - stamps[0]) * 1e-9) for a, b in stalls])
