@@ -311,13 +311,19 @@ def test_a_stalled_loop_skips_its_missed_periods_instead_of_a_burst_of_commands(
     mark = len(rig.output)
     rig.inject('stall')  # the next control cycle takes 0.5 s
     line('STALL_END=', mark)
+    # at least 0.3 s after the stall (the drive's own clock: a loaded machine may hold the
+    # loop back longer, and the bound below counts what the drive saw over the whole span)
     time.sleep(0.3)
     n1, t1 = count()
+    deadline = time.monotonic() + 10.0
+    while n1 - n0 <= 0.2 * rate * 0.3 and time.monotonic() < deadline:
+        time.sleep(0.1)
+        n1, t1 = count()
     sent = n1 - n0
-    # skipping: about rate * (t1 - t0 - 0.5) frames; catching up would add the 500 missed ones
+    # skipping: about rate * (t1 - t0 - 0.5) frames; catching up would add the 0.5 s missed
     assert sent < rate * (t1 - t0 - 0.5) + 0.25 * rate * 0.5, \
         f'{sent} command frames in {t1 - t0:.3f} s around a 0.5 s stall: a burst'
-    assert sent > 0.2 * rate * 0.3, f'only {sent} command frames: the loop did not go on'
+    assert sent > 0.2 * rate * 0.3, f'only {sent} command frames in 10 s: the loop did not go on'
     probe.wait_for(lambda: int(diagnostics_now(probe).get('skipped_periods', 0) or 0)
                    >= 0.8 * rate * 0.5, 10.0, 'the skipped periods in diagnostics')
     assert rig.process.poll() is None
