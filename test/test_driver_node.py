@@ -198,6 +198,65 @@ def held_at(probe, loads, target, band=0.01, hold=2.0):
     return max(abs(x - target) for x in tail) < band
 
 
+#: runs at most of a hold through the driver in which the driver latched a fault on its own
+#: stall (a loaded machine stopped the rig process past the stale limit: 0 V, as it must; a CI
+#: run's rig stalled 670 ms against the 600 ms limit)
+STALL_ATTEMPTS = 3
+
+
+def what_the_load_did(probe, loads) -> str:
+    """The recorded load positions' range over their last 5 s and the last one, to see why
+    a hold failed."""
+    with probe.lock:
+        tail = [m.data for t, m in loads if t > loads[-1][0] - 5.0] if loads else []
+    return (f'the last 5 s: {min(tail):.4f}..{max(tail):.4f} m, last {tail[-1]:.4f} m'
+            if tail else 'no load_position')
+
+
+def own_stall(rig_text: str) -> str:
+    """The driver's account of a fault it latched because it stalled itself, else ''."""
+    for line in rig_text.splitlines():
+        if 'control loop stalled' in line or 'the driver stalled' in line:
+            return line.strip()
+    return ''
+
+
+def hold_on_the_driver(probe, loads, run, what, timeout, target=0.3):
+    """``run()`` starts a rig and a controller, (rig, controller); the load held within 1 cm of
+    ``target`` for 2 s within ``timeout`` s. A run in which the driver latched a fault on its
+    own stall ends at once and runs again with a fresh rig, up to STALL_ATTEMPTS times, named
+    on stdout and in the failure; any other failure to hold is the failure, with what the load
+    did and the rig said. Returns (rig, controller) of the run that held."""
+    stalls = []
+    for attempt in range(STALL_ATTEMPTS):
+        with probe.lock:
+            loads.clear()
+        rig, controller = run()
+        seen = {'stall': ''}
+
+        def done(rig=rig, seen=seen):
+            if held_at(probe, loads, target):
+                return True
+            seen['stall'] = own_stall(rig.text)
+            return bool(seen['stall'])
+        try:
+            probe.wait_for(done, timeout, f'{what}: the load held within 1 cm of {target} m '
+                           f'for 2 s', controller)
+        except AssertionError as error:
+            raise AssertionError(f'{error}\n{what_the_load_did(probe, loads)}\n'
+                                 f'driver diagnostics: {diagnostics_now(probe)}\n'
+                                 f'rig (tail):\n{rig.text[-3000:]}') from None
+        if not seen['stall']:
+            return rig, controller
+        stalls.append(f'attempt {attempt + 1}: {seen["stall"]}')
+        print(f'{what}, {stalls[-1]}: run again')
+        controller.stop()
+        rig.stop()
+    pytest.fail(f'{what}: the driver latched a fault on its own stall in each of '
+                f'{STALL_ATTEMPTS} runs: the machine is overloaded, not a control failure.\n'
+                + '\n'.join(stalls), pytrace=False)
+
+
 @pytest.mark.parametrize('mode', MODES)
 def test_pid_controller_unchanged_brings_load_to_setpoint(rig_factory, launch, probe, mode):
     """The example PID commands volts; on a torque drive the driver makes them a torque (the
@@ -207,10 +266,11 @@ def test_pid_controller_unchanged_brings_load_to_setpoint(rig_factory, launch, p
     # a stock VESC tachometer counts 6 steps per electrical turn (1 rad on a brushed motor):
     # position control needs its encoder position (STATUS_4 PID position) instead
     finer = ('-p', 'drive.angle_source:=pid_pos') if protocol == 'vesc' else ()
-    rig = start(rig_factory, probe, protocol, *finer, *MODES[mode])
-    launch(PID, params={'setpoint': 0.3})
-    probe.wait_for(lambda: held_at(probe, loads, 0.3), 90.0,
-                   'the load held within 1 cm of 0.3 m for 2 s')
+
+    def run():
+        return (start(rig_factory, probe, protocol, *finer, *MODES[mode]),
+                launch(PID, params={'setpoint': 0.3}))
+    rig, _ = hold_on_the_driver(probe, loads, run, f'{mode}: the PID', 90.0)
     values = diagnostics_now(probe)
     assert values['_level'] == 0, values
     assert values['backend'] == protocol
@@ -509,16 +569,14 @@ def test_state_feedback_controller_through_the_driver_settles(rig_factory, launc
     they stand for (the armature model), and it holds as on a voltage drive."""
     protocol = mode.split('-')[0]
     loads = probe.record(Float64, '/load_position')
-    rig = start(rig_factory, probe, protocol, '-p', f'rate_hz:={DRIVER_RATE}',
-                *FEEDBACK_EVERY_PERIOD[protocol], *MODES[mode])
-    controller = launch(STATE_FEEDBACK, params_file=driver_controller_yaml(protocol),
-                        params={'setpoint': 0.3})
-    try:
-        probe.wait_for(lambda: held_at(probe, loads, 0.3), 150.0,
-                       'the load held within 1 cm of 0.3 m for 2 s', controller)
-    except AssertionError as error:  # what the driver said and last reported, to see why
-        raise AssertionError(f'{error}\ndriver diagnostics: {diagnostics_now(probe)}\n'
-                             f'driver output (tail):\n{rig.text[-3000:]}') from None
+
+    def run():
+        return (start(rig_factory, probe, protocol, '-p', f'rate_hz:={DRIVER_RATE}',
+                      *FEEDBACK_EVERY_PERIOD[protocol], *MODES[mode]),
+                launch(STATE_FEEDBACK, params_file=driver_controller_yaml(protocol),
+                       params={'setpoint': 0.3}))
+    rig, controller = hold_on_the_driver(probe, loads, run, f'{mode}: the state feedback',
+                                         150.0)
     values = diagnostics_now(probe)
     assert values['_level'] == 0, values
     assert values['backend'] == protocol

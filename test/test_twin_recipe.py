@@ -21,7 +21,9 @@ from test_driver_node import (
     MEASURED,
     STATE_FEEDBACK,
     held_at,
+    hold_on_the_driver,
     readme_drive_design,
+    what_the_load_did,
 )
 from test_driver_node import rig_factory as rig_factory  # the fixture: rigs stopped at the end
 from twin_helpers import SIX, TRUE_FACTORS
@@ -37,32 +39,15 @@ HOLD_TIMEOUT = 180.0
 #: Coulomb friction (with 1.5 times it the VESC's coarse speed made the loop hunt +-1.5 cm on
 #: the stiction, the limit docs/control.md gives, where the hold asks for 1 cm)
 HIDDEN = dict(TRUE_FACTORS, coulomb_per_kg=1.0)
-#: runs on the drive at most, where the driver faulted on its own stall (a loaded CI run: the
-#: rig process stalled 670 ms, past the 600 ms stale limit)
-DRIVE_ATTEMPTS = 3
 
 
-def hold(probe, loads, what, node, rig=None) -> str:
-    """The load held within 1 cm of 0.3 m for 2 s (''), or the driver latched a fault on its
-    own stall (its account, at once); else what it did, to see why."""
-    seen = {'stall': ''}
-
-    def done():
-        if held_at(probe, loads, 0.3):
-            return True
-        seen['stall'] = own_stall(rig.text) if rig else ''
-        return bool(seen['stall'])
+def hold(probe, loads, what, node):
+    """The load held within 1 cm of 0.3 m for 2 s; else what it did, to see why."""
     try:
-        probe.wait_for(done, HOLD_TIMEOUT, f'{what}: the load held within 1 cm of 0.3 m for 2 s',
-                       node)
-        return seen['stall']
+        probe.wait_for(lambda: held_at(probe, loads, 0.3), HOLD_TIMEOUT,
+                       f'{what}: the load held within 1 cm of 0.3 m for 2 s', node)
     except AssertionError as error:
-        with probe.lock:
-            tail = [m.data for t, m in loads if t > loads[-1][0] - 5.0] if loads else []
-        seen = (f'the last 5 s: {min(tail):.4f}..{max(tail):.4f} m, last {tail[-1]:.4f} m'
-                if tail else 'no load_position')
-        rig_text = f'\nrig:\n{rig.text[-3000:]}' if rig else ''
-        raise AssertionError(f'{error}\n{seen}{rig_text}') from None
+        raise AssertionError(f'{error}\n{what_the_load_did(probe, loads)}') from None
 
 
 def model_cli(*args) -> subprocess.CompletedProcess:
@@ -119,35 +104,11 @@ def test_record_fit_design_once_holds_on_the_twin_and_on_the_drive(
     node.stop()
     simulator.stop()
 
-    # (b) the drive: a fresh driver and emulated drive, the same controller file. A run in
-    # which the driver latched a fault on its own stall (its loop or the machine stopped it
-    # past the stale limit: 0 V, as it must) is run again, at most DRIVE_ATTEMPTS times, and
-    # named; any other failure to hold is the failure (a fault latched after the load held
-    # is not this run's concern: it held)
-    stalls = []
-    for attempt in range(DRIVE_ATTEMPTS):
-        with probe.lock:
-            loads.clear()
-        rig = rig_factory(protocol, *rig_args, env=plant)
-        node = launch(STATE_FEEDBACK, params_file=str(controller), params={'setpoint': 0.3})
-        stall = hold(probe, loads, 'the drive', node, rig)
-        if not stall:
-            break
-        stalls.append(f'attempt {attempt + 1}: {stall}')
-        print(f'{protocol}: the drive, {stalls[-1]}: run again')
-        node.stop()
-        rig.stop()
-    else:
-        pytest.fail(f'the driver latched a fault on its own stall in each of {DRIVE_ATTEMPTS} '
-                    f'runs on the drive: the machine is overloaded, not a control failure.\n'
-                    + '\n'.join(stalls), pytrace=False)
+    # (b) the drive: a fresh driver and emulated drive, the same controller file (a run in
+    # which the driver latched a fault on its own stall is run again: hold_on_the_driver)
+    def run():
+        return (rig_factory(protocol, *rig_args, env=plant),
+                launch(STATE_FEEDBACK, params_file=str(controller), params={'setpoint': 0.3}))
+    rig, node = hold_on_the_driver(probe, loads, run, f'{protocol}: the drive', HOLD_TIMEOUT)
     assert 'reports io_delay' not in node.text, node.text
     assert rig.process.poll() is None, rig.text
-
-
-def own_stall(rig_text: str) -> str:
-    """The driver's account of a fault it latched because it stalled itself, else ''."""
-    for line in rig_text.splitlines():
-        if 'control loop stalled' in line or 'the driver stalled' in line:
-            return line.strip()
-    return ''
