@@ -44,21 +44,6 @@ ROS_ARGS = sys.argv[3:]
 LOOP_THREAD = 'conveyor-loop'
 
 
-def task_cpu(tid: int) -> float:
-    fields = open(f'/proc/self/task/{tid}/stat').read().rsplit(')', 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
-
-
-def all_tasks() -> dict[int, float]:
-    out = {}
-    for tid in os.listdir('/proc/self/task'):
-        try:
-            out[int(tid)] = task_cpu(int(tid))
-        except OSError:
-            pass  # the thread ended meanwhile
-    return out
-
-
 def main() -> None:
     yappi = None
     if os.environ.get('YAPPI') == '1':
@@ -71,6 +56,7 @@ def main() -> None:
         node_core.SPIN_MARGIN = float(os.environ['SPIN_MARGIN'])
     if os.environ.get('SPIN_QUANTILE') is not None:
         node_core.SPIN_QUANTILE = float(os.environ['SPIN_QUANTILE'])
+    import drive_rig
     from node_timing import BARE_LOOP
     spent = {'cycle': 0.0, 'publish_state': 0.0, 'backend': 0.0}
     cycles = [0]
@@ -113,13 +99,13 @@ def main() -> None:
                                 stdout=subprocess.PIPE, text=True)
         window = cores[0]._lateness
         seen = cycles[0]  # cycles counted so far: the deque's newer entries are the window's
-        c0, s0, n0, w0 = all_tasks(), dict(spent), cycles[0], time.monotonic()
+        c0, s0, n0, w0 = drive_rig.task_cpu(), dict(spent), cycles[0], time.monotonic()
         while time.monotonic() - w0 < SECONDS:  # the loop's lateness deque holds 2000 cycles
             time.sleep(0.5)
             fresh = list(window)[-min(len(window), cycles[0] - seen):] if cycles[0] > seen else []
             seen = cycles[0]
             lateness.extend(fresh)
-        c1, s1, n1, wall = all_tasks(), dict(spent), cycles[0], time.monotonic() - w0
+        c1, s1, n1, wall = drive_rig.task_cpu(), dict(spent), cycles[0], time.monotonic() - w0
         if yappi is not None:
             yappi.stop()
         n = max(1, n1 - n0)
@@ -158,7 +144,6 @@ def main() -> None:
         os.kill(os.getpid(), signal.SIGINT)
 
     threading.Thread(target=measure, daemon=True, name='rig-threads').start()
-    import drive_rig
     sys.argv = ['drive_rig.py', PROTOCOL, f'rig-threads-{os.getpid()}'] + ROS_ARGS
     drive_rig.main()  # its fault-injection commands come on stdin: run it with < /dev/null
 

@@ -13,6 +13,7 @@ import time
 import pytest
 import yaml
 from diagnostic_msgs.msg import DiagnosticArray
+from drive_rigs import own_stall
 from lifecycle_msgs.msg import Transition
 from lifecycle_msgs.srv import ChangeState
 from ros_helpers import ROOT, diagnostic_values, ros_env
@@ -213,12 +214,9 @@ def what_the_load_did(probe, loads) -> str:
             if tail else 'no load_position')
 
 
-def own_stall(rig_text: str) -> str:
-    """The driver's account of a fault it latched because it stalled itself, else ''."""
-    for line in rig_text.splitlines():
-        if 'control loop stalled' in line or 'the driver stalled' in line:
-            return line.strip()
-    return ''
+def own_stall_line(rig_text: str) -> str:
+    """The rig's line telling of a fault the driver latched on its own stall, else ''."""
+    return next((line.strip() for line in rig_text.splitlines() if own_stall(line)), '')
 
 
 def hold_on_the_driver(probe, loads, run, what, timeout, target=0.3):
@@ -237,7 +235,7 @@ def hold_on_the_driver(probe, loads, run, what, timeout, target=0.3):
         def done(rig=rig, seen=seen):
             if held_at(probe, loads, target):
                 return True
-            seen['stall'] = own_stall(rig.text)
+            seen['stall'] = own_stall_line(rig.text)
             return bool(seen['stall'])
         try:
             probe.wait_for(done, timeout, f'{what}: the load held within 1 cm of {target} m '

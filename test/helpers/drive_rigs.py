@@ -222,3 +222,11 @@ def make_rig(protocol: str, drive_config=None, *, real_time: bool = True, rate_h
             emulator.close()
             raise
     return rig
+
+
+def own_stall(reason: str) -> bool:
+    """A fault the driver explains by its own stall (a frame decoded past the stale limit
+    after it arrived, no update for longer than it): the machine held the process, which the
+    driver rightly answered. Anything else (an EMCY, sync loss, stale feedback while the driver
+    ran on time, a refused SDO) is the product's."""
+    return 'the driver stalled' in reason or 'control loop stalled' in reason

@@ -77,8 +77,8 @@ def settled_report(emulator, frames=2, timeout=3.0):
     report(emulator)
 
 
-def thread_cpu() -> dict[str, float]:
-    names = {t.native_id: t.name for t in threading.enumerate()}
+def task_cpu() -> dict[int, float]:
+    """CPU seconds (utime + stime) each thread of this process has used, by thread id."""
     tick = os.sysconf('SC_CLK_TCK')
     used = {}
     for tid in os.listdir('/proc/self/task'):
@@ -86,8 +86,17 @@ def thread_cpu() -> dict[str, float]:
             fields = open(f'/proc/self/task/{tid}/stat').read().rsplit(')', 1)[1].split()
         except OSError:
             continue  # the thread ended meanwhile
-        name = names.get(int(tid), f'tid {tid}')
-        used[name] = used.get(name, 0.0) + (int(fields[11]) + int(fields[12])) / tick
+        used[int(tid)] = (int(fields[11]) + int(fields[12])) / tick
+    return used
+
+
+def thread_cpu() -> dict[str, float]:
+    """`task_cpu` by Python thread name (``tid <n>`` for a thread Python does not know)."""
+    names = {t.native_id: t.name for t in threading.enumerate()}
+    used = {}
+    for tid, seconds in task_cpu().items():
+        name = names.get(tid, f'tid {tid}')
+        used[name] = used.get(name, 0.0) + seconds
     return used
 
 

@@ -30,6 +30,7 @@ import threading
 import time
 
 import _paths  # noqa: E402, F401  (sys.path: the repository, test/helpers)
+from drive_rigs import own_stall  # noqa: E402
 from scenario_children import Child, scenario_ros_env  # noqa: E402
 
 GROUPS = {'cia402': '239.74.163.11', 'vesc': '239.74.163.12'}
@@ -258,14 +259,6 @@ def main() -> int:
         return 1
     print(f'RESULT ok: {counts}', flush=True)
     return 0
-
-
-def own_stall(reason: str) -> bool:
-    """A fault the driver explains by its own stall (a frame decoded past the stale limit
-    after it arrived, no update for longer than it): the machine held the process, which the
-    driver rightly answered. Anything else (an EMCY, sync loss, stale feedback while the driver
-    ran on time, a refused SDO) is the product's and fails the round."""
-    return 'the driver stalled' in reason or 'control loop stalled' in reason
 
 
 if __name__ == '__main__':
