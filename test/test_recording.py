@@ -220,6 +220,10 @@ def first_response(states, applied, volts):
     return k, effort[k + 1] - effort[k - 1], effort[k - 1] - effort[k - 2]
 
 
+#: runs at most of the driver's record where it skipped a period around the step
+TWIN_ATTEMPTS = 3
+
+
 def assert_voltage_paired_with_the_period_it_drove(path, volts):
     """Each recorded state comes with the voltage applied over the period that ended at its
     sample: the armature current rises from the first state recorded with the step's voltage
@@ -253,22 +257,44 @@ def test_simulator_records_each_state_with_the_voltage_of_its_period(tmp_path, l
 def test_driver_records_each_state_with_the_voltage_of_its_period(tmp_path, rig_factory, probe):
     """CiA 402 in sync mode: the state answers a SYNC, the voltage is the command held up to
     that SYNC (the one of the update before), not the command sent with it. The current comes
-    with every SYNC here (TPDO2 every SYNC), so each state's effort is of its own sample."""
-    path = tmp_path / 'drive.mcap'
-    rig = start(rig_factory, probe, 'cia402', '-p', f'record_file:={path}', '-p',
-                'command_timeout:=5.0', '-p', 'drive.tpdo2_sync_every:=1')
-    drive(probe, 0.0, 1.0)
-    drive(probe, 6.0, 0.5)
-    assert rig.stop(signal.SIGTERM) == 0, rig.text
-    assert_voltage_paired_with_the_period_it_drove(path, 6.0)
-    # the twin reads it so: the voltage held after sample k drives the current's change to
-    # sample k + 1 (on the twin's uniform grid, interpolated from the jittering SYNC times: a
-    # part of that period's 0.06 A), not before; the rig's io delay (2 in sync mode) is what
-    # the node measured
+    with every SYNC here (TPDO2 every SYNC), so each state's effort is of its own sample.
+
+    The twin's reading of it is judged on states sampled every period around the step: where
+    the loaded machine made the driver skip one there, the grid's interpolation spreads the
+    rise over the gap (a CI run: 0.037 A over two periods for 0.06 A a period), so that run is
+    recorded again, at most TWIN_ATTEMPTS times, and named."""
     from conveyor_ros.twin import data
-    record = data.load(str(path))
-    assert data.recorded_delay(record) == 2, record.metadata.get('io_delay')
-    current = record.signals['current']
-    k = int(np.argmax(record.voltage > 5.99))
+    from conveyor_ros.twin import record_format as rf
+    from conveyor_ros.twin.record_reader import read_mcap
+    skipped = []
+    for attempt in range(TWIN_ATTEMPTS):
+        path = tmp_path / f'drive_{attempt}.mcap'
+        rig = start(rig_factory, probe, 'cia402', '-p', f'record_file:={path}', '-p',
+                    'command_timeout:=5.0', '-p', 'drive.tpdo2_sync_every:=1')
+        drive(probe, 0.0, 1.0)
+        drive(probe, 6.0, 0.5)
+        assert rig.stop(signal.SIGTERM) == 0, rig.text
+        assert_voltage_paired_with_the_period_it_drove(path, 6.0)
+        # the twin reads it so: the voltage held after sample k drives the current's change to
+        # sample k + 1 (on the twin's uniform grid, interpolated from the jittering SYNC times:
+        # a part of that period's 0.06 A), not before; the rig's io delay (2 in sync mode) is
+        # what the node measured
+        record = data.load(str(path))
+        assert data.recorded_delay(record) == 2, record.metadata.get('io_delay')
+        current = record.signals['current']
+        k = int(np.argmax(record.voltage > 5.99))
+        raw = read_mcap(str(path), (rf.TOPIC_JOINT_STATES,))
+        stamps = (raw.state_stamp_ns - raw.state_stamp_ns[0]) * 1e-9
+        period = record.period()
+        near = stamps[(stamps > record.time[k] - 2.5 * period)
+                      & (stamps < record.time[k] + 3.5 * period)]
+        if len(near) >= 5 and np.all(np.diff(near) < 1.5 * period):
+            break
+        skipped.append(f'attempt {attempt + 1}: sample gaps {np.round(np.diff(near) * 1e3, 1)} '
+                       f'ms around the step')
+        print(f'the driver skipped a period around the step, {skipped[-1]}: run again')
+    else:
+        pytest.fail(f'the driver skipped a period around the step in each of {TWIN_ATTEMPTS} '
+                    f'runs: the machine is overloaded\n' + '\n'.join(skipped), pytrace=False)
     assert current[k + 2] - current[k] > 0.05 and abs(current[k] - current[k - 1]) < 0.005, \
         (k, current[k - 2:k + 3], record.voltage[k - 2:k + 3])
