@@ -30,7 +30,7 @@ from twin_helpers import (
 )
 
 from conveyor_ros.plant.parameters import PlantParameters
-from conveyor_ros.twin import excitation, paramfile
+from conveyor_ros.twin import data, excitation, paramfile
 from conveyor_ros.twin import record_format as rf
 from conveyor_ros.twin.excitation import held
 
@@ -259,3 +259,56 @@ def test_stalls_of_the_recording_driver_are_left_out_of_the_fit(tmp_path):
     report = json.loads(result.stdout)
     assert len(report['data']) == 3, report['data']  # the parts between the stalls
     _check_recovery(report, true, intervals=False)
+
+
+def test_a_part_where_the_drive_stood_still_keeps_its_start_and_the_fit_converges(tmp_path):
+    """A drive record that starts with 3.3 s at rest (0 V; the drive reports exact zeros, as a
+    drive with no noise at standstill does), then a 0.4 s stall of its driver, then a PRBS.
+    The stall cuts it into two parts, the first with every signal constant. That part still
+    has nothing to fit (a constant signal has no spread to weigh it by): its start stays what
+    it measured, and the fit converges and finds the six. Estimated there, that start was
+    measured by nothing: a loaded CI run's fit took it to -30 rad, where its replay blew up,
+    and stopped with "did not converge" (and a constant that the grid's interpolation left
+    1e-18 off weighed that part 1e17 times)."""
+    true = truth(1)
+    rate, rest, stall_end, duration = 200.0, 3.3, 3.7, 13.7
+    times, values = excitation.profile('prbs', 4.0, duration - stall_end, seed=1, rate_hz=rate)
+    grid = np.arange(int(duration * rate)) / rate
+    applied = held(times + stall_end, values, grid)
+    run = record_profile(true, grid, applied, duration, 7, rate_hz=rate)
+    still = grid < rest
+    assert not np.any(applied[still])
+    for signal in (run.theta, run.omega, run.effort, run.x_m, run.v_m):
+        signal[still] = 0.0
+    kept = grid < rest
+    kept |= grid >= stall_end  # nothing logged while the driver stalled
+    age = 2 * 10**6  # ns: a drive's state is logged after it was sampled
+
+    def fit(name, samples):
+        path = tmp_path / f'{name}.mcap'
+        with open(path, 'wb') as stream, rf.RecordWriter(stream, run.metadata) as writer:
+            for k in samples:
+                writer.write_period(int(run.stamps_ns[k]), run.applied[k], run.theta[k],
+                                    run.omega[k], run.effort[k], run.x_m[k], run.v_m[k],
+                                    log_ns=int(run.stamps_ns[k]) + age)
+        result = twin_cli('fit', '--delay', '0', '--data', path, '--free', ','.join(SIX),
+                          '--json', '--out', tmp_path / f'{name}.yaml')
+        return result, json.loads(result.stdout)
+
+    result, report = fit('rest_then_prbs', np.flatnonzero(kept))
+    assert 'the driver stalled 1 time(s)' in result.stderr, result.stderr
+    assert len(report['data']) == 2, report['data']
+    # the still part's start is what it measured throughout; the moving part's is estimated
+    starts = [name for name in report['parameters'] if name.startswith('initial_')]
+    assert not [name for name in starts if '[0.00-' in name], starts
+    assert [name for name in starts if name.startswith('initial_motor_angle')], starts
+    # the six as a record of the moving part alone (from the sample the cut starts at) gives
+    # them; that record's own error leaves spring_b 5 % off
+    whole = data.load(str(tmp_path / 'rest_then_prbs.mcap'), true.torque_constant)
+    start = whole.time[whole.time >= whole.stalls[0][1]][0]  # s from the record's first sample
+    first = run.stamps_ns[0] + round(start * 1e9)
+    _, alone = fit('prbs_alone', np.flatnonzero(run.stamps_ns >= first))
+    for name in SIX:
+        assert report['parameters'][name]['estimate'] == pytest.approx(
+            alone['parameters'][name]['estimate'], rel=1e-3), name
+    _check_recovery(report, true, tolerance=0.1, intervals=False)

@@ -244,15 +244,32 @@ class Problem:
         # it; a spring stays stretched by it), so it would bend the parameters.
         # The same for the motor's speed and current where they are not measured: the first
         # sample may well be taken while the motor is running.
+        # Not a position that stayed constant over its record, nor anything in a record in
+        # which no measured signal moved (a part of a drive record where the motor stood at
+        # 0 V): the residual weighs a constant signal 0 (it has no spread to scale it by), so
+        # nothing would measure such a start, and the optimizer once took one to -30 rad,
+        # where that part's replay blew up. The constant is the start.
         if self.options.estimate_start:
-            for name, signal, when in (('initial_motor_angle', 'theta', True),
-                                       ('initial_load_position', 'x_m', True),
-                                       ('initial_motor_velocity', 'omega', False),
-                                       ('initial_armature_current', 'current', False)):
-                if name not in free:
-                    out.extend(u for u in self._initial_unknowns(name, True)
-                               if (signal in self.records[u.record].signals) == when)
+            for name, signal, measured in (('initial_motor_angle', 'theta', True),
+                                           ('initial_load_position', 'x_m', True),
+                                           ('initial_motor_velocity', 'omega', False),
+                                           ('initial_armature_current', 'current', False)):
+                if name in free:
+                    continue
+                for u in self._initial_unknowns(name, True):
+                    record = self.records[u.record]
+                    if not any(self._varies(record, s) for s in record.signals):
+                        continue
+                    if (self._varies(record, signal) if measured
+                            else signal not in record.signals):
+                        out.append(u)
         return out
+
+    @staticmethod
+    def _varies(record: Record, signal: str) -> bool:
+        """``signal`` is measured in ``record`` and not constant there."""
+        y = record.signals.get(signal)
+        return y is not None and _spread(y) > 0
 
     def _initial_unknowns(self, name: str, nuisance: bool) -> list[Unknown]:
         out = []
@@ -314,8 +331,7 @@ class Problem:
         for (lo, hi), record in zip(self.plan.bounds, self.records):
             for o, name in enumerate(SIGNALS):
                 if name in record.signals:
-                    y = record.signals[name]
-                    spread = float(np.linalg.norm(y - y.mean()))
+                    spread = _spread(record.signals[name])
                     if spread > 0:
                         w[lo:hi, o] = 1.0 / spread
         if not np.any(w):
@@ -333,7 +349,7 @@ class Problem:
                     continue
                 y = record.signals[name]
                 e = float(np.linalg.norm(np.nan_to_num(outputs[lo:hi, o], nan=1e30) - y))
-                d = float(np.linalg.norm(y - y.mean()))
+                d = _spread(y)
                 values[name] = e / d if d > 0 else math.nan
                 num[name] = num.get(name, 0.0) + e * e
                 den[name] = den.get(name, 0.0) + d * d
@@ -350,6 +366,14 @@ def delay_shifts(records: list[Record], delay: int) -> list[int]:
     period = records[0].period()
     return [int(round(delay * period / r.period())) - recorded_delay(r) for r in records]
 
+
+
+def _spread(y: np.ndarray) -> float:
+    """||y - mean(y)||, 0 for a signal constant to rounding: a constant interpolated onto a
+    grid picks up errors of 1e-19, and their inverse would weigh that record 1e17 times."""
+    if float(np.ptp(y)) <= 1e-12 * max(1.0, float(np.max(np.abs(y)))):
+        return 0.0
+    return float(np.linalg.norm(y - y.mean()))
 
 
 def _finite_residual(r: np.ndarray) -> np.ndarray:
