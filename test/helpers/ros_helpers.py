@@ -23,11 +23,13 @@ _counter = itertools.count()
 
 def new_domain_id() -> int:
     """A domain id for one test: distinct within this run, spread across concurrent runs. With
-    pytest-xdist each worker draws from its own half of 1..100 (two tests that run side by side
-    never share a domain); a worker's tests run one after another."""
+    pytest-xdist each worker draws from its own share of 1..100 (two tests that run side by
+    side never share a domain); a worker's tests run one after another."""
     worker = os.environ.get('PYTEST_XDIST_WORKER', 'gw0')
-    half = int(worker[2:]) % 2 if worker[2:].isdigit() else 0
-    return 1 + half * 50 + (os.getpid() * 7 + next(_counter)) % 50
+    workers = int(os.environ.get('PYTEST_XDIST_WORKER_COUNT', '1') or 1)
+    index = int(worker[2:]) if worker[2:].isdigit() else 0
+    width = 100 // max(1, workers)
+    return 1 + (index % workers) * width + (os.getpid() * 7 + next(_counter)) % width
 
 
 def ros_env(domain_id: int) -> dict:
