@@ -64,7 +64,7 @@ lint: $(STAMP)
 # --no-loadscope-reorder, which would otherwise hand out files by their number of tests and
 # leave the long two-test ones to the end), then the few marked solo, alone. Exit status 5 is "nothing selected"
 # (e.g. PYTEST_ARGS='-k recording' selects no solo test): not a failure.
-TEST_WORKERS ?= 3
+TEST_WORKERS ?= 2
 test: $(STAMP) $(CHROMIUM)
 	$(VENV)/bin/ruff check .
 	$(PY) -m pytest test -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder -m "not solo" --durations=15 $(PYTEST_ARGS) || [ $$? -eq 5 ]
