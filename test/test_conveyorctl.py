@@ -158,11 +158,11 @@ def test_status_live_view_refreshes_until_ctrl_c(sim):
 
 
 def seen_applied(probe, applied, volts: float, tolerance: float = 1e-9,
-                 last: int | None = None) -> bool:
-    """Whether a recorded voltage_applied (of the last ``last``) is ``volts``."""
+                 since: int = 0) -> bool:
+    """Whether a recorded voltage_applied (from the ``since``-th on) is ``volts``."""
     with probe.lock:
-        seen = [m.data for _, m in applied]
-    return any(abs(v - volts) < tolerance for v in (seen[-last:] if last else seen))
+        seen = [m.data for _, m in applied[since:]]
+    return any(abs(v - volts) < tolerance for v in seen)
 
 
 # ---------------------------------------------------------------------- voltage
@@ -170,13 +170,15 @@ def test_voltage_holds_then_sends_zero_at_the_end_and_on_ctrl_c(sim):
     # with the watchdog off only conveyorctl's own 0 V can bring the voltage back to zero
     sim.set_parameter('command_timeout', 0.0)
     try:
+        with sim.probe.lock:
+            since = len(sim.applied)
         result = ctl(sim.domain, 'voltage', '3', '--for', '2')
         assert result.returncode == 0, result.stdout + result.stderr
         assert 'watchdog off' in result.stderr  # it says what a kill would leave behind
         assert re.search(r'held 3 V for 2\.\d s; 0 V sent', result.stdout), result.stdout
         # conveyorctl saw it; this process's subscriber may still be taking it in (load)
-        sim.probe.wait_for(lambda: seen_applied(sim.probe, sim.applied, 3.0, last=3000), 5.0,
-                           'voltage_applied 3 V in the record')
+        sim.probe.wait_for(lambda: seen_applied(sim.probe, sim.applied, 3.0, since=since),
+                           5.0, 'voltage_applied 3 V in the record')
         sim.wait_applied(0.0, 2.0)
 
         process = ctl_background(sim.domain, 'voltage', '-4.5')  # until Ctrl-C

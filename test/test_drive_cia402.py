@@ -229,7 +229,10 @@ def test_fault_state_needs_a_fault_reset_once_the_cause_is_gone(active):
     rig.run(0.3, 6.0)
     rig.emulator.inject_fault(EMCY_CURRENT, persistent=True)
     assert_fault_reaction(rig, 'EMCY 0x2310')
-    assert 'FAULT' in rig.backend.status().values['fault_reasons']
+    # the drive's FAULT state shows in the driver's status once its statusword comes; the
+    # fault's reasons were latched at the first (the EMCY), which on a loaded machine can be
+    # an update before the TPDO that carries the state
+    rig.wait(lambda: rig.backend.status().values['drive.cia402_state'] == 'FAULT')
     ok, message = rig.backend.recover()
     assert not ok and 'fault reset refused' in message
     assert rig.emulator.state == 'FAULT'
