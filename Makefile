@@ -32,7 +32,8 @@ $(STAMP): requirements.txt setup.py setup.cfg
 	@test -n "$(BASE_PYTHON)" || { echo "error: no python3.12 or python3 found"; exit 1; }
 	@echo "creating $(VENV) with $(BASE_PYTHON)"
 	@test -x $(PY) || $(BASE_PYTHON) -m venv $(VENV)
-	$(PY) -m pip install --quiet --disable-pip-version-check -r requirements.txt
+	@# --no-compile: Python compiles what it imports on first use (14 s less here)
+	$(PY) -m pip install --quiet --disable-pip-version-check --no-compile -r requirements.txt
 	@# this package itself, editable: its console scripts (conveyor-model, simulator, ...) in
 	@# $(VENV)/bin, and `python -m conveyor_ros...` from any directory
 	$(PY) -m pip install --quiet --disable-pip-version-check --no-deps --no-build-isolation -e .
@@ -59,7 +60,7 @@ $(CHROMIUM):
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 
-# Two phases: the tests side by side on two workers (each file on one worker, so its shared
+# Two phases: the tests side by side on TEST_WORKERS workers (each file on one worker, so its shared
 # set-up is made once, the longest files first: test/conftest.py's LONGEST_FIRST, kept by
 # --no-loadscope-reorder, which would otherwise hand out files by their number of tests and
 # leave the long two-test ones to the end), then the few marked solo, alone. Exit status 5 is "nothing selected"
