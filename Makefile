@@ -32,8 +32,7 @@ $(STAMP): requirements.txt setup.py setup.cfg
 	@test -n "$(BASE_PYTHON)" || { echo "error: no python3.12 or python3 found"; exit 1; }
 	@echo "creating $(VENV) with $(BASE_PYTHON)"
 	@test -x $(PY) || $(BASE_PYTHON) -m venv $(VENV)
-	@# --no-compile: Python compiles what it imports on first use (14 s less here)
-	$(PY) -m pip install --quiet --disable-pip-version-check --no-compile -r requirements.txt
+	$(PY) -m pip install --quiet --disable-pip-version-check -r requirements.txt
 	@# this package itself, editable: its console scripts (conveyor-model, simulator, ...) in
 	@# $(VENV)/bin, and `python -m conveyor_ros...` from any directory
 	$(PY) -m pip install --quiet --disable-pip-version-check --no-deps --no-build-isolation -e .
