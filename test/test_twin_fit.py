@@ -280,8 +280,7 @@ def test_a_part_where_the_drive_stood_still_keeps_its_start_and_the_fit_converge
     assert not np.any(applied[still])
     for signal in (run.theta, run.omega, run.effort, run.x_m, run.v_m):
         signal[still] = 0.0
-    kept = grid < rest
-    kept |= grid >= stall_end  # nothing logged while the driver stalled
+    kept = still | (grid >= stall_end)  # nothing logged while the driver stalled
     age = 2 * 10**6  # ns: a drive's state is logged after it was sampled
 
     def fit(name, samples):

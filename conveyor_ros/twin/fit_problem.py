@@ -250,6 +250,8 @@ class Problem:
         # nothing would measure such a start, and the optimizer once took one to -30 rad,
         # where that part's replay blew up. The constant is the start.
         if self.options.estimate_start:
+            # per record, its measured signals that are not constant
+            varying = [{n for n, y in r.signals.items() if _spread(y) > 0} for r in self.records]
             for name, signal, measured in (('initial_motor_angle', 'theta', True),
                                            ('initial_load_position', 'x_m', True),
                                            ('initial_motor_velocity', 'omega', False),
@@ -257,19 +259,11 @@ class Problem:
                 if name in free:
                     continue
                 for u in self._initial_unknowns(name, True):
-                    record = self.records[u.record]
-                    if not any(self._varies(record, s) for s in record.signals):
-                        continue
-                    if (self._varies(record, signal) if measured
-                            else signal not in record.signals):
+                    moving = varying[u.record]
+                    if moving and (signal in moving if measured
+                                   else signal not in self.records[u.record].signals):
                         out.append(u)
         return out
-
-    @staticmethod
-    def _varies(record: Record, signal: str) -> bool:
-        """``signal`` is measured in ``record`` and not constant there."""
-        y = record.signals.get(signal)
-        return y is not None and _spread(y) > 0
 
     def _initial_unknowns(self, name: str, nuisance: bool) -> list[Unknown]:
         out = []
