@@ -30,6 +30,8 @@ PROTOCOLS = ['cia402', 'vesc']
 #: (CiA 402 vendor voltage object, VESC duty) and the torque ones (CiA 402 CST, VESC current)
 MODES = {'cia402': (), 'cia402-torque': ('-p', 'drive.command_mode:=torque'),
          'vesc': (), 'vesc-current': ('-p', 'drive.command_mode:=current')}
+#: the modes in which the drive takes a torque
+TORQUE_DRIVES = ('cia402-torque', 'vesc-current')
 #: the emulated VESC's modes without a duty (drive_rig.py reports its mode as its state)
 VESC_OFF_MODES = ('released', 'brake', 'timeout')
 
@@ -307,6 +309,29 @@ def test_joint_commands_effort_shows_as_the_motor_effort_on_a_torque_drive(
     probe.wait_for(commanding, 10.0, f'diagnostics: the torque drive applies {effort} N m '
                                      f'(last: {diagnostics_now(probe)})')
     assert diagnostics_now(probe)['command_interface'] == 'torque'
+
+
+@pytest.mark.parametrize('mode', TORQUE_DRIVES)
+def test_diagnostics_say_the_voltage_a_torque_drive_is_given(rig_factory, probe, mode):
+    """A voltage on a torque drive: the driver's diagnostics report as applied_voltage the
+    voltage it publishes on voltage_applied (the one the torque stands for), not the drive
+    backend's 0 (a torque drive takes no voltage)."""
+    protocol = mode.split('-')[0]
+    start(rig_factory, probe, protocol, *MODES[mode])
+    drive_until_applied(probe, 2.0)
+    publisher = probe.publisher(Float64, '/voltage_cmd')
+
+    def reported():
+        publisher.publish(Float64(data=2.0))
+        time.sleep(0.01)
+        values = diagnostics_now(probe)
+        return values.get('command_interface') == 'torque' \
+            and near(float(values.get('applied_voltage', 'nan')), 2.0)
+    try:
+        probe.wait_for(reported, 10.0, f'{mode}: diagnostics applied_voltage 2 V, as on '
+                                       f'voltage_applied')
+    except AssertionError as error:
+        raise AssertionError(f'{error}; diagnostics: {diagnostics_now(probe)}') from None
 
 
 @pytest.mark.parametrize('protocol', PROTOCOLS)

@@ -110,8 +110,11 @@ class InterfaceDiagnostics:
             'travel_limit_fault': travel,
             'travel_limit_faults': travel_faults,
             'travel_limit_trip_position': trip_position,
-            **status.values,
         }
+        # the backend's own values, but where it names one of the above (applied_voltage:
+        # a torque drive's backend has none, 0) the interface's definition stands
+        for key, value in status.values.items():
+            values.setdefault(key, value)
         recorder = self._recorder
         if recorder is not None:
             values.update(recorder.status())
