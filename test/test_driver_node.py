@@ -201,6 +201,14 @@ def held_at(probe, loads, target, band=0.01, hold=2.0):
     return max(abs(x - target) for x in tail) < band
 
 
+#: the state feedback's hold through the driver: the driver's loop at SCHED_FIFO 1 and the
+#: emulated drive one above (drive_rig.py), as on a rig, where the driver runs real-time beside
+#: other processes. At normal scheduling, beside another test's SCHED_FIFO nodes, the rig skipped
+#: half its periods and the design on the CiA 402 torque drive swung metres for minutes before
+#: it held (146 s in a suite run, 21-25 s at SCHED_FIFO beside the same tests). The PID holds
+#: stay at normal scheduling: at SCHED_FIFO they took longer (13-18 s against 10 s).
+RIG_REALTIME = ('-p', 'realtime_priority:=1')
+
 #: runs at most of a hold through the driver in which the driver latched a fault on its own
 #: stall (a loaded machine stopped the rig process past the stale limit: 0 V, as it must; a CI
 #: run's rig stalled 670 ms against the 600 ms limit)
@@ -594,8 +602,9 @@ def test_state_feedback_controller_through_the_driver_settles(rig_factory, launc
     loads = probe.record(Float64, '/load_position')
 
     def run():
-        return (start(rig_factory, probe, protocol, '-p', f'rate_hz:={DRIVER_RATE}',
-                      *FEEDBACK_EVERY_PERIOD[protocol], *MODES[mode]),
+        return (start(rig_factory, probe, protocol, *RIG_REALTIME,
+                      '-p', f'rate_hz:={DRIVER_RATE}', *FEEDBACK_EVERY_PERIOD[protocol],
+                      *MODES[mode]),
                 launch(STATE_FEEDBACK, params_file=driver_controller_yaml(protocol),
                        params={'setpoint': 0.3}))
     rig, controller = hold_on_the_driver(probe, loads, run, f'{mode}: the state feedback',

@@ -17,6 +17,10 @@ order), or after 3 s without them (no frame gets out). `threads` prints `THREAD_
 the CPU seconds (utime + stime) each thread of this process has used, by its Python name (one
 Python does not know, such as a DDS thread, as `tid <n>`), so a benchmark can tell the
 driver's threads from the emulated drive's.
+
+The driver runs at normal scheduling, and so does the emulated drive, unless the ros args give
+it a ``realtime_priority`` N > 0: then the driver's loop runs at SCHED_FIFO N and the emulated
+drive's threads at N + 1 (`RIG_PRIORITY not granted (...)` on stdout where the machine refuses).
 """
 import json
 import os
@@ -32,6 +36,7 @@ from conveyor_ros.drive.bus import BusConfig  # noqa: E402
 from conveyor_ros.drive.cia402 import Cia402Config  # noqa: E402
 from conveyor_ros.drive.emulation import make_emulator, make_plant  # noqa: E402
 from conveyor_ros.nodes import driver  # noqa: E402
+from conveyor_ros.realtime import set_fifo  # noqa: E402
 
 INJECTOR = FaultInjector()
 ARMED = {'explode': False}
@@ -135,6 +140,12 @@ def commands(emulator):
             emit(f'INJECTED {line.strip()}')
 
 
+def rig_priority(ros_args) -> int:
+    """The driver's realtime_priority among the caller's ros args (the last one), else 0."""
+    values = [arg.split(':=', 1)[1] for arg in ros_args if arg.startswith('realtime_priority:=')]
+    return int(values[-1]) if values else 0
+
+
 def main(argv=None, on_emulator=None, on_exit=None):
     """``on_emulator(emulator)`` before the driver starts, ``on_exit(emulator)`` after the
     report at exit: what test/scenarios/signal_rig.py adds to this rig."""
@@ -156,14 +167,23 @@ def main(argv=None, on_emulator=None, on_exit=None):
                              **extra)
     if on_emulator is not None:
         on_emulator(emulator)
+    # the emulated drive shares this process and its GIL: a SCHED_FIFO driver loop and
+    # executor would starve it (a real drive is other hardware). So the driver runs at normal
+    # scheduling unless the caller gives it a realtime_priority; then the emulated drive's
+    # threads run one above it, as hardware would be, started from a thread at that priority
+    # (they inherit it), which goes back to normal before the node (and DDS) starts.
+    priority = rig_priority(ros_args)
+    if priority:
+        refused = set_fifo(priority + 1)
+        if refused:
+            emit(f'RIG_PRIORITY not granted ({refused}): the rig runs at normal scheduling')
     emulator.open()
     emulator.start(1000.0)
     threading.Thread(target=commands, args=(emulator,), daemon=True).start()
+    if priority:
+        set_fifo(0)
     args = ['driver', '--ros-args', '-p', f'protocol:={protocol}', '-p', 'bus.interface:=virtual',
-            '-p', f'bus.channel:={channel}',
-            # the emulated drive shares this process and its GIL: a SCHED_FIFO driver loop and
-            # executor would starve it (a real drive is other hardware)
-            '-p', 'realtime_priority:=0']
+            '-p', f'bus.channel:={channel}', '-p', f'realtime_priority:={priority}']
     # Feedback is stale after 3 feedback periods but at least drive.stale_min_time (0.1 s),
     # shorter than this shared machine's stalls when emulator and driver share a process (and
     # a stall of this whole process longer than that limit faults the driver). Tests check
