@@ -205,7 +205,7 @@ def held_at(probe, loads, target, band=0.01, hold=2.0):
 #: emulated drive one above (drive_rig.py), as on a rig, where the driver runs real-time beside
 #: other processes. At normal scheduling, beside another test's SCHED_FIFO nodes, the rig skipped
 #: half its periods and the design on the CiA 402 torque drive swung metres for minutes before
-#: it held (146 s in a suite run, 21-25 s at SCHED_FIFO beside the same tests). The PID holds
+#: it held (146 s in a suite run, 22-25 s at SCHED_FIFO beside the same tests). The PID holds
 #: stay at normal scheduling: at SCHED_FIFO they took longer (13-18 s against 10 s).
 RIG_REALTIME = ('-p', 'realtime_priority:=1')
 
