@@ -322,6 +322,23 @@ def test_lowering_voltage_limit_limits_the_command_already_held(launch, probe):
     eventually(probe, lambda: applied_now(probe), 20.0)
 
 
+def test_a_new_diagnostics_reader_gets_a_status_at_once(launch, probe):
+    """A subscriber that joins /diagnostics (conveyorctl status, a monitor) gets the node's
+    status when it matches, not up to a diagnostics_period later (here 60 s)."""
+    start_sim(launch, probe, diagnostics_period=60.0)
+    started = time.monotonic()
+    store = probe.messages['/diagnostics']
+    with probe.lock:
+        before = len(store)
+    probe.record(DiagnosticArray, '/diagnostics')  # a second reader (the same store)
+    probe.wait_for(lambda: len(store) > before, 20.0, 'a status for the new reader')
+    assert time.monotonic() - started < 60.0  # not the 60 s timer's
+    with probe.lock:
+        status = store[-1][1].status[0]
+    assert status.name.startswith('conveyor_simulator'), status.name
+    assert {kv.key for kv in status.values} >= {'applied_voltage', 'cycles'}
+
+
 def test_diagnostics_period_changes_at_runtime(launch, probe):
     start_sim(launch, probe)
     assert set_parameter(probe, 'diagnostics_period', 0.1).successful

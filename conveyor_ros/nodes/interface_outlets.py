@@ -33,7 +33,9 @@ class Outlet:
     a late joiner sees nothing older). A middleware without the event is asked every period.
     """
 
-    def __init__(self, node, msg_type, topic: str, qos):
+    def __init__(self, node, msg_type, topic: str, qos, on_new_reader=None):
+        """``on_new_reader()``: called (in the executor) when a subscriber matches."""
+        self._on_new_reader = on_new_reader
         try:
             self.publisher = node.create_publisher(
                 msg_type, topic, qos, event_callbacks=PublisherEventCallbacks(
@@ -46,6 +48,8 @@ class Outlet:
 
     def _on_matched(self, status) -> None:
         self._listened = status.current_count > 0
+        if status.current_count_change > 0 and self._on_new_reader is not None:
+            self._on_new_reader()
 
     def listened(self) -> bool:
         if self._ask:

@@ -150,7 +150,10 @@ class ConveyorNodeCore(CommandIntake, InterfaceDiagnostics):
         self._angle_pub = Outlet(node, Float64, 'motor_angle', SENSOR_QOS)
         self._load_pub = Outlet(node, Float64, 'load_position', SENSOR_QOS)
         self._applied_pub = Outlet(node, Float64, 'voltage_applied', SENSOR_QOS)
-        self._diag_pub = node.create_publisher(DiagnosticArray, '/diagnostics', 10)
+        # a new reader (conveyorctl status, a monitor) gets a status at once, not up to a
+        # diagnostics_period later
+        self._diag_pub = Outlet(node, DiagnosticArray, '/diagnostics', 10,
+                                on_new_reader=self._on_diagnostics_reader)
         self._clock_pub = (Outlet(node, Clock, '/clock', 10)
                            if self.time_settings.publish_clock else None)
         # the period's messages, built once and refilled (rclpy copies a message when it
@@ -191,6 +194,10 @@ class ConveyorNodeCore(CommandIntake, InterfaceDiagnostics):
             self.node.destroy_timer(self._diag_timer)
             self._diag_timer = self.node.create_timer(self.settings.diagnostics_period,
                                                       self.publish_diagnostics)
+
+    def _on_diagnostics_reader(self) -> None:
+        if self._diag_timer is not None:  # running: there is something to report
+            self.publish_diagnostics()
 
     def _apply_time_settings(self, changes: dict) -> None:
         with self._lock:
