@@ -342,6 +342,26 @@ def test_diagnostics_say_the_voltage_a_torque_drive_is_given(rig_factory, probe,
         raise AssertionError(f'{error}; diagnostics: {diagnostics_now(probe)}') from None
 
 
+def test_a_motor_file_is_what_the_drive_parameters_read(rig_factory, probe, tmp_path):
+    """motor_file gives the driver fitted motor constants: its drive.* parameters read them
+    (what conveyorctl, the scope and a record's metadata take K_m from), as its diagnostics
+    do, not the declared defaults."""
+    from rcl_interfaces.srv import GetParameters
+    fitted = tmp_path / 'fitted.yaml'
+    fitted.write_text('conveyor_simulator:\n  ros__parameters:\n    resistance: 1.7\n'
+                      '    inductance: 0.002\n    back_emf_constant: 0.05\n'
+                      '    torque_constant: 0.05\n')
+    start(rig_factory, probe, 'vesc', '-p', f'motor_file:={fitted}')
+    names = ['drive.resistance', 'drive.inductance', 'drive.back_emf_constant',
+             'drive.torque_constant']
+    response = probe.call(GetParameters, '/conveyor_driver/get_parameters',
+                          GetParameters.Request(names=names))
+    assert [value.double_value for value in response.values] == [1.7, 0.002, 0.05, 0.05]
+    probe.wait_for(lambda: 'motor.torque_constant' in diagnostics_now(probe), 10.0,
+                   'the driver\'s diagnostics')
+    assert float(diagnostics_now(probe)['motor.torque_constant']) == 0.05
+
+
 @pytest.mark.parametrize('protocol', PROTOCOLS)
 def test_stale_feedback_faults_to_zero_volts_and_recover_brings_it_back(rig_factory, probe,
                                                                        protocol):

@@ -23,7 +23,7 @@ from ..drive.backend import PROTOCOLS, make_backend
 from ..drive.bus import BusConfig, BusFactory
 from ..realtime import set_fifo
 from .node_core import ConveyorNodeCore
-from .params import declare, declare_settings
+from .params import declare, declare_settings, show_value
 from .run import reason, run
 
 
@@ -136,8 +136,12 @@ class DriverNode(LifecycleNode):
         values = declare(self, specs(BusConfig, 'bus.') + specs(PROTOCOLS[protocol][1], 'drive.'))
         bus = {k[len('bus.'):]: v for k, v in values.items() if k.startswith('bus.')}
         drive = {k[len('drive.'):]: v for k, v in values.items() if k.startswith('drive.')}
-        drive.update(motor_constants_from(self.driver_settings.motor_file))
-        return make_backend(protocol, bus, drive, self._bus_factory, period)
+        motor = motor_constants_from(self.driver_settings.motor_file)
+        drive.update(motor)
+        backend = make_backend(protocol, bus, drive, self._bus_factory, period)
+        for name, value in motor.items():  # what the node uses, for all that reads them
+            show_value(self, f'drive.{name}', float(value))
+        return backend
 
     # --- lifecycle ---
     def on_configure(self, state) -> TransitionCallbackReturn:

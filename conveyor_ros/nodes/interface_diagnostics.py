@@ -11,6 +11,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 
 from ..actuation import TORQUE, VOLTAGE
 from ..backend import Health
+from .params import show_value
 
 
 class InterfaceDiagnostics:
@@ -24,14 +25,11 @@ class InterfaceDiagnostics:
         return delays[len(delays) // 2], delays[0], delays[-1]
 
     def _report_io_delay(self, delay: int) -> None:
-        """The read-only io_delay parameter follows the measurement. A read-only parameter
-        cannot be set through set_parameters, even by its node: the value is replaced in
-        rclpy's table (what get_parameters and ros2 param get read)."""
+        """The read-only io_delay parameter follows the measurement."""
         if delay == self._io_delay_reported:
             return
-        from rclpy.parameter import Parameter
         self._io_delay_reported = delay
-        self.node._parameters['io_delay'] = Parameter('io_delay', Parameter.Type.INTEGER, delay)
+        show_value(self.node, 'io_delay', int(delay))
 
     def publish_diagnostics(self) -> None:
         now = time.monotonic()

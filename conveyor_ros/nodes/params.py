@@ -85,6 +85,14 @@ def declare(node, settings: Iterable[Spec]) -> dict[str, Any]:
     return values
 
 
+def show_value(node, name: str, value: Any) -> None:
+    """Parameter ``name`` reads ``value`` from now on (get_parameters, ros2 param get, a
+    record's metadata) where the node uses a value other than the declared one. A read-only
+    parameter cannot be set through set_parameters, even by its node: the value is replaced
+    in rclpy's table instead."""
+    node._parameters[name] = Parameter(name, value=value)
+
+
 def _ros_value(spec: Spec, value: Any) -> Any:
     return list(value) if spec.kind is tuple else value
 
