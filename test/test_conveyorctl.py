@@ -117,6 +117,54 @@ def status_json(sim):
 
 
 # ---------------------------------------------------------------------- status
+def test_status_and_the_scope_name_every_fault_and_show_a_torque_command():
+    """The fault line of `conveyorctl status` and of the scope's page, from a node's
+    diagnostics: a travel-limit fault (either node), a drive's reasons, both, or an ERROR's
+    message; and a joint_commands effort shown as the command, not "--" V."""
+    import types
+
+    from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
+
+    from conveyor_ros.conveyorctl.scope.bridge import Bridge
+    from conveyor_ros.conveyorctl.status import fault_text, render
+    travel = 'travel limit: load_position 0.06 m above load_position_max 0.05 m'
+    assert fault_text({'travel_limit_fault': travel}, 'x', 2) == travel
+    assert fault_text({'fault_reasons': 'feedback stale'}, 'x', 2) == 'feedback stale'
+    assert fault_text({'travel_limit_fault': travel, 'fault_reasons': 'b'}, 'x', 2) == \
+        f'{travel}; b'
+    assert fault_text({}, 'non-finite state', 2) == 'non-finite state'
+    assert fault_text({'travel_limit_fault': '', 'fault_reasons': ''}, 'all well', 0) == ''
+
+    # the scope's status message: a travel-limit fault on the simulator (no fault_reasons)
+    posted = []
+    bridge = Bridge.__new__(Bridge)
+    status = DiagnosticStatus(level=bytes([2]), name='conveyor_simulator: conveyor',
+                              message=travel, values=[
+                                  KeyValue(key='travel_limit_fault', value=travel)])
+    bridge.session = types.SimpleNamespace(
+        diagnostics=status, diagnostics_at=time.monotonic(),
+        target=types.SimpleNamespace(fqn='/conveyor_simulator'))
+    bridge.hub = types.SimpleNamespace(post=posted.append, clients=[], dropped=0)
+    bridge._rate = (time.monotonic(), 0, None)
+    bridge.ns, bridge.find_error, bridge.hold = '/', None, None
+    bridge._status()
+    assert json.loads(posted[-1])['fault'] == travel
+
+    snap = {'node': '/conveyor_driver', 'kind': 'driver', 'model': None, 'protocol': 'cia402',
+            'interface': 'virtual', 'channel': 'rig', 'backend': 'cia402', 'health': 'OK',
+            'message': 'enabled', 'watchdog': 'ok', 'paused': False, 'fault': '',
+            'travel_limit': 'off', 'torque_constant': 2.0, 'state_fresh': True,
+            'effort_commanded': 0.02}
+    snap.update({key: None for key in (
+        'motor_angle', 'motor_velocity', 'motor_current', 'motor_torque', 'load_position',
+        'load_velocity', 'voltage_commanded', 'voltage_applied', 'lateness_p99', 'overruns',
+        'skipped_periods', 'command_age', 'cycles', 'state_rate_hz')})
+    assert any('commanded +0.020 N m effort (joint_commands)' in line
+               for line in render(snap)), render(snap)
+    snap.update(effort_commanded=None, voltage_commanded=2.0)
+    assert any('commanded +2.000 V' in line for line in render(snap)), render(snap)
+
+
 def test_status_once_shows_the_simulator_as_text_and_json(sim):
     text = ctl(sim.domain, 'status', '--once')
     assert text.returncode == 0, text.stderr

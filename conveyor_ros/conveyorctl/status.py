@@ -96,10 +96,7 @@ def snapshot(session: Session, watcher: StateWatcher, torque_constant: float | N
         'health': HEALTH.get(level, 'NONE') if level is not None else 'NONE',
         'level': level,
         'message': status.message if status is not None else 'no diagnostics yet',
-        # the interface's travel-limit fault first: a drive's own fault_reasons do not hold it
-        'fault': '; '.join(filter(None, (values.get('travel_limit_fault'),
-                                         values.get('fault_reasons'))))
-        or (status.message if level == 2 else ''),
+        'fault': fault_text(values, status.message if status is not None else '', level),
         'watchdog': values.get('watchdog'),
         'travel_limit': values.get('travel_limit'),  # off, ok or tripped
         'travel_limits': values.get('travel_limits'),  # e.g. (-inf, 0.5] m
@@ -112,6 +109,9 @@ def snapshot(session: Session, watcher: StateWatcher, torque_constant: float | N
         'load_position': x_m,
         'load_velocity': v_m,
         'voltage_commanded': _finite(commanded),
+        # a torque command (joint_commands, N m): the node's latest, from its diagnostics
+        'effort_commanded': (_finite(number(values.get('requested_effort')))
+                             if values.get('command_kind') == 'torque' else None),
         'voltage_applied': (watcher.applied if watcher.applied is not None and fresh_state
                             else _finite(number(values.get('applied_voltage')))),
         'lateness_p99': _finite(lateness),
@@ -126,6 +126,15 @@ def snapshot(session: Session, watcher: StateWatcher, torque_constant: float | N
         'diagnostics': values,
     }
     return snap
+
+
+def fault_text(values: dict, message: str, level) -> str:
+    """The fault of a node's diagnostics ``values``: the interface's travel-limit fault first
+    (a drive's own fault_reasons do not hold it), then the drive's reasons; an ERROR status
+    (``level`` 2) with neither, its ``message``; '' when there is none."""
+    return ('; '.join(filter(None, (values.get('travel_limit_fault'),
+                                    values.get('fault_reasons'))))
+            or (message if level == 2 else ''))
 
 
 def _int(text):
@@ -152,6 +161,9 @@ def render(snap: dict, colour: bool = False) -> list[str]:
     current = (f'current {_f(snap["motor_current"], 3, "A")}' if snap['torque_constant']
                else 'current -- (no K_m)')
     age = snap['command_age']
+    effort = snap.get('effort_commanded')
+    commanded = (f'{_f(effort, 3, "N m")} effort (joint_commands)' if effort is not None
+                 else _f(snap['voltage_commanded'], 3, 'V'))
     lines = [
         f'node      {snap["node"]}  ({snap["kind"]}: {what})',
         f'health    {shown}  {snap["message"]}',
@@ -162,8 +174,7 @@ def render(snap: dict, colour: bool = False) -> list[str]:
         f'{_f(snap["motor_torque"], 3, "N m")}',
         f'load      x_m {_f(snap["load_position"], 4, "m")}   v_m '
         f'{_f(snap["load_velocity"], 4, "m/s")}' + _travel(snap),
-        f'voltage   commanded {_f(snap["voltage_commanded"], 3, "V")}   applied '
-        f'{_f(snap["voltage_applied"], 3, "V")}',
+        f'voltage   commanded {commanded}   applied {_f(snap["voltage_applied"], 3, "V")}',
         f'timing    lateness p99 {"--" if lateness is None else f"{lateness * 1e3:.3f} ms"}   '
         f'overruns {_dash(snap["overruns"])}   skipped periods {_dash(snap["skipped_periods"])}'
         f'   command age {"never" if age is None else f"{age:.3f} s"}',

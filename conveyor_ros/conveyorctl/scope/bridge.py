@@ -16,6 +16,7 @@ import typing
 from ...plant import plotting
 from ..client import HEALTH, CtlError, Session, diagnostic_values, join, normalize_namespace, number
 from ..samples import rows_to_csv
+from ..status import fault_text
 from .stream import HISTORY, WINDOW, Samples
 
 if typing.TYPE_CHECKING:
@@ -202,7 +203,7 @@ class Bridge:
             'health': 'STALE' if status is not None and stale else HEALTH.get(level, 'NONE'),
             'message': (status.message if status is not None else self.find_error or
                         f'waiting for a conveyor node in {self.ns}'),
-            'fault': values.get('fault_reasons', ''),
+            'fault': fault_text(values, status.message if status is not None else '', level),
             'backend': values.get('backend'),
             'model': values.get('model') or values.get('protocol'),
             'watchdog': values.get('watchdog'),
