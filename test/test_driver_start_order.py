@@ -8,6 +8,7 @@ collection the node's start makes comes before the drive is configured (CiA 402:
 OPERATIONAL; the VESC: no command frame yet)."""
 import gc
 import os
+import time
 
 import pytest
 import rclpy
@@ -53,7 +54,12 @@ def test_the_collection_at_start_comes_before_the_drive_is_enabled(
         assert during, 'the start made no full collection'
         assert not any(during), (
             f'a collection once the drive was configured (at each collection: {during})')
-        assert configured()  # and it runs now
+        # and it runs now: the VESC's first command frame may still be on its way to the
+        # emulated drive's receive thread when the start returns (a loaded CI run)
+        deadline = time.monotonic() + 10.0
+        while not configured() and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert configured(), 'the drive was not configured 10 s after the start'
     finally:
         monkeypatch.undo()
         if node is not None:
