@@ -46,6 +46,7 @@ class Actuator:
         self._loop = CurrentLoop(motor.resistance, motor.inductance, self.bandwidth, 1.0)
         self._model = ArmatureModel(motor.resistance, motor.inductance, motor.back_emf_constant)
         self._kind = VOLTAGE  # the kind of the last command written
+        self._stopped = True  # nothing written since the last stop (the drive holds 0)
         self._voltage = 0.0  # V: the voltage over the period written last (what the node said)
 
     @property
@@ -59,18 +60,29 @@ class Actuator:
         self._loop.reset()
         self._model.reset()
         self._voltage = 0.0
+        self._stopped = True
 
-    def write(self, kind: str, value: float, feedback: Feedback, voltage_limit: float) -> None:
+    def write(self, kind: str, value: float, feedback: Feedback, voltage_limit: float,
+              skipped: int = 0) -> None:
         """This period's command: ``value`` in V (``kind`` voltage) or N m (torque), already
-        within the node's limits; ``feedback`` is the latest measurement (speed, current)."""
+        within the node's limits; ``feedback`` is the latest measurement (speed, current).
+        ``skipped``: whole periods the loop skipped since the last write (a stall), over which
+        the drive held the last command."""
         backend, period = self.backend, self.period
         if not self.applying():  # disabled or faulted: nothing flows, start afresh after
             self._loop.reset()
             self._model.reset()
+        elif skipped > 0 and self.native == TORQUE and self._kind == VOLTAGE \
+                and not self._stopped:
+            # the motor's current ran on at the last voltage through the stall: so does the
+            # model's, or it falls behind wall time and its lag destabilises the controller
+            self._model.step(self._voltage, feedback.motor_velocity, skipped * period,
+                             self.current_limit())
         if kind == TORQUE and self._kind != TORQUE:
             # bumpless: the loop starts from the voltage the plant had
             self._loop.integral = max(-voltage_limit, min(voltage_limit, self._voltage))
         self._kind = kind
+        self._stopped = False
         if self.native == VOLTAGE:
             if kind == VOLTAGE:
                 voltage = value

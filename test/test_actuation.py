@@ -62,16 +62,28 @@ class TorqueDrive(ConveyorBackend):
         return self.plant.motor_constants()
 
 
-def run(actuator, backend, kind, value, seconds):
-    """Command ``value`` of ``kind`` for ``seconds`` at 1 kHz; the feedback of each period."""
+def run(actuator, backend, kind, value, seconds, every=1):
+    """Command ``value`` of ``kind`` for ``seconds`` at 1 kHz; the feedback of each period.
+    With ``every`` > 1 the control loop writes only every ``every``-th period (a driver that
+    stalls: the periods between skipped, the plant holding the last command)."""
     out = []
     feedback = backend.read()
-    for _ in range(int(round(seconds / PERIOD))):
-        actuator.write(kind, value, feedback, 24.0)
+    for k in range(int(round(seconds / PERIOD))):
+        if k % every == 0:
+            actuator.write(kind, value, feedback, 24.0, skipped=every - 1 if k else 0)
         backend.update(PERIOD)
         feedback = backend.read()
         out.append(feedback)
     return out
+
+
+def terminals_and_torque_drive(params):
+    """(actuator, backend) of the plant taking the voltage at its terminals, and of a torque
+    drive on the same plant."""
+    direct = SimulatedConveyor(params, period=PERIOD)
+    direct.activate()
+    drive = TorqueDrive(params)
+    return (Actuator(direct, PERIOD, 50.0), direct), (Actuator(drive, PERIOD, 50.0), drive)
 
 
 @pytest.mark.parametrize('torque', [0.02, -0.3])
@@ -90,14 +102,10 @@ def test_a_voltage_on_a_torque_drive_moves_the_conveyor_as_that_voltage_would():
     """6 V for 2 s, then 0 V: straight at the plant's terminals, and through the armature
     model to a torque drive. The load follows the same path (within 0.2 % of its 12 m; the
     drive's current loop lags by its own time constant, 0.6 ms)."""
-    params = PlantParameters()
-    direct = SimulatedConveyor(params, period=PERIOD)
-    direct.activate()
-    direct_actuator = Actuator(direct, PERIOD, 50.0)
-    drive = TorqueDrive(params)
-    drive_actuator = Actuator(drive, PERIOD, 50.0)
+    both = terminals_and_torque_drive(PlantParameters())
+    drive_actuator, drive = both[1]
     paths = []
-    for actuator, backend in ((direct_actuator, direct), (drive_actuator, drive)):
+    for actuator, backend in both:
         paths.append(run(actuator, backend, VOLTAGE, 6.0, 2.0)
                      + run(actuator, backend, VOLTAGE, 0.0, 1.0))
     moved = max(abs(s.load_position) for s in paths[0])
@@ -107,6 +115,23 @@ def test_a_voltage_on_a_torque_drive_moves_the_conveyor_as_that_voltage_would():
     # what the driver publishes as voltage_applied: the voltage the torque stood for
     assert drive_actuator.applied_voltage() == 0.0
     assert drive.torques[1500] == pytest.approx(paths[1][1499].motor_torque, rel=0.2, abs=0.01)
+
+
+def test_a_voltage_on_a_torque_drive_whose_loop_stalls_still_moves_as_that_voltage_would():
+    """The driver's loop skips periods under load (3 of every 4 here) while the drive holds
+    the last torque: the armature model's current still follows wall time, so the load takes
+    the voltage's path (within 1 % of its travel; the held torque and the speed measured once
+    a write lag a little). A model stepped one period per write ran 4 times slow: its current
+    lagged by 2 s instead of 0.5 s, and a position loop on top of it went unstable."""
+    paths = [run(actuator, backend, VOLTAGE, 6.0, 1.0, every)
+             + run(actuator, backend, VOLTAGE, -3.0, 1.0, every)
+             for (actuator, backend), every in zip(terminals_and_torque_drive(PlantParameters()),
+                                                   (1, 4))]
+    direct_path, drive_path = paths
+    moved = max(abs(s.load_position) for s in direct_path)
+    assert moved > 1.0, 'the steps move the load'
+    gap = max(abs(a.load_position - b.load_position) for a, b in zip(direct_path, drive_path))
+    assert gap < 0.01 * moved, (gap, moved)
 
 
 def test_the_torque_drive_limit_saturates_the_model_current():

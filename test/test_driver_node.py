@@ -2,6 +2,7 @@
 drive_rig.py), and the example PID and the state-feedback controller unchanged in their own
 processes."""
 import functools
+import math
 import pathlib
 import shlex
 import signal
@@ -21,6 +22,7 @@ from std_msgs.msg import Float64
 from std_srvs.srv import Trigger
 
 from conveyor_ros.drive.cia402.state import OFF_STATES
+from conveyor_ros.plant.parameters import PlantParameters
 
 ROOT_PATH = pathlib.Path(ROOT)
 PID = 'conveyor_ros.nodes.pid_controller'
@@ -637,3 +639,42 @@ def test_state_feedback_controller_through_the_driver_settles(rig_factory, launc
     assert 1 <= int(values['io_delay']) <= 3, values
     assert rig.process.poll() is None, rig.text
     assert 'Traceback' not in controller.text
+
+
+@pytest.mark.parametrize('mode', TORQUE_DRIVES)
+def test_a_voltage_held_through_a_stalled_loop_drives_the_current_it_would_by_then(
+        rig_factory, probe, mode):
+    """A torque drive given 6 V, and the driver's loop stalls 0.5 s (as on a loaded machine;
+    the drive holds the last torque): the armature model's current runs on in wall time, so
+    the torque written right after the stall is K_m times the current 6 V would have built
+    over the time between the two writes, from the speed the driver measured. A model that
+    stepped one period per cycle had fallen the whole stall behind (its L/R is 0.5 s), a lag
+    that made the PID through the driver oscillate by metres on a loaded machine. Judged on
+    the rig's record of the two writes, with their own times: the machine's load changes the
+    gap, not the check."""
+    protocol = mode.split('-')[0]
+    rig = start(rig_factory, probe, protocol, *MODES[mode])
+    drive_until_applied(probe, 6.0)
+    mark = len(rig.output)
+    rig.inject('stall_torque')  # the next control cycle takes 0.5 s
+    publisher = probe.publisher(Float64, '/voltage_cmd')
+    deadline = time.monotonic() + 30.0
+    while not any(x.startswith('STALL_TORQUE') for x in rig.output[mark:]):
+        assert time.monotonic() < deadline, f'no STALL_TORQUE from the rig:\n{rig.text}'
+        publisher.publish(Float64(data=6.0))  # the controller goes on commanding 6 V
+        time.sleep(0.01)
+    line = next(x for x in rig.output[mark:] if x.startswith('STALL_TORQUE'))
+    assert 'none' not in line, line
+    seen = dict(field.split('=') for field in line.split()[1:])
+    before, after, gap, speed = (float(seen[k]) for k in ('before', 'after', 'gap', 'speed'))
+    assert gap >= 0.45, line
+    motor = PlantParameters()  # the driver's drive.* motor constants: Table 1
+    steady = (6.0 - motor.back_emf_constant * speed) / motor.resistance
+    start_current = before / motor.torque_constant
+    by_then = motor.torque_constant * (steady + (start_current - steady) * math.exp(
+        -gap * motor.resistance / motor.inductance))
+    # within a control period of the gap (the model counts whole periods) and 5 %
+    assert after == pytest.approx(by_then, rel=0.05, abs=0.1), (
+        f'{mode}: the torque written after a {gap:.3f} s stall at 6 V is {after:.3f} N m, '
+        f'the armature would carry {by_then:.3f} N m by then (from {before:.3f} N m at '
+        f'{speed:.2f} rad/s): {line}')

@@ -95,7 +95,9 @@ class ArmatureModel:
         if factors is None:
             x = h * self.resistance / self.inductance
             decay = math.exp(-x)
-            factors = self._decay[h] = (decay, (1.0 - decay) / x if x > 1e-12 else 1.0)
+            factors = (decay, (1.0 - decay) / x if x > 1e-12 else 1.0)
+            if len(self._decay) < 8:  # the period, and a few stall lengths: not every one
+                self._decay[h] = factors
         return factors
 
     def step(self, voltage: float, speed: float, h: float,

@@ -5,7 +5,11 @@
 The emulator runs the simulated plant in real time. Lines on stdin inject faults:
 `stop_status`, `resume_status`, `garbage`, `bus_off`, `bus_restarted`, `tx_full`, `tx_ok`
 (the driver's transmit queue full: ENOBUFS), `explode` (the next voltage_cmd callback raises),
-`stall` (the next control cycle takes 0.5 s; `STALL_END=<monotonic>` after it), `count`
+`stall` (the next control cycle takes 0.5 s; `STALL_END=<monotonic>` after it),
+`stall_torque` (the same stall, then `STALL_TORQUE before=<N m> after=<N m> gap=<s>
+speed=<rad/s>`: the torques the driver wrote to its drive backend in the stalled cycle and in
+the next, the time between the two writes, and the motor speed the second was computed from),
+`count`
 (`COMMANDS_RECEIVED=<n> AT=<monotonic>`: command frames the drive has received),
 and for CiA 402 `stop_heartbeat`, `resume_heartbeat`, `emcy`, `clear_emcy`, `drive_fault`,
 `clear_drive_fault`. `last` and the exit print `LAST_COMMAND_VOLTS=<volts>` so tests can see
@@ -22,6 +26,7 @@ The driver runs at normal scheduling, and so does the emulated drive, unless the
 it a ``realtime_priority`` N > 0: then the driver's loop runs at SCHED_FIFO N and the emulated
 drive's threads at N + 1 (`RIG_PRIORITY not granted (...)` on stdout where the machine refuses).
 """
+import collections
 import json
 import os
 import sys
@@ -32,6 +37,8 @@ import _paths  # noqa: E402, F401  (sys.path: the repository, test/helpers)
 from drive_rigs import FaultInjector  # noqa: E402
 from std_msgs.msg import Float64  # noqa: E402
 
+from conveyor_ros.actuation import Actuator  # noqa: E402
+from conveyor_ros.drive.backend import CanDriveBackend  # noqa: E402
 from conveyor_ros.drive.bus import BusConfig  # noqa: E402
 from conveyor_ros.drive.cia402 import Cia402Config  # noqa: E402
 from conveyor_ros.drive.emulation import make_emulator, make_plant  # noqa: E402
@@ -53,6 +60,46 @@ class RigDriver(driver.DriverNode):
     def _maybe_explode(self, message):
         if ARMED['explode']:
             raise RuntimeError('injected failure in the voltage_cmd callback')
+
+
+#: (monotonic s, N m, rad/s) of each torque the driver writes to its drive backend, with the
+#: motor speed its actuator was given (`stall_torque` reads them); newest last
+WRITTEN_TORQUES = collections.deque(maxlen=64)
+
+
+def record_torque_writes() -> None:
+    """Watch (never change) what the driver's actuator writes to its drive backend."""
+    write, write_torque = Actuator.write, CanDriveBackend.write_torque
+    speed = [float('nan')]
+
+    def watched_write(self, kind, value, feedback, *args, **kwargs):
+        speed[0] = feedback.motor_velocity
+        return write(self, kind, value, feedback, *args, **kwargs)
+
+    def watched_write_torque(self, torque):
+        WRITTEN_TORQUES.append((time.monotonic(), float(torque), speed[0]))
+        return write_torque(self, torque)
+
+    Actuator.write, CanDriveBackend.write_torque = watched_write, watched_write_torque
+
+
+def torque_after_stall() -> None:
+    """At a stall's end (in the control loop's thread, before its next cycle): once the driver
+    has written its next torque, print the two around the stall (`stall_torque`)."""
+    end = time.monotonic()
+    before = WRITTEN_TORQUES[-1] if WRITTEN_TORQUES else None
+
+    def wait():
+        deadline = end + 10.0
+        while time.monotonic() < deadline:
+            after = WRITTEN_TORQUES[-1] if WRITTEN_TORQUES else None
+            if before is not None and after is not None and after[0] > end:
+                emit(f'STALL_TORQUE before={before[1]!r} after={after[1]!r} '
+                     f'gap={after[0] - before[0]!r} speed={after[2]!r}')
+                return
+            time.sleep(0.0005)
+        emit(f'STALL_TORQUE none: no torque written around the stall ({before!r})')
+    threading.Thread(target=wait, daemon=True).start()
 
 
 def emit(line: str) -> None:
@@ -121,6 +168,8 @@ def commands(emulator):
         'stall': lambda: INJECTOR.stall_next_send(
             0.5, then=lambda: emit(f'STALL_END={time.monotonic()}'),
             thread_name='conveyor-loop'),
+        'stall_torque': lambda: INJECTOR.stall_next_send(
+            0.5, then=torque_after_stall, thread_name='conveyor-loop'),
         'count': lambda: emit(f'COMMANDS_RECEIVED={emulator.commands_received} '
                               f'AT={time.monotonic()}'),
         'threads': lambda: emit(f'THREAD_CPU {json.dumps(thread_cpu())}'),
@@ -177,6 +226,7 @@ def main(argv=None, on_emulator=None, on_exit=None):
         refused = set_fifo(priority + 1)
         if refused:
             emit(f'RIG_PRIORITY not granted ({refused}): the rig runs at normal scheduling')
+    record_torque_writes()
     emulator.open()
     emulator.start(1000.0)
     threading.Thread(target=commands, args=(emulator,), daemon=True).start()
