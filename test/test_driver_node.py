@@ -653,7 +653,10 @@ def test_a_voltage_held_through_a_stalled_loop_drives_the_current_it_would_by_th
     the rig's record of the two writes, with their own times: the machine's load changes the
     gap, not the check."""
     protocol = mode.split('-')[0]
-    rig = start(rig_factory, probe, protocol, *MODES[mode])
+    # the stale limit well above the stall: a loaded machine that holds the loop back a little
+    # longer must not make it a stale-feedback fault (0 V, the model reset: a test of nothing)
+    rig = start(rig_factory, probe, protocol, *RIG_REALTIME, '-p', 'drive.stale_min_time:=3.0',
+                *MODES[mode])
     drive_until_applied(probe, 6.0)
     mark = len(rig.output)
     rig.inject('stall_torque')  # the next control cycle takes 0.5 s
@@ -677,4 +680,5 @@ def test_a_voltage_held_through_a_stalled_loop_drives_the_current_it_would_by_th
     assert after == pytest.approx(by_then, rel=0.05, abs=0.1), (
         f'{mode}: the torque written after a {gap:.3f} s stall at 6 V is {after:.3f} N m, '
         f'the armature would carry {by_then:.3f} N m by then (from {before:.3f} N m at '
-        f'{speed:.2f} rad/s): {line}')
+        f'{speed:.2f} rad/s): {line}\ndriver diagnostics: {diagnostics_now(probe)}\n'
+        f'rig (tail):\n{rig.text[-3000:]}')

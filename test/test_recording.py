@@ -259,22 +259,25 @@ def test_driver_records_each_state_with_the_voltage_of_its_period(tmp_path, rig_
     that SYNC (the one of the update before), not the command sent with it. The current comes
     with every SYNC here (TPDO2 every SYNC), so each state's effort is of its own sample.
 
-    The twin's reading of it is judged on states sampled every period around the step: where
-    the loaded machine made the driver skip one there, the grid's interpolation spreads the
-    rise over the gap (a CI run: 0.037 A over two periods for 0.06 A a period), so that run is
-    recorded again, at most TWIN_ATTEMPTS times, and named."""
+    Both are judged on states sampled every period around the step: where the loaded machine
+    made the driver skip one there, the grid's interpolation spreads the rise over the gap (a
+    CI run: 0.037 A over two periods for 0.06 A a period), so that run is recorded again, at
+    most TWIN_ATTEMPTS times, and named."""
     from conveyor_ros.twin import data
     from conveyor_ros.twin import record_format as rf
     from conveyor_ros.twin.record_reader import read_mcap
     skipped = []
     for attempt in range(TWIN_ATTEMPTS):
         path = tmp_path / f'drive_{attempt}.mcap'
-        rig = start(rig_factory, probe, 'cia402', '-p', f'record_file:={path}', '-p',
-                    'command_timeout:=5.0', '-p', 'drive.tpdo2_sync_every:=1')
+        # at SCHED_FIFO (the emulated drive above the driver, as hardware is): the drive shares
+        # the rig's process, and a loaded machine that starves its thread applies the step
+        # late, which no real drive does (a CI run: a third of a period's rise by the next state)
+        rig = start(rig_factory, probe, 'cia402', *driver_tests.RIG_REALTIME, '-p',
+                    f'record_file:={path}', '-p', 'command_timeout:=5.0', '-p',
+                    'drive.tpdo2_sync_every:=1')
         drive(probe, 0.0, 1.0)
         drive(probe, 6.0, 0.5)
         assert rig.stop(signal.SIGTERM) == 0, rig.text
-        assert_voltage_paired_with_the_period_it_drove(path, 6.0)
         # the twin reads it so: the voltage held after sample k drives the current's change to
         # sample k + 1 (on the twin's uniform grid, interpolated from the jittering SYNC times:
         # a part of that period's 0.06 A), not before; the rig's io delay (2 in sync mode) is
@@ -296,5 +299,6 @@ def test_driver_records_each_state_with_the_voltage_of_its_period(tmp_path, rig_
     else:
         pytest.fail(f'the driver skipped a period around the step in each of {TWIN_ATTEMPTS} '
                     f'runs: the machine is overloaded\n' + '\n'.join(skipped), pytrace=False)
+    assert_voltage_paired_with_the_period_it_drove(path, 6.0)
     assert current[k + 2] - current[k] > 0.05 and abs(current[k] - current[k - 1]) < 0.005, \
         (k, current[k - 2:k + 3], record.voltage[k - 2:k + 3])

@@ -42,7 +42,7 @@ import yaml
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 from ros_helpers import ROOT, new_domain_id, ros_env
-from twin_helpers import SIX, TRUE_FACTORS
+from twin_helpers import SIX, TRUE_FACTORS, health, run_account, validate_theta
 
 from conveyor_ros.plant.parameters import PlantParameters
 from conveyor_ros.twin import data
@@ -137,15 +137,6 @@ def in_netns(script: str, env: dict, timeout: float, records=()) -> str:
     return output
 
 
-def validate_theta(record, params) -> float:
-    """``conveyor-model validate``: the record replayed through ``params``, theta fit %."""
-    replay = subprocess.run([sys.executable, '-m', 'conveyor_ros.plant.cli', 'validate',
-                             '--data', str(record), '--params', str(params), '--json'], cwd=ROOT,
-                            capture_output=True, text=True, env=dict(os.environ, PYTHONPATH=ROOT))
-    assert replay.returncode == 0, replay.stderr
-    return json.loads(replay.stdout)['records'][0]['fit_percent']['theta']
-
-
 def drive_run(kind: str, folder, env: dict) -> tuple:
     """The profile ``kind`` played to a fresh emulated drive through the driver, recorded: a
     run whose record its own plant reproduces (``OWN_PLANT``), measured again up to ATTEMPTS
@@ -191,38 +182,6 @@ def write_applied_profile(record_path, csv_path, real_time_factor: float) -> Non
     end = (applied[-1, 0] - applied[0, 0]) * 1e-9 / real_time_factor + 1e-3
     rows = [f'{t:.6f},{v:.9g}' for t, v in zip(times, applied[change, 1])]
     (csv_path).write_text('time,voltage\n' + '\n'.join(rows) + f'\n{end:.6f},0\n')
-
-
-def run_account(path) -> tuple[dict, float]:
-    """The node's last recorded diagnostics values (its own account of the run), and the longest
-    gap between the feedback its states came from (s; a drive stamps each state with the receive
-    time of its feedback frame, so a stalled drive or bus shows as a gap)."""
-    last, stamps = None, []
-    with open(path, 'rb') as stream:
-        reader = make_reader(stream, decoder_factories=[DecoderFactory()])
-        for _schema, channel, _message, decoded in reader.iter_decoded_messages(
-                topics=['/diagnostics', '/joint_states']):
-            if channel.topic == '/diagnostics':
-                last = decoded
-            else:
-                stamps.append(decoded.header.stamp.sec * 10**9 + decoded.header.stamp.nanosec)
-    gap = float(np.diff(np.unique(stamps)).max()) * 1e-9 if len(stamps) > 1 else float('nan')
-    if last is None:
-        return {}, gap
-    status = last.status[0]
-    return {'message': status.message, **{kv.key: kv.value for kv in status.values}}, gap
-
-
-def health(path) -> str:
-    """What the machine did to a run, for a failure message: faults, skipped periods, stalls."""
-    try:
-        values, gap = run_account(path)
-    except Exception as error:  # noqa: BLE001 - a file cut off by a crash: say so, go on
-        return f'{os.path.basename(str(path))}: unreadable ({error!r})'
-    keys = ('message', 'cycles', 'faults_total', 'skipped_periods', 'overruns', 'lateness_max',
-            'record_dropped')
-    return f'{os.path.basename(str(path))}: ' + ', '.join(
-        f'{k} {values[k]}' for k in keys if k in values) + f', longest feedback gap {gap:.3f} s'
 
 
 def from_first_voltage(record: data.Record) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

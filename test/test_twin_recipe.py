@@ -8,7 +8,14 @@ driver's io_delay), so the design is for the rig and the twin reproduces its tim
 
 The driver and the emulated drive share one process here (test/scenarios/drive_rig.py, on
 python-can's virtual bus) at 200 Hz with feedback every period, as docs/control.md's real-drive
-recipe runs a drive."""
+recipe runs a drive.
+
+A record the emulated drive's own plant (hidden.yaml) does not reproduce is one the machine
+spoilt, not data to fit (on a loaded 2-core machine the rig's loop stalled, the driver skipped
+most of its periods, the fit kept 4 s of the record and found a softening spring the design
+rightly refused): it is recorded again, at most RECORD_ATTEMPTS times, each attempt named in
+the failure."""
+import os
 import subprocess
 import sys
 
@@ -26,7 +33,7 @@ from test_driver_node import (
     what_the_load_did,
 )
 from test_driver_node import rig_factory as rig_factory  # the fixture: rigs stopped at the end
-from twin_helpers import SIX, TRUE_FACTORS
+from twin_helpers import SIX, TRUE_FACTORS, health, validate_theta
 
 from conveyor_ros.plant.parameters import PlantParameters
 
@@ -39,6 +46,10 @@ HOLD_TIMEOUT = 180.0
 #: Coulomb friction (with 1.5 times it the VESC's coarse speed made the loop hunt +-1.5 cm on
 #: the stiction, the limit docs/control.md gives, where the hold asks for 1 cm)
 HIDDEN = dict(TRUE_FACTORS, coulomb_per_kg=1.0)
+#: a PRBS record replayed through the plant the emulated drive runs (`validate` with
+#: hidden.yaml) fits its theta this well at least, or the machine spoilt it
+OWN_PLANT = 90.0
+RECORD_ATTEMPTS = 3
 
 
 def hold(probe, loads, what, node):
@@ -68,16 +79,32 @@ def test_record_fit_design_once_holds_on_the_twin_and_on_the_drive(
     plant = {'RIG_PLANT_PARAMS': str(hidden)}
 
     # record: a PRBS played through the driver, every period recorded
-    prbs, record = tmp_path / 'prbs.csv', tmp_path / 'prbs.mcap'
+    prbs = tmp_path / 'prbs.csv'
     model_cli('excite', '--kind', 'prbs', '--amplitude', '4', '--duration', '8', '--seed', '1',
               '--out', str(prbs))
     applied = probe.record(Float64, '/voltage_applied')
-    rig = rig_factory(protocol, *rig_args, '-p', f'record_file:={record}', '-p',
-                      'command_timeout:=5.0', env=plant)
-    probe.wait_for(lambda: len(applied) > 10, 60.0, 'the driver to publish', None)
-    player = launch('conveyor_ros.nodes.play', argv=[str(prbs), '--wait', '30'])
-    assert player.wait(90.0) == 0, player.text
-    assert rig.stop() == 0, rig.text
+    accounts = []
+    for attempt in range(RECORD_ATTEMPTS):
+        record = tmp_path / f'prbs_{attempt}.mcap'
+        with probe.lock:
+            applied.clear()
+        rig = rig_factory(protocol, *rig_args, '-p', f'record_file:={record}', '-p',
+                          'command_timeout:=5.0', env=plant)
+        probe.wait_for(lambda: len(applied) > 10, 60.0, 'the driver to publish', None)
+        player = launch('conveyor_ros.nodes.play', argv=[str(prbs), '--wait', '30'])
+        assert player.wait(90.0) == 0, player.text
+        assert rig.stop() == 0, rig.text
+        own = validate_theta(record, hidden)
+        accounts.append(f'record {attempt + 1}: its own plant replays it at {own:.1f} %; '
+                        f'{health(record)}; load {os.getloadavg()[0]:.1f}')
+        print(accounts[-1])
+        if own >= OWN_PLANT:
+            break
+    else:
+        pytest.fail(f'{protocol}: no PRBS record that the emulated drive\'s own plant '
+                    f'(hidden.yaml) reproduces >= {OWN_PLANT:g} % in {RECORD_ATTEMPTS} runs: the '
+                    f'rig stalled, the machine is overloaded: not data to fit.\n'
+                    + '\n'.join(accounts), pytrace=False)
 
     # fit from Table 1, then one design from what it wrote
     fitted = tmp_path / 'fitted.yaml'

@@ -1,9 +1,12 @@
 """Shared by the test_twin_* tests: the "true" conveyor and synthetic records of it."""
+import json
 import os
 import subprocess
 import sys
 
 import numpy as np
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
 
 from conveyor_ros.plant.backend import SensorModel
 from conveyor_ros.plant.parameters import PlantParameters
@@ -65,3 +68,41 @@ def twin_cli(*args, check=True, timeout=600):
     if check:
         assert result.returncode == 0, result.stderr
     return result
+
+
+def validate_theta(record, params) -> float:
+    """``conveyor-model validate``: the record replayed through ``params``, theta fit %."""
+    replay = twin_cli('validate', '--data', record, '--params', params, '--json')
+    return json.loads(replay.stdout)['records'][0]['fit_percent']['theta']
+
+
+def run_account(path) -> tuple[dict, float]:
+    """The node's last recorded diagnostics values (its own account of the run), and the longest
+    gap between the feedback its states came from (s; a drive stamps each state with the receive
+    time of its feedback frame, so a stalled drive or bus shows as a gap)."""
+    last, stamps = None, []
+    with open(path, 'rb') as stream:
+        reader = make_reader(stream, decoder_factories=[DecoderFactory()])
+        for _schema, channel, _message, decoded in reader.iter_decoded_messages(
+                topics=['/diagnostics', '/joint_states']):
+            if channel.topic == '/diagnostics':
+                last = decoded
+            else:
+                stamps.append(decoded.header.stamp.sec * 10**9 + decoded.header.stamp.nanosec)
+    gap = float(np.diff(np.unique(stamps)).max()) * 1e-9 if len(stamps) > 1 else float('nan')
+    if last is None:
+        return {}, gap
+    status = last.status[0]
+    return {'message': status.message, **{kv.key: kv.value for kv in status.values}}, gap
+
+
+def health(path) -> str:
+    """What the machine did to a run, for a failure message: faults, skipped periods, stalls."""
+    try:
+        values, gap = run_account(path)
+    except Exception as error:  # noqa: BLE001 - a file cut off by a crash: say so, go on
+        return f'{os.path.basename(str(path))}: unreadable ({error!r})'
+    keys = ('message', 'cycles', 'faults_total', 'skipped_periods', 'overruns', 'lateness_max',
+            'record_dropped')
+    return f'{os.path.basename(str(path))}: ' + ', '.join(
+        f'{k} {values[k]}' for k in keys if k in values) + f', longest feedback gap {gap:.3f} s'
