@@ -47,11 +47,17 @@ class Actuator:
         self._model = ArmatureModel(motor.resistance, motor.inductance, motor.back_emf_constant)
         self._kind = VOLTAGE  # the kind of the last command written
         self._stopped = True  # nothing written since the last stop (the drive holds 0)
-        self._voltage = 0.0  # V: the voltage over the period written last (what the node said)
+        self._voltage = 0.0  # V: over the period written last (what the plant got or stood for)
+        self._commanded = 0.0  # V: the last voltage command (on a torque drive, the model's input)
 
     @property
     def native(self) -> str:
         return self.backend.command_interface
+
+    @property
+    def zero(self) -> str:
+        """What a stop holds, for messages: '0 V', or '0 N m' on a torque drive."""
+        return '0 V' if self.native == VOLTAGE else '0 N m'
 
     def stop(self) -> None:
         """The zero of the plant's own interface, now: 0 V, or 0 N m. Forgets the loop's and
@@ -76,7 +82,7 @@ class Actuator:
                 and not self._stopped:
             # the motor's current ran on at the last voltage through the stall: so does the
             # model's, or it falls behind wall time and its lag destabilises the controller
-            self._model.step(self._voltage, feedback.motor_velocity, skipped * period,
+            self._model.step(self._commanded, feedback.motor_velocity, skipped * period,
                              self.current_limit())
         if kind == TORQUE and self._kind != TORQUE:
             # bumpless: the loop starts from the voltage the plant had
@@ -95,8 +101,14 @@ class Actuator:
             return
         limit = self.current_limit()
         if kind == VOLTAGE:
+            self._commanded = value
+            start = self._model.current
             current = self._model.step(value, feedback.motor_velocity, period, limit)
-            self._voltage = value
+            # at the drive's torque limit the motor gets less than the voltage would drive: the
+            # voltage that stands for what it got (a twin replays voltage_applied)
+            self._voltage = self._model.voltage_between(
+                start, self._model.current, feedback.motor_velocity, period) \
+                if self._model.limited else value
         else:
             current = max(-limit, min(limit, value / self.torque_constant))
             self._voltage = self._model.voltage_for(current, feedback.motor_velocity, period)

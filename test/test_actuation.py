@@ -142,6 +142,32 @@ def test_the_torque_drive_limit_saturates_the_model_current():
     assert actuator._model.current <= 0.5 / 2.0 + 1e-12
 
 
+def test_at_the_torque_limit_the_applied_voltage_is_what_the_motor_got():
+    """24 V on a torque drive limited to 0.5 N m: the voltage reported applied is the one that
+    stands for the limited current, not the 24 V commanded, so replaying it at the terminals
+    of the same plant (as a twin replays voltage_applied) retraces the run (within 1 % of its
+    travel); the 24 V replayed would drive the load far ahead."""
+    params = PlantParameters()
+    drive = TorqueDrive(params, max_torque=0.5)
+    actuator = Actuator(drive, PERIOD, 50.0)
+    plant = SimulatedConveyor(params, period=PERIOD)
+    plant.activate()
+    path, replay = [], []
+    feedback = drive.read()
+    for _ in range(1500):
+        actuator.write(VOLTAGE, 24.0, feedback, 24.0)
+        drive.update(PERIOD)
+        feedback = drive.read()
+        path.append(feedback.load_position)
+        plant.write(actuator.applied_voltage())
+        plant.update(PERIOD)
+        replay.append(plant.read().load_position)
+    assert max(drive.torques) == pytest.approx(0.5)
+    assert actuator.applied_voltage() < 12.0, 'the limit held the motor below 24 V'
+    gap = max(abs(a - b) for a, b in zip(path, replay))
+    assert path[-1] > 0.1 and gap < 0.01 * path[-1], (gap, path[-1])
+
+
 def test_a_torque_on_a_torque_drive_goes_through_and_stop_is_its_zero():
     drive = TorqueDrive(PlantParameters())
     actuator = Actuator(drive, PERIOD, 50.0)

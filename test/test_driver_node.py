@@ -325,7 +325,8 @@ def test_joint_commands_effort_shows_as_the_motor_effort_on_a_torque_drive(
 def test_diagnostics_say_the_voltage_a_torque_drive_is_given(rig_factory, probe, mode):
     """A voltage on a torque drive: the driver's diagnostics report as applied_voltage the
     voltage it publishes on voltage_applied (the one the torque stands for), not the drive
-    backend's 0 (a torque drive takes no voltage)."""
+    backend's 0 (a torque drive takes no voltage). When the commands stop, the watchdog's
+    message says what the drive holds: 0 N m, its safe state (not 0 V)."""
     protocol = mode.split('-')[0]
     start(rig_factory, probe, protocol, *MODES[mode])
     drive_until_applied(probe, 2.0)
@@ -342,6 +343,9 @@ def test_diagnostics_say_the_voltage_a_torque_drive_is_given(rig_factory, probe,
                                        f'voltage_applied')
     except AssertionError as error:
         raise AssertionError(f'{error}; diagnostics: {diagnostics_now(probe)}') from None
+    probe.wait_for(lambda: 'watchdog: no command for' in diagnostics_now(probe).get('_message', ''),
+                   10.0, f'{mode}: the watchdog in diagnostics')
+    assert 'holding 0 N m' in diagnostics_now(probe)['_message'], diagnostics_now(probe)
 
 
 def test_a_motor_file_is_what_the_drive_parameters_read(rig_factory, probe, tmp_path):

@@ -96,7 +96,8 @@ class CommandIntake:
             age = now - self.command.received_at
             tripped = timeout > 0.0 and age > timeout
             if tripped and not self._watchdog_tripped and self.command.count:
-                self._throttled('watchdog', f'no command for {timeout:g} s: applying 0 V')
+                self._throttled('watchdog', f'no command for {timeout:g} s: applying '
+                                           f'{self.actuator.zero}')
                 # its own account of how promptly it acted: the command's age at the first
                 # period that saw it too old, at the period that checked before (a stall or
                 # skipped periods can lie between), and how late that period ran

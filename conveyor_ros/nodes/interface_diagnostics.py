@@ -55,7 +55,8 @@ class InterfaceDiagnostics:
             messages.insert(0, travel)
         if tripped or (timeout > 0 and command.count == 0):
             level = max(level, int(Health.WARN))
-            messages.append(f'watchdog: no command for > {timeout:g} s, holding 0 V')
+            messages.append(f'watchdog: no command for > {timeout:g} s, holding '
+                            f'{self.actuator.zero}')
         if paused:
             messages.append('paused')
         age = now - command.received_at

@@ -217,7 +217,8 @@ class ConveyorNodeCore(CommandIntake, InterfaceDiagnostics):
                 self.actuator.stop()  # 0 V first: before anything else is done about it
                 until = ('~/reset or the load back inside' if self._travel_clears_inside
                          else '~/recover')
-                self._travel_fault = f'travel limit: {outside}: holding 0 V until {until}'
+                self._travel_fault = (f'travel limit: {outside}: holding {self.actuator.zero} '
+                                      f'until {until}')
                 self._travel_faults += 1
                 self._travel_trip_position = position
         elif self._travel_fault and self._travel_clears_inside:
@@ -244,7 +245,7 @@ class ConveyorNodeCore(CommandIntake, InterfaceDiagnostics):
             if outside:  # it left again meanwhile
                 return False, f'cannot recover: {outside}'
             self._travel_fault = ''
-        previous = travel.split(': holding 0 V', 1)[0]
+        previous = travel.split(': holding ', 1)[0]
         return True, f'recovered from: {previous}' + (
             '' if message == 'nothing to recover' else f'; {message}')
 
@@ -413,7 +414,8 @@ class ConveyorNodeCore(CommandIntake, InterfaceDiagnostics):
             try:
                 self.cycle(now)
             except Exception as error:  # noqa: BLE001 - never leave the plant powered
-                self.node.get_logger().error(f'control cycle failed: {error!r}; applying 0 V')
+                self.node.get_logger().error(f'control cycle failed: {error!r}; applying '
+                                             f'{self.actuator.zero}')
                 with self._lock:
                     self.actuator.stop()
                 self._applied = 0.0

@@ -84,6 +84,7 @@ class ArmatureModel:
         self.resistance, self.inductance = resistance, inductance
         self.back_emf_constant = back_emf_constant
         self.current = 0.0  # A, at the end of the last period
+        self.limited = False  # the last step's current was held at its limit
         self._decay: dict[float, tuple[float, float]] = {}
 
     def reset(self, current: float = 0.0) -> None:
@@ -111,13 +112,20 @@ class ArmatureModel:
         average = steady + (start - steady) * mean
         end = steady + (start - steady) * decay
         self.current = min(max(end, -current_limit), current_limit)
+        self.limited = self.current != end or abs(average) > current_limit
         return min(max(average, -current_limit), current_limit)
+
+    def voltage_between(self, start: float, end: float, speed: float, h: float) -> float:
+        """The voltage (V) held over ``h`` s at ``speed`` that takes the current from
+        ``start`` to ``end`` (A); the model is left as it is."""
+        decay, _ = self._factors(h)
+        steady = (end - start * decay) / (1.0 - decay) if decay < 1.0 else end
+        return self.resistance * steady + self.back_emf_constant * speed
 
     def voltage_for(self, current: float, speed: float, h: float) -> float:
         """The inverse: the voltage (V) held over ``h`` s that takes the current from where it
         is to ``current`` at the period's end at ``speed``; advances the model there. What a
         torque drive's terminals saw, when the command was a torque."""
-        decay, _ = self._factors(h)
-        steady = (current - self.current * decay) / (1.0 - decay) if decay < 1.0 else current
+        voltage = self.voltage_between(self.current, current, speed, h)
         self.current = current
-        return self.resistance * steady + self.back_emf_constant * speed
+        return voltage
