@@ -12,7 +12,13 @@ import time
 
 import can
 import pytest
-from drive_rigs import cia402_test_config, make_rig, unique_channel, wait_until
+from drive_rigs import (
+    cia402_test_config,
+    make_rig,
+    unique_channel,
+    vesc_test_config,
+    wait_until,
+)
 
 from conveyor_ros.backend import BackendError, Health
 from conveyor_ros.drive.backend import make_backend
@@ -115,6 +121,36 @@ def test_a_stalled_driver_faults_whatever_its_backlog_says(request, protocol):
         rig.wait(lambda: rig.backend.recover()[0], timeout=10.0)
         rig.wait(lambda: rig.emulator.last_command_volts == pytest.approx(6.0, abs=1e-3),
                  voltage=6.0)
+    finally:
+        rig.close()
+
+
+@pytest.mark.parametrize('protocol', PROTOCOLS)
+def test_a_torque_drive_recovers_to_0_n_m_not_its_last_torque(request, protocol):
+    """A torque drive (CiA 402 CST, a VESC in current mode) faulted while commanded 0.4 N m:
+    after ``recover`` it holds 0 N m until a new torque is written, as a voltage drive holds
+    0 V; an update with no write in between does not bring the old torque back."""
+    config = cia402_test_config(command_timeout=5.0, feedback_mode='event',
+                                command_mode='torque') if protocol == 'cia402' \
+        else vesc_test_config(command_mode='current')
+    rig = active_rig(protocol, request, drive_config=config)
+    try:
+        def torque(value):
+            rig.backend.write_torque(value)
+            rig.tick()  # update and read, no voltage
+        rig.wait(lambda: rig.emulator.last_command_torque == pytest.approx(0.4, abs=0.01)
+                 or torque(0.4))
+        time.sleep(1.0)  # no update(): the loop stood still, its next update faults
+        rig.tick()
+        assert rig.backend.status().health == Health.ERROR, rig.backend.status().message
+        rig.wait(lambda: rig.backend.recover()[0], timeout=10.0)
+        rig.run(0.3)  # updates, no write
+        emulator = rig.emulator
+        # what the drive is told now: CiA 402's target torque, a VESC's current (a release,
+        # SET_CURRENT 0, is no torque command to the emulated VESC: its target current says it)
+        told = emulator.last_command_torque if protocol == 'cia402' else emulator.target_current
+        assert told == 0.0, f'the drive is told {told} after recover'
+        assert rig.backend.status().values['commanded_torque'] == 0.0
     finally:
         rig.close()
 

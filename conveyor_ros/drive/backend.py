@@ -392,7 +392,7 @@ class CanDriveBackend(ConveyorBackend):
                 return False, f'cannot recover: {causes[0]}'
             previous = self._fault or 'not ready'
             self._fault, self._fault_reasons = '', []
-            self._voltage = 0.0
+            self._voltage = self._torque = 0.0  # 0 V or 0 N m until a new command is written
             if self._active:
                 try:
                     self.protocol.enable()
