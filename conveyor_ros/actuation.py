@@ -47,6 +47,7 @@ class Actuator:
         self._model = ArmatureModel(motor.resistance, motor.inductance, motor.back_emf_constant)
         self._kind = VOLTAGE  # the kind of the last command written
         self._stopped = True  # nothing written since the last stop (the drive holds 0)
+        self._behind = 0.0  # s of wall time the armature model lags (see `write`'s elapsed)
         self._voltage = 0.0  # V: over the period written last (what the plant got or stood for)
         self._commanded = 0.0  # V: the last voltage command (on a torque drive, the model's input)
 
@@ -67,27 +68,38 @@ class Actuator:
         self._model.reset()
         self._voltage = 0.0
         self._stopped = True
+        self._behind = 0.0
 
     def write(self, kind: str, value: float, feedback: Feedback, voltage_limit: float,
-              skipped: int = 0) -> None:
+              elapsed: float | None = None) -> None:
         """This period's command: ``value`` in V (``kind`` voltage) or N m (torque), already
         within the node's limits; ``feedback`` is the latest measurement (speed, current).
-        ``skipped``: whole periods the loop skipped since the last write (a stall), over which
-        the drive held the last command."""
+        ``elapsed``: wall time (s) since the last write, for a plant that lives in wall time
+        (a drive); None: one period (a plant on its own clock, or a caller that knows no
+        better)."""
         backend, period = self.backend, self.period
+        if elapsed is not None:
+            self._behind += elapsed - period
         if not self.applying():  # disabled or faulted: nothing flows, start afresh after
             self._loop.reset()
             self._model.reset()
-        elif skipped > 0 and self.native == TORQUE and self._kind == VOLTAGE \
-                and not self._stopped:
-            # the motor's current ran on at the last voltage through the stall: so does the
-            # model's, or it falls behind wall time and its lag destabilises the controller
-            self._model.step(self._commanded, feedback.motor_velocity, skipped * period,
-                             self.current_limit())
+            self._behind = 0.0
+        elif self._behind > 0.5 * period:
+            if self.native == TORQUE and self._kind == VOLTAGE and not self._stopped:
+                # the loop fell behind wall time (a late wake-up, a stall, skipped periods):
+                # the model runs on over that time at the last voltage, as a motor at that
+                # voltage would have (the drive held the last torque meanwhile), so the first
+                # torque after it steps to what the voltage has built by now; a model that
+                # fell behind lagged the voltage, and its lag destabilised the controller
+                self._model.step(self._commanded, feedback.motor_velocity, self._behind,
+                                 self.current_limit())
+            self._behind = 0.0
         if kind == TORQUE and self._kind != TORQUE:
             # bumpless: the loop starts from the voltage the plant had
             self._loop.integral = max(-voltage_limit, min(voltage_limit, self._voltage))
         self._kind = kind
+        if self._stopped:
+            self._behind = 0.0  # a fresh start: nothing to catch up
         self._stopped = False
         if self.native == VOLTAGE:
             if kind == VOLTAGE:
@@ -105,7 +117,9 @@ class Actuator:
             start = self._model.current
             current = self._model.step(value, feedback.motor_velocity, period, limit)
             # at the drive's torque limit the motor gets less than the voltage would drive: the
-            # voltage that stands for what it got (a twin replays voltage_applied)
+            # voltage that takes the current where the limit held it at the period's end (a
+            # twin replays voltage_applied; in the period that reaches the limit, its mean
+            # current differs from the one written by the part of the period before)
             self._voltage = self._model.voltage_between(
                 start, self._model.current, feedback.motor_velocity, period) \
                 if self._model.limited else value

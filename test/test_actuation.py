@@ -62,15 +62,19 @@ class TorqueDrive(ConveyorBackend):
         return self.plant.motor_constants()
 
 
-def run(actuator, backend, kind, value, seconds, every=1):
+def run(actuator, backend, kind, value, seconds=None, every=1):
     """Command ``value`` of ``kind`` for ``seconds`` at 1 kHz; the feedback of each period.
-    With ``every`` > 1 the control loop writes only every ``every``-th period (a driver that
-    stalls: the periods between skipped, the plant holding the last command)."""
+    ``value`` may be a list of (value, seconds) instead, one after the other. With ``every``
+    > 1 the control loop writes only every ``every``-th period, telling the actuator the time
+    since its last write (a driver that stalls: the periods between skipped, the plant
+    holding the last command)."""
+    steps = [(value, seconds)] if not isinstance(value, list) else value
+    values = [v for v, s in steps for _ in range(int(round(s / PERIOD)))]
     out = []
     feedback = backend.read()
-    for k in range(int(round(seconds / PERIOD))):
+    for k, v in enumerate(values):
         if k % every == 0:
-            actuator.write(kind, value, feedback, 24.0, skipped=every - 1 if k else 0)
+            actuator.write(kind, v, feedback, 24.0, elapsed=every * PERIOD if k else None)
         backend.update(PERIOD)
         feedback = backend.read()
         out.append(feedback)
@@ -123,8 +127,7 @@ def test_a_voltage_on_a_torque_drive_whose_loop_stalls_still_moves_as_that_volta
     the voltage's path (within 1 % of its travel; the held torque and the speed measured once
     a write lag a little). A model stepped one period per write ran 4 times slow: its current
     lagged by 2 s instead of 0.5 s, and a position loop on top of it went unstable."""
-    paths = [run(actuator, backend, VOLTAGE, 6.0, 1.0, every)
-             + run(actuator, backend, VOLTAGE, -3.0, 1.0, every)
+    paths = [run(actuator, backend, VOLTAGE, [(6.0, 1.0), (-3.0, 1.0)], every=every)
              for (actuator, backend), every in zip(terminals_and_torque_drive(PlantParameters()),
                                                    (1, 4))]
     direct_path, drive_path = paths

@@ -645,14 +645,18 @@ def test_state_feedback_controller_through_the_driver_settles(rig_factory, launc
     assert 'Traceback' not in controller.text
 
 
+@pytest.mark.parametrize('stall', ['stall_torque', 'late_torque'], ids=['in-cycle', 'late-wake'])
 @pytest.mark.parametrize('mode', TORQUE_DRIVES)
 def test_a_voltage_held_through_a_stalled_loop_drives_the_current_it_would_by_then(
-        rig_factory, probe, mode):
-    """A torque drive given 6 V, and the driver's loop stalls 0.5 s (as on a loaded machine;
-    the drive holds the last torque): the armature model's current runs on in wall time, so
+        rig_factory, probe, mode, stall):
+    """A torque drive given 6 V, and the driver's loop stalls 0.5 s inside a cycle or wakes
+    0.5 s late for one (as on a loaded machine; the drive holds the last torque meanwhile):
+    the armature model's current runs on in wall time, so
     the torque written right after the stall is K_m times the current 6 V would have built
     over the time between the two writes, from the speed the driver measured. A model that
-    stepped one period per cycle had fallen the whole stall behind (its L/R is 0.5 s), a lag
+    stepped one period per cycle had fallen the whole stall behind (its L/R is 0.5 s; one
+    that caught up only the periods the loop skipped after a cycle caught up a late wake-up
+    one cycle late, at that late cycle's voltage), a lag
     that made the PID through the driver oscillate by metres on a loaded machine. Judged on
     the rig's record of the two writes, with their own times: the machine's load changes the
     gap, not the check."""
@@ -663,7 +667,8 @@ def test_a_voltage_held_through_a_stalled_loop_drives_the_current_it_would_by_th
                 *MODES[mode])
     drive_until_applied(probe, 6.0)
     mark = len(rig.output)
-    rig.inject('stall_torque')  # the next control cycle takes 0.5 s
+    # the next control cycle takes 0.5 s, or the loop wakes 0.5 s late for it
+    rig.inject(stall)
     publisher = probe.publisher(Float64, '/voltage_cmd')
     deadline = time.monotonic() + 30.0
     while not any(x.startswith('STALL_TORQUE') for x in rig.output[mark:]):

@@ -47,7 +47,10 @@ HOLD_TIMEOUT = 180.0
 #: the stiction, the limit docs/control.md gives, where the hold asks for 1 cm)
 HIDDEN = dict(TRUE_FACTORS, coulomb_per_kg=1.0)
 #: a PRBS record replayed through the plant the emulated drive runs (`validate` with
-#: hidden.yaml) fits its theta this well at least, or the machine spoilt it
+#: hidden.yaml) fits its theta this well at least, or the machine spoilt it. Quiet-machine
+#: records replay at 96-98.5 %; below test_twin_can's 95 % because this only screens out a
+#: record a stall spoilt outright: the recipe's own steps (the fit's report, the design's check
+#: on the nonlinear plant, the two holds) judge what the rest gives
 OWN_PLANT = 90.0
 RECORD_ATTEMPTS = 3
 

@@ -127,7 +127,7 @@ class ConveyorNodeCore(CommandIntake, InterfaceDiagnostics):
         self._command_path = collections.deque(maxlen=LATENESS_WINDOW)
         self._last_count = 0
         self._skipped = 0  # periods a drive's loop skipped after a stall
-        self._skipped_since_write = 0  # of those, since the last cycle (the actuator's gap)
+        self._last_write = None  # monotonic s of the last cycle that wrote (the actuator's gap)
         self._thread = None
         self._prepared = False  # `prepare` done (once per process and node)
         self._monotonic_to_wall = time.time() - time.monotonic()
@@ -430,7 +430,6 @@ class ConveyorNodeCore(CommandIntake, InterfaceDiagnostics):
                 missed = math.ceil(behind / self.period)
                 deadline += missed * self.period
                 self._skipped += missed
-                self._skipped_since_write = missed
             if self.simulated_clock and rtf == 1.0 and not self._paused:
                 # simulated minus wall time (s) since the loop started, or since it last ran
                 # in real time: time paused, or run at another real_time_factor, is not drift
@@ -452,9 +451,12 @@ class ConveyorNodeCore(CommandIntake, InterfaceDiagnostics):
             else:
                 if self._feedback is None:
                     self._feedback = self.backend.read()
+                # a drive lives in wall time: the actuator's armature model follows it
+                elapsed = None if self.simulated_clock or self._last_write is None \
+                    else now - self._last_write
                 self.actuator.write(command[0], command[1], self._feedback,
-                                    self.settings.voltage_limit, self._skipped_since_write)
-            self._skipped_since_write = 0
+                                    self.settings.voltage_limit, elapsed)
+            self._last_write = now
             backend = self.backend
             if self._published_period is not None:
                 # a command answering the newest published state is written in this update

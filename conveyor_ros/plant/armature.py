@@ -84,7 +84,7 @@ class ArmatureModel:
         self.resistance, self.inductance = resistance, inductance
         self.back_emf_constant = back_emf_constant
         self.current = 0.0  # A, at the end of the last period
-        self.limited = False  # the last step's current was held at its limit
+        self.limited = False  # the last step's end current was held at its limit
         self._decay: dict[float, tuple[float, float]] = {}
 
     def reset(self, current: float = 0.0) -> None:
@@ -112,7 +112,7 @@ class ArmatureModel:
         average = steady + (start - steady) * mean
         end = steady + (start - steady) * decay
         self.current = min(max(end, -current_limit), current_limit)
-        self.limited = self.current != end or abs(average) > current_limit
+        self.limited = self.current != end
         return min(max(average, -current_limit), current_limit)
 
     def voltage_between(self, start: float, end: float, speed: float, h: float) -> float:

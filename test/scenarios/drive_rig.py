@@ -9,6 +9,8 @@ The emulator runs the simulated plant in real time. Lines on stdin inject faults
 `stall_torque` (the same stall, then `STALL_TORQUE before=<N m> after=<N m> gap=<s>
 speed=<rad/s>`: the torques the driver wrote to its drive backend in the stalled cycle and in
 the next, the time between the two writes, and the motor speed the second was computed from),
+`late_torque` (the control loop's next sleep ends 0.5 s late, a late wake-up before a cycle,
+then the same `STALL_TORQUE` line),
 `count`
 (`COMMANDS_RECEIVED=<n> AT=<monotonic>`: command frames the drive has received),
 and for CiA 402 `stop_heartbeat`, `resume_heartbeat`, `emcy`, `clear_emcy`, `drive_fault`,
@@ -42,7 +44,7 @@ from conveyor_ros.drive.backend import CanDriveBackend  # noqa: E402
 from conveyor_ros.drive.bus import BusConfig  # noqa: E402
 from conveyor_ros.drive.cia402 import Cia402Config  # noqa: E402
 from conveyor_ros.drive.emulation import make_emulator, make_plant  # noqa: E402
-from conveyor_ros.nodes import driver  # noqa: E402
+from conveyor_ros.nodes import driver, node_core  # noqa: E402
 from conveyor_ros.realtime import set_fifo  # noqa: E402
 
 INJECTOR = FaultInjector()
@@ -81,6 +83,33 @@ def record_torque_writes() -> None:
         return write_torque(self, torque)
 
     Actuator.write, CanDriveBackend.write_torque = watched_write, watched_write_torque
+
+
+class LateWake:
+    """node_core's ``time`` module, with a sleep of the control loop's that can be made to end
+    late once (`arm`): a late wake-up, the loop held before its cycle rather than inside it."""
+
+    def __init__(self):
+        self._armed = None  # (seconds late, then) for the loop's next sleep
+
+    def __getattr__(self, name):
+        return getattr(time, name)
+
+    def arm(self, seconds: float, then) -> None:
+        self._armed = (seconds, then)
+        node_core.time = self  # from now on (only this rig's process, only this module)
+
+    def sleep(self, seconds: float) -> None:
+        armed = self._armed
+        if armed is None or threading.current_thread().name != 'conveyor-loop':
+            time.sleep(seconds)
+            return
+        self._armed = None
+        time.sleep(seconds + armed[0])
+        armed[1]()
+
+
+LATE_WAKE = LateWake()
 
 
 def torque_after_stall() -> None:
@@ -170,6 +199,7 @@ def commands(emulator):
             thread_name='conveyor-loop'),
         'stall_torque': lambda: INJECTOR.stall_next_send(
             0.5, then=torque_after_stall, thread_name='conveyor-loop'),
+        'late_torque': lambda: LATE_WAKE.arm(0.5, torque_after_stall),
         'count': lambda: emit(f'COMMANDS_RECEIVED={emulator.commands_received} '
                               f'AT={time.monotonic()}'),
         'threads': lambda: emit(f'THREAD_CPU {json.dumps(thread_cpu())}'),
