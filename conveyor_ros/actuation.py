@@ -126,6 +126,7 @@ class Actuator:
         else:
             current = max(-limit, min(limit, value / self.torque_constant))
             self._voltage = self._model.voltage_for(current, feedback.motor_velocity, period)
+            self._behind = 0.0  # the model is set to the current commanded: nothing lags
         backend.write_torque(self.torque_constant * current)
 
     def current_limit(self) -> float:

@@ -137,6 +137,35 @@ def test_a_voltage_on_a_torque_drive_whose_loop_stalls_still_moves_as_that_volta
     assert gap < 0.01 * moved, (gap, moved)
 
 
+@pytest.mark.parametrize('late', [0.3, 0.3004], ids=['whole-periods', 'fraction'])
+def test_after_a_late_write_the_torque_is_what_the_held_voltage_built_by_then(late):
+    """6 V at 1 kHz, then the loop wakes ``late`` s after its last write (the drive holding the
+    last torque) and the controller now asks -3 V: the torque written is K_m times the mean
+    current of one period at -3 V, from the current 6 V built over the gap at the measured
+    speed (the armature equation in closed form). Not the old voltage's current a period on
+    (no catch-up, or one a write late), nor one built at -3 V (the new voltage)."""
+    params = PlantParameters()
+    drive = TorqueDrive(params)
+    actuator = Actuator(drive, PERIOD, 50.0)
+    run(actuator, drive, VOLTAGE, 6.0, 0.05)
+    r, l_h, kb = params.resistance, params.inductance, params.back_emf_constant
+    start = actuator._model.current  # A, where the model was at the last write's period end
+    for _ in range(round(late / PERIOD) - 1):  # the drive runs on, the node's loop does not
+        drive.update(PERIOD)
+    feedback = drive.read()
+    speed = feedback.motor_velocity
+    actuator.write(VOLTAGE, -3.0, feedback, 24.0, elapsed=late)
+
+    def toward(steady, current, seconds):
+        return steady + (current - steady) * math.exp(-seconds * r / l_h)
+    built = toward((6.0 - kb * speed) / r, start, late - PERIOD)
+    steady = (-3.0 - kb * speed) / r
+    x = PERIOD * r / l_h
+    mean = steady + (built - steady) * (1.0 - math.exp(-x)) / x
+    assert drive.torques[-1] == pytest.approx(params.torque_constant * mean, rel=1e-6)
+    assert drive.torques[-1] > 1.0, 'the 6 V current, not a -3 V one'
+
+
 def test_the_torque_drive_limit_saturates_the_model_current():
     drive = TorqueDrive(PlantParameters(), max_torque=0.5)
     actuator = Actuator(drive, PERIOD, 50.0)

@@ -685,7 +685,7 @@ def test_a_voltage_held_through_a_stalled_loop_drives_the_current_it_would_by_th
     start_current = before / motor.torque_constant
     by_then = motor.torque_constant * (steady + (start_current - steady) * math.exp(
         -gap * motor.resistance / motor.inductance))
-    # within a control period of the gap (the model counts whole periods) and 5 %
+    # within 5 % (the model starts to catch up past half a period, the rest is a period's)
     assert after == pytest.approx(by_then, rel=0.05, abs=0.1), (
         f'{mode}: the torque written after a {gap:.3f} s stall at 6 V is {after:.3f} N m, '
         f'the armature would carry {by_then:.3f} N m by then (from {before:.3f} N m at '

@@ -170,7 +170,7 @@ class DriverNode(LifecycleNode):
             return TransitionCallbackReturn.FAILURE
         self.core.start()
         self._active = True
-        self.get_logger().info('drive enabled at 0 V; control loop running')
+        self.get_logger().info(f'drive enabled at {self.core.actuator.zero}; control loop running')
         return super().on_activate(state)
 
     def _zero_and_disable(self) -> None:
@@ -223,7 +223,7 @@ class DriverNode(LifecycleNode):
             response.success = False
             response.message = self._last_error or 'activate failed'
             return response
-        response.success, response.message = True, 'drive enabled at 0 V'
+        response.success, response.message = True, f'drive enabled at {self.core.actuator.zero}'
         return response
 
     def _on_disable(self, request, response):
@@ -231,7 +231,7 @@ class DriverNode(LifecycleNode):
             self.trigger_deactivate()
         else:
             self._zero_and_disable()  # whatever the state: 0 V and disabled
-        response.success, response.message = True, 'drive disabled at 0 V'
+        response.success, response.message = True, f'drive disabled at {self.core.actuator.zero}'
         return response
 
     def _on_recover(self, request, response):

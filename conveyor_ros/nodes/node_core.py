@@ -127,7 +127,7 @@ class ConveyorNodeCore(CommandIntake, InterfaceDiagnostics):
         self._command_path = collections.deque(maxlen=LATENESS_WINDOW)
         self._last_count = 0
         self._skipped = 0  # periods a drive's loop skipped after a stall
-        self._last_write = None  # monotonic s of the last cycle that wrote (the actuator's gap)
+        self._last_write = None  # monotonic s of the last cycle (the actuator's gap)
         self._thread = None
         self._prepared = False  # `prepare` done (once per process and node)
         self._monotonic_to_wall = time.time() - time.monotonic()
@@ -449,11 +449,12 @@ class ConveyorNodeCore(CommandIntake, InterfaceDiagnostics):
             if command is None:
                 self.actuator.stop()
             else:
-                if self._feedback is None:
-                    self._feedback = self.backend.read()
                 # a drive lives in wall time: the actuator's armature model follows it
                 elapsed = None if self.simulated_clock or self._last_write is None \
                     else now - self._last_write
+                if self._feedback is None or (elapsed is not None and elapsed > 2 * self.period):
+                    # late: the feedback read at the end of the last cycle is that old
+                    self._feedback = self.backend.read()
                 self.actuator.write(command[0], command[1], self._feedback,
                                     self.settings.voltage_limit, elapsed)
             self._last_write = now

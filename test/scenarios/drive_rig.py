@@ -66,7 +66,7 @@ class RigDriver(driver.DriverNode):
 
 #: (monotonic s, N m, rad/s) of each torque the driver writes to its drive backend, with the
 #: motor speed its actuator was given (`stall_torque` reads them); newest last
-WRITTEN_TORQUES = collections.deque(maxlen=64)
+WRITTEN_TORQUES = collections.deque(maxlen=4096)
 
 
 def record_torque_writes() -> None:
@@ -121,8 +121,9 @@ def torque_after_stall() -> None:
     def wait():
         deadline = end + 10.0
         while time.monotonic() < deadline:
-            after = WRITTEN_TORQUES[-1] if WRITTEN_TORQUES else None
-            if before is not None and after is not None and after[0] > end:
+            # the first write after the stall's end, however late this thread looks
+            after = next((w for w in list(WRITTEN_TORQUES) if w[0] > end), None)
+            if before is not None and after is not None:
                 emit(f'STALL_TORQUE before={before[1]!r} after={after[1]!r} '
                      f'gap={after[0] - before[0]!r} speed={after[2]!r}')
                 return

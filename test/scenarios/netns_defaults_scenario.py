@@ -42,7 +42,7 @@ COMMANDER_PRIORITY = 30
 REPORT = re.compile(r'drive_emulator: report time=(?P<time>\S+) applied_min=(?P<min>\S+) '
                     r'applied_max=(?P<max>\S+) state=(?P<state>\S+) commands=\d+ '
                     r'faults=(?P<faults>\d+)')
-ENABLED = 'drive enabled at 0 V; control loop running'
+ENABLED = '; control loop running'  # after 'drive enabled at 0 V' (0 N m on a torque drive)
 
 
 def reports(child: Child) -> list[dict]:

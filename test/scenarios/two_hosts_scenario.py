@@ -64,7 +64,7 @@ HOLD = 2.0  # s of the driver's stamps
 #: starts again (what the probe did not see cannot count as held)
 MAX_GAP = 0.25  # s
 HOLD_TIMEOUT = 120.0  # s from the controller's start: imports, discovery, settling, under load
-ENABLED = 'drive enabled at 0 V; control loop running'
+ENABLED = '; control loop running'  # after 'drive enabled at 0 V' (0 N m on a torque drive)
 #: the supervision limits the rig relaxes, so a stall of this shared 2-core machine (other
 #: tests' SCHED_FIFO loops) cannot latch a fault: this test is about the two hosts, the limits
 #: as shipped are test_shipped_defaults.py's and test_supervision_timing.py's
