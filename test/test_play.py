@@ -85,9 +85,17 @@ def test_a_signal_mid_profile_leaves_zero_volts(tmp_path, simulator_without_watc
     # the player's last word was 0 V: the simulator received it (its diagnostics) ...
     wait_for_play_zero(probe, 5.0, "play's 0 V after the signal received by the simulator")
     probe.clear('voltage_applied')
-    probe.wait_for(lambda: probe.count('voltage_applied') > 50, 5, 'states after the stop')
-    # ... and holds it: with its watchdog off, nothing else could have brought it to 0 V
-    assert applied_values(probe)[:50] == [0.0] * 50
+    # ... and holds it: with its watchdog off, nothing else could have brought it to 0 V. The
+    # first states after the clear may still be ones published before the 0 V (delivery to
+    # this test process lags on a loaded machine: a CI run got 5 V first); the topic keeps
+    # their order, so from the first 0 V on every state must be 0 V
+    def zeros_after_the_stop():
+        values = applied_values(probe)
+        return 0.0 in values and len(values) - values.index(0.0) > 50
+    probe.wait_for(zeros_after_the_stop, 10, '50 states from the first 0 V on')
+    values = applied_values(probe)
+    assert values[values.index(0.0):][:50] == [0.0] * 50, values
+    assert set(values[:values.index(0.0)]) <= {5.0}, values
     assert 'Traceback' not in player.text, player.text
 
 
