@@ -635,8 +635,15 @@ def test_state_feedback_controller_through_the_driver_settles(rig_factory, launc
                        params={'setpoint': 0.3}))
     rig, controller = hold_on_the_driver(probe, loads, run, f'{mode}: the state feedback',
                                          150.0)
+    # the driver's own account says OK while the controller runs (a CI run read a WARN with 0 V
+    # applied once: the controller, at normal scheduling beside the FIFO rig, late past the
+    # 0.2 s watchdog; its next command clears it, so a status that stays WARN is the failure)
+    try:
+        probe.wait_for(lambda: diagnostics_now(probe).get('_level') == 0, 10.0,
+                       f'{mode}: OK diagnostics after the hold', controller)
+    except AssertionError as error:
+        raise AssertionError(f'{error}: {diagnostics_now(probe)}') from None
     values = diagnostics_now(probe)
-    assert values['_level'] == 0, values
     assert values['backend'] == protocol
     # the state is a period or two old when it is published, the command goes out at the
     # next cycle: the io delay the design above was made for (its margin takes the spread)
