@@ -70,7 +70,12 @@ WRITTEN_TORQUES = collections.deque(maxlen=4096)
 
 
 def record_torque_writes() -> None:
-    """Watch (never change) what the driver's actuator writes to its drive backend."""
+    """Watch (never change) what the driver's actuator writes to its drive backend, from now
+    on: installed by the first `stall_torque` / `late_torque` only, so no other run pays for it
+    in its control loop (can_timing.py measures this rig's CPU); returns once one write is
+    recorded, so the stall that follows has the write before it."""
+    if getattr(Actuator.write, 'watched', False):
+        return
     write, write_torque = Actuator.write, CanDriveBackend.write_torque
     speed = [float('nan')]
 
@@ -82,7 +87,11 @@ def record_torque_writes() -> None:
         WRITTEN_TORQUES.append((time.monotonic(), float(torque), speed[0]))
         return write_torque(self, torque)
 
+    watched_write.watched = True
     Actuator.write, CanDriveBackend.write_torque = watched_write, watched_write_torque
+    deadline = time.monotonic() + 10.0
+    while not WRITTEN_TORQUES and time.monotonic() < deadline:
+        time.sleep(0.001)
 
 
 class LateWake:
@@ -198,9 +207,9 @@ def commands(emulator):
         'stall': lambda: INJECTOR.stall_next_send(
             0.5, then=lambda: emit(f'STALL_END={time.monotonic()}'),
             thread_name='conveyor-loop'),
-        'stall_torque': lambda: INJECTOR.stall_next_send(
-            0.5, then=torque_after_stall, thread_name='conveyor-loop'),
-        'late_torque': lambda: LATE_WAKE.arm(0.5, torque_after_stall),
+        'stall_torque': lambda: (record_torque_writes(), INJECTOR.stall_next_send(
+            0.5, then=torque_after_stall, thread_name='conveyor-loop')),
+        'late_torque': lambda: (record_torque_writes(), LATE_WAKE.arm(0.5, torque_after_stall)),
         'count': lambda: emit(f'COMMANDS_RECEIVED={emulator.commands_received} '
                               f'AT={time.monotonic()}'),
         'threads': lambda: emit(f'THREAD_CPU {json.dumps(thread_cpu())}'),
@@ -257,7 +266,6 @@ def main(argv=None, on_emulator=None, on_exit=None):
         refused = set_fifo(priority + 1)
         if refused:
             emit(f'RIG_PRIORITY not granted ({refused}): the rig runs at normal scheduling')
-    record_torque_writes()
     emulator.open()
     emulator.start(1000.0)
     threading.Thread(target=commands, args=(emulator,), daemon=True).start()
