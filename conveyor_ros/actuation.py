@@ -60,13 +60,19 @@ class Actuator:
         """What a stop holds, for messages: '0 V', or '0 N m' on a torque drive."""
         return '0 V' if self.native == VOLTAGE else '0 N m'
 
-    def stop(self) -> None:
+    def stop(self, feedback: Feedback | None = None) -> None:
         """The zero of the plant's own interface, now: 0 V, or 0 N m. Forgets the loop's and
-        the model's state (the power stage is off: no current is left to follow)."""
+        the model's state (no current is left to follow). ``feedback``: the latest
+        measurement, when there is one. 0 N m holds the armature current at 0 while the motor
+        turns on, so on a torque drive the voltage it stands for is the back-emf K_b w (0 V
+        at the terminals would brake the motor with K_b w / R): a 0 N m torque command, for
+        the voltage reported. Without feedback, 0 V."""
         self.backend.stop()
         self._loop.reset()
-        self._model.reset()
         self._voltage = 0.0
+        if self.native == TORQUE and feedback is not None:
+            self._voltage = self._model.voltage_for(0.0, feedback.motor_velocity, self.period)
+        self._model.reset()
         self._stopped = True
         self._behind = 0.0
 

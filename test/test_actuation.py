@@ -200,6 +200,43 @@ def test_at_the_torque_limit_the_applied_voltage_is_what_the_motor_got():
     assert path[-1] > 0.1 and gap < 0.01 * path[-1], (gap, path[-1])
 
 
+@pytest.mark.parametrize('kind, value', [(TORQUE, 0.5), (VOLTAGE, 12.0)])
+def test_a_stopped_torque_drive_reports_the_voltage_of_a_coasting_motor(kind, value):
+    """A torque drive stopped while the motor turns (the watchdog: no command) holds 0 N m, so
+    no current flows and the motor coasts: the voltage that stands for that is the back-emf,
+    K_b w, not 0 V, which at the terminals would brake the motor with K_b w / R. Replayed at the
+    terminals of the same plant (as a twin replays voltage_applied), the voltages reported
+    over the run and the coast after it retrace the load's path within 1 % of its travel."""
+    params = PlantParameters()
+    drive = TorqueDrive(params)
+    actuator = Actuator(drive, PERIOD, 50.0)
+    plant = SimulatedConveyor(params, period=PERIOD)
+    plant.activate()
+    path, replay, speeds = [], [], []
+    feedback = drive.read()
+    for k in range(2500):
+        if k < 1000:
+            actuator.write(kind, value, feedback, 24.0)
+        else:
+            actuator.stop(feedback)
+        drive.update(PERIOD)
+        feedback = drive.read()
+        path.append(feedback.load_position)
+        speeds.append(feedback.motor_velocity)
+        plant.write(actuator.applied_voltage())
+        plant.update(PERIOD)
+        replay.append(plant.read().load_position)
+    assert drive.torques[-1] == 0.0 and abs(speeds[1000]) > 1.0, 'stopped while turning'
+    assert actuator.applied_voltage() == pytest.approx(
+        params.back_emf_constant * speeds[-2], rel=1e-6)
+    travel = path[-1] - path[1000]
+    gap = max(abs(a - b) for a, b in zip(path, replay))
+    assert travel > 0.05 and gap < 0.01 * path[-1], (gap, travel, path[-1])
+    # without feedback (a failed cycle) the stop knows no speed: 0 V, as before
+    actuator.stop()
+    assert actuator.applied_voltage() == 0.0
+
+
 def test_a_torque_on_a_torque_drive_goes_through_and_stop_is_its_zero():
     drive = TorqueDrive(PlantParameters())
     actuator = Actuator(drive, PERIOD, 50.0)

@@ -326,8 +326,12 @@ def test_diagnostics_say_the_voltage_a_torque_drive_is_given(rig_factory, probe,
     """A voltage on a torque drive: the driver's diagnostics report as applied_voltage the
     voltage it publishes on voltage_applied (the one the torque stands for), not the drive
     backend's 0 (a torque drive takes no voltage). When the commands stop, the watchdog's
-    message says what the drive holds: 0 N m, its safe state (not 0 V)."""
+    message says what the drive holds: 0 N m, its safe state (not 0 V). The motor coasts on
+    from there with no current, and what the driver publishes as applied is the voltage that
+    stands for that, the back-emf K_b w, not 0 V (which at the terminals would brake it)."""
+    from sensor_msgs.msg import JointState
     protocol = mode.split('-')[0]
+    joints = probe.record(JointState, '/joint_states')
     start(rig_factory, probe, protocol, *MODES[mode])
     drive_until_applied(probe, 2.0)
     publisher = probe.publisher(Float64, '/voltage_cmd')
@@ -346,6 +350,18 @@ def test_diagnostics_say_the_voltage_a_torque_drive_is_given(rig_factory, probe,
     probe.wait_for(lambda: 'watchdog: no command for' in diagnostics_now(probe).get('_message', ''),
                    10.0, f'{mode}: the watchdog in diagnostics')
     assert 'holding 0 N m' in diagnostics_now(probe)['_message'], diagnostics_now(probe)
+    # the coast: 0.3 s of states and applied voltages received after the watchdog (the speed
+    # changes little over it, so the two topics need no pairing message by message)
+    since = time.monotonic()
+    time.sleep(0.3)
+    with probe.lock:
+        speeds = [m.velocity[0] for t, m in joints if t > since]
+        volts = [m.data for t, m in probe.messages['/voltage_applied'] if t > since]
+    speed, volt = sorted(speeds)[len(speeds) // 2], sorted(volts)[len(volts) // 2]
+    assert abs(speed) > 1.0, f'{mode}: the motor coasts after the watchdog ({speed} rad/s)'
+    back_emf = float(diagnostics_now(probe)['motor.back_emf_constant'])
+    assert volt == pytest.approx(back_emf * speed, rel=0.2), \
+        f'{mode}: applied {volt} V while coasting at {speed} rad/s'
 
 
 def test_a_motor_file_is_what_the_drive_parameters_read(rig_factory, probe, tmp_path):

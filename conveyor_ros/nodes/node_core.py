@@ -447,7 +447,7 @@ class ConveyorNodeCore(CommandIntake, InterfaceDiagnostics):
                 return
             command = None if self._paused else self._command_to_apply(now)
             if command is None:
-                self.actuator.stop()
+                self.actuator.stop(self._feedback)
             else:
                 # a drive lives in wall time: the actuator's armature model follows it
                 elapsed = None if self.simulated_clock or self._last_write is None \
