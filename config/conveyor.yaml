@@ -43,7 +43,7 @@ conveyor_simulator:
     rate_hz: 1000.0           # Hz
     voltage_limit: 24.0       # V, voltage_cmd beyond +-this is clamped
     effort_limit: 10.0        # N m, joint_commands' motor effort (a torque) beyond +-this is clamped
-    current_loop_bandwidth: 50.0  # Hz, the loop that turns a torque command into volts (<= rate_hz / 10)
+    current_loop_bandwidth: 50.0  # Hz, the loop that turns a torque command into volts (<= a tenth of the current's measurement rate)
     command_timeout: 0.2      # s, 0 disables the watchdog
     load_position_min: -1.0e+9  # m, travel limit (end stop): below it 0 V and a fault; -1e9 = off
     load_position_max: 1.0e+9   # m, travel limit (end stop): above it 0 V and a fault; 1e9 = off

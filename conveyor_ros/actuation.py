@@ -33,8 +33,7 @@ class Actuator:
     def __init__(self, backend: ConveyorBackend, period: float,
                  current_loop_bandwidth: float):
         """``current_loop_bandwidth`` (Hz): of the node's current loop for torque commands on
-        a voltage-taking plant; at most a tenth of the control rate (a sampled loop is only
-        as fast as it samples; above that it rings on its one-period lag)."""
+        a voltage-taking plant, at most `bandwidth`."""
         if backend.command_interface not in KINDS:
             raise ValueError(f'{backend.name}: command_interface '
                              f'{backend.command_interface!r} is not one of {KINDS}')
@@ -42,7 +41,7 @@ class Actuator:
         self.period = period
         motor = backend.motor_constants()
         self.torque_constant = motor.torque_constant
-        self.bandwidth = min(current_loop_bandwidth, 0.1 / period)
+        self._requested_bandwidth = current_loop_bandwidth
         self._loop = CurrentLoop(motor.resistance, motor.inductance, self.bandwidth, 1.0)
         self._model = ArmatureModel(motor.resistance, motor.inductance, motor.back_emf_constant)
         self._kind = VOLTAGE  # the kind of the last command written
@@ -50,6 +49,16 @@ class Actuator:
         self._behind = 0.0  # s of wall time the armature model lags (see `write`'s elapsed)
         self._voltage = 0.0  # V: over the period written last (what the plant got or stood for)
         self._commanded = 0.0  # V: the last voltage command (on a torque drive, the model's input)
+
+    @property
+    def bandwidth(self) -> float:
+        """Hz: the current loop's, as asked but at most a tenth of the rate at which the
+        current it closes on is measured: the control rate, or a drive's slower feedback (a
+        VESC's STATUS every 10 ms: 10 Hz). A sampled loop is only as fast as it samples;
+        above that it rings on the measurement's lag, and on a 10 ms STATUS a 50 Hz loop
+        swung between the voltage limits."""
+        interval = max(self.period, self.backend.measurement_interval(self.period))
+        return min(self._requested_bandwidth, 0.1 / interval)
 
     @property
     def native(self) -> str:
@@ -112,6 +121,7 @@ class Actuator:
                 voltage = value
             else:
                 self._loop.voltage_limit = voltage_limit if voltage_limit > 0 else 1e-9
+                self._loop.retune(self.bandwidth)
                 voltage = self._loop.update(value / self.torque_constant,
                                             feedback.motor_current, period)
             self._voltage = voltage

@@ -160,6 +160,11 @@ class ConveyorBackend(abc.ABC):
         """The motor's electrical constants, for turning one kind of command into the other."""
         return MotorConstants()
 
+    def measurement_interval(self, period: float) -> float:
+        """s between fresh measurements of the armature current at control ``period`` (s): a
+        current loop closed on it must be slow against that. Default: a new one each period."""
+        return period
+
     @abc.abstractmethod
     def update(self, period: float) -> None:
         """Advance one control period (s)."""

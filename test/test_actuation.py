@@ -248,6 +248,72 @@ def test_a_torque_on_a_torque_drive_goes_through_and_stop_is_its_zero():
     assert drive.torques[-1] == 0.0
 
 
+class HeldCurrent(ConveyorBackend):
+    """A voltage-taking drive whose status (speed, current) is new only every ``every``
+    periods, as a VESC's STATUS every 10 ms at a 1 kHz control rate, and says so."""
+
+    name = 'held status'
+    command_interface = 'voltage'
+
+    def __init__(self, every: int):
+        self.plant = SimulatedConveyor(PlantParameters(), period=PERIOD)
+        self.plant.activate()
+        self.every, self.updates, self.feedback = every, 0, self.plant.read()
+
+    def configure(self): pass
+    def activate(self): pass
+    def deactivate(self): pass
+    def cleanup(self): pass
+
+    def write(self, voltage):
+        self.plant.write(voltage)
+
+    def update(self, period):
+        self.plant.update(period)
+        self.updates += 1
+        if self.updates % self.every == 0:
+            self.feedback = self.plant.read()
+
+    def read(self):
+        return self.feedback
+
+    def status(self):
+        return self.plant.status()
+
+    def applied_voltage(self):
+        return self.plant.applied_voltage()
+
+    def motor_constants(self):
+        return self.plant.motor_constants()
+
+    def measurement_interval(self, period):
+        return self.every * period
+
+
+@pytest.mark.parametrize('every', [10, 20])
+def test_a_torque_on_a_drive_whose_current_comes_every_few_periods_is_held(every):
+    """0.3 N m at 1 kHz on a voltage drive whose current is measured every 10 (20) ms: the
+    node's current loop slows to a tenth of that rate, and over the last half second the
+    motor's torque stays between 80 % and 105 % of 0.3 N m (a slower loop lags the rising
+    back-emf of the accelerating motor: 0.27-0.28 N m at 10 Hz, 0.25-0.26 at 5 Hz) with the
+    voltage inside its limit. At the 50 Hz asked it swung between -24 and +24 V (torque
+    -0.46..+0.59 N m on a 10 ms status)."""
+    drive = HeldCurrent(every)
+    actuator = Actuator(drive, PERIOD, 50.0)
+    assert actuator.bandwidth == pytest.approx(0.1 / (every * PERIOD))
+    torques, volts = [], []
+    feedback = drive.read()
+    for _ in range(1500):
+        actuator.write(TORQUE, 0.3, feedback, 24.0)
+        drive.update(PERIOD)
+        feedback = drive.read()
+        torques.append(drive.plant.read().motor_torque)
+        volts.append(drive.applied_voltage())
+    tail = torques[1000:]
+    assert all(0.24 < t < 0.315 for t in tail), (min(tail), max(tail))
+    assert max(abs(v) for v in volts[1000:]) < 23.9
+
+
 def test_the_current_loop_is_at_most_a_tenth_of_the_control_rate():
     plant = SimulatedConveyor(PlantParameters(), period=5e-3)
     assert Actuator(plant, 5e-3, 50.0).bandwidth == pytest.approx(20.0)

@@ -57,6 +57,15 @@ def rig(request):
     rig.close()
 
 
+def test_the_current_is_new_at_every_tpdo2_sync(rig):
+    """The current comes in TPDO2, after every tpdo2_sync_every-th SYNC (one SYNC a control
+    period): a loop closed on it sees it that many periods old."""
+    every = rig.backend.protocol.config.tpdo2_sync_every
+    assert every > 1
+    assert rig.backend.measurement_interval(0.001) == pytest.approx(every * 0.001)
+    assert rig.backend.measurement_interval(0.005) == pytest.approx(every * 0.005)
+
+
 def test_one_sync_per_control_period_right_after_the_command(rig):
     start = len(rig.recorder.take(SYNC, RPDO1))
     for _ in range(40):

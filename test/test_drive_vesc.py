@@ -77,6 +77,15 @@ def assert_drives_again(rig):
     assert rig.emulator.mode == 'duty'
 
 
+@STATUS_PERIODS
+def test_the_current_is_new_at_the_status_period(rig):
+    """The current comes in STATUS: a loop closed on it (the node's, for a torque command on
+    the duty) sees it as old as STATUS's period, whatever the control rate."""
+    status = rig.backend.protocol.config.status_period
+    assert rig.backend.measurement_interval(0.001) == pytest.approx(status)
+    assert rig.backend.measurement_interval(0.02) == pytest.approx(0.02)
+
+
 def test_no_vesc_gives_a_clear_error():
     channel = unique_channel('novesc')
     backend = make_backend('vesc', BusConfig(interface='virtual', channel=channel),

@@ -224,6 +224,10 @@ class CanDriveBackend(ConveyorBackend):
             causes.append(late)
         return causes
 
+    def measurement_interval(self, period: float) -> float:
+        """The drive's: a VESC's STATUS period (10 ms as shipped), CiA 402's TPDO2."""
+        return max(period, self.protocol.current_interval(period))
+
     def _stale_limit(self) -> float:
         config = self.protocol.config
         feedback_period = self.protocol.feedback_period

@@ -209,6 +209,11 @@ class DriveProtocol(abc.ABC):
     def feedback_period(self) -> float:
         """Expected time between feedback frames (s), for staleness supervision."""
 
+    def current_interval(self, period: float) -> float:
+        """s between fresh armature-current measurements at control ``period`` (s): how old
+        the current a loop closed on it sees. Default: the feedback period."""
+        return max(period, self.feedback_period)
+
     @property
     def enabled(self) -> bool:
         return False

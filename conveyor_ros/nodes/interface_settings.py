@@ -28,7 +28,9 @@ class InterfaceSettings(Settings):
                                   min_inclusive=False)
     current_loop_bandwidth: float = setting(50.0, 'bandwidth of the current loop that makes a '
                                             'voltage-taking plant produce a commanded torque '
-                                            '(at most rate_hz / 10)', unit='Hz', min=0.1,
+                                            '(at most a tenth of the rate the current is '
+                                            'measured at: rate_hz, or a slower drive feedback; '
+                                            'diagnostics show the one in use)', unit='Hz', min=0.1,
                                             max=1000.0, read_only=True)
     command_timeout: float = setting(0.2, 'no command for this long: 0 V (0 disables)',
                                      unit='s', min=0.0, max=3600.0)

@@ -49,6 +49,14 @@ class CurrentLoop:
                                       self.resistance * (1.0 - p))
         return gains
 
+    def retune(self, bandwidth: float) -> None:
+        """A new ``bandwidth`` (Hz), the integral kept."""
+        if not (math.isfinite(bandwidth) and bandwidth > 0):
+            raise ValueError(f'current loop: bandwidth {bandwidth!r} must be positive and finite')
+        if bandwidth != self.bandwidth:
+            self.bandwidth = bandwidth
+            self._gains.clear()
+
     def reset(self) -> None:
         self.integral = 0.0
 

@@ -263,3 +263,10 @@ class Cia402Cyclic:
         if self.sync_periods:
             return 0.001 * self.sync_periods
         return self.config.tpdo_period
+
+    def current_interval(self, period: float) -> float:
+        """The current comes in TPDO2: after every ``tpdo2_sync_every``-th SYNC (one SYNC a
+        control period) in sync mode, on the event timer otherwise."""
+        if self.sync_periods:
+            return self.config.tpdo2_sync_every * period
+        return max(period, self.config.tpdo_period)

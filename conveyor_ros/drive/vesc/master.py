@@ -417,6 +417,10 @@ class VescProtocol(DriveProtocol):
                 motor_current=self._current,
                 load_position=self._load, load_time=self._load_time)
 
+    def current_interval(self, period: float) -> float:
+        """The current comes in STATUS (with the ERPM and the duty)."""
+        return max(period, self.config.status_period)
+
     @property
     def feedback_period(self) -> float:
         # feedback is as old as the older of its two frames: STATUS and the angle frame
