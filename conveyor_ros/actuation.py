@@ -49,6 +49,7 @@ class Actuator:
         self._behind = 0.0  # s of wall time the armature model lags (see `write`'s elapsed)
         self._voltage = 0.0  # V: over the period written last (what the plant got or stood for)
         self._commanded = 0.0  # V: the last voltage command (on a torque drive, the model's input)
+        self._voltage_limit = math.inf  # V: the node's, as of the last write
 
     @property
     def bandwidth(self) -> float:
@@ -80,8 +81,11 @@ class Actuator:
         self._loop.reset()
         self._voltage = 0.0
         if self.native == TORQUE and feedback is not None:
-            self._voltage = self._model.voltage_for(0.0, feedback.motor_velocity, self.period)
-        self._model.reset()
+            # the current falls to 0 as fast as the supply lets it: the model follows
+            self._voltage = self._model.voltage_for(0.0, feedback.motor_velocity, self.period,
+                                                    self._voltage_limit)
+        else:
+            self._model.reset()
         self._stopped = True
         self._behind = 0.0
 
@@ -93,6 +97,7 @@ class Actuator:
         (a drive); None: one period (a plant on its own clock, or a caller that knows no
         better)."""
         backend, period = self.backend, self.period
+        self._voltage_limit = voltage_limit if voltage_limit > 0 else 1e-9
         if elapsed is not None:
             self._behind += elapsed - period
         if not self.applying():  # disabled or faulted: nothing flows, start afresh after
@@ -141,8 +146,9 @@ class Actuator:
                 if self._model.limited else value
         else:
             current = max(-limit, min(limit, value / self.torque_constant))
-            self._voltage = self._model.voltage_for(current, feedback.motor_velocity, period)
-            self._behind = 0.0  # the model is set to the current commanded: nothing lags
+            self._voltage = self._model.voltage_for(current, feedback.motor_velocity, period,
+                                                    self._voltage_limit)
+            self._behind = 0.0  # the model follows the current commanded: nothing lags
         backend.write_torque(self.torque_constant * current)
 
     def current_limit(self) -> float:

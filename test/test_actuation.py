@@ -200,19 +200,23 @@ def test_at_the_torque_limit_the_applied_voltage_is_what_the_motor_got():
     assert path[-1] > 0.1 and gap < 0.01 * path[-1], (gap, path[-1])
 
 
-@pytest.mark.parametrize('kind, value', [(TORQUE, 0.5), (VOLTAGE, 12.0)])
+@pytest.mark.parametrize('kind, value', [(TORQUE, 0.5), (VOLTAGE, 12.0), (TORQUE, 5.0),
+                                         (VOLTAGE, 24.0)])
 def test_a_stopped_torque_drive_reports_the_voltage_of_a_coasting_motor(kind, value):
     """A torque drive stopped while the motor turns (the watchdog: no command) holds 0 N m, so
     no current flows and the motor coasts: the voltage that stands for that is the back-emf,
     K_b w, not 0 V, which at the terminals would brake the motor with K_b w / R. Replayed at the
     terminals of the same plant (as a twin replays voltage_applied), the voltages reported
-    over the run and the coast after it retrace the load's path within 1 % of its travel."""
+    over the run and the coast after it retrace the load's path within 1 % of its travel.
+    Steps the supply cannot make in a period (5 N m from rest, the stop from 24 V: 1251 V and
+    -3056 V for one period, with the current there at once) are reported at the 24 V limit,
+    the current following as fast as that lets it, as the drive's own current loop does."""
     params = PlantParameters()
     drive = TorqueDrive(params)
     actuator = Actuator(drive, PERIOD, 50.0)
     plant = SimulatedConveyor(params, period=PERIOD)
     plant.activate()
-    path, replay, speeds = [], [], []
+    path, replay, speeds, volts = [], [], [], []
     feedback = drive.read()
     for k in range(2500):
         if k < 1000:
@@ -223,10 +227,12 @@ def test_a_stopped_torque_drive_reports_the_voltage_of_a_coasting_motor(kind, va
         feedback = drive.read()
         path.append(feedback.load_position)
         speeds.append(feedback.motor_velocity)
-        plant.write(actuator.applied_voltage())
+        volts.append(actuator.applied_voltage())
+        plant.write(volts[-1])
         plant.update(PERIOD)
         replay.append(plant.read().load_position)
     assert drive.torques[-1] == 0.0 and abs(speeds[1000]) > 1.0, 'stopped while turning'
+    assert max(abs(v) for v in volts) <= 24.0
     assert actuator.applied_voltage() == pytest.approx(
         params.back_emf_constant * speeds[-2], rel=1e-6)
     travel = path[-1] - path[1000]

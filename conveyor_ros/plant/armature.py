@@ -130,10 +130,18 @@ class ArmatureModel:
         steady = (end - start * decay) / (1.0 - decay) if decay < 1.0 else end
         return self.resistance * steady + self.back_emf_constant * speed
 
-    def voltage_for(self, current: float, speed: float, h: float) -> float:
+    def voltage_for(self, current: float, speed: float, h: float,
+                    voltage_limit: float = math.inf) -> float:
         """The inverse: the voltage (V) held over ``h`` s that takes the current from where it
         is to ``current`` at the period's end at ``speed``; advances the model there. What a
-        torque drive's terminals saw, when the command was a torque."""
+        torque drive's terminals saw, when the command was a torque. Within +-``voltage_limit``
+        (the drive's supply): a step the limit cannot make in one period gets the limit, and
+        the model goes only as far as that takes it (the rest is for the next periods), as a
+        drive's current follows a large step at the rate its supply allows."""
         voltage = self.voltage_between(self.current, current, speed, h)
-        self.current = current
+        if abs(voltage) <= voltage_limit:
+            self.current = current
+            return voltage
+        voltage = math.copysign(voltage_limit, voltage)
+        self.step(voltage, speed, h)
         return voltage
