@@ -1,7 +1,8 @@
 """Travel limits: ``load_position_min``/``load_position_max`` on both nodes,
 in the shared interface core. Outside them: 0 V first, diagnostics ERROR naming the limit and
-the position, a counter, ``voltage_applied`` 0; the simulator until ``~/reset`` or the load is
-back inside, the driver until ``~/recover`` (refused while the load is outside).
+the position, a counter, ``voltage_applied`` 0 from the next period on; the simulator until
+``~/reset`` or the load is back inside, the driver until ``~/recover`` (refused while the load
+is outside).
 
 The simulator's own recording (``record_file``: every period, from the loop) says what each
 period applied; the emulated drive says what its power stage applies (drive_rig.py's ``last``).
@@ -198,12 +199,13 @@ def test_simulator_past_the_limit_holds_0v_until_reset(launch, probe, domain_id,
         commander.stop()
     assert sim.stop() == 0, sim.text
     assert sim.text.count('travel limit: load_position') == 1, sim.text  # logged once
-    # the node's own record of every period up to the reset: 3 V until the first period whose
-    # load position is past 0.05 m, 0 V from that very period on
+    # the node's own record of every period up to the reset: 3 V up to the first period whose
+    # load position is past 0.05 m (the plant got 3 V over it: that took the load there), 0 V
+    # from the very next period on
     loads, volts = read_recording(path)
     first = next(i for i, x in enumerate(loads) if x > 0.05)
-    assert 3.0 in volts[:first] and volts[first - 1] == 3.0, volts[first - 5:first + 1]
-    assert set(volts[first:]) == {0.0}, sorted(set(volts[first:]))
+    assert 3.0 in volts[:first] and volts[first] == 3.0, volts[first - 5:first + 2]
+    assert set(volts[first + 1:]) == {0.0}, sorted(set(volts[first + 1:]))
 
 
 def test_simulator_clears_once_the_springs_pull_the_load_back_inside(launch, probe):

@@ -209,12 +209,15 @@ class ConveyorNodeCore(CommandIntake, InterfaceDiagnostics):
     def _judge_travel(self, position: float) -> None:
         """The period's load position (measured, or a drive's r * theta estimate) against the
         travel limits as they are now (under the lock, after the feedback is read): outside
-        latches the fault, 0 V first (this period's voltage_applied says 0, the next command
-        frame is 0 V); back inside clears it only where ``travel_limit_clears_inside``."""
+        latches the fault, 0 V first (the next command frame is 0 V, or 0 N m); back inside
+        clears it only where ``travel_limit_clears_inside``."""
         outside = self.settings.travel_outside(position)
         if outside:
             if not self._travel_fault:
-                self.actuator.stop()  # 0 V first: before anything else is done about it
+                # 0 V first: the backend's zero before anything else is done about it; the
+                # actuator's stop follows in the next cycle, with that period's feedback (on a
+                # torque drive its armature model follows the current down from where it is)
+                self.backend.stop()
                 until = ('~/reset or the load back inside' if self._travel_clears_inside
                          else '~/recover')
                 self._travel_fault = (f'travel limit: {outside}: holding {self.actuator.zero} '
@@ -473,7 +476,9 @@ class ConveyorNodeCore(CommandIntake, InterfaceDiagnostics):
             self._judge_travel(feedback.load_position)
             period = count if feedback.period is None else feedback.period
             self._published_period = period
-            applied = 0.0 if self._travel_fault else self._applied_over(period)
+            # what the plant got over the period this state ends, a trip's own included: 0 V
+            # after it, or a torque drive's coast (`Actuator.stop`)
+            applied = self._applied_over(period)
             fault = self.backend.fault()
             travel = self._travel_fault
             self._cycles += 1
