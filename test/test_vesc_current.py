@@ -177,7 +177,7 @@ def test_the_zero_paths_send_set_current_0_and_a_voltage_is_refused(rig):
 
 def test_a_released_motor_gets_no_voltage(rig):
     """SET_CURRENT exactly 0 releases the motor: the emulated power stage applies 0 V from the
-    next step on, while the armature current still decays (no loop holding 0 A)."""
+    next step on (no loop holding 0 A; the current falls through its diodes, below)."""
     protocol, emulator, plant = rig.backend.protocol, rig.emulator, rig.plant
     protocol.enable()
     emulator.stop()
@@ -191,6 +191,31 @@ def test_a_released_motor_gets_no_voltage(rig):
         emulator.step(STEP)
         voltages.append(emulator.applied_voltage)
     assert voltages == [0.0] * 5 and emulator.mode == 'released'
+
+
+def test_a_released_motor_coasts(rig):
+    """A released motor is not driven, not shorted: once its current has fallen through the
+    bridge's diodes (within the 24 V supply: 4 A through L = 0.5 H in under 0.1 s) it stays at
+    0 A while the motor turns on, as the driver reports it (voltage_applied: the back-emf
+    K_b w). 0 V at its terminals would brake it with K_b w / R (-1.6 A at 164 rad/s)."""
+    protocol, emulator, plant = rig.backend.protocol, rig.emulator, rig.plant
+    protocol.enable()
+    emulator.stop()
+    command_and_step(rig, 8.0, 0.5)  # 4 A: the motor spins up
+    assert plant.armature_current > 2.0 and plant.motor_velocity > 10.0
+    received = emulator.commands_received
+    assert protocol.command_zero() == 0.0
+    wait_until(lambda received=received: emulator.commands_received > received)
+    for _ in range(100):
+        emulator.step(STEP)
+    currents, speeds = [], []
+    for _ in range(200):
+        emulator.step(STEP)
+        currents.append(plant.armature_current)
+        speeds.append(plant.motor_velocity)
+    assert emulator.mode == 'released' and emulator.applied_voltage == 0.0
+    assert min(speeds) > 1.0, 'the motor still turns'
+    assert max(abs(i) for i in currents) < 0.01, (min(currents), max(currents))
 
 
 def test_a_low_supply_is_a_fault_and_no_current_is_commanded(rig):

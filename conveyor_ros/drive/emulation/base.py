@@ -188,10 +188,15 @@ class DriveEmulator(abc.ABC):
         else:
             self._applied_range = [min(self._applied_range[0], volts),
                                    max(self._applied_range[1], volts)]
-        self.plant.advance(volts, duration)
+        self.plant.advance(self._terminal_voltage(volts, duration), duration)
         self.steps += 1
         if self._status_enabled:
             self._send_status(self.plant.time)
+
+    def _terminal_voltage(self, volts: float, duration: float) -> float:
+        """V at the motor's terminals over the next ``duration`` s while the power stage
+        applies ``volts``: the same, for a stage that drives them."""
+        return volts
 
     @property
     def applied_voltage(self) -> float:

@@ -22,7 +22,7 @@ from conveyor_ros.drive.vesc.frames import (
     encode_status_4,
     encode_status_5,
 )
-from conveyor_ros.plant.armature import CurrentLoop
+from conveyor_ros.plant.armature import ArmatureModel, CurrentLoop
 
 logger = logging.getLogger(__name__)
 
@@ -36,7 +36,10 @@ class VescEmulator(DriveEmulator):
     stage (tuned on the plant's R and L, bandwidth ``config.current_loop_bandwidth``, voltage
     limit the supply times the VESC's maximum duty 0.95), which turns it into the armature
     voltage; exactly 0 releases the motor (no voltage), as SET_CURRENT_BRAKE also applies none
-    here. STATUS reports the plant's armature current and the duty the power stage applies.
+    here. A released motor (and one the timeout released) coasts: its bridge is off, so its
+    current falls through the switches' diodes against the supply and then stays at 0, the
+    terminals at the back-emf (0 V at them would be a short, a brake). STATUS reports the
+    plant's armature current and the duty the power stage applies.
 
     ``status_period``, if given, sends every status frame at that period instead."""
 
@@ -70,6 +73,8 @@ class VescEmulator(DriveEmulator):
                                  config.current_loop_bandwidth,
                                  self.MAX_DUTY * bus_voltage if bus_voltage > 0 else 1.0)
         self._torque_constant = params.torque_constant
+        self._armature = ArmatureModel(params.resistance, params.inductance,
+                                       params.back_emf_constant)
         self._last_command = None
         self._last_status: dict[int, float] = {}  # packet -> plant time it was last sent
         self.last_command_packet: Packet | None = None
@@ -115,6 +120,17 @@ class VescEmulator(DriveEmulator):
     def _voltage(self) -> float:
         # current mode: duty is what the loop applied in the last step
         return self.duty * self.bus_voltage if self.mode in ('duty', 'current') else 0.0
+
+    def _terminal_voltage(self, volts: float, duration: float) -> float:
+        """Released: the voltage that takes the armature current to 0 over the step, within
+        the supply (the diodes clamp the terminals there while the current flows), else the
+        power stage's."""
+        if self.mode not in ('released', 'timeout'):
+            return volts
+        plant, supply = self.plant, max(self.bus_voltage, 0.0)
+        free = self._armature.voltage_between(plant.armature_current, 0.0, plant.motor_velocity,
+                                               duration)
+        return min(max(free, -supply), supply)
 
     def _power_stage(self, duration: float) -> float:
         """Current mode: the current loop's voltage over the next ``duration`` s for the
