@@ -567,6 +567,28 @@ def test_enable_and_disable_are_the_lifecycle_transitions(rig_factory, probe, pr
     assert rig.process.poll() is None, rig.text
 
 
+@pytest.mark.parametrize('protocol', PROTOCOLS)
+def test_an_enable_starts_at_0_v_whatever_command_was_held(rig_factory, probe, protocol):
+    """With the watchdog off (command_timeout 0) a command is held until the next. A disable
+    and an enable start the drive at 0 V, as the enable says: the command held from before
+    waits for the controller's next one (it applied at once, a jump to a voltage nobody had
+    asked for since)."""
+    rig = start(rig_factory, probe, protocol, '-p', 'command_timeout:=0.0')
+    drive_until_applied(probe, 4.0)
+    time.sleep(0.3)  # every command published has arrived
+    answer = probe.call(Trigger, '/conveyor_driver/disable', Trigger.Request())
+    assert answer.success, answer.message
+    assert_drive_told_zero(rig)
+    answer = probe.call(Trigger, '/conveyor_driver/enable', Trigger.Request())
+    assert answer.success and 'at 0 V' in answer.message, answer.message
+    time.sleep(1.0)  # enabled, no new command
+    assert near(applied_now(probe), 0.0), applied_now(probe)
+    report = rig.drive_report(settled=True)  # the drive's own account: told 0 V, applies it
+    assert report['last_command'] == 0.0 and report['applied'] == 0.0, report
+    drive_until_applied(probe, 3.0)  # a new command applies
+    assert rig.process.poll() is None, rig.text
+
+
 DRIVER_RATE = 200.0  # Hz: what driver and emulated drive sharing one process hold here
 #: feedback every control period: CiA 402 TPDOs on every SYNC (the master sends one after each
 #: command), VESC status frames every period (and its encoder position: see the PID test)

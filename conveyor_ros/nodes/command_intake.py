@@ -88,7 +88,7 @@ class CommandIntake:
 
     def _command_to_apply(self, now: float) -> tuple[str, float] | None:
         """(kind, value) for this period, within the limits as they are now; None: stop (no
-        command yet, watchdog, travel limit, a signal)."""
+        command since the loop started, watchdog, travel limit, a signal)."""
         with self._lock:
             if self._halted:
                 return None
@@ -106,7 +106,8 @@ class CommandIntake:
                 self._watchdog_trips += 1
             self._watchdog_tripped = tripped
             self._checked_age = age
-            if tripped or self.command.count == 0 or self._travel_fault:
+            if tripped or self.command.count == self._commands_before_start \
+                    or self._travel_fault:
                 return None
             # the limit as it is now, every period: lowering it also limits the command held
             kind = self.command.kind

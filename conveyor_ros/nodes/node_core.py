@@ -77,6 +77,7 @@ class ConveyorNodeCore(CommandIntake, InterfaceDiagnostics):
         self.backend: ConveyorBackend = make_backend(self.period)
         self.actuator = Actuator(self.backend, self.period, self.settings.current_loop_bandwidth)
         self._feedback: Feedback | None = None  # the last period's measurement
+        self._commands_before_start = 0  # commands received before the loop last started
         # (update_count, voltage applied over that update's period): the voltage published with
         # a state is the one of the period that ended at its sample, which a drive's feedback
         # names some periods back (VESC status every 10 ms at 1 kHz: ten)
@@ -332,6 +333,10 @@ class ConveyorNodeCore(CommandIntake, InterfaceDiagnostics):
         before the backend met its plant, here where it was not)."""
         self.prepare()
         self._start_recording()
+        with self._lock:
+            # a start is at 0 V (0 N m): a command held from before it (the watchdog off, or
+            # not yet tripped) waits for the controller's next one
+            self._commands_before_start = self.command.count
         self._running.set()
         self._thread = threading.Thread(target=self._loop, name='conveyor-loop', daemon=True)
         self._thread.start()
