@@ -49,7 +49,6 @@ class Actuator:
         self._behind = 0.0  # s of wall time the armature model lags (see `write`'s elapsed)
         self._voltage = 0.0  # V: over the period written last (what the plant got or stood for)
         self._commanded = 0.0  # V: the last voltage command (on a torque drive, the model's input)
-        self._voltage_limit = math.inf  # V: the node's, as of the last write
 
     @property
     def bandwidth(self) -> float:
@@ -81,9 +80,9 @@ class Actuator:
         self._loop.reset()
         self._voltage = 0.0
         if self.native == TORQUE and feedback is not None:
-            # the current falls to 0 as fast as the supply lets it: the model follows
+            # the current falls to 0 as fast as the drive's supply lets it: the model follows
             self._voltage = self._model.voltage_for(0.0, feedback.motor_velocity, self.period,
-                                                    self._voltage_limit)
+                                                    self.backend.supply_voltage())
         else:
             self._model.reset()
         self._stopped = True
@@ -97,7 +96,6 @@ class Actuator:
         (a drive); None: one period (a plant on its own clock, or a caller that knows no
         better)."""
         backend, period = self.backend, self.period
-        self._voltage_limit = voltage_limit if voltage_limit > 0 else 1e-9
         if elapsed is not None:
             self._behind += elapsed - period
         if not self.applying():  # disabled or faulted: nothing flows, start afresh after
@@ -146,8 +144,9 @@ class Actuator:
                 if self._model.limited else value
         else:
             current = max(-limit, min(limit, value / self.torque_constant))
+            # within the drive's supply (the torque goes to the drive, which has its own)
             self._voltage = self._model.voltage_for(current, feedback.motor_velocity, period,
-                                                    self._voltage_limit)
+                                                    backend.supply_voltage())
             self._behind = 0.0  # the model follows the current commanded: nothing lags
         backend.write_torque(self.torque_constant * current)
 

@@ -160,6 +160,11 @@ class ConveyorBackend(abc.ABC):
         """The motor's electrical constants, for turning one kind of command into the other."""
         return MotorConstants()
 
+    def supply_voltage(self) -> float:
+        """Torque backends: the largest voltage the drive can put on the motor (V; its supply
+        times its largest duty), inf where the driver does not know it."""
+        return math.inf
+
     def measurement_interval(self, period: float) -> float:
         """s between fresh measurements of the armature current at control ``period`` (s): a
         current loop closed on it must be slow against that. Default: a new one each period."""

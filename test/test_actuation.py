@@ -58,6 +58,9 @@ class TorqueDrive(ConveyorBackend):
     def torque_limit(self):
         return self._max
 
+    def supply_voltage(self):
+        return self._loop.voltage_limit
+
     def motor_constants(self):
         return self.plant.motor_constants()
 
@@ -200,17 +203,22 @@ def test_at_the_torque_limit_the_applied_voltage_is_what_the_motor_got():
     assert path[-1] > 0.1 and gap < 0.01 * path[-1], (gap, path[-1])
 
 
-@pytest.mark.parametrize('kind, value', [(TORQUE, 0.5), (VOLTAGE, 12.0), (TORQUE, 5.0),
-                                         (VOLTAGE, 24.0)])
-def test_a_stopped_torque_drive_reports_the_voltage_of_a_coasting_motor(kind, value):
+@pytest.mark.parametrize('kind, value, voltage_limit, on', [
+    (TORQUE, 0.5, 24.0, 1000), (VOLTAGE, 12.0, 24.0, 1000), (TORQUE, 5.0, 24.0, 1000),
+    (VOLTAGE, 24.0, 24.0, 1000), (TORQUE, 1.0, 6.0, 4000)])
+def test_a_stopped_torque_drive_reports_the_voltage_of_a_coasting_motor(kind, value,
+                                                                        voltage_limit, on):
     """A torque drive stopped while the motor turns (the watchdog: no command) holds 0 N m, so
     no current flows and the motor coasts: the voltage that stands for that is the back-emf,
     K_b w, not 0 V, which at the terminals would brake the motor with K_b w / R. Replayed at the
     terminals of the same plant (as a twin replays voltage_applied), the voltages reported
     over the run and the coast after it retrace the load's path within 1 % of its travel.
-    Steps the supply cannot make in a period (5 N m from rest, the stop from 24 V: 1251 V and
-    -3056 V for one period, with the current there at once) are reported at the 24 V limit,
-    the current following as fast as that lets it, as the drive's own current loop does."""
+    Steps the drive's 24 V supply cannot make in a period (5 N m from rest, the stop from 24 V:
+    1251 V and -3056 V for one period, with the current there at once) are reported at 24 V,
+    the current following as fast as that lets it, as the drive's own current loop does. The
+    node's voltage_limit limits voltage commands, not what a torque drive's supply gives: at
+    6 V with the motor's back-emf above it, a 1 N m torque still retraces the run (clamping at
+    the node's limit sent the model's current to -2.5 A and the replay 20 % short)."""
     params = PlantParameters()
     drive = TorqueDrive(params)
     actuator = Actuator(drive, PERIOD, 50.0)
@@ -218,9 +226,9 @@ def test_a_stopped_torque_drive_reports_the_voltage_of_a_coasting_motor(kind, va
     plant.activate()
     path, replay, speeds, volts = [], [], [], []
     feedback = drive.read()
-    for k in range(2500):
-        if k < 1000:
-            actuator.write(kind, value, feedback, 24.0)
+    for k in range(on + 1500):
+        if k < on:
+            actuator.write(kind, value, feedback, voltage_limit)
         else:
             actuator.stop(feedback)
         drive.update(PERIOD)
@@ -231,11 +239,11 @@ def test_a_stopped_torque_drive_reports_the_voltage_of_a_coasting_motor(kind, va
         plant.write(volts[-1])
         plant.update(PERIOD)
         replay.append(plant.read().load_position)
-    assert drive.torques[-1] == 0.0 and abs(speeds[1000]) > 1.0, 'stopped while turning'
+    assert drive.torques[-1] == 0.0 and abs(speeds[on]) > 1.0, 'stopped while turning'
     assert max(abs(v) for v in volts) <= 24.0
     assert actuator.applied_voltage() == pytest.approx(
         params.back_emf_constant * speeds[-2], rel=1e-6)
-    travel = path[-1] - path[1000]
+    travel = path[-1] - path[on]
     gap = max(abs(a - b) for a, b in zip(path, replay))
     assert travel > 0.05 and gap < 0.01 * path[-1], (gap, travel, path[-1])
     # without feedback (a failed cycle) the stop knows no speed: 0 V, as before

@@ -224,6 +224,9 @@ class CanDriveBackend(ConveyorBackend):
             causes.append(late)
         return causes
 
+    def supply_voltage(self) -> float:
+        return self.protocol.supply_voltage()
+
     def measurement_interval(self, period: float) -> float:
         """The drive's: a VESC's STATUS period (10 ms as shipped), CiA 402's TPDO2."""
         return max(period, self.protocol.current_interval(period))

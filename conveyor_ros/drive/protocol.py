@@ -209,6 +209,11 @@ class DriveProtocol(abc.ABC):
     def feedback_period(self) -> float:
         """Expected time between feedback frames (s), for staleness supervision."""
 
+    def supply_voltage(self) -> float:
+        """V the drive can put on the motor at most, inf when unknown (a CiA 402 drive's DC
+        link is not read)."""
+        return math.inf
+
     def current_interval(self, period: float) -> float:
         """s between fresh armature-current measurements at control ``period`` (s): how old
         the current a loop closed on it sees. Default: the feedback period."""

@@ -53,7 +53,7 @@ class InterfaceDiagnostics:
         if travel:
             level = max(level, int(Health.ERROR))
             messages.insert(0, travel)
-        if tripped or (timeout > 0 and command.count == 0):
+        if tripped or (timeout > 0 and command.count == self._commands_before_start):
             level = max(level, int(Health.WARN))
             messages.append(f'watchdog: no command for > {timeout:g} s, holding '
                             f'{self.actuator.zero}')

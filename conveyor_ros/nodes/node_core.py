@@ -257,7 +257,8 @@ class ConveyorNodeCore(CommandIntake, InterfaceDiagnostics):
         """0 V from the next period on, for good (a signal: the node is going down). Called
         from any thread; the loop keeps running until ``stop``."""
         self._halted = True
-        self.actuator.stop()
+        with self._lock:  # not inside a cycle's write: its command would go out after this
+            self.actuator.stop()
 
     # ------------------------------------------------------------------ services
     def _on_reset(self, request, response):
@@ -265,6 +266,10 @@ class ConveyorNodeCore(CommandIntake, InterfaceDiagnostics):
             ok, message = self.backend.reset()
             if ok:
                 self._travel_fault = ''  # the next period judges the position afresh
+                # the plant starts afresh: so do the current loop and the armature model, and
+                # the next cycle measures it anew
+                self.actuator.stop()
+                self._feedback = None
             if ok and self._recorder is not None:  # one continuous run per file
                 self._recorder.next_file()
                 message += f'; recording goes on in the next file after {self._recorder.path}'
@@ -337,6 +342,7 @@ class ConveyorNodeCore(CommandIntake, InterfaceDiagnostics):
             # a start is at 0 V (0 N m): a command held from before it (the watchdog off, or
             # not yet tripped) waits for the controller's next one
             self._commands_before_start = self.command.count
+            self._feedback = None  # what was measured before is no longer the motor's state
         self._running.set()
         self._thread = threading.Thread(target=self._loop, name='conveyor-loop', daemon=True)
         self._thread.start()
@@ -454,15 +460,16 @@ class ConveyorNodeCore(CommandIntake, InterfaceDiagnostics):
             if self._paused and getattr(self.backend, 'can_freeze_time', False):
                 return
             command = None if self._paused else self._command_to_apply(now)
+            # a drive lives in wall time: the actuator's armature model follows it
+            elapsed = None if self.simulated_clock or self._last_write is None \
+                else now - self._last_write
+            if self._feedback is None or (elapsed is not None and elapsed > 2 * self.period):
+                # late (or the first cycle since a start): the feedback read at the end of the
+                # last cycle is that old
+                self._feedback = self.backend.read()
             if command is None:
                 self.actuator.stop(self._feedback)
             else:
-                # a drive lives in wall time: the actuator's armature model follows it
-                elapsed = None if self.simulated_clock or self._last_write is None \
-                    else now - self._last_write
-                if self._feedback is None or (elapsed is not None and elapsed > 2 * self.period):
-                    # late: the feedback read at the end of the last cycle is that old
-                    self._feedback = self.backend.read()
                 self.actuator.write(command[0], command[1], self._feedback,
                                     self.settings.voltage_limit, elapsed)
             self._last_write = now

@@ -139,7 +139,7 @@ class ArmatureModel:
         the model goes only as far as that takes it (the rest is for the next periods), as a
         drive's current follows a large step at the rate its supply allows."""
         voltage = self.voltage_between(self.current, current, speed, h)
-        if abs(voltage) <= voltage_limit:
+        if not abs(voltage) > voltage_limit:  # within it (a NaN is not clamped into a number)
             self.current = current
             return voltage
         voltage = math.copysign(voltage_limit, voltage)

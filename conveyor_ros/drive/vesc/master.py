@@ -417,6 +417,11 @@ class VescProtocol(DriveProtocol):
                 motor_current=self._current,
                 load_position=self._load, load_time=self._load_time)
 
+    def supply_voltage(self) -> float:
+        """The input voltage of the last STATUS_5 times the largest duty (inf before one)."""
+        v_in = self.bus_voltage
+        return self.config.max_duty * v_in if v_in else math.inf
+
     def current_interval(self, period: float) -> float:
         """The current comes in STATUS (with the ERPM and the duty)."""
         return max(period, self.config.status_period)
