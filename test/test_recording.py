@@ -89,6 +89,36 @@ def test_reset_closes_the_file_and_goes_on_in_the_next(tmp_path, launch, probe):
     assert second['/joint_states'][0][1].position[1] == pytest.approx(0.0, abs=1e-4)
 
 
+def test_after_a_reset_a_held_torque_builds_up_as_after_the_start(tmp_path, launch, probe):
+    """A torque (the joint_commands effort) held through ~/reset: the plant starts afresh, and
+    so does the node's current loop, so the motor's torque after the reset rises period by
+    period as it did after the start (same plant, same command; each file's own record). The
+    loop's integral from the run before had it 0.32 N m for over 100 ms where 0.30 was due."""
+    from sensor_msgs.msg import JointState
+    path = tmp_path / 'run.mcap'
+    # the watchdog off: the one command is held through the reset, whatever the machine's load
+    sim = launch(SIMULATOR, params={'record_file': str(path), 'command_timeout': 0.0})
+    probe.record(Float64, 'voltage_applied', reliable=False)
+    probe.wait_for(lambda: probe.count('voltage_applied') > 0, 60, 'simulator states', sim)
+    probe.publisher(JointState, 'joint_commands').publish(
+        JointState(name=['motor', 'load'], effort=[0.3]))
+    time.sleep(1.5)
+    answer = probe.call(Trigger, '/conveyor_simulator/reset', Trigger.Request())
+    assert answer.success, answer.message
+    time.sleep(0.5)
+    assert sim.stop(signal.SIGTERM) == 0, sim.text
+
+    def rise(file):
+        efforts = [m.effort[0] for _, m in read_all(file)[0]['/joint_states']]
+        start = next(i for i, effort in enumerate(efforts) if effort != 0.0)
+        return np.array(efforts[start:start + 300])
+    after_start, after_reset = rise(path), rise(tmp_path / 'run-1.mcap')
+    assert len(after_start) == len(after_reset) == 300
+    assert after_start[-1] == pytest.approx(0.3, rel=0.1), after_start[-1]
+    assert np.max(np.abs(after_reset - after_start)) < 1e-3, \
+        (after_start[:100:10], after_reset[:100:10])
+
+
 def states_readable_after_kill_9(path):
     """The joint_states a reader gets from a file whose writer was killed mid-run."""
     count = 0
