@@ -98,10 +98,16 @@ def test_after_a_reset_a_held_torque_builds_up_as_after_the_start(tmp_path, laun
     path = tmp_path / 'run.mcap'
     # the watchdog off: the one command is held through the reset, whatever the machine's load
     sim = launch(SIMULATOR, params={'record_file': str(path), 'command_timeout': 0.0})
-    probe.record(Float64, 'voltage_applied', reliable=False)
-    probe.wait_for(lambda: probe.count('voltage_applied') > 0, 60, 'simulator states', sim)
-    probe.publisher(JointState, 'joint_commands').publish(
-        JointState(name=['motor', 'load'], effort=[0.3]))
+    states = probe.record(JointState, 'joint_states', reliable=False)
+    probe.wait_for(lambda: len(states) > 0, 60, 'simulator states', sim)
+    publisher = probe.publisher(JointState, 'joint_commands')
+
+    def torque_applied():  # the same command until it is taken (one can be lost in discovery)
+        publisher.publish(JointState(name=['motor', 'load'], effort=[0.3]))
+        time.sleep(0.02)
+        with probe.lock:
+            return any(m.effort[0] != 0.0 for _, m in states[-20:])
+    probe.wait_for(torque_applied, 20.0, 'the torque command taken', sim)
     time.sleep(1.5)
     answer = probe.call(Trigger, '/conveyor_simulator/reset', Trigger.Request())
     assert answer.success, answer.message
