@@ -57,8 +57,8 @@ class Actuator:
         VESC's STATUS every 10 ms: 10 Hz). A sampled loop is only as fast as it samples;
         above that it rings on the measurement's lag, and on a 10 ms STATUS a 50 Hz loop
         swung between the voltage limits."""
-        interval = max(self.period, self.backend.measurement_interval(self.period))
-        return min(self._requested_bandwidth, 0.1 / interval)
+        return min(self._requested_bandwidth,
+                   0.1 / self.backend.measurement_interval(self.period))
 
     @property
     def native(self) -> str:
@@ -78,13 +78,13 @@ class Actuator:
         the voltage reported. Without feedback, 0 V."""
         self.backend.stop()
         self._loop.reset()
-        self._voltage = 0.0
         if self.native == TORQUE and feedback is not None:
             # the current falls to 0 as fast as the drive's supply lets it: the model follows
             self._voltage = self._model.voltage_for(0.0, feedback.motor_velocity, self.period,
                                                     self.backend.supply_voltage())
         else:
             self._model.reset()
+            self._voltage = 0.0
         self._stopped = True
         self._behind = 0.0
 
@@ -116,15 +116,16 @@ class Actuator:
             # bumpless: the loop starts from the voltage the plant had
             self._loop.integral = max(-voltage_limit, min(voltage_limit, self._voltage))
         self._kind = kind
-        if self._stopped:
-            self._behind = 0.0  # a fresh start: nothing to catch up
+        if self._stopped:  # a fresh start: nothing to catch up
+            self._behind = 0.0
+            # the drive's feedback rates are set by now (a CiA 402 drive's at its configure)
+            self._loop.retune(self.bandwidth)
         self._stopped = False
         if self.native == VOLTAGE:
             if kind == VOLTAGE:
                 voltage = value
             else:
                 self._loop.voltage_limit = voltage_limit if voltage_limit > 0 else 1e-9
-                self._loop.retune(self.bandwidth)
                 voltage = self._loop.update(value / self.torque_constant,
                                             feedback.motor_current, period)
             self._voltage = voltage

@@ -166,8 +166,9 @@ class ConveyorBackend(abc.ABC):
         return math.inf
 
     def measurement_interval(self, period: float) -> float:
-        """s between fresh measurements of the armature current at control ``period`` (s): a
-        current loop closed on it must be slow against that. Default: a new one each period."""
+        """s between fresh measurements of the armature current at control ``period`` (s), at
+        least ``period``: a current loop closed on it must be slow against that. Default: a
+        new one each period."""
         return period
 
     @abc.abstractmethod

@@ -217,7 +217,7 @@ class DriveProtocol(abc.ABC):
     def current_interval(self, period: float) -> float:
         """s between fresh armature-current measurements at control ``period`` (s): how old
         the current a loop closed on it sees. Default: the feedback period."""
-        return max(period, self.feedback_period)
+        return self.feedback_period
 
     @property
     def enabled(self) -> bool:

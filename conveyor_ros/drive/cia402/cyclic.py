@@ -269,4 +269,4 @@ class Cia402Cyclic:
         control period) in sync mode, on the event timer otherwise."""
         if self.sync_periods:
             return self.config.tpdo2_sync_every * period
-        return max(period, self.config.tpdo_period)
+        return self.config.tpdo_period

@@ -424,7 +424,7 @@ class VescProtocol(DriveProtocol):
 
     def current_interval(self, period: float) -> float:
         """The current comes in STATUS (with the ERPM and the duty)."""
-        return max(period, self.config.status_period)
+        return self.config.status_period
 
     @property
     def feedback_period(self) -> float:
